@@ -1,0 +1,123 @@
+//! `fastrlap bench`: benchmark programs that print figures.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::Result;
+use clap::{Args, Subcommand};
+use fastrlap_sim::drivers::DEFAULT_MAX_SPEED;
+use fastrlap_sim::geometry::Vec2;
+use fastrlap_sim::world::QueryScratch;
+use fastrlap_sim::{DriverKind, FRAME_BYTES, Scene, ScriptedDriver, Sim, SimParams};
+use serde::Serialize;
+
+#[derive(Subcommand)]
+pub enum BenchCommand {
+    /// Camera frames and physics steps per second on one thread.
+    Sim(SimBenchArgs),
+}
+
+#[derive(Args)]
+pub struct SimBenchArgs {
+    /// Track to benchmark on.
+    #[arg(long, default_value = "tracks/indoor-b.toml")]
+    track: PathBuf,
+    /// Frames to render.
+    #[arg(long, default_value_t = 20_000)]
+    frames: usize,
+    /// Control steps to simulate (each is physics_hz / control_hz physics steps).
+    #[arg(long, default_value_t = 10_000)]
+    control_steps: usize,
+    /// Print one JSON object instead of text.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Serialize)]
+struct SimBench {
+    track: String,
+    frames: usize,
+    render_fps: f64,
+    render_us_per_frame: f64,
+    physics_steps: u64,
+    physics_steps_per_s: f64,
+    threads: usize,
+}
+
+pub fn run(cmd: BenchCommand) -> Result<()> {
+    match cmd {
+        BenchCommand::Sim(args) => sim(args),
+    }
+}
+
+fn sim(args: SimBenchArgs) -> Result<()> {
+    let track = crate::load_track(&args.track)?;
+    let name = track.name.clone();
+    let params = SimParams::default();
+    let scene = Arc::new(Scene::new(track, &params.camera));
+    let world = &scene.world;
+
+    // Frames from poses spread along the route, facing along it, as the car would see.
+    let route = &world.route;
+    let poses: Vec<[f64; 3]> = (0..256)
+        .map(|i| {
+            let s = route.length() * i as f64 / 256.0;
+            let a = route.point_at(s);
+            let d: Vec2 = route.point_at(s + 0.5) - a;
+            [a.x, a.y, d.y.atan2(d.x)]
+        })
+        .collect();
+    let mut frame = vec![0u8; FRAME_BYTES];
+    let mut scratch = QueryScratch::default();
+    let mut checksum = 0u64;
+    let start = Instant::now();
+    for i in 0..args.frames {
+        scene.camera.render(
+            world,
+            poses[i % poses.len()],
+            i as u64,
+            &mut scratch,
+            &mut frame,
+        );
+        checksum = checksum.wrapping_add(frame[(i * 7919) % FRAME_BYTES] as u64);
+    }
+    let render_time = start.elapsed();
+    std::hint::black_box(checksum);
+
+    let mut sim = Sim::new(scene.clone(), params.clone(), 0);
+    let mut driver = ScriptedDriver::new(DriverKind::Expert, world, &params.car, DEFAULT_MAX_SPEED);
+    let inner = (params.physics_hz / params.control_hz).round() as u64;
+    let mut physics_time = Duration::ZERO;
+    for _ in 0..args.control_steps {
+        let input = driver.command(world, sim.car(), sim.car_params());
+        let t = Instant::now();
+        sim.step(input);
+        physics_time += t.elapsed();
+    }
+    let steps = args.control_steps as u64 * inner;
+
+    let report = SimBench {
+        track: name,
+        frames: args.frames,
+        render_fps: args.frames as f64 / render_time.as_secs_f64(),
+        render_us_per_frame: render_time.as_secs_f64() * 1e6 / args.frames as f64,
+        physics_steps: steps,
+        physics_steps_per_s: steps as f64 / physics_time.as_secs_f64(),
+        threads: 1,
+    };
+    if args.json {
+        println!("{}", serde_json::to_string(&report)?);
+    } else {
+        println!(
+            "sim on {} (one thread): {:.0} frames/s rendered ({:.1} us/frame, {}x{} RGB), {:.0} physics steps/s",
+            report.track,
+            report.render_fps,
+            report.render_us_per_frame,
+            fastrlap_sim::FRAME_SIZE,
+            fastrlap_sim::FRAME_SIZE,
+            report.physics_steps_per_s
+        );
+    }
+    Ok(())
+}

@@ -1,0 +1,104 @@
+//! `fastrlap`: runs the simulated car from the command line: scripted laps, track checks,
+//! camera frames, top-down maps and benchmarks.
+
+mod bench;
+mod drive;
+mod picture;
+
+use std::path::PathBuf;
+
+use anyhow::{Context, Result};
+use clap::{Parser, Subcommand};
+use fastrlap_sim::{DriverKind, SimParams, Track};
+
+#[derive(Parser)]
+#[command(
+    name = "fastrlap",
+    version,
+    about = "FastRLAP in Rust: a car that learns to race from its own camera",
+    long_about = "FastRLAP in Rust: a car that learns to race from its own camera.\n\n\
+        These commands run the embedded simulator in-process: drive scripted laps, check a \
+        track file, render what the car's camera sees, draw a top-down map, and benchmark \
+        the simulator. Logs go to stderr (RUST_LOG=debug for more)."
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Drive laps with a scripted driver and report lap times, collisions and distance.
+    Drive(drive::DriveArgs),
+    /// Check a track file: exit 0 with a one-line summary, or exit 1 with the error.
+    CheckTrack {
+        /// Track file (format 1, see tracks/FORMAT.md).
+        file: PathBuf,
+    },
+    /// Render the car camera's view from a pose to a PNG file.
+    Render(picture::RenderArgs),
+    /// Draw a top-down map of a track to a PNG file, optionally with a driven path.
+    Map(picture::MapArgs),
+    /// Benchmarks that print figures (and JSON with --json).
+    #[command(subcommand)]
+    Bench(bench::BenchCommand),
+}
+
+/// Loads a track file with its error message as the whole story.
+pub fn load_track(path: &std::path::Path) -> Result<Track> {
+    Ok(Track::load(path)?)
+}
+
+/// Reads simulator parameters from a TOML file, or the defaults.
+pub fn load_sim_params(path: Option<&std::path::Path>) -> Result<SimParams> {
+    let Some(path) = path else {
+        return Ok(SimParams::default());
+    };
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("cannot read simulator config {}", path.display()))?;
+    toml::from_str(&text).map_err(|e| anyhow::anyhow!("{}: {}", path.display(), e))
+}
+
+/// Parses "demo" or "expert" for clap.
+pub fn parse_driver(s: &str) -> Result<DriverKind, String> {
+    s.parse()
+}
+
+fn main() {
+    tracing_subscriber::fmt()
+        .with_writer(std::io::stderr)
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+        )
+        .init();
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Drive(args) => drive::run(args),
+        Command::CheckTrack { file } => check_track(&file),
+        Command::Render(args) => picture::render(args),
+        Command::Map(args) => picture::map(args),
+        Command::Bench(cmd) => bench::run(cmd),
+    };
+    if let Err(e) = result {
+        eprintln!("error: {e:#}");
+        std::process::exit(1);
+    }
+}
+
+fn check_track(file: &std::path::Path) -> Result<()> {
+    let track = load_track(file)?;
+    let world = fastrlap_sim::World::new(track);
+    let t = &world.track;
+    println!(
+        "{}: ok: track {:?}, route {:.1} m, {} wall(s) with {} segment(s), {} obstacle(s), {} surface(s)",
+        file.display(),
+        t.name,
+        world.route.length(),
+        t.walls.len(),
+        world.segments.len(),
+        t.obstacles.len(),
+        t.surfaces.len()
+    );
+    Ok(())
+}

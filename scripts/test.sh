@@ -1,0 +1,17 @@
+#!/usr/bin/env bash
+# Every check the project has: formatting, lints, and all tests (unit, integration, and
+# end-to-end with real processes). CI runs exactly this.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+if cargo fmt --version >/dev/null 2>&1; then
+  cargo fmt --all -- --check
+else
+  echo "note: rustfmt is not installed; skipping the formatting check" >&2
+fi
+if cargo clippy --version >/dev/null 2>&1; then
+  cargo clippy --workspace --all-targets --release -- -D warnings
+else
+  echo "note: clippy is not installed; skipping the lint check" >&2
+fi
+cargo test --workspace --release
