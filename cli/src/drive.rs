@@ -84,10 +84,10 @@ pub fn run(args: DriveArgs) -> Result<()> {
         let input = driver.command(&scene.world, sim.car(), sim.car_params());
         let events = sim.step(input);
         if let Some(lap) = events.lap {
-            tracing::info!(lap = sim.lap_times().len(), time_s = lap, "lap completed");
+            tracing::info!("lap {} completed in {lap:.2} s", sim.lap_times().len());
         }
         if events.collision {
-            tracing::warn!(t = sim.time(), "collision");
+            tracing::warn!("collision at {:.2} s", sim.time());
         }
         if let Some(w) = path.as_mut() {
             let s = sim.car();
