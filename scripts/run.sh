@@ -12,10 +12,11 @@ cargo build --release --workspace
 bin=target/release/fastrlap
 
 "$bin" check-track "$track"
-echo "== slow demo lap (the lap a person would drive to show the course)"
-"$bin" drive --track "$track" --driver demo --laps 1 --trajectory "$out/demo.csv"
+echo "== slow demo lap through the onboard services (sensors and recorder as processes)"
+"$bin" demo --track "$track" --out "$out"
 echo "== privileged expert (the reference lap time learned driving is compared against)"
 "$bin" drive --track "$track" --driver expert --laps 3 --trajectory "$out/expert.csv"
 "$bin" map --track "$track" --trajectory "$out/expert.csv" --out "$out/map.png"
 "$bin" render --track "$track" --scale 4 --out "$out/camera.png"
-echo "== results in $out/: map.png (top-down, expert path in red), camera.png (first-person view)"
+echo "== results in $out/: demo.mcap (open in Foxglove), demo.json, map.png (top-down, expert"
+echo "   path in red), camera.png (first-person view)"

@@ -6,6 +6,8 @@ use std::time::{Duration, Instant};
 
 use anyhow::Result;
 use clap::{Args, Subcommand};
+
+pub use crate::bench_bus::{BusBenchArgs, BusPeerArgs};
 use fastrlap_sim::drivers::DEFAULT_MAX_SPEED;
 use fastrlap_sim::geometry::Vec2;
 use fastrlap_sim::world::QueryScratch;
@@ -16,6 +18,12 @@ use serde::Serialize;
 pub enum BenchCommand {
     /// Camera frames and physics steps per second on one thread.
     Sim(SimBenchArgs),
+    /// One-way latency of a camera frame between two processes: iceoryx2 (zero-copy, event
+    /// wake-up, as the services use it) and a Unix-domain socket with a copy (baseline).
+    Bus(BusBenchArgs),
+    /// The publishing side of `bench bus` (started by it).
+    #[command(hide = true)]
+    BusPeer(BusPeerArgs),
 }
 
 #[derive(Args)]
@@ -48,6 +56,8 @@ struct SimBench {
 pub fn run(cmd: BenchCommand) -> Result<()> {
     match cmd {
         BenchCommand::Sim(args) => sim(args),
+        BenchCommand::Bus(args) => crate::bench_bus::run(args),
+        BenchCommand::BusPeer(args) => crate::bench_bus::peer(args),
     }
 }
 

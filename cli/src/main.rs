@@ -2,8 +2,11 @@
 //! camera frames, top-down maps and benchmarks.
 
 mod bench;
+mod bench_bus;
+mod demo;
 mod drive;
 mod picture;
+mod procs;
 
 use std::path::PathBuf;
 
@@ -17,9 +20,9 @@ use fastrlap_sim::{DriverKind, SimParams, Track};
     version,
     about = "FastRLAP in Rust: a car that learns to race from its own camera",
     long_about = "FastRLAP in Rust: a car that learns to race from its own camera.\n\n\
-        These commands run the embedded simulator in-process: drive scripted laps, check a \
-        track file, render what the car's camera sees, draw a top-down map, and benchmark \
-        the simulator. Logs go to stderr (RUST_LOG=debug for more)."
+        drive, check-track, render and map run the embedded simulator in-process; demo and \
+        expert run the onboard services as separate processes on the iceoryx2 bus and record \
+        them; bench measures. Logs go to stderr (RUST_LOG=debug for more)."
 )]
 struct Cli {
     #[command(subcommand)]
@@ -28,8 +31,14 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
-    /// Drive laps with a scripted driver and report lap times, collisions and distance.
+    /// Drive laps with a scripted driver and report lap times, collisions and distance
+    /// (in-process, no bus).
     Drive(drive::DriveArgs),
+    /// Record the slow demonstration lap through the real services: DIR/demo.mcap and
+    /// DIR/demo.json.
+    Demo(demo::LapArgs),
+    /// Record one lap of the privileged expert likewise: DIR/expert.mcap, DIR/expert.json.
+    Expert(demo::LapArgs),
     /// Check a track file: exit 0 with a one-line summary, or exit 1 with the error.
     CheckTrack {
         /// Track file (format 1, see tracks/FORMAT.md).
@@ -65,16 +74,12 @@ pub fn parse_driver(s: &str) -> Result<DriverKind, String> {
 }
 
 fn main() {
-    tracing_subscriber::fmt()
-        .with_writer(std::io::stderr)
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
-        )
-        .init();
+    fastrlap_core::logging::init();
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Drive(args) => drive::run(args),
+        Command::Demo(args) => demo::run(args, "demo", "demo"),
+        Command::Expert(args) => demo::run(args, "expert", "expert"),
         Command::CheckTrack { file } => check_track(&file),
         Command::Render(args) => picture::render(args),
         Command::Map(args) => picture::map(args),

@@ -212,3 +212,87 @@ fn bench_sim_prints_json() {
         "{v}"
     );
 }
+
+/// Messages per channel topic of an MCAP file, read with the `mcap` crate.
+fn mcap_counts(path: &Path) -> std::collections::BTreeMap<String, usize> {
+    let bytes = std::fs::read(path).expect("mcap file");
+    let mut counts = std::collections::BTreeMap::new();
+    for m in mcap::MessageStream::new(&bytes).expect("mcap") {
+        let m = m.expect("message");
+        *counts.entry(m.channel.topic.clone()).or_insert(0) += 1;
+    }
+    counts
+}
+
+#[test]
+fn demo_records_one_lap_on_every_shipped_track() {
+    for name in ["indoor-c", "indoor-b", "outdoor-d", "sim-f"] {
+        let dir = tempfile::tempdir().expect("temp dir");
+        let o = fastrlap(&[
+            "demo",
+            "--track",
+            &track(name),
+            "--out",
+            dir.path().to_str().unwrap(),
+        ]);
+        assert!(o.status.success(), "{name}: {}", stderr(&o));
+        let summary: serde_json::Value = serde_json::from_slice(
+            &std::fs::read(dir.path().join("demo.json")).expect("demo.json"),
+        )
+        .expect("JSON");
+        let lap = summary["lap_time_s"].as_f64().expect("lap_time_s");
+        let frames = summary["frames"].as_u64().expect("frames");
+        assert_eq!(summary["dropped_frames"], 0, "{name}: {summary}");
+        assert_eq!(summary["collisions"], 0, "{name}: {summary}");
+        assert!(
+            summary["distance_m"].as_f64().is_some_and(|d| d > 20.0),
+            "{summary}"
+        );
+
+        let counts = mcap_counts(&dir.path().join("demo.mcap"));
+        for channel in [
+            "camera",
+            "pose",
+            "state",
+            "command",
+            "telemetry",
+            "truth",
+            "truth_pose",
+        ] {
+            let topic = format!("/fastrlap/sim/{channel}");
+            assert!(
+                counts.get(&topic).is_some_and(|n| *n > 0),
+                "{name}: no {topic} in {counts:?}"
+            );
+        }
+        let camera = counts["/fastrlap/sim/camera"] as f64;
+        assert_eq!(camera as u64, frames);
+        assert!(
+            (camera - lap * 10.0).abs() <= 2.0,
+            "{name}: {camera} frames for a {lap:.1} s lap"
+        );
+        assert_eq!(
+            counts["/fastrlap/sim/state"] as f64, camera,
+            "a state with every frame"
+        );
+    }
+}
+
+#[test]
+fn bench_bus_prints_json() {
+    let o = fastrlap(&["bench", "bus", "--frames", "300", "--json"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_str(stdout(&o).trim()).expect("JSON");
+    for key in [
+        "iceoryx2_p50_us",
+        "iceoryx2_p99_us",
+        "iceoryx2_max_us",
+        "uds_p50_us",
+        "uds_p99_us",
+    ] {
+        assert!(v[key].as_f64().is_some_and(|x| x > 0.0), "{key}: {v}");
+    }
+    let (got, lost) = (v["iceoryx2_received"].as_u64(), v["iceoryx2_lost"].as_u64());
+    assert_eq!(got.zip(lost).map(|(g, l)| g + l), Some(300), "{v}");
+    assert_eq!(v["uds_received"], 300);
+}

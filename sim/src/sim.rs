@@ -75,6 +75,8 @@ pub struct Sim {
     sensors: Sensors,
     laps: LapCounter,
     reading: Reading,
+    /// Physics steps since the start: time is counted, not summed, so it never drifts.
+    physics_steps: u64,
     time: f64,
     steps: u64,
     seed: u64,
@@ -98,6 +100,7 @@ impl Sim {
             sensors,
             laps,
             reading: Reading::default(),
+            physics_steps: 0,
             time: 0.0,
             steps: 0,
             seed,
@@ -135,7 +138,8 @@ impl Sim {
         for _ in 0..inner {
             let before = self.car.state.position;
             let outcome = self.car.step(world, input, dt);
-            self.time += dt;
+            self.physics_steps += 1;
+            self.time = self.physics_steps as f64 * dt;
             self.distance += (self.car.state.position - before).norm();
             self.sensors.imu_sample(outcome.accel);
             if outcome.contact {

@@ -1,0 +1,160 @@
+//! `fastrlap demo` and `fastrlap expert`: one scripted lap through the real services,
+//! recorded to MCAP.
+
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use anyhow::{Context, Result, bail};
+use clap::Args;
+use fastrlap_core::messages::TelemetryKind;
+use fastrlap_core::recording::Recording;
+use serde::Serialize;
+
+use crate::procs::{Service, wait_for_file};
+
+#[derive(Args)]
+pub struct LapArgs {
+    /// Track file (format 1).
+    #[arg(long)]
+    track: PathBuf,
+    /// Folder for the recording and its summary.
+    #[arg(long)]
+    out: PathBuf,
+    /// Car name (a [cars.NAME] table of the config).
+    #[arg(long, default_value = "sim")]
+    car: String,
+    /// Configuration file [default: $FASTRLAP_CONFIG or config/fastrlap.toml].
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Seed of the simulator's sensor noise.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Drive on the clock (this many times real time) instead of in lockstep.
+    #[arg(long)]
+    time_scale: Option<f64>,
+    /// Give up if the lap is not done after this many seconds of wall time.
+    #[arg(long, default_value_t = 900)]
+    timeout_s: u64,
+}
+
+/// `DIR/demo.json`: what the lap was.
+#[derive(Debug, Serialize, PartialEq)]
+pub struct LapSummary {
+    pub lap_time_s: f64,
+    pub distance_m: f64,
+    pub collisions: u32,
+    pub frames: usize,
+    pub dropped_frames: u64,
+}
+
+/// Summarises a recording of one scripted lap.
+pub fn summarise(recording: &Recording) -> Result<LapSummary> {
+    let lap = recording
+        .telemetry
+        .iter()
+        .find(|t| t.kind == TelemetryKind::LapCompleted.name())
+        .context("the recording has no completed lap")?;
+    let ended = recording
+        .telemetry
+        .iter()
+        .rev()
+        .find(|t| t.kind == TelemetryKind::RunEnded.name())
+        .context("the recording does not hold the end of the run")?;
+    let last = recording
+        .truth
+        .last()
+        .context("the recording has no ground truth")?;
+    let published = ended.index.max(-1) + 1;
+    Ok(LapSummary {
+        lap_time_s: lap.value,
+        distance_m: last.distance_m,
+        collisions: last.collisions,
+        frames: recording.camera_frames,
+        dropped_frames: (published as u64).saturating_sub(recording.camera_frames as u64),
+    })
+}
+
+/// Drives one lap with `driver` ("demo" or "expert") and records it as `DIR/<name>.mcap`.
+pub fn run(args: LapArgs, driver: &str, name: &str) -> Result<()> {
+    // Refuse bad input here, before any process starts.
+    crate::load_track(&args.track)?;
+    let config = fastrlap_core::config::Config::load(args.config.as_deref())?;
+    config.car(&args.car)?;
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("cannot create {}", args.out.display()))?;
+    let mcap = args.out.join(format!("{name}.mcap"));
+    let summary_path = args.out.join(format!("{name}.json"));
+    let ready = args.out.join(format!(".{name}.recorder-ready"));
+    let _ = std::fs::remove_file(&ready);
+
+    let mut recorder = Service::start(
+        "fastrlap-recorder",
+        &[
+            "--car".into(),
+            args.car.clone(),
+            "--out".into(),
+            path_arg(&mcap)?,
+            "--ready-file".into(),
+            path_arg(&ready)?,
+        ],
+    )?;
+    wait_for_file(&mut recorder, &ready, Duration::from_secs(30))?;
+    let _ = std::fs::remove_file(&ready);
+
+    let mut sensors_args = vec![
+        "--car".into(),
+        args.car.clone(),
+        "--track".into(),
+        path_arg(&args.track)?,
+        "--seed".into(),
+        args.seed.to_string(),
+        "--driver".into(),
+        driver.into(),
+        "--laps".into(),
+        "1".into(),
+    ];
+    if let Some(p) = &args.config {
+        sensors_args.extend(["--config".into(), path_arg(p)?]);
+    }
+    match args.time_scale {
+        Some(k) => sensors_args.extend(["--time-scale".into(), k.to_string()]),
+        None => sensors_args.push("--lockstep".into()),
+    }
+    tracing::info!(track = %args.track.display(), driver, "driving one lap");
+    let mut sensors = Service::start("fastrlap-sensors", &sensors_args)?;
+    let status = sensors
+        .wait_timeout(Duration::from_secs(args.timeout_s))?
+        .with_context(|| format!("the {driver} lap took longer than {} s", args.timeout_s))?;
+    if !status.success() {
+        bail!("fastrlap-sensors failed ({status})");
+    }
+    let status = recorder.stop(Duration::from_secs(30))?;
+    if !status.success() {
+        bail!("fastrlap-recorder failed ({status})");
+    }
+
+    let recording = Recording::read(&mcap, Some(&args.car), false)?;
+    let summary = summarise(&recording)?;
+    std::fs::write(
+        &summary_path,
+        serde_json::to_string_pretty(&summary)? + "\n",
+    )
+    .with_context(|| format!("cannot write {}", summary_path.display()))?;
+    println!(
+        "{name} lap on {}: {:.2} s, {:.1} m, {} collision(s), {} frames ({} dropped) -> {}",
+        args.track.display(),
+        summary.lap_time_s,
+        summary.distance_m,
+        summary.collisions,
+        summary.frames,
+        summary.dropped_frames,
+        mcap.display()
+    );
+    Ok(())
+}
+
+fn path_arg(p: &Path) -> Result<String> {
+    p.to_str()
+        .map(str::to_string)
+        .with_context(|| format!("path {} is not UTF-8", p.display()))
+}

@@ -1,0 +1,436 @@
+//! The onboard bus: iceoryx2 publish-subscribe in shared memory, with an event service per
+//! topic so that consumers sleep in a WaitSet until data arrives instead of polling.
+//!
+//! Every topic of a car lives under `fastrlap/<car>/<topic>`; its settings (history, buffer
+//! depth, number of ports) are fixed here so that all processes open it identically.
+
+use std::fmt::Debug;
+use std::time::Duration;
+
+use iceoryx2::node::NodeWaitFailure;
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::port::{BackpressureAction, BackpressureInfo};
+use iceoryx2::prelude::*;
+use iceoryx2::sample::Sample;
+use iceoryx2::waitset::WaitSetRunResult;
+
+use crate::messages::{
+    CameraFrame, Command, Features, ModelUpdate, SimTruth, StepRecord, TelemetryEvent, VehicleState,
+};
+
+/// The iceoryx2 service flavour used everywhere: inter-process, single-threaded ports.
+pub type Ipc = ipc::Service;
+
+pub use iceoryx2::prelude::WaitSet;
+
+/// Why a wait ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Wake {
+    /// Something attached has data or events.
+    Data,
+    /// The timeout passed (or an interval attachment fired).
+    Timeout,
+    /// SIGINT or SIGTERM: the process should stop.
+    Terminate,
+}
+
+/// Sleeps in `waitset` until an attachment fires, `timeout` passes, or termination is
+/// requested. Attachments are not told apart: consumers drain all their subscribers.
+pub fn wait(waitset: &WaitSet<Ipc>, timeout: Duration) -> Result<Wake, BusError> {
+    let mut woke = false;
+    let result = waitset
+        .wait_and_process_once_with_timeout(
+            |_| {
+                woke = true;
+                CallbackProgression::Continue
+            },
+            timeout,
+        )
+        .map_err(|e| fail("wait for events", e))?;
+    Ok(match result {
+        WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt => Wake::Terminate,
+        _ if woke => Wake::Data,
+        _ => Wake::Timeout,
+    })
+}
+
+/// What a publisher does when a subscriber's queue is full.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Delivery {
+    /// That subscriber misses the new sample (it sees a gap in the sequence numbers); the
+    /// publisher never waits. For a car in real time: a slow consumer must not stall it.
+    Lossy,
+    /// The publisher waits until there is room: a slow consumer slows the publisher and
+    /// nothing is lost. For lockstep simulation.
+    Lossless,
+}
+
+/// Why the bus could not be used.
+#[derive(Debug, thiserror::Error)]
+pub enum BusError {
+    #[error("invalid car name {0:?}: use lower-case letters, digits, '-' and '_'")]
+    InvalidCarName(String),
+    #[error("bus: cannot {what}: {detail}")]
+    Iceoryx { what: String, detail: String },
+}
+
+fn fail(what: impl Into<String>, e: impl Debug) -> BusError {
+    BusError::Iceoryx {
+        what: what.into(),
+        detail: format!("{e:?}"),
+    }
+}
+
+/// A message type with its place on the bus.
+///
+/// # Safety
+/// `Self` must be plain data for which `PlacementDefault` writes a valid value.
+pub unsafe trait Topic: ZeroCopySend + PlacementDefault + Debug + 'static {
+    /// Last part of the service name, e.g. `camera`.
+    const NAME: &'static str;
+    /// Samples a new subscriber receives from before it connected.
+    const HISTORY: usize;
+    /// Deepest per-subscriber queue (a recorder asks for this much).
+    const MAX_BUFFER: usize;
+    /// Queue depth of a subscriber that acts on the latest data.
+    const BUFFER: usize;
+    /// Subscribers at most (recorders, tools and restarts included).
+    const MAX_SUBSCRIBERS: usize = 8;
+    /// Publishers at most (a restarted process overlaps its dead predecessor).
+    const MAX_PUBLISHERS: usize = 2;
+}
+
+macro_rules! topic {
+    ($t:ty, $name:literal, history $h:literal, buffer $b:literal, max_buffer $m:literal
+     $(, publishers $p:literal)?) => {
+        // SAFETY: every message type is plain data whose placement default is all zeros.
+        unsafe impl Topic for $t {
+            const NAME: &'static str = $name;
+            const HISTORY: usize = $h;
+            const MAX_BUFFER: usize = $m;
+            const BUFFER: usize = $b;
+            $(const MAX_PUBLISHERS: usize = $p;)?
+        }
+    };
+}
+
+topic!(CameraFrame, "camera", history 1, buffer 4, max_buffer 64);
+topic!(VehicleState, "state", history 1, buffer 16, max_buffer 256);
+topic!(Command, "command", history 1, buffer 16, max_buffer 256, publishers 4);
+topic!(Features, "features", history 1, buffer 8, max_buffer 64);
+topic!(StepRecord, "steps", history 0, buffer 256, max_buffer 256);
+topic!(TelemetryEvent, "telemetry", history 16, buffer 256, max_buffer 256, publishers 8);
+topic!(SimTruth, "truth", history 1, buffer 16, max_buffer 256);
+topic!(ModelUpdate, "model", history 1, buffer 4, max_buffer 4);
+
+/// Checks a car name for use in service names and zenoh keys.
+pub fn validate_car_name(car: &str) -> Result<(), BusError> {
+    let ok = !car.is_empty()
+        && car.len() <= 64
+        && car
+            .chars()
+            .all(|c| c.is_ascii_lowercase() || c.is_ascii_digit() || c == '-' || c == '_');
+    if ok {
+        Ok(())
+    } else {
+        Err(BusError::InvalidCarName(car.to_string()))
+    }
+}
+
+/// `fastrlap/<car>/<topic>`.
+pub fn service_name(car: &str, topic: &str) -> String {
+    format!("fastrlap/{car}/{topic}")
+}
+
+/// One process's connection to a car's bus.
+pub struct Bus {
+    node: Node<Ipc>,
+    car: String,
+}
+
+impl Bus {
+    /// Joins the bus of `car` as node `node_name` (shown by iceoryx2's tools). Stale
+    /// resources of processes that died are cleaned up here.
+    pub fn open(car: &str, node_name: &str) -> Result<Bus, BusError> {
+        validate_car_name(car)?;
+        let name = NodeName::new(node_name).map_err(|e| fail("name the node", e))?;
+        // An explicit (default) config: iceoryx2 then does not look for a config file.
+        let node = NodeBuilder::new()
+            .config(&Config::default())
+            .name(&name)
+            .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
+            .create::<Ipc>()
+            .map_err(|e| fail("create an iceoryx2 node", e))?;
+        Ok(Bus {
+            node,
+            car: car.to_string(),
+        })
+    }
+
+    pub fn car(&self) -> &str {
+        &self.car
+    }
+
+    fn names<T: Topic>(&self) -> Result<(ServiceName, String), BusError> {
+        let text = service_name(&self.car, T::NAME);
+        let name = ServiceName::new(&text).map_err(|e| fail(format!("name {text}"), e))?;
+        Ok((name, text))
+    }
+
+    fn pubsub<T: Topic>(
+        &self,
+    ) -> Result<iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, T, ()>, BusError>
+    {
+        let (name, text) = self.names::<T>()?;
+        self.node
+            .service_builder(&name)
+            .publish_subscribe::<T>()
+            .history_size(T::HISTORY)
+            .subscriber_max_buffer_size(T::MAX_BUFFER)
+            .subscriber_max_borrowed_samples(2)
+            .max_subscribers(T::MAX_SUBSCRIBERS)
+            .max_publishers(T::MAX_PUBLISHERS)
+            // A full queue is the publisher's decision (see `Delivery`), never a silent
+            // overwrite.
+            .enable_safe_overflow(false)
+            .open_or_create()
+            .map_err(|e| fail(format!("open {text}"), e))
+    }
+
+    fn event<T: Topic>(
+        &self,
+    ) -> Result<iceoryx2::service::port_factory::event::PortFactory<Ipc>, BusError> {
+        let (name, text) = self.names::<T>()?;
+        self.node
+            .service_builder(&name)
+            .event()
+            .max_notifiers(T::MAX_PUBLISHERS + 2)
+            .max_listeners(T::MAX_SUBSCRIBERS)
+            .open_or_create()
+            .map_err(|e| fail(format!("open the event service of {text}"), e))
+    }
+
+    /// A publisher of `T` on this car's bus that never blocks (see [`Delivery::Lossy`]).
+    pub fn publisher<T: Topic>(&self) -> Result<BusPublisher<T>, BusError> {
+        self.publisher_with(Delivery::Lossy)
+    }
+
+    /// A publisher of `T` on this car's bus.
+    pub fn publisher_with<T: Topic>(
+        &self,
+        delivery: Delivery,
+    ) -> Result<BusPublisher<T>, BusError> {
+        let service = self.pubsub::<T>()?;
+        let builder = service.publisher_builder();
+        let builder = match delivery {
+            Delivery::Lossy => builder.backpressure_strategy(BackpressureStrategy::DiscardData),
+            Delivery::Lossless => builder
+                .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+                .set_backpressure_handler(|_: &BackpressureInfo| {
+                    // Give up only when the process is asked to stop.
+                    if iceoryx2_bb_posix::signal::SignalHandler::termination_requested() {
+                        BackpressureAction::DiscardData
+                    } else {
+                        BackpressureAction::Retry
+                    }
+                }),
+        };
+        let publisher = builder
+            .create()
+            .map_err(|e| fail(format!("publish {}", service_name(&self.car, T::NAME)), e))?;
+        let notifier = self
+            .event::<T>()?
+            .notifier_builder()
+            .create()
+            .map_err(|e| fail("create a notifier", e))?;
+        Ok(BusPublisher {
+            publisher,
+            notifier,
+            seq: 0,
+        })
+    }
+
+    /// A subscriber of `T` that keeps the `T::BUFFER` newest samples.
+    pub fn subscriber<T: Topic>(&self) -> Result<BusSubscriber<T>, BusError> {
+        self.subscriber_with_buffer(T::BUFFER)
+    }
+
+    /// A subscriber of `T` that keeps up to `buffer` samples (at most `T::MAX_BUFFER`):
+    /// a recorder asks for the most so that a slow disk does not drop data.
+    pub fn subscriber_with_buffer<T: Topic>(
+        &self,
+        buffer: usize,
+    ) -> Result<BusSubscriber<T>, BusError> {
+        let subscriber = self
+            .pubsub::<T>()?
+            .subscriber_builder()
+            .buffer_size(buffer.clamp(1, T::MAX_BUFFER))
+            .create()
+            .map_err(|e| fail(format!("subscribe {}", service_name(&self.car, T::NAME)), e))?;
+        let listener = self
+            .event::<T>()?
+            .listener_builder()
+            .create()
+            .map_err(|e| fail("create a listener", e))?;
+        Ok(BusSubscriber {
+            subscriber,
+            listener,
+        })
+    }
+
+    /// Subscribers currently connected to topic `T` (to wait until a consumer is ready).
+    pub fn subscriber_count<T: Topic>(&self) -> Result<usize, BusError> {
+        Ok(self.pubsub::<T>()?.dynamic_config().number_of_subscribers())
+    }
+
+    /// A WaitSet that also wakes on SIGINT/SIGTERM.
+    pub fn waitset(&self) -> Result<WaitSet<Ipc>, BusError> {
+        WaitSetBuilder::new()
+            .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
+            .create::<Ipc>()
+            .map_err(|e| fail("create a WaitSet", e))
+    }
+
+    /// Whether SIGINT or SIGTERM asked this process to stop.
+    pub fn termination_requested(&self) -> bool {
+        matches!(
+            self.node.wait(Duration::ZERO),
+            Err(NodeWaitFailure::TerminationRequest | NodeWaitFailure::Interrupt)
+        )
+    }
+
+    /// Sleeps up to `timeout`; false if termination was requested.
+    pub fn sleep(&self, timeout: Duration) -> bool {
+        self.node.wait(timeout).is_ok()
+    }
+}
+
+/// Publishes `T`, writing each message in place in shared memory, and wakes subscribers.
+pub struct BusPublisher<T: Topic> {
+    publisher: Publisher<Ipc, T, ()>,
+    notifier: Notifier<Ipc>,
+    seq: u64,
+}
+
+impl<T: Topic> BusPublisher<T> {
+    /// Sequence number the next message will get.
+    pub fn next_seq(&self) -> u64 {
+        self.seq
+    }
+
+    /// Loans a sample, initialises it in place, lets `fill` write it (the sequence number is
+    /// passed in), sends it and notifies listeners. Returns the sequence number used.
+    pub fn publish(&mut self, fill: impl FnOnce(&mut T, u64)) -> Result<u64, BusError> {
+        let mut sample = self
+            .publisher
+            .loan_uninit()
+            .map_err(|e| fail("loan a sample", e))?;
+        // SAFETY: the pointer is the sample's own aligned, unused payload memory.
+        unsafe { T::placement_default(sample.payload_mut().as_mut_ptr()) };
+        // SAFETY: placement_default initialised the payload.
+        let mut sample = unsafe { sample.assume_init() };
+        let seq = self.seq;
+        fill(sample.payload_mut(), seq);
+        sample.send().map_err(|e| fail("send a sample", e))?;
+        self.seq += 1;
+        self.notifier
+            .notify()
+            .map_err(|e| fail("notify subscribers", e))?;
+        Ok(seq)
+    }
+}
+
+/// Receives `T`; its listener wakes a WaitSet when data arrives.
+pub struct BusSubscriber<T: Topic> {
+    subscriber: Subscriber<Ipc, T, ()>,
+    listener: Listener<Ipc>,
+}
+
+impl<T: Topic> BusSubscriber<T> {
+    /// The next sample in order, if any.
+    pub fn receive(&self) -> Result<Option<Sample<Ipc, T, ()>>, BusError> {
+        self.subscriber
+            .receive()
+            .map_err(|e| fail("receive a sample", e))
+    }
+
+    /// Consumes pending wake-ups; call after each WaitSet wake so it can sleep again.
+    pub fn clear_events(&self) -> Result<(), BusError> {
+        self.listener
+            .try_wait(|_| {})
+            .map(|_| ())
+            .map_err(|e| fail("read events", e))
+    }
+
+    /// What a WaitSet waits on.
+    pub fn listener(&self) -> &Listener<Ipc> {
+        &self.listener
+    }
+
+    /// The newest pending sample, dropping older ones (for consumers of the latest state).
+    pub fn latest(&self) -> Result<Option<Sample<Ipc, T, ()>>, BusError> {
+        let mut last = None;
+        while let Some(s) = self.receive()? {
+            last = Some(s);
+        }
+        Ok(last)
+    }
+}
+
+/// Counts samples lost between publisher and subscriber, from gaps in each publisher's
+/// sequence numbers (a sequence that starts over is a restarted publisher, not a gap).
+#[derive(Debug, Default, Clone)]
+pub struct GapCounter {
+    last: std::collections::HashMap<iceoryx2::identifiers::UniquePublisherId, u64>,
+    /// Samples missing from the streams seen so far.
+    pub dropped: u64,
+    /// Samples seen.
+    pub received: u64,
+}
+
+impl GapCounter {
+    /// Notes a sample with sequence number `seq`.
+    pub fn observe<T: Topic>(&mut self, sample: &Sample<Ipc, T, ()>, seq: u64) {
+        self.received += 1;
+        let publisher = sample.header().publisher_id();
+        if let Some(last) = self.last.insert(publisher, seq)
+            && seq > last
+        {
+            self.dropped += seq - last - 1;
+        }
+    }
+}
+
+/// A process on the bus, as iceoryx2 sees it.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct NodeInfo {
+    pub pid: Option<i32>,
+    pub name: Option<String>,
+    /// False for a process that died without cleaning up (its resources are stale until
+    /// the next process joins the bus).
+    pub alive: bool,
+}
+
+/// Every node on this machine's bus (all cars).
+pub fn nodes() -> Result<Vec<NodeInfo>, BusError> {
+    use iceoryx2::node::{NodeState, NodeView};
+    let mut out = Vec::new();
+    Node::<Ipc>::list(&Config::default(), |state| {
+        let (details, alive) = match &state {
+            NodeState::Alive(v) => (v.details().clone(), true),
+            NodeState::Dead(v) => (v.details().clone(), false),
+            NodeState::Inaccessible(_) | NodeState::Undefined(_) => (None, false),
+        };
+        out.push(NodeInfo {
+            pid: details.as_ref().map(|d| d.process_id().value()),
+            name: details.as_ref().map(|d| d.name().to_string()),
+            alive,
+        });
+        CallbackProgression::Continue
+    })
+    .map_err(|e| fail("list the bus's nodes", e))?;
+    Ok(out)
+}

@@ -1,0 +1,256 @@
+//! The services' configuration: one TOML file (`config/fastrlap.toml`) with the cars this
+//! machine knows and each service's settings. Unknown keys are errors; every value has the
+//! paper's default.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use serde::Deserialize;
+
+use crate::bus::validate_car_name;
+
+/// Where the services look for their configuration unless told otherwise.
+pub const DEFAULT_PATH: &str = "config/fastrlap.toml";
+/// Environment variable naming the configuration file.
+pub const ENV_VAR: &str = "FASTRLAP_CONFIG";
+
+/// Why a configuration was refused.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("cannot read config {path}: {error}")]
+    Read {
+        path: PathBuf,
+        error: std::io::Error,
+    },
+    #[error("config {path}: {message}")]
+    Invalid { path: PathBuf, message: String },
+    #[error("unknown car {car:?}: {path} defines {known}")]
+    UnknownCar {
+        car: String,
+        path: PathBuf,
+        known: String,
+    },
+}
+
+/// What drives a car.
+#[derive(Debug, Clone, Copy, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "lowercase")]
+pub enum Backend {
+    /// The embedded simulator.
+    Sim,
+}
+
+/// One car: how actions map to its motor and steering, and what drives it.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct CarConfig {
+    pub backend: Backend,
+    /// Simulator parameters (car, sensors, camera), relative to the config file; the
+    /// simulator's defaults if absent.
+    #[serde(default)]
+    pub sim_config: Option<PathBuf>,
+    /// Speed target at throttle action -1 and +1, m/s (paper, indoors: 0.5 and 3.5).
+    #[serde(default = "default_min_speed")]
+    pub min_speed: f32,
+    #[serde(default = "default_max_speed")]
+    pub max_speed: f32,
+    /// Steering angle at steering action +-1, rad.
+    #[serde(default = "default_max_steering")]
+    pub max_steering: f32,
+}
+
+fn default_min_speed() -> f32 {
+    0.5
+}
+fn default_max_speed() -> f32 {
+    3.5
+}
+fn default_max_steering() -> f32 {
+    0.5
+}
+
+/// Settings of the sensors service.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct SensorsConfig {
+    /// Frames and states per second.
+    pub rate_hz: f64,
+    /// With no command for this long the car brakes to a stop, ms.
+    pub command_timeout_ms: u64,
+}
+
+impl Default for SensorsConfig {
+    fn default() -> Self {
+        SensorsConfig {
+            rate_hz: 10.0,
+            command_timeout_ms: 200,
+        }
+    }
+}
+
+/// The whole configuration file.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct Config {
+    pub cars: BTreeMap<String, CarConfig>,
+    #[serde(default)]
+    pub sensors: SensorsConfig,
+    /// Folder of the file, for resolving relative paths in it.
+    #[serde(skip)]
+    pub base_dir: PathBuf,
+    /// The file it came from, for messages.
+    #[serde(skip)]
+    pub path: PathBuf,
+}
+
+impl Default for Config {
+    /// One simulated car called `sim`, every value at its default.
+    fn default() -> Self {
+        let sim = CarConfig {
+            backend: Backend::Sim,
+            sim_config: None,
+            min_speed: default_min_speed(),
+            max_speed: default_max_speed(),
+            max_steering: default_max_steering(),
+        };
+        Config {
+            cars: BTreeMap::from([("sim".to_string(), sim)]),
+            sensors: SensorsConfig::default(),
+            base_dir: PathBuf::new(),
+            path: PathBuf::from("(built-in configuration)"),
+        }
+    }
+}
+
+impl Config {
+    /// Reads `path`, or the file named by `FASTRLAP_CONFIG`, or `config/fastrlap.toml`;
+    /// with none of them there, the built-in defaults (which `config/fastrlap.toml` spells
+    /// out).
+    pub fn load(path: Option<&Path>) -> Result<Config, ConfigError> {
+        let path = match path {
+            Some(p) => p.to_path_buf(),
+            None => match std::env::var_os(ENV_VAR) {
+                Some(p) => PathBuf::from(p),
+                None => {
+                    let p = PathBuf::from(DEFAULT_PATH);
+                    if !p.exists() {
+                        tracing::info!("no {DEFAULT_PATH} here: using the built-in configuration");
+                        return Ok(Config::default());
+                    }
+                    p
+                }
+            },
+        };
+        let text = std::fs::read_to_string(&path).map_err(|error| ConfigError::Read {
+            path: path.clone(),
+            error,
+        })?;
+        Config::parse(&text, &path)
+    }
+
+    /// Parses configuration text; `path` names it in errors and anchors relative paths.
+    pub fn parse(text: &str, path: &Path) -> Result<Config, ConfigError> {
+        let invalid = |message: String| ConfigError::Invalid {
+            path: path.to_path_buf(),
+            message,
+        };
+        let mut config: Config = toml::from_str(text).map_err(|e| invalid(e.to_string()))?;
+        config.base_dir = path.parent().map(Path::to_path_buf).unwrap_or_default();
+        config.path = path.to_path_buf();
+        for (name, car) in &config.cars {
+            validate_car_name(name).map_err(|e| invalid(format!("[cars.{name}]: {e}")))?;
+            let speeds_ok = car.min_speed.is_finite()
+                && car.max_speed.is_finite()
+                && car.min_speed < car.max_speed;
+            if !speeds_ok {
+                return Err(invalid(format!(
+                    "[cars.{name}]: min_speed ({}) must be below max_speed ({})",
+                    car.min_speed, car.max_speed
+                )));
+            }
+            if !(car.max_steering > 0.0 && car.max_steering.is_finite()) {
+                return Err(invalid(format!(
+                    "[cars.{name}]: max_steering must be > 0, got {}",
+                    car.max_steering
+                )));
+            }
+        }
+        let s = &config.sensors;
+        if !(s.rate_hz > 0.0 && s.rate_hz.is_finite()) {
+            return Err(invalid(format!(
+                "[sensors] rate_hz must be > 0, got {}",
+                s.rate_hz
+            )));
+        }
+        if s.command_timeout_ms == 0 {
+            return Err(invalid("[sensors] command_timeout_ms must be > 0".into()));
+        }
+        Ok(config)
+    }
+
+    /// The car called `name`, or an error listing the cars the file defines.
+    pub fn car(&self, name: &str) -> Result<&CarConfig, ConfigError> {
+        self.cars.get(name).ok_or_else(|| ConfigError::UnknownCar {
+            car: name.to_string(),
+            path: self.path.clone(),
+            known: if self.cars.is_empty() {
+                "no cars".to_string()
+            } else {
+                let names: Vec<String> = self.cars.keys().map(|k| format!("{k:?}")).collect();
+                format!("cars {}", names.join(", "))
+            },
+        })
+    }
+
+    /// A path from the file, relative to the file's folder.
+    pub fn resolve(&self, p: &Path) -> PathBuf {
+        if p.is_absolute() {
+            p.to_path_buf()
+        } else {
+            self.base_dir.join(p)
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_shipped_file_spells_out_the_defaults() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../config/fastrlap.toml");
+        let mut shipped = Config::load(Some(&path)).expect("shipped config");
+        let sim = shipped.cars.get_mut("sim").expect("car sim");
+        // The file names the simulator's own defaults explicitly.
+        assert_eq!(sim.sim_config.as_deref(), Some(Path::new("sim.toml")));
+        sim.sim_config = None;
+        let builtin = Config::default();
+        assert_eq!(shipped.cars, builtin.cars);
+        assert_eq!(shipped.sensors, builtin.sensors);
+    }
+
+    #[test]
+    fn unknown_cars_and_bad_values_are_named() {
+        let c = Config::default();
+        let e = c.car("truck").expect_err("unknown").to_string();
+        assert!(
+            e.contains("unknown car \"truck\"") && e.contains("\"sim\""),
+            "{e}"
+        );
+        let e = Config::parse(
+            "[cars.a]\nbackend = \"sim\"\nmin_speed = 4.0\n",
+            Path::new("x.toml"),
+        )
+        .expect_err("min above max")
+        .to_string();
+        assert!(e.contains("x.toml") && e.contains("min_speed"), "{e}");
+        let e = Config::parse("[cars.A]\nbackend = \"sim\"\n", Path::new("x.toml"))
+            .expect_err("bad name")
+            .to_string();
+        assert!(e.contains("invalid car name"), "{e}");
+        let e = Config::parse("[cars.a]\nbackend = \"boat\"\n", Path::new("x.toml"))
+            .expect_err("bad backend")
+            .to_string();
+        assert!(e.contains("line 2") && e.contains("boat"), "{e}");
+    }
+}

@@ -1,0 +1,12 @@
+//! Log setup shared by every binary: human-readable lines on stderr, `RUST_LOG` to filter
+//! (default `info`), iceoryx2's own logs routed in through its `tracing` feature.
+
+/// Installs the global subscriber; call once at the top of `main`.
+pub fn init() {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    tracing_subscriber::fmt()
+        .with_writer(std::io::stderr)
+        .with_env_filter(filter)
+        .init();
+}

@@ -1,0 +1,387 @@
+//! The layout of recordings (MCAP): channel names and the JSON records of the bus messages
+//! that have no Foxglove schema of their own. The recorder writes these; metrics, demo
+//! extraction and tests read them back.
+
+use serde::{Deserialize, Serialize};
+
+use crate::messages::{Command, SimTruth, TelemetryEvent, VehicleState};
+
+/// MCAP channel (topic) of `name` for `car`, e.g. `/fastrlap/sim/camera`.
+pub fn channel(car: &str, name: &str) -> String {
+    format!("/fastrlap/{car}/{name}")
+}
+
+/// Channel names, after `/fastrlap/<car>/`.
+pub mod channels {
+    /// foxglove.RawImage, rgb8.
+    pub const CAMERA: &str = "camera";
+    /// foxglove.PoseInFrame in frame `odom`: the car's pose estimate.
+    pub const POSE: &str = "pose";
+    /// [`super::StateRecord`] as JSON.
+    pub const STATE: &str = "state";
+    /// [`super::CommandRecord`] as JSON.
+    pub const COMMAND: &str = "command";
+    /// [`super::TelemetryRecord`] as JSON.
+    pub const TELEMETRY: &str = "telemetry";
+    /// [`super::TruthRecord`] as JSON (simulator only).
+    pub const TRUTH: &str = "truth";
+    /// foxglove.PoseInFrame in frame `world`: the simulator's true pose.
+    pub const TRUTH_POSE: &str = "truth_pose";
+}
+
+/// A record stored as JSON, with its JSON Schema for Foxglove.
+pub trait JsonRecord: Serialize + for<'de> Deserialize<'de> {
+    const SCHEMA_NAME: &'static str;
+    const SCHEMA: &'static str;
+}
+
+const NS: f64 = 1e-9;
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct StateRecord {
+    pub seq: u64,
+    pub capture_ns: u64,
+    pub sensor_time_s: f64,
+    pub accel: [f32; 3],
+    pub accel_peak_horizontal: f32,
+    pub gyro: [f32; 3],
+    pub velocity: [f32; 3],
+    pub pose: [f32; 3],
+    pub wheel_speed: f32,
+}
+
+impl From<&VehicleState> for StateRecord {
+    fn from(s: &VehicleState) -> Self {
+        StateRecord {
+            seq: s.stamp.seq,
+            capture_ns: s.stamp.capture_ns,
+            sensor_time_s: s.sensor_time_ns as f64 * NS,
+            accel: s.accel,
+            accel_peak_horizontal: s.accel_peak_horizontal,
+            gyro: s.gyro,
+            velocity: s.velocity,
+            pose: s.pose,
+            wheel_speed: s.wheel_speed,
+        }
+    }
+}
+
+impl JsonRecord for StateRecord {
+    const SCHEMA_NAME: &'static str = "fastrlap.VehicleState";
+    const SCHEMA: &'static str = concat!(
+        r#"{"type":"object","title":"fastrlap.VehicleState","properties":{"#,
+        r#""seq":{"type":"integer"},"capture_ns":{"type":"integer"},"#,
+        r#""sensor_time_s":{"type":"number"},"#,
+        r#""accel":{"type":"array","items":{"type":"number"},"minItems":3,"maxItems":3},"#,
+        r#""accel_peak_horizontal":{"type":"number"},"#,
+        r#""gyro":{"type":"array","items":{"type":"number"},"minItems":3,"maxItems":3},"#,
+        r#""velocity":{"type":"array","items":{"type":"number"},"minItems":3,"maxItems":3},"#,
+        r#""pose":{"type":"array","items":{"type":"number"},"minItems":3,"maxItems":3},"#,
+        r#""wheel_speed":{"type":"number"}}}"#
+    );
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CommandRecord {
+    pub seq: u64,
+    pub capture_ns: u64,
+    pub answers_seq: u64,
+    pub answers_capture_ns: u64,
+    pub speed: f32,
+    pub steering: f32,
+    pub mode: String,
+}
+
+impl From<&Command> for CommandRecord {
+    fn from(c: &Command) -> Self {
+        CommandRecord {
+            seq: c.stamp.seq,
+            capture_ns: c.stamp.capture_ns,
+            answers_seq: c.answers.seq,
+            answers_capture_ns: c.answers.capture_ns,
+            speed: c.speed,
+            steering: c.steering,
+            mode: c
+                .drive_mode()
+                .map_or_else(|| format!("unknown({})", c.mode), |m| m.name().to_string()),
+        }
+    }
+}
+
+impl JsonRecord for CommandRecord {
+    const SCHEMA_NAME: &'static str = "fastrlap.Command";
+    const SCHEMA: &'static str = concat!(
+        r#"{"type":"object","title":"fastrlap.Command","properties":{"#,
+        r#""seq":{"type":"integer"},"capture_ns":{"type":"integer"},"#,
+        r#""answers_seq":{"type":"integer"},"answers_capture_ns":{"type":"integer"},"#,
+        r#""speed":{"type":"number"},"steering":{"type":"number"},"mode":{"type":"string"}}}"#
+    );
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TelemetryRecord {
+    pub seq: u64,
+    pub capture_ns: u64,
+    pub sensor_time_s: f64,
+    pub kind: String,
+    pub index: i64,
+    pub value: f64,
+    pub text: String,
+}
+
+impl From<&TelemetryEvent> for TelemetryRecord {
+    fn from(t: &TelemetryEvent) -> Self {
+        TelemetryRecord {
+            seq: t.stamp.seq,
+            capture_ns: t.stamp.capture_ns,
+            sensor_time_s: t.sensor_time_ns as f64 * NS,
+            kind: t
+                .telemetry_kind()
+                .map_or_else(|| format!("unknown({})", t.kind), |k| k.name().to_string()),
+            index: t.index,
+            value: t.value,
+            text: t.text().to_string(),
+        }
+    }
+}
+
+impl JsonRecord for TelemetryRecord {
+    const SCHEMA_NAME: &'static str = "fastrlap.TelemetryEvent";
+    const SCHEMA: &'static str = concat!(
+        r#"{"type":"object","title":"fastrlap.TelemetryEvent","properties":{"#,
+        r#""seq":{"type":"integer"},"capture_ns":{"type":"integer"},"#,
+        r#""sensor_time_s":{"type":"number"},"kind":{"type":"string"},"#,
+        r#""index":{"type":"integer"},"value":{"type":"number"},"text":{"type":"string"}}}"#
+    );
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TruthRecord {
+    pub seq: u64,
+    pub capture_ns: u64,
+    pub sim_time_s: f64,
+    pub pose: [f64; 3],
+    pub velocity: [f64; 2],
+    pub progress_m: f64,
+    pub distance_m: f64,
+    pub last_lap_s: f64,
+    pub laps: u32,
+    pub collisions: u32,
+}
+
+impl From<&SimTruth> for TruthRecord {
+    fn from(t: &SimTruth) -> Self {
+        TruthRecord {
+            seq: t.stamp.seq,
+            capture_ns: t.stamp.capture_ns,
+            sim_time_s: t.sim_time_ns as f64 * NS,
+            pose: t.pose,
+            velocity: t.velocity,
+            progress_m: t.progress_m,
+            distance_m: t.distance_m,
+            last_lap_s: t.last_lap_s,
+            laps: t.laps,
+            collisions: t.collisions,
+        }
+    }
+}
+
+impl JsonRecord for TruthRecord {
+    const SCHEMA_NAME: &'static str = "fastrlap.SimTruth";
+    const SCHEMA: &'static str = concat!(
+        r#"{"type":"object","title":"fastrlap.SimTruth","properties":{"#,
+        r#""seq":{"type":"integer"},"capture_ns":{"type":"integer"},"#,
+        r#""sim_time_s":{"type":"number"},"#,
+        r#""pose":{"type":"array","items":{"type":"number"},"minItems":3,"maxItems":3},"#,
+        r#""velocity":{"type":"array","items":{"type":"number"},"minItems":2,"maxItems":2},"#,
+        r#""progress_m":{"type":"number"},"distance_m":{"type":"number"},"#,
+        r#""last_lap_s":{"type":"number"},"laps":{"type":"integer"},"#,
+        r#""collisions":{"type":"integer"}}}"#
+    );
+}
+
+/// Why a recording could not be read.
+#[derive(Debug, thiserror::Error)]
+pub enum RecordingError {
+    #[error("cannot read recording {path}: {error}")]
+    Io {
+        path: std::path::PathBuf,
+        error: std::io::Error,
+    },
+    #[error("recording {path}: {message}")]
+    Invalid {
+        path: std::path::PathBuf,
+        message: String,
+    },
+}
+
+/// A camera frame as recorded.
+#[derive(Debug, Clone)]
+pub struct RecordedFrame {
+    pub capture_ns: u64,
+    pub width: u32,
+    pub height: u32,
+    pub rgb: Vec<u8>,
+}
+
+/// Everything of one car in a recording, in log-time order per channel.
+#[derive(Debug, Clone, Default)]
+pub struct Recording {
+    pub car: String,
+    /// Camera frames recorded (with their pixels only if asked for).
+    pub camera_frames: usize,
+    pub frames: Vec<RecordedFrame>,
+    pub states: Vec<StateRecord>,
+    pub commands: Vec<CommandRecord>,
+    pub telemetry: Vec<TelemetryRecord>,
+    pub truth: Vec<TruthRecord>,
+}
+
+impl Recording {
+    /// Reads the recording of `car` (the only car in the file if `None`) from `path`;
+    /// with `images`, the camera frames' pixels too.
+    pub fn read(
+        path: &std::path::Path,
+        car: Option<&str>,
+        images: bool,
+    ) -> Result<Recording, RecordingError> {
+        let invalid = |message: String| RecordingError::Invalid {
+            path: path.to_path_buf(),
+            message,
+        };
+        let bytes = std::fs::read(path).map_err(|error| RecordingError::Io {
+            path: path.to_path_buf(),
+            error,
+        })?;
+        let stream = || {
+            mcap::MessageStream::new(&bytes)
+                .map_err(|e| invalid(format!("not a readable MCAP file: {e}")))
+        };
+        let car = match car {
+            Some(c) => c.to_string(),
+            None => {
+                let mut cars = std::collections::BTreeSet::new();
+                for m in stream()? {
+                    let m = m.map_err(|e| invalid(e.to_string()))?;
+                    if let Some(rest) = m.channel.topic.strip_prefix("/fastrlap/")
+                        && let Some((car, _)) = rest.split_once('/')
+                    {
+                        cars.insert(car.to_string());
+                    }
+                }
+                match cars.len() {
+                    1 => cars.into_iter().next().unwrap_or_default(),
+                    0 => return Err(invalid("it holds no fastrlap channels".into())),
+                    _ => {
+                        return Err(invalid(format!(
+                            "it holds several cars ({}); name one",
+                            cars.into_iter().collect::<Vec<_>>().join(", ")
+                        )));
+                    }
+                }
+            }
+        };
+        let mut rec = Recording {
+            car: car.clone(),
+            ..Recording::default()
+        };
+        let topic = |name: &str| channel(&car, name);
+        let (camera, state, command, telemetry, truth) = (
+            topic(channels::CAMERA),
+            topic(channels::STATE),
+            topic(channels::COMMAND),
+            topic(channels::TELEMETRY),
+            topic(channels::TRUTH),
+        );
+        fn json<T: JsonRecord>(data: &[u8], what: &str) -> Result<T, String> {
+            serde_json::from_slice(data).map_err(|e| format!("a {what} record is malformed: {e}"))
+        }
+        for m in stream()? {
+            let m = m.map_err(|e| invalid(e.to_string()))?;
+            let t = m.channel.topic.as_str();
+            if t == camera {
+                rec.camera_frames += 1;
+                if images {
+                    rec.frames.push(
+                        decode_raw_image(&m.data, m.log_time)
+                            .map_err(|e| invalid(format!("a camera frame is malformed: {e}")))?,
+                    );
+                }
+            } else if t == state {
+                rec.states.push(json(&m.data, "state").map_err(invalid)?);
+            } else if t == command {
+                rec.commands
+                    .push(json(&m.data, "command").map_err(invalid)?);
+            } else if t == telemetry {
+                rec.telemetry
+                    .push(json(&m.data, "telemetry").map_err(invalid)?);
+            } else if t == truth {
+                rec.truth.push(json(&m.data, "truth").map_err(invalid)?);
+            }
+        }
+        Ok(rec)
+    }
+}
+
+fn decode_raw_image(data: &[u8], capture_ns: u64) -> Result<RecordedFrame, String> {
+    use foxglove::Decode;
+    let image = foxglove::messages::RawImage::decode(data).map_err(|e| e.to_string())?;
+    if image.encoding != "rgb8"
+        || image.data.len() != image.width as usize * image.height as usize * 3
+    {
+        return Err(format!(
+            "{} bytes of {} pixels for {}x{} (expected rgb8)",
+            image.data.len(),
+            image.encoding,
+            image.width,
+            image.height
+        ));
+    }
+    Ok(RecordedFrame {
+        capture_ns,
+        width: image.width,
+        height: image.height,
+        rgb: image.data.to_vec(),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The schema names exactly the fields the record serialises.
+    fn check<T: JsonRecord>(value: &T) {
+        let schema: serde_json::Value = serde_json::from_str(T::SCHEMA).expect("schema is JSON");
+        let mut props: Vec<&String> = schema["properties"]
+            .as_object()
+            .expect("properties")
+            .keys()
+            .collect();
+        let json = serde_json::to_value(value).expect("serialises");
+        let mut fields: Vec<&String> = json.as_object().expect("object").keys().collect();
+        props.sort();
+        fields.sort();
+        assert_eq!(props, fields, "{}", T::SCHEMA_NAME);
+        let back: T = serde_json::from_value(json.clone()).expect("reads back");
+        assert_eq!(serde_json::to_value(&back).expect("serialises"), json);
+    }
+
+    #[test]
+    fn schemas_match_records() {
+        check(&StateRecord::from(&VehicleState::default()));
+        check(&CommandRecord::from(&Command::default()));
+        check(&TruthRecord::from(&SimTruth::default()));
+        let mut t = TelemetryEvent {
+            stamp: Default::default(),
+            sensor_time_ns: 0,
+            kind: 1,
+            text_len: 0,
+            index: 1,
+            value: 2.0,
+            text: [0; crate::messages::TELEMETRY_TEXT],
+        };
+        t.set_text("héllo");
+        assert_eq!(t.text(), "héllo");
+        check(&TelemetryRecord::from(&t));
+    }
+}

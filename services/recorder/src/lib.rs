@@ -1,0 +1,257 @@
+//! fastrlap-recorder: subscribes every topic of a car and writes an MCAP file with Foxglove
+//! schemas (camera as RawImage, poses as PoseInFrame, the rest as JSON with a JSON Schema),
+//! so that any run opens in Foxglove and can be read back by the metrics and the trainer.
+//! Each record's log time is its capture timestamp.
+
+use std::fs::File;
+use std::io::BufWriter;
+use std::path::Path;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::{Context as _, Result};
+use bytes::BufMut;
+use fastrlap_core::bus::{Bus, BusSubscriber, GapCounter, Topic, Wake, wait};
+use fastrlap_core::messages::{CameraFrame, Command, SimTruth, TelemetryEvent, VehicleState};
+use fastrlap_core::recording::{
+    CommandRecord, JsonRecord, StateRecord, TelemetryRecord, TruthRecord, channel, channels,
+};
+use foxglove::messages::{PoseInFrame, Quaternion, RawImage, Timestamp, Vector3};
+use foxglove::{Channel, Context, Encode, Schema};
+
+/// A record encoded as JSON under its JSON Schema.
+struct Json<T>(T);
+
+impl<T: JsonRecord> Encode for Json<T> {
+    type Error = serde_json::Error;
+
+    fn get_schema() -> Option<Schema> {
+        Some(Schema::new(
+            T::SCHEMA_NAME,
+            "jsonschema",
+            T::SCHEMA.as_bytes(),
+        ))
+    }
+
+    fn get_message_encoding() -> String {
+        "json".to_string()
+    }
+
+    fn encode(&self, buf: &mut impl BufMut) -> Result<(), Self::Error> {
+        serde_json::to_writer(buf.writer(), &self.0)
+    }
+}
+
+/// What a recording holds, per topic.
+#[derive(Debug, Clone, Default)]
+pub struct Stats {
+    pub camera: GapCounter,
+    pub state: GapCounter,
+    pub command: GapCounter,
+    pub telemetry: GapCounter,
+    pub truth: GapCounter,
+}
+
+impl Stats {
+    fn dropped(&self) -> u64 {
+        [
+            &self.camera,
+            &self.state,
+            &self.command,
+            &self.telemetry,
+            &self.truth,
+        ]
+        .iter()
+        .map(|g| g.dropped)
+        .sum()
+    }
+}
+
+fn timestamp(ns: u64) -> Timestamp {
+    Timestamp::new((ns / 1_000_000_000) as u32, (ns % 1_000_000_000) as u32)
+}
+
+fn pose(capture_ns: u64, frame: &str, x: f64, y: f64, yaw: f64) -> PoseInFrame {
+    PoseInFrame {
+        timestamp: Some(timestamp(capture_ns)),
+        frame_id: frame.to_string(),
+        pose: Some(foxglove::messages::Pose {
+            position: Some(Vector3 { x, y, z: 0.0 }),
+            orientation: Some(Quaternion {
+                x: 0.0,
+                y: 0.0,
+                z: (yaw / 2.0).sin(),
+                w: (yaw / 2.0).cos(),
+            }),
+        }),
+    }
+}
+
+struct Channels {
+    camera: Channel<RawImage>,
+    pose: Channel<PoseInFrame>,
+    state: Channel<Json<StateRecord>>,
+    command: Channel<Json<CommandRecord>>,
+    telemetry: Channel<Json<TelemetryRecord>>,
+    truth: Channel<Json<TruthRecord>>,
+    truth_pose: Channel<PoseInFrame>,
+}
+
+struct Subscribers {
+    camera: BusSubscriber<CameraFrame>,
+    state: BusSubscriber<VehicleState>,
+    command: BusSubscriber<Command>,
+    telemetry: BusSubscriber<TelemetryEvent>,
+    truth: BusSubscriber<SimTruth>,
+}
+
+fn deepest<T: Topic>(bus: &Bus) -> Result<BusSubscriber<T>> {
+    Ok(bus.subscriber_with_buffer::<T>(T::MAX_BUFFER)?)
+}
+
+impl Subscribers {
+    /// Writes everything pending; returns how many messages it wrote.
+    fn drain(&self, ch: &Channels, stats: &mut Stats) -> Result<u64> {
+        let mut n = 0;
+        for s in [
+            self.camera.listener(),
+            self.state.listener(),
+            self.command.listener(),
+            self.telemetry.listener(),
+            self.truth.listener(),
+        ] {
+            s.try_wait(|_| {})
+                .map_err(|e| anyhow::anyhow!("reading events: {e:?}"))?;
+        }
+        while let Some(s) = self.camera.receive()? {
+            let f = s.payload();
+            stats.camera.observe(&s, f.stamp.seq);
+            ch.camera.log_with_time(
+                &RawImage {
+                    timestamp: Some(timestamp(f.stamp.capture_ns)),
+                    frame_id: "camera".to_string(),
+                    width: f.width,
+                    height: f.height,
+                    encoding: "rgb8".to_string(),
+                    step: f.width * 3,
+                    data: bytes::Bytes::copy_from_slice(&f.rgb),
+                },
+                f.stamp.capture_ns,
+            );
+            n += 1;
+        }
+        while let Some(s) = self.state.receive()? {
+            let v = s.payload();
+            stats.state.observe(&s, v.stamp.seq);
+            let t = v.stamp.capture_ns;
+            ch.state.log_with_time(&Json(StateRecord::from(v)), t);
+            let [x, y, yaw] = v.pose.map(f64::from);
+            ch.pose.log_with_time(&pose(t, "odom", x, y, yaw), t);
+            n += 1;
+        }
+        while let Some(s) = self.command.receive()? {
+            let c = s.payload();
+            stats.command.observe(&s, c.stamp.seq);
+            ch.command
+                .log_with_time(&Json(CommandRecord::from(c)), c.stamp.capture_ns);
+            n += 1;
+        }
+        while let Some(s) = self.telemetry.receive()? {
+            let e = s.payload();
+            stats.telemetry.observe(&s, e.stamp.seq);
+            ch.telemetry
+                .log_with_time(&Json(TelemetryRecord::from(e)), e.stamp.capture_ns);
+            n += 1;
+        }
+        while let Some(s) = self.truth.receive()? {
+            let g = s.payload();
+            stats.truth.observe(&s, g.stamp.seq);
+            let t = g.stamp.capture_ns;
+            ch.truth.log_with_time(&Json(TruthRecord::from(g)), t);
+            let [x, y, yaw] = g.pose;
+            ch.truth_pose.log_with_time(&pose(t, "world", x, y, yaw), t);
+            n += 1;
+        }
+        Ok(n)
+    }
+}
+
+/// Records `bus` into `out` until SIGINT/SIGTERM; then writes what is still queued, closes
+/// the file and returns what it recorded. `ready` is called once every subscriber is up.
+pub fn record(bus: &Bus, out: &Path, ready: impl FnOnce() -> Result<()>) -> Result<Stats> {
+    let car = bus.car().to_string();
+    let file = File::create(out).with_context(|| format!("cannot create {}", out.display()))?;
+    let ctx: Arc<Context> = Context::new();
+    let writer = ctx
+        .mcap_writer()
+        .create(BufWriter::with_capacity(1 << 20, file))
+        .with_context(|| format!("cannot start an MCAP file at {}", out.display()))?;
+    let topic = |name: &str| channel(&car, name);
+    let ch = Channels {
+        camera: ctx.channel_builder(topic(channels::CAMERA)).build(),
+        pose: ctx.channel_builder(topic(channels::POSE)).build(),
+        state: ctx.channel_builder(topic(channels::STATE)).build(),
+        command: ctx.channel_builder(topic(channels::COMMAND)).build(),
+        telemetry: ctx.channel_builder(topic(channels::TELEMETRY)).build(),
+        truth: ctx.channel_builder(topic(channels::TRUTH)).build(),
+        truth_pose: ctx.channel_builder(topic(channels::TRUTH_POSE)).build(),
+    };
+    let subs = Subscribers {
+        camera: deepest(bus)?,
+        state: deepest(bus)?,
+        command: deepest(bus)?,
+        telemetry: deepest(bus)?,
+        truth: deepest(bus)?,
+    };
+    let waitset = bus.waitset()?;
+    let attach = |l| {
+        waitset
+            .attach_notification(l)
+            .map_err(|e| anyhow::anyhow!("cannot wait on a topic: {e:?}"))
+    };
+    let _guards = [
+        attach(subs.camera.listener())?,
+        attach(subs.state.listener())?,
+        attach(subs.command.listener())?,
+        attach(subs.telemetry.listener())?,
+        attach(subs.truth.listener())?,
+    ];
+    tracing::info!(car = %car, out = %out.display(), "recording");
+    ready()?;
+
+    let mut stats = Stats::default();
+    let mut last_report = (Instant::now(), 0u64);
+    let mut written = 0u64;
+    loop {
+        let wake = wait(&waitset, Duration::from_secs(1))?;
+        written += subs.drain(&ch, &mut stats)?;
+        if last_report.0.elapsed() >= Duration::from_secs(5) {
+            tracing::info!(
+                messages_per_s =
+                    (written - last_report.1) as f64 / last_report.0.elapsed().as_secs_f64(),
+                frames = stats.camera.received,
+                dropped = stats.dropped(),
+                "recording"
+            );
+            last_report = (Instant::now(), written);
+        }
+        if wake == Wake::Terminate || bus.termination_requested() {
+            break;
+        }
+    }
+    // Whatever the publishers sent before we were asked to stop is still queued.
+    subs.drain(&ch, &mut stats)?;
+    writer
+        .close()
+        .with_context(|| format!("cannot finish {}", out.display()))?;
+    tracing::info!(
+        frames = stats.camera.received,
+        states = stats.state.received,
+        commands = stats.command.received,
+        telemetry = stats.telemetry.received,
+        dropped = stats.dropped(),
+        out = %out.display(),
+        "recording closed"
+    );
+    Ok(stats)
+}

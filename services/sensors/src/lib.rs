@@ -1,0 +1,457 @@
+//! fastrlap-sensors: owns the vehicle. Publishes camera frames, vehicle state (and, in the
+//! simulator, ground truth) at the control rate and applies the newest command each step;
+//! with no command for a while it brakes to a stop, as a real car's failsafe does.
+
+use std::collections::VecDeque;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result, bail};
+use fastrlap_core::bus::{Bus, BusPublisher, BusSubscriber, Delivery, Ipc, WaitSet, Wake, wait};
+use fastrlap_core::clock::monotonic_ns;
+use fastrlap_core::config::{Backend, CarConfig, Config, SensorsConfig};
+use fastrlap_core::messages::{
+    CameraFrame, Command, DriveMode, FRAME_SIZE, SimTruth, Stamp, TelemetryEvent, TelemetryKind,
+    VehicleState,
+};
+use fastrlap_sim::{CarInput, Drive, DriverKind, Scene, ScriptedDriver, Sim, SimParams, Track};
+
+/// How the service paces its steps.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Pacing {
+    /// On the clock, `time_scale` times faster than real time (1 on a car).
+    Realtime { time_scale: f64 },
+    /// One step only when the command answering the last frame has arrived: deterministic,
+    /// as fast as the consumers allow.
+    Lockstep,
+}
+
+/// What this run of the service does.
+#[derive(Debug, Clone)]
+pub struct Options {
+    pub car: String,
+    pub track: PathBuf,
+    pub seed: u64,
+    pub pacing: Pacing,
+    /// Drive with a scripted driver through the command topic.
+    pub driver: Option<DriverKind>,
+    /// Stop after this many ground-truth laps (simulator).
+    pub laps: Option<usize>,
+    /// Stop after this many simulated seconds.
+    pub duration_s: Option<f64>,
+}
+
+/// What a run did.
+#[derive(Debug, Clone, Default)]
+pub struct Summary {
+    pub frames: u64,
+    pub commands: u64,
+    pub lap_times_s: Vec<f64>,
+    pub collisions: u32,
+    pub sim_time_s: f64,
+}
+
+/// Frames whose stamps a command may answer: the most recent ones.
+const ANSWERABLE_FRAMES: usize = 64;
+/// How often the service reports its rates.
+const REPORT_EVERY: Duration = Duration::from_secs(5);
+
+fn ns(seconds: f64) -> u64 {
+    (seconds * 1e9).round() as u64
+}
+
+/// The simulated vehicle behind the bus.
+struct SimVehicle {
+    sim: Sim,
+    driver: Option<ScriptedDriver>,
+}
+
+impl SimVehicle {
+    fn new(config: &Config, car: &CarConfig, options: &Options) -> Result<SimVehicle> {
+        let params = match &car.sim_config {
+            Some(p) => {
+                let path = config.resolve(p);
+                let text = std::fs::read_to_string(&path)
+                    .with_context(|| format!("cannot read simulator config {}", path.display()))?;
+                toml::from_str::<SimParams>(&text)
+                    .map_err(|e| anyhow::anyhow!("simulator config {}: {e}", path.display()))?
+            }
+            None => SimParams::default(),
+        };
+        if (params.control_hz - config.sensors.rate_hz).abs() > 1e-9 {
+            bail!(
+                "the simulator's control_hz ({}) differs from [sensors] rate_hz ({}): set them equal",
+                params.control_hz,
+                config.sensors.rate_hz
+            );
+        }
+        let track = Track::load(&options.track)?;
+        let scene = Arc::new(Scene::new(track, &params.camera));
+        let driver = options.driver.map(|kind| {
+            ScriptedDriver::new(kind, &scene.world, &params.car, f64::from(car.max_speed))
+        });
+        Ok(SimVehicle {
+            sim: Sim::new(scene, params, options.seed),
+            driver,
+        })
+    }
+}
+
+/// The publishers and subscriber of the service.
+struct Ports {
+    frames: BusPublisher<CameraFrame>,
+    states: BusPublisher<VehicleState>,
+    truth: BusPublisher<SimTruth>,
+    telemetry: BusPublisher<TelemetryEvent>,
+    /// The scripted driver's commands go out like anyone else's.
+    driver_commands: Option<BusPublisher<Command>>,
+}
+
+/// The command being applied and when it arrived (sensor clock, s).
+#[derive(Debug, Clone, Copy)]
+struct Applied {
+    command: Command,
+    received_s: f64,
+}
+
+struct Service<'a> {
+    bus: &'a Bus,
+    settings: SensorsConfig,
+    options: Options,
+    vehicle: SimVehicle,
+    ports: Ports,
+    recent: VecDeque<Stamp>,
+    applied: Option<Applied>,
+    braking: bool,
+    unknown_mode_warned: bool,
+    summary: Summary,
+}
+
+impl Service<'_> {
+    fn sensor_time_ns(&self) -> u64 {
+        ns(self.vehicle.sim.time())
+    }
+
+    /// Publishes frame, state and truth for the vehicle as it is now; returns the stamp.
+    fn publish_observation(&mut self) -> Result<Stamp> {
+        let sim = &mut self.vehicle.sim;
+        let t_ns = ns(sim.time());
+        let mut stamp = Stamp::default();
+        self.ports.frames.publish(|f, seq| {
+            f.width = FRAME_SIZE as u32;
+            f.height = FRAME_SIZE as u32;
+            f.sensor_time_ns = t_ns;
+            sim.render(&mut f.rgb);
+            stamp = Stamp {
+                seq,
+                capture_ns: monotonic_ns(),
+            };
+            f.stamp = stamp;
+        })?;
+        let r = *sim.reading();
+        let to32 = |v: [f64; 3]| v.map(|x| x as f32);
+        self.ports.states.publish(|s, _| {
+            *s = VehicleState {
+                stamp,
+                sensor_time_ns: t_ns,
+                accel: to32(r.accel),
+                accel_peak_horizontal: r.accel_peak_horizontal as f32,
+                gyro: to32(r.gyro),
+                velocity: to32(r.velocity),
+                pose: to32(r.pose),
+                wheel_speed: r.wheel_speed as f32,
+            }
+        })?;
+        let car = *sim.car();
+        let (laps, collisions) = (sim.lap_times().len() as u32, sim.collisions());
+        let last_lap_s = sim.lap_times().last().copied().unwrap_or(0.0);
+        let (progress_m, distance_m) = (sim.progress(), sim.distance());
+        self.ports.truth.publish(|t, _| {
+            *t = SimTruth {
+                stamp,
+                sim_time_ns: t_ns,
+                pose: [car.position.x, car.position.y, car.yaw],
+                velocity: [car.velocity.x, car.velocity.y],
+                progress_m,
+                distance_m,
+                last_lap_s,
+                laps,
+                collisions,
+            }
+        })?;
+        if self.recent.len() == ANSWERABLE_FRAMES {
+            self.recent.pop_front();
+        }
+        self.recent.push_back(stamp);
+        self.summary.frames += 1;
+
+        if let (Some(driver), Some(publisher)) = (
+            self.vehicle.driver.as_mut(),
+            self.ports.driver_commands.as_mut(),
+        ) {
+            let input = driver.command(&sim.scene().world, sim.car(), sim.car_params());
+            let speed = match input.drive {
+                Drive::Speed(v) => v as f32,
+                Drive::Coast => 0.0,
+            };
+            publisher.publish(|c, seq| {
+                *c = Command {
+                    stamp: Stamp {
+                        seq,
+                        capture_ns: monotonic_ns(),
+                    },
+                    answers: stamp,
+                    speed,
+                    steering: input.steering as f32,
+                    mode: DriveMode::Scripted as u32,
+                }
+            })?;
+        }
+        Ok(stamp)
+    }
+
+    fn telemetry(&mut self, kind: TelemetryKind, index: i64, value: f64, text: &str) -> Result<()> {
+        let t_ns = self.sensor_time_ns();
+        self.ports.telemetry.publish(|e, seq| {
+            e.stamp = Stamp {
+                seq,
+                capture_ns: monotonic_ns(),
+            };
+            e.sensor_time_ns = t_ns;
+            e.kind = kind as u32;
+            e.index = index;
+            e.value = value;
+            e.set_text(text);
+        })?;
+        Ok(())
+    }
+
+    /// Takes every pending command; keeps the newest that answers a frame of this run.
+    /// Returns whether one answers frame `waiting_for`.
+    fn take_commands(
+        &mut self,
+        commands: &BusSubscriber<Command>,
+        waiting_for: u64,
+    ) -> Result<bool> {
+        commands.clear_events()?;
+        let mut answered = false;
+        while let Some(sample) = commands.receive()? {
+            let c = *sample.payload();
+            if !self.recent.contains(&c.answers) {
+                tracing::debug!(?c, "ignoring a command that answers no recent frame");
+                continue;
+            }
+            let newer = self
+                .applied
+                .is_none_or(|a| c.answers.seq >= a.command.answers.seq);
+            if newer {
+                self.applied = Some(Applied {
+                    command: c,
+                    received_s: self.vehicle.sim.time(),
+                });
+                self.summary.commands += 1;
+            }
+            answered |= c.answers.seq == waiting_for;
+        }
+        Ok(answered)
+    }
+
+    /// The input for the next step: the applied command, or the brakes if it is stale.
+    fn input(&mut self) -> CarInput {
+        let timeout = self.settings.command_timeout_ms as f64 / 1000.0;
+        let now = self.vehicle.sim.time();
+        let fresh = self
+            .applied
+            .filter(|a| now - a.received_s <= timeout + 1e-9);
+        let brake = match fresh {
+            None => true,
+            Some(a) => match a.command.drive_mode() {
+                Some(DriveMode::Stop) => true,
+                Some(_) => false,
+                None => {
+                    if !self.unknown_mode_warned {
+                        tracing::warn!(mode = a.command.mode, "command with unknown mode: braking");
+                        self.unknown_mode_warned = true;
+                    }
+                    true
+                }
+            },
+        };
+        if brake != self.braking && self.applied.is_some() {
+            if brake {
+                tracing::warn!("no fresh command for {timeout:.1} s or a stop command: braking");
+            } else {
+                tracing::info!("commands resumed");
+            }
+        }
+        self.braking = brake;
+        match fresh {
+            Some(a) if !brake => CarInput {
+                drive: Drive::Speed(f64::from(a.command.speed)),
+                steering: f64::from(a.command.steering),
+            },
+            _ => CarInput::STOP,
+        }
+    }
+
+    /// Waits until `deadline` (realtime) or until frame `seq` is answered (lockstep),
+    /// taking commands as they come. False when termination was requested.
+    fn wait(
+        &mut self,
+        commands: &BusSubscriber<Command>,
+        waitset: &WaitSet<Ipc>,
+        seq: u64,
+        deadline: Option<Instant>,
+    ) -> Result<bool> {
+        let mut last_note = Instant::now();
+        loop {
+            let answered = self.take_commands(commands, seq)?;
+            let timeout = match deadline {
+                Some(d) => {
+                    let now = Instant::now();
+                    if now >= d {
+                        return Ok(true);
+                    }
+                    d - now
+                }
+                None => {
+                    if answered {
+                        return Ok(true);
+                    }
+                    if last_note.elapsed() > REPORT_EVERY {
+                        tracing::info!(
+                            frame = seq,
+                            "lockstep: waiting for the command answering frame {seq}"
+                        );
+                        last_note = Instant::now();
+                    }
+                    REPORT_EVERY
+                }
+            };
+            if wait(waitset, timeout)? == Wake::Terminate || self.bus.termination_requested() {
+                return Ok(false);
+            }
+        }
+    }
+}
+
+/// Runs the service until its laps or duration are done, or SIGINT/SIGTERM.
+pub fn run(bus: &Bus, config: &Config, options: Options) -> Result<Summary> {
+    let car = config.car(&options.car)?;
+    match car.backend {
+        Backend::Sim => {}
+    }
+    let vehicle = SimVehicle::new(config, car, &options)?;
+    // In lockstep a slow consumer (a recorder, say) slows the simulation instead of losing
+    // data; on the clock nothing may stall the car.
+    let delivery = match options.pacing {
+        Pacing::Lockstep => Delivery::Lossless,
+        Pacing::Realtime { .. } => Delivery::Lossy,
+    };
+    let ports = Ports {
+        frames: bus.publisher_with(delivery)?,
+        states: bus.publisher_with(delivery)?,
+        truth: bus.publisher_with(delivery)?,
+        telemetry: bus.publisher_with(delivery)?,
+        driver_commands: match options.driver {
+            Some(_) => Some(bus.publisher_with(delivery)?),
+            None => None,
+        },
+    };
+    let commands = bus.subscriber::<Command>()?;
+    let waitset = bus.waitset()?;
+    // Commands wake the WaitSet for as long as this guard lives.
+    let _guard = waitset
+        .attach_notification(commands.listener())
+        .map_err(|e| anyhow::anyhow!("cannot wait on commands: {e:?}"))?;
+    tracing::info!(
+        car = %options.car,
+        track = %options.track.display(),
+        rate_hz = config.sensors.rate_hz,
+        command_timeout_ms = config.sensors.command_timeout_ms,
+        pacing = ?options.pacing,
+        driver = ?options.driver,
+        seed = options.seed,
+        "sensors: simulator backend"
+    );
+    let mut service = Service {
+        bus,
+        settings: config.sensors.clone(),
+        options,
+        vehicle,
+        ports,
+        recent: VecDeque::with_capacity(ANSWERABLE_FRAMES),
+        applied: None,
+        braking: true,
+        unknown_mode_warned: false,
+        summary: Summary::default(),
+    };
+
+    let period = Duration::from_secs_f64(1.0 / service.settings.rate_hz);
+    let wall_period = match service.options.pacing {
+        Pacing::Realtime { time_scale } => Some(period.div_f64(time_scale)),
+        Pacing::Lockstep => None,
+    };
+    let start = Instant::now();
+    let mut last_report = (Instant::now(), 0u64);
+    let mut stamp = service.publish_observation()?;
+    loop {
+        let deadline = wall_period.map(|p| start + p.mul_f64((stamp.seq + 1) as f64));
+        if !service.wait(&commands, &waitset, stamp.seq, deadline)? {
+            tracing::info!("termination requested");
+            break;
+        }
+        let input = service.input();
+        let events = service.vehicle.sim.step(input);
+        if let Some(lap) = events.lap {
+            let n = service.vehicle.sim.lap_times().len();
+            tracing::info!("lap {n} completed in {lap:.2} s (ground truth)");
+            service.telemetry(TelemetryKind::LapCompleted, n as i64, lap, "ground truth")?;
+        }
+        if events.collision {
+            let n = service.vehicle.sim.collisions();
+            let peak = service.vehicle.sim.reading().accel_peak_horizontal;
+            tracing::info!("collision {n} (ground truth), peak {peak:.0} m/s^2");
+            service.telemetry(TelemetryKind::Collision, n as i64, peak, "ground truth")?;
+        }
+        stamp = service.publish_observation()?;
+
+        let sim = &service.vehicle.sim;
+        let laps_done = service
+            .options
+            .laps
+            .is_some_and(|n| sim.lap_times().len() >= n);
+        let time_done = service
+            .options
+            .duration_s
+            .is_some_and(|d| sim.time() >= d - 1e-9);
+        if last_report.0.elapsed() >= REPORT_EVERY {
+            let frames = service.summary.frames - last_report.1;
+            tracing::info!(
+                frames_per_s = frames as f64 / last_report.0.elapsed().as_secs_f64(),
+                sim_time_s = sim.time(),
+                commands = service.summary.commands,
+                braking = service.braking,
+                "sensors running"
+            );
+            last_report = (Instant::now(), service.summary.frames);
+        }
+        if laps_done || time_done {
+            tracing::info!(sim_time_s = sim.time(), "run complete");
+            break;
+        }
+    }
+    let last = stamp.seq as i64;
+    service.telemetry(
+        TelemetryKind::RunEnded,
+        last,
+        service.vehicle.sim.time(),
+        "sensors stopped",
+    )?;
+    let sim = &service.vehicle.sim;
+    service.summary.lap_times_s = sim.lap_times().to_vec();
+    service.summary.collisions = sim.collisions();
+    service.summary.sim_time_s = sim.time();
+    Ok(service.summary)
+}

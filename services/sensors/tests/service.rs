@@ -1,0 +1,377 @@
+//! fastrlap-sensors as a real process, watched and driven from this one over the bus.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command as Process, Stdio};
+use std::sync::atomic::{AtomicU32, Ordering};
+use std::time::{Duration, Instant};
+
+use fastrlap_core::bus::{Bus, BusSubscriber, Topic, nodes, wait};
+use fastrlap_core::clock::monotonic_ns;
+use fastrlap_core::messages::{CameraFrame, Command, DriveMode, SimTruth, Stamp, VehicleState};
+
+static NEXT: AtomicU32 = AtomicU32::new(0);
+
+fn repo(p: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..").join(p)
+}
+
+/// A car of its own for one test (tests run in parallel), with a config naming it.
+struct TestCar {
+    name: String,
+    config: PathBuf,
+    _dir: tempfile::TempDir,
+}
+
+fn test_car(tag: &str) -> TestCar {
+    let name = format!(
+        "t{}-{tag}-{}",
+        std::process::id(),
+        NEXT.fetch_add(1, Ordering::Relaxed)
+    );
+    let dir = tempfile::tempdir().expect("temp dir");
+    let config = dir.path().join("fastrlap.toml");
+    std::fs::write(
+        &config,
+        format!(
+            "[cars.{name}]\nbackend = \"sim\"\nsim_config = {:?}\n",
+            repo("config/sim.toml").to_str().expect("utf-8 path")
+        ),
+    )
+    .expect("write config");
+    TestCar {
+        name,
+        config,
+        _dir: dir,
+    }
+}
+
+fn sensors(car: &TestCar, extra: &[&str]) -> Child {
+    Process::new(env!("CARGO_BIN_EXE_fastrlap-sensors"))
+        .args(["--car", &car.name, "--config", car.config.to_str().unwrap()])
+        .args(["--track", repo("tracks/indoor-c.toml").to_str().unwrap()])
+        .args(extra)
+        .env("RUST_LOG", "warn")
+        .stdin(Stdio::null())
+        .spawn()
+        .expect("start fastrlap-sensors")
+}
+
+fn stop(mut child: Child) {
+    let _ = nix::sys::signal::kill(
+        nix::unistd::Pid::from_raw(child.id() as i32),
+        nix::sys::signal::Signal::SIGTERM,
+    );
+    let status = child.wait().expect("wait");
+    assert!(status.success(), "sensors exited with {status}");
+}
+
+/// Every pending sample's payload.
+fn drain<T: Topic + Copy>(sub: &BusSubscriber<T>) -> Vec<T> {
+    sub.clear_events().expect("events");
+    let mut out = Vec::new();
+    while let Some(s) = sub.receive().expect("receive") {
+        out.push(*s.payload());
+    }
+    out
+}
+
+/// Frame stamps only (frames are large and not `Copy`).
+fn drain_frames(sub: &BusSubscriber<CameraFrame>) -> Vec<Stamp> {
+    sub.clear_events().expect("events");
+    let mut out = Vec::new();
+    while let Some(s) = sub.receive().expect("receive") {
+        out.push(s.payload().stamp);
+    }
+    out
+}
+
+fn speed(t: &SimTruth) -> f64 {
+    t.velocity[0].hypot(t.velocity[1])
+}
+
+#[test]
+fn frames_at_ten_hertz_commands_drive_and_silence_brakes() {
+    let car = test_car("rate");
+    let bus = Bus::open(&car.name, "test-observer").expect("bus");
+    let frames = bus
+        .subscriber_with_buffer::<CameraFrame>(64)
+        .expect("frames");
+    let states = bus
+        .subscriber_with_buffer::<VehicleState>(256)
+        .expect("states");
+    let truth = bus.subscriber_with_buffer::<SimTruth>(256).expect("truth");
+    let mut commands = bus.publisher::<Command>().expect("commands");
+    let waitset = bus.waitset().expect("waitset");
+    let _g = waitset
+        .attach_notification(frames.listener())
+        .expect("attach");
+    let child = sensors(&car, &[]);
+
+    let mut frame_stamps: Vec<Stamp> = Vec::new();
+    let mut state_seqs = Vec::new();
+    let mut truths: Vec<(f64, SimTruth)> = Vec::new();
+    let mut last_command_at = None;
+    let start = Instant::now();
+    let (drive_from, drive_until, end) = (4.0, 11.0, 20.0);
+    while start.elapsed().as_secs_f64() < end + 1.0 {
+        wait(&waitset, Duration::from_millis(200)).expect("wait");
+        let t = start.elapsed().as_secs_f64();
+        let new = drain_frames(&frames);
+        for s in drain(&states) {
+            state_seqs.push(s.stamp.seq);
+        }
+        for g in drain(&truth) {
+            truths.push((t, g));
+        }
+        if let Some(last) = new.last()
+            && t >= drive_from
+            && t < drive_until
+        {
+            commands
+                .publish(|c, seq| {
+                    *c = Command {
+                        stamp: Stamp {
+                            seq,
+                            capture_ns: monotonic_ns(),
+                        },
+                        answers: *last,
+                        speed: 1.2,
+                        steering: 0.0,
+                        mode: DriveMode::Practice as u32,
+                    }
+                })
+                .expect("command");
+            last_command_at = Some(t);
+        }
+        frame_stamps.extend(new);
+    }
+    stop(child);
+
+    // 10 Hz +-5% over 20 s, no gaps, a state with every frame.
+    let first = frame_stamps.first().expect("frames arrived");
+    let in_window: Vec<&Stamp> = frame_stamps
+        .iter()
+        .filter(|s| s.capture_ns - first.capture_ns <= 20_000_000_000)
+        .collect();
+    let span = (in_window.last().unwrap().capture_ns - first.capture_ns) as f64 * 1e-9;
+    let rate = (in_window.len() - 1) as f64 / span;
+    assert!(span > 19.0, "frames over {span:.1} s");
+    assert!((rate - 10.0).abs() <= 0.5, "frame rate {rate:.2} Hz");
+    for w in frame_stamps.windows(2) {
+        assert_eq!(w[1].seq, w[0].seq + 1, "sequence gap");
+    }
+    for s in &frame_stamps {
+        assert!(state_seqs.contains(&s.seq), "no state for frame {}", s.seq);
+    }
+
+    // At rest without commands, moving with them, stopped soon after they stop.
+    let at = |t: f64| {
+        truths
+            .iter()
+            .find(|(tt, _)| *tt >= t)
+            .map(|(_, g)| speed(g))
+            .unwrap()
+    };
+    assert!(
+        at(drive_from - 0.5) < 0.01,
+        "the car moved without commands"
+    );
+    let driving = at(drive_until - 0.1);
+    assert!(
+        driving > 1.0,
+        "commands did not drive the car: {driving:.2} m/s"
+    );
+    let last = last_command_at.expect("commands were sent");
+    let braked = truths
+        .iter()
+        .find(|(t, g)| *t > last && speed(g) < 0.05)
+        .map(|(t, _)| t - last)
+        .expect("the car never stopped after commands stopped");
+    assert!(braked < 2.5, "stopped {braked:.2} s after the last command");
+    let after = truths.iter().filter(|(t, _)| *t > last + braked + 0.5);
+    assert!(after.clone().count() > 20);
+    for (_, g) in after {
+        assert!(speed(g) < 0.05, "the car moved again without commands");
+    }
+}
+
+#[test]
+fn lockstep_waits_for_the_answer_to_each_frame() {
+    let car = test_car("lockstep");
+    let bus = Bus::open(&car.name, "test-driver").expect("bus");
+    let frames = bus
+        .subscriber_with_buffer::<CameraFrame>(64)
+        .expect("frames");
+    let truth = bus.subscriber_with_buffer::<SimTruth>(256).expect("truth");
+    let mut commands = bus.publisher::<Command>().expect("commands");
+    let waitset = bus.waitset().expect("waitset");
+    let _g = waitset
+        .attach_notification(frames.listener())
+        .expect("attach");
+    let child = sensors(&car, &["--lockstep", "--seed", "4"]);
+
+    let mut seen = Vec::new();
+    let start = Instant::now();
+    while seen.is_empty() {
+        assert!(start.elapsed() < Duration::from_secs(20), "no first frame");
+        wait(&waitset, Duration::from_millis(100)).expect("wait");
+        seen.extend(drain_frames(&frames));
+    }
+    // Unanswered, the simulation does not move on.
+    std::thread::sleep(Duration::from_millis(500));
+    seen.extend(drain_frames(&frames));
+    assert_eq!(seen.len(), 1, "lockstep advanced without a command");
+
+    for k in 0..30 {
+        let last = *seen.last().unwrap();
+        commands
+            .publish(|c, seq| {
+                *c = Command {
+                    stamp: Stamp {
+                        seq,
+                        capture_ns: monotonic_ns(),
+                    },
+                    answers: last,
+                    speed: 2.0,
+                    steering: 0.1,
+                    mode: DriveMode::Practice as u32,
+                }
+            })
+            .expect("command");
+        let before = seen.len();
+        let t = Instant::now();
+        while seen.len() == before {
+            assert!(
+                t.elapsed() < Duration::from_secs(10),
+                "no frame after answer {k}"
+            );
+            wait(&waitset, Duration::from_millis(100)).expect("wait");
+            seen.extend(drain_frames(&frames));
+        }
+        assert_eq!(seen.len(), before + 1, "exactly one step per answer");
+    }
+    let t = drain(&truth);
+    let last = t.last().expect("truth");
+    assert!(
+        (last.sim_time_ns as f64 * 1e-9 - 3.0).abs() < 1e-6,
+        "30 steps of 0.1 s"
+    );
+    assert!(speed(last) > 1.0);
+    stop(child);
+}
+
+#[test]
+fn after_kill_9_a_restart_reconnects_and_cleans_up() {
+    let car = test_car("restart");
+    let bus = Bus::open(&car.name, "test-observer").expect("bus");
+    let frames = bus
+        .subscriber_with_buffer::<CameraFrame>(64)
+        .expect("frames");
+    let waitset = bus.waitset().expect("waitset");
+    let _g = waitset
+        .attach_notification(frames.listener())
+        .expect("attach");
+
+    let receive_some = |what: &str| {
+        let mut got = Vec::new();
+        let start = Instant::now();
+        while got.len() < 5 {
+            assert!(
+                start.elapsed() < Duration::from_secs(20),
+                "no frames {what}"
+            );
+            wait(&waitset, Duration::from_millis(100)).expect("wait");
+            got.extend(drain_frames(&frames));
+        }
+        got
+    };
+
+    let mut first = sensors(&car, &["--time-scale", "5"]);
+    receive_some("from the first process");
+    let pid = first.id() as i32;
+    first.kill().expect("kill -9");
+    first.wait().expect("reap");
+    std::thread::sleep(Duration::from_millis(300));
+    drain_frames(&frames);
+    let stale = nodes().expect("nodes");
+    assert!(
+        stale.iter().any(|n| n.pid == Some(pid) && !n.alive),
+        "the killed process left a dead node: {stale:?}"
+    );
+
+    let second = sensors(&car, &["--time-scale", "5"]);
+    let again = receive_some("after the restart");
+    assert_eq!(again[0].seq, 0, "the new process starts its stream afresh");
+    let after = nodes().expect("nodes");
+    assert!(
+        !after.iter().any(|n| n.pid == Some(pid)),
+        "the dead node's resources were not cleaned: {after:?}"
+    );
+    stop(second);
+}
+
+fn run_expecting_failure(args: &[&str]) -> String {
+    let out = Process::new(env!("CARGO_BIN_EXE_fastrlap-sensors"))
+        .args(args)
+        .output()
+        .expect("run");
+    assert_eq!(out.status.code(), Some(1), "{out:?}");
+    let err = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert!(!err.contains("panicked"), "{err}");
+    err
+}
+
+#[test]
+fn bad_input_is_refused_clearly() {
+    let track = repo("tracks/indoor-c.toml");
+    let track = track.to_str().unwrap();
+    let dir = tempfile::tempdir().expect("temp dir");
+
+    let bad = dir.path().join("bad.toml");
+    std::fs::write(
+        &bad,
+        "[cars.sim]\nbackend = \"sim\"\nmax_speed = \"fast\"\n",
+    )
+    .unwrap();
+    let err = run_expecting_failure(&["--config", bad.to_str().unwrap(), "--track", track]);
+    assert!(
+        err.contains("bad.toml") && err.contains("max_speed"),
+        "{err}"
+    );
+
+    let unknown = dir.path().join("unknown.toml");
+    std::fs::write(&unknown, "[cars.sim]\nbackend = \"sim\"\nturbo = true\n").unwrap();
+    let err = run_expecting_failure(&["--config", unknown.to_str().unwrap(), "--track", track]);
+    assert!(err.contains("unknown field `turbo`"), "{err}");
+
+    let config = repo("config/fastrlap.toml");
+    let err = run_expecting_failure(&[
+        "--config",
+        config.to_str().unwrap(),
+        "--car",
+        "nope",
+        "--track",
+        track,
+    ]);
+    assert!(
+        err.contains("unknown car \"nope\"") && err.contains("\"sim\""),
+        "{err}"
+    );
+
+    let err = run_expecting_failure(&[
+        "--config",
+        config.to_str().unwrap(),
+        "--track",
+        "/nonexistent.toml",
+    ]);
+    assert!(
+        err.contains("/nonexistent.toml: cannot read track file"),
+        "{err}"
+    );
+
+    let err = run_expecting_failure(&["--config", "/nonexistent/fastrlap.toml", "--track", track]);
+    assert!(
+        err.contains("cannot read config /nonexistent/fastrlap.toml"),
+        "{err}"
+    );
+}
