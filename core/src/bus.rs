@@ -370,6 +370,27 @@ impl<T: Topic> BusSubscriber<T> {
         &self.listener
     }
 
+    /// Receives up to `max` samples in order, handing each to `f`; returns how many.
+    ///
+    /// A consumer of several busy topics takes turns with this rather than emptying one
+    /// topic first: a subscriber must keep receiving, or iceoryx2 discards what a
+    /// publisher sends it once its queue is full (and a subscriber that has not received
+    /// since a publisher appeared loses that publisher's queued samples when it exits).
+    pub fn take(
+        &self,
+        max: usize,
+        mut f: impl FnMut(&Sample<Ipc, T, ()>),
+    ) -> Result<usize, BusError> {
+        let mut n = 0;
+        while n < max
+            && let Some(s) = self.receive()?
+        {
+            f(&s);
+            n += 1;
+        }
+        Ok(n)
+    }
+
     /// The newest pending sample, dropping older ones (for consumers of the latest state).
     pub fn latest(&self) -> Result<Option<Sample<Ipc, T, ()>>, BusError> {
         let mut last = None;

@@ -109,10 +109,14 @@ fn deepest<T: Topic>(bus: &Bus) -> Result<BusSubscriber<T>> {
     Ok(bus.subscriber_with_buffer::<T>(T::MAX_BUFFER)?)
 }
 
+/// Samples taken from one topic before the next topic gets its turn.
+const BATCH: usize = 16;
+
 impl Subscribers {
-    /// Writes everything pending; returns how many messages it wrote.
+    /// Writes everything pending, topic by topic in turns of at most `BATCH` samples, so that
+    /// a busy topic (the camera in lockstep) never starves the others (see
+    /// `BusSubscriber::take`). Returns how many messages it wrote.
     fn drain(&self, ch: &Channels, stats: &mut Stats) -> Result<u64> {
-        let mut n = 0;
         for s in [
             self.camera.listener(),
             self.state.listener(),
@@ -123,56 +127,53 @@ impl Subscribers {
             s.try_wait(|_| {})
                 .map_err(|e| anyhow::anyhow!("reading events: {e:?}"))?;
         }
-        while let Some(s) = self.camera.receive()? {
-            let f = s.payload();
-            stats.camera.observe(&s, f.stamp.seq);
-            ch.camera.log_with_time(
-                &RawImage {
-                    timestamp: Some(timestamp(f.stamp.capture_ns)),
-                    frame_id: "camera".to_string(),
-                    width: f.width,
-                    height: f.height,
-                    encoding: "rgb8".to_string(),
-                    step: f.width * 3,
-                    data: bytes::Bytes::copy_from_slice(&f.rgb),
-                },
-                f.stamp.capture_ns,
-            );
-            n += 1;
+        let mut total = 0;
+        loop {
+            let n = self.camera.take(BATCH, |s| {
+                let f = s.payload();
+                stats.camera.observe(s, f.stamp.seq);
+                ch.camera.log_with_time(
+                    &RawImage {
+                        timestamp: Some(timestamp(f.stamp.capture_ns)),
+                        frame_id: "camera".to_string(),
+                        width: f.width,
+                        height: f.height,
+                        encoding: "rgb8".to_string(),
+                        step: f.width * 3,
+                        data: bytes::Bytes::copy_from_slice(&f.rgb),
+                    },
+                    f.stamp.capture_ns,
+                );
+            })? + self.state.take(BATCH, |s| {
+                let v = s.payload();
+                stats.state.observe(s, v.stamp.seq);
+                let t = v.stamp.capture_ns;
+                ch.state.log_with_time(&Json(StateRecord::from(v)), t);
+                let [x, y, yaw] = v.pose.map(f64::from);
+                ch.pose.log_with_time(&pose(t, "odom", x, y, yaw), t);
+            })? + self.command.take(BATCH, |s| {
+                let c = s.payload();
+                stats.command.observe(s, c.stamp.seq);
+                ch.command
+                    .log_with_time(&Json(CommandRecord::from(c)), c.stamp.capture_ns);
+            })? + self.telemetry.take(BATCH, |s| {
+                let e = s.payload();
+                stats.telemetry.observe(s, e.stamp.seq);
+                ch.telemetry
+                    .log_with_time(&Json(TelemetryRecord::from(e)), e.stamp.capture_ns);
+            })? + self.truth.take(BATCH, |s| {
+                let g = s.payload();
+                stats.truth.observe(s, g.stamp.seq);
+                let t = g.stamp.capture_ns;
+                ch.truth.log_with_time(&Json(TruthRecord::from(g)), t);
+                let [x, y, yaw] = g.pose;
+                ch.truth_pose.log_with_time(&pose(t, "world", x, y, yaw), t);
+            })?;
+            if n == 0 {
+                return Ok(total);
+            }
+            total += n as u64;
         }
-        while let Some(s) = self.state.receive()? {
-            let v = s.payload();
-            stats.state.observe(&s, v.stamp.seq);
-            let t = v.stamp.capture_ns;
-            ch.state.log_with_time(&Json(StateRecord::from(v)), t);
-            let [x, y, yaw] = v.pose.map(f64::from);
-            ch.pose.log_with_time(&pose(t, "odom", x, y, yaw), t);
-            n += 1;
-        }
-        while let Some(s) = self.command.receive()? {
-            let c = s.payload();
-            stats.command.observe(&s, c.stamp.seq);
-            ch.command
-                .log_with_time(&Json(CommandRecord::from(c)), c.stamp.capture_ns);
-            n += 1;
-        }
-        while let Some(s) = self.telemetry.receive()? {
-            let e = s.payload();
-            stats.telemetry.observe(&s, e.stamp.seq);
-            ch.telemetry
-                .log_with_time(&Json(TelemetryRecord::from(e)), e.stamp.capture_ns);
-            n += 1;
-        }
-        while let Some(s) = self.truth.receive()? {
-            let g = s.payload();
-            stats.truth.observe(&s, g.stamp.seq);
-            let t = g.stamp.capture_ns;
-            ch.truth.log_with_time(&Json(TruthRecord::from(g)), t);
-            let [x, y, yaw] = g.pose;
-            ch.truth_pose.log_with_time(&pose(t, "world", x, y, yaw), t);
-            n += 1;
-        }
-        Ok(n)
     }
 }
 
