@@ -8,6 +8,7 @@ name="$(basename "$track" .toml)"
 out="out/$name"
 mkdir -p "$out"
 
+scripts/setup.sh
 cargo build --release --workspace
 bin=target/release/fastrlap
 

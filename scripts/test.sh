@@ -3,6 +3,7 @@
 # end-to-end with real processes). CI runs exactly this.
 set -euo pipefail
 cd "$(dirname "$0")/.."
+scripts/setup.sh
 
 if cargo fmt --version >/dev/null 2>&1; then
   cargo fmt --all -- --check

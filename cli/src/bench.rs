@@ -21,6 +21,10 @@ pub enum BenchCommand {
     /// One-way latency of a camera frame between two processes: iceoryx2 (zero-copy, event
     /// wake-up, as the services use it) and a Unix-domain socket with a copy (baseline).
     Bus(BusBenchArgs),
+    /// Frame capture to command latency through the real processes (sensors, encoder,
+    /// controller with a scripted goal-seeking actor) in real time, and the 10 Hz period's
+    /// jitter.
+    Loop(LoopBenchArgs),
     /// The publishing side of `bench bus` (started by it).
     #[command(hide = true)]
     BusPeer(BusPeerArgs),
@@ -58,6 +62,7 @@ pub fn run(cmd: BenchCommand) -> Result<()> {
         BenchCommand::Sim(args) => sim(args),
         BenchCommand::Bus(args) => crate::bench_bus::run(args),
         BenchCommand::BusPeer(args) => crate::bench_bus::peer(args),
+        BenchCommand::Loop(args) => bench_loop(args),
     }
 }
 
@@ -127,6 +132,88 @@ fn sim(args: SimBenchArgs) -> Result<()> {
             fastrlap_sim::FRAME_SIZE,
             fastrlap_sim::FRAME_SIZE,
             report.physics_steps_per_s
+        );
+    }
+    Ok(())
+}
+
+#[derive(Args)]
+pub struct LoopBenchArgs {
+    /// Track to drive.
+    #[arg(long, default_value = "tracks/outdoor-d.toml")]
+    track: PathBuf,
+    /// Seconds to measure (real time).
+    #[arg(long, default_value_t = 60.0)]
+    seconds: f64,
+    #[arg(long, default_value = "sim")]
+    car: String,
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Print one JSON object instead of text.
+    #[arg(long)]
+    json: bool,
+}
+
+fn bench_loop(args: LoopBenchArgs) -> Result<()> {
+    let dir = tempfile::tempdir()?;
+    let lap = crate::demo::LapArgs {
+        track: args.track.clone(),
+        out: dir.path().to_path_buf(),
+        car: args.car.clone(),
+        config: args.config.clone(),
+        seed: 0,
+        time_scale: None,
+        timeout_s: 600,
+    };
+    let (mcap, _) = crate::demo::record(&lap, "demo", "demo")?;
+    let config = fastrlap_core::config::Config::load(args.config.as_deref())?;
+    let rec = fastrlap_core::recording::Recording::read(&mcap, Some(&args.car), false)?;
+    let path: Vec<[f32; 2]> = rec.states.iter().map(|s| [s.pose[0], s.pose[1]]).collect();
+    let checkpoints = fastrlap_controller::checkpoints::Checkpoints {
+        format: 1,
+        source: mcap.display().to_string(),
+        points: fastrlap_controller::checkpoints::extract(
+            &path,
+            Some(10.0),
+            config.controller.goal_radius_m,
+        )?,
+    };
+    let cp = dir.path().join("checkpoints.toml");
+    checkpoints.save(&cp)?;
+    let actor = dir.path().join("goal-seeking.onnx");
+    let info = fastrlap_onnx::nets::ModelInfo {
+        version: 1,
+        description: "goal-seeking actor for bench loop".into(),
+    };
+    std::fs::write(
+        &actor,
+        fastrlap_onnx::nets::ActorWeights::goal_seeking(-0.35, 3.0).to_onnx(&info),
+    )?;
+    let options = crate::stack::StackOptions {
+        car: args.car,
+        config: args.config,
+        track: args.track,
+        actor,
+        checkpoints: cp,
+        seed: 0,
+        lockstep: false,
+        eval: true,
+        duration_s: args.seconds,
+    };
+    let report = crate::stack::run(&options, 1.0 / config.sensors.rate_hz)?;
+    if args.json {
+        println!("{}", serde_json::to_string(&report)?);
+    } else {
+        println!(
+            "loop over {:.0} s in real time ({} frames, {} dropped, {} commands): frame->command p50 {:.0} us, p99 {:.0} us, max {:.0} us; 10 Hz period jitter p99 {:.0} us",
+            report.sim_time_s,
+            report.frames,
+            report.frames_dropped,
+            report.commands,
+            report.frame_to_command_p50_us,
+            report.frame_to_command_p99_us,
+            report.frame_to_command_max_us,
+            report.period_jitter_p99_us
         );
     }
     Ok(())

@@ -1,7 +1,7 @@
 //! `fastrlap demo` and `fastrlap expert`: one scripted lap through the real services,
 //! recorded to MCAP.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::time::Duration;
 
 use anyhow::{Context, Result, bail};
@@ -11,30 +11,31 @@ use fastrlap_core::recording::Recording;
 use serde::Serialize;
 
 use crate::procs::{Service, wait_for_file};
+use crate::stack::path_arg;
 
 #[derive(Args)]
 pub struct LapArgs {
     /// Track file (format 1).
     #[arg(long)]
-    track: PathBuf,
+    pub track: PathBuf,
     /// Folder for the recording and its summary.
     #[arg(long)]
-    out: PathBuf,
+    pub out: PathBuf,
     /// Car name (a [cars.NAME] table of the config).
     #[arg(long, default_value = "sim")]
-    car: String,
+    pub car: String,
     /// Configuration file [default: $FASTRLAP_CONFIG or config/fastrlap.toml].
     #[arg(long)]
-    config: Option<PathBuf>,
+    pub config: Option<PathBuf>,
     /// Seed of the simulator's sensor noise.
     #[arg(long, default_value_t = 0)]
-    seed: u64,
+    pub seed: u64,
     /// Drive on the clock (this many times real time) instead of in lockstep.
     #[arg(long)]
-    time_scale: Option<f64>,
+    pub time_scale: Option<f64>,
     /// Give up if the lap is not done after this many seconds of wall time.
     #[arg(long, default_value_t = 900)]
-    timeout_s: u64,
+    pub timeout_s: u64,
 }
 
 /// `DIR/demo.json`: what the lap was.
@@ -74,8 +75,9 @@ pub fn summarise(recording: &Recording) -> Result<LapSummary> {
     })
 }
 
-/// Drives one lap with `driver` ("demo" or "expert") and records it as `DIR/<name>.mcap`.
-pub fn run(args: LapArgs, driver: &str, name: &str) -> Result<()> {
+/// Drives one lap with `driver` ("demo" or "expert"), records it as `DIR/<name>.mcap` and
+/// summarises it in `DIR/<name>.json`.
+pub fn record(args: &LapArgs, driver: &str, name: &str) -> Result<(PathBuf, LapSummary)> {
     // Refuse bad input here, before any process starts.
     crate::load_track(&args.track)?;
     let config = fastrlap_core::config::Config::load(args.config.as_deref())?;
@@ -140,6 +142,12 @@ pub fn run(args: LapArgs, driver: &str, name: &str) -> Result<()> {
         serde_json::to_string_pretty(&summary)? + "\n",
     )
     .with_context(|| format!("cannot write {}", summary_path.display()))?;
+    Ok((mcap, summary))
+}
+
+/// `fastrlap demo` / `fastrlap expert`.
+pub fn run(args: LapArgs, driver: &str, name: &str) -> Result<()> {
+    let (mcap, summary) = record(&args, driver, name)?;
     println!(
         "{name} lap on {}: {:.2} s, {:.1} m, {} collision(s), {} frames ({} dropped) -> {}",
         args.track.display(),
@@ -151,10 +159,4 @@ pub fn run(args: LapArgs, driver: &str, name: &str) -> Result<()> {
         mcap.display()
     );
     Ok(())
-}
-
-fn path_arg(p: &Path) -> Result<String> {
-    p.to_str()
-        .map(str::to_string)
-        .with_context(|| format!("path {} is not UTF-8", p.display()))
 }

@@ -5,8 +5,11 @@ mod bench;
 mod bench_bus;
 mod demo;
 mod drive;
+mod models;
 mod picture;
 mod procs;
+mod runs;
+mod stack;
 
 use std::path::PathBuf;
 
@@ -39,6 +42,14 @@ enum Command {
     Demo(demo::LapArgs),
     /// Record one lap of the privileged expert likewise: DIR/expert.mcap, DIR/expert.json.
     Expert(demo::LapArgs),
+    /// Pick checkpoints from a demo recording's pose estimates.
+    Checkpoints(runs::CheckpointArgs),
+    /// Drive with an actor through the onboard services (sensors, encoder, controller as
+    /// processes) and report laps, collisions and the loop's latency.
+    Run(runs::RunArgs),
+    /// Write the project's ONNX models.
+    #[command(subcommand)]
+    Model(models::ModelCommand),
     /// Check a track file: exit 0 with a one-line summary, or exit 1 with the error.
     CheckTrack {
         /// Track file (format 1, see tracks/FORMAT.md).
@@ -78,6 +89,9 @@ fn main() {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Drive(args) => drive::run(args),
+        Command::Checkpoints(args) => runs::checkpoints(args),
+        Command::Run(args) => runs::run(args),
+        Command::Model(cmd) => models::run(cmd),
         Command::Demo(args) => demo::run(args, "demo", "demo"),
         Command::Expert(args) => demo::run(args, "expert", "expert"),
         Command::CheckTrack { file } => check_track(&file),

@@ -88,6 +88,114 @@ impl Default for SensorsConfig {
     }
 }
 
+/// An ONNX Runtime execution provider.
+#[derive(Debug, Clone, Copy, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "lowercase")]
+pub enum ExecutionProvider {
+    Cpu,
+    /// NVIDIA GPUs (workstation or Jetson).
+    Cuda,
+    /// TensorRT (Jetson).
+    Tensorrt,
+}
+
+/// Where ONNX Runtime comes from and how it runs.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct OnnxRuntimeConfig {
+    /// The runtime library (`libonnxruntime.so`), relative to this file. Absent:
+    /// `$ORT_DYLIB_PATH`, then `.ort/libonnxruntime.so.1.31.1` (what scripts/setup.sh
+    /// installs).
+    pub library: Option<PathBuf>,
+    /// Tried in order; the CPU always remains as the fallback.
+    pub execution_providers: Vec<ExecutionProvider>,
+    /// Threads per inference (one keeps the control loop's other core free).
+    pub intra_threads: usize,
+}
+
+impl Default for OnnxRuntimeConfig {
+    fn default() -> Self {
+        OnnxRuntimeConfig {
+            library: None,
+            execution_providers: vec![ExecutionProvider::Cpu],
+            intra_threads: 1,
+        }
+    }
+}
+
+/// Settings of the encoder service.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct EncoderConfig {
+    /// The frozen encoder, relative to this file.
+    pub model: PathBuf,
+}
+
+impl Default for EncoderConfig {
+    fn default() -> Self {
+        EncoderConfig {
+            model: PathBuf::from("models/encoder.onnx"),
+        }
+    }
+}
+
+/// The reward (paper Eq. 1): speed made good minus penalties.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct RewardConfig {
+    /// Subtracted while stuck or recovering (paper: C_stuck = 10).
+    pub stuck_penalty: f32,
+    /// Per m/s^2 of horizontal acceleration when the collision test fires (paper:
+    /// C_collide = 0.2 s^2/m).
+    pub collision_penalty: f32,
+}
+
+impl Default for RewardConfig {
+    fn default() -> Self {
+        RewardConfig {
+            stuck_penalty: 10.0,
+            collision_penalty: 0.2,
+        }
+    }
+}
+
+/// Settings of the controller service: the practising state machine and the policy.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct ControllerConfig {
+    /// A checkpoint counts as reached within this distance, m.
+    pub goal_radius_m: f32,
+    /// Horizontal acceleration above which a collision is declared, m/s^2.
+    pub collision_accel: f32,
+    /// Stuck: moved less than this in the last `stuck_window_s` while commanding throttle, m.
+    pub stuck_distance_m: f32,
+    pub stuck_window_s: f32,
+    /// Scripted pseudo-reset: this long, at this wheel speed (m/s), with a random steering.
+    pub recovery_s: f32,
+    pub recovery_speed: f32,
+    /// Features or state older than this stop the car, ms.
+    pub watchdog_ms: u64,
+    /// Half-width of the shifted tanh around the previous action.
+    pub action_range: f32,
+    pub reward: RewardConfig,
+}
+
+impl Default for ControllerConfig {
+    fn default() -> Self {
+        ControllerConfig {
+            goal_radius_m: 3.0,
+            collision_accel: 20.0,
+            stuck_distance_m: 0.5,
+            stuck_window_s: 3.0,
+            recovery_s: 1.0,
+            recovery_speed: -1.0,
+            watchdog_ms: 200,
+            action_range: 0.2,
+            reward: RewardConfig::default(),
+        }
+    }
+}
+
 /// The whole configuration file.
 #[derive(Debug, Clone, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
@@ -95,6 +203,12 @@ pub struct Config {
     pub cars: BTreeMap<String, CarConfig>,
     #[serde(default)]
     pub sensors: SensorsConfig,
+    #[serde(default)]
+    pub onnxruntime: OnnxRuntimeConfig,
+    #[serde(default)]
+    pub encoder: EncoderConfig,
+    #[serde(default)]
+    pub controller: ControllerConfig,
     /// Folder of the file, for resolving relative paths in it.
     #[serde(skip)]
     pub base_dir: PathBuf,
@@ -116,6 +230,9 @@ impl Default for Config {
         Config {
             cars: BTreeMap::from([("sim".to_string(), sim)]),
             sensors: SensorsConfig::default(),
+            onnxruntime: OnnxRuntimeConfig::default(),
+            encoder: EncoderConfig::default(),
+            controller: ControllerConfig::default(),
             base_dir: PathBuf::new(),
             path: PathBuf::from("(built-in configuration)"),
         }
@@ -185,6 +302,28 @@ impl Config {
         if s.command_timeout_ms == 0 {
             return Err(invalid("[sensors] command_timeout_ms must be > 0".into()));
         }
+        if config.onnxruntime.intra_threads == 0 {
+            return Err(invalid(
+                "[onnxruntime] intra_threads must be at least 1".into(),
+            ));
+        }
+        let c = &config.controller;
+        let positive = [
+            ("goal_radius_m", c.goal_radius_m),
+            ("collision_accel", c.collision_accel),
+            ("stuck_distance_m", c.stuck_distance_m),
+            ("stuck_window_s", c.stuck_window_s),
+            ("recovery_s", c.recovery_s),
+            ("action_range", c.action_range),
+        ];
+        for (key, v) in positive {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(invalid(format!("[controller] {key} must be > 0, got {v}")));
+            }
+        }
+        if c.watchdog_ms == 0 {
+            return Err(invalid("[controller] watchdog_ms must be > 0".into()));
+        }
         Ok(config)
     }
 
@@ -227,6 +366,25 @@ mod tests {
         let builtin = Config::default();
         assert_eq!(shipped.cars, builtin.cars);
         assert_eq!(shipped.sensors, builtin.sensors);
+        assert_eq!(shipped.controller, builtin.controller);
+        // Paths in the file are relative to config/; the built-in ones to the project root.
+        assert_eq!(
+            shipped.resolve(&shipped.encoder.model),
+            Path::new(env!("CARGO_MANIFEST_DIR")).join("../config/../models/encoder.onnx")
+        );
+        assert_eq!(builtin.encoder.model, Path::new("models/encoder.onnx"));
+        assert_eq!(
+            shipped.onnxruntime.execution_providers,
+            builtin.onnxruntime.execution_providers
+        );
+        assert_eq!(
+            shipped.onnxruntime.intra_threads,
+            builtin.onnxruntime.intra_threads
+        );
+        assert_eq!(
+            shipped.onnxruntime.library.as_deref(),
+            Some(Path::new("../.ort/libonnxruntime.so.1.31.1"))
+        );
     }
 
     #[test]

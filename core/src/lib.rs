@@ -5,6 +5,7 @@
 pub mod bus;
 pub mod clock;
 pub mod config;
+pub mod control;
 pub mod logging;
 pub mod messages;
 pub mod recording;

@@ -179,7 +179,7 @@ pub mod step_flags {
 
 /// One control tick as the learner sees it; consecutive records form transitions.
 #[repr(C)]
-#[derive(ZeroCopySend, PlacementDefault)]
+#[derive(Clone, Copy, ZeroCopySend, PlacementDefault)]
 #[type_name("fastrlap::StepRecord/1")]
 pub struct StepRecord {
     /// The frame this step observed.

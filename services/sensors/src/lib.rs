@@ -133,22 +133,16 @@ impl Service<'_> {
         ns(self.vehicle.sim.time())
     }
 
-    /// Publishes frame, state and truth for the vehicle as it is now; returns the stamp.
+    /// Publishes state, truth and frame for the vehicle as it is now; returns the stamp.
+    /// The frame goes last, so that anything computed from it (features) can always find
+    /// its state.
     fn publish_observation(&mut self) -> Result<Stamp> {
         let sim = &mut self.vehicle.sim;
         let t_ns = ns(sim.time());
-        let mut stamp = Stamp::default();
-        self.ports.frames.publish(|f, seq| {
-            f.width = FRAME_SIZE as u32;
-            f.height = FRAME_SIZE as u32;
-            f.sensor_time_ns = t_ns;
-            sim.render(&mut f.rgb);
-            stamp = Stamp {
-                seq,
-                capture_ns: monotonic_ns(),
-            };
-            f.stamp = stamp;
-        })?;
+        let stamp = Stamp {
+            seq: self.ports.frames.next_seq(),
+            capture_ns: monotonic_ns(),
+        };
         let r = *sim.reading();
         let to32 = |v: [f64; 3]| v.map(|x| x as f32);
         self.ports.states.publish(|s, _| {
@@ -179,6 +173,14 @@ impl Service<'_> {
                 laps,
                 collisions,
             }
+        })?;
+        self.ports.frames.publish(|f, seq| {
+            debug_assert_eq!(seq, stamp.seq);
+            f.width = FRAME_SIZE as u32;
+            f.height = FRAME_SIZE as u32;
+            f.sensor_time_ns = t_ns;
+            sim.render(&mut f.rgb);
+            f.stamp = stamp;
         })?;
         if self.recent.len() == ANSWERABLE_FRAMES {
             self.recent.pop_front();

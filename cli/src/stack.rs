@@ -1,0 +1,307 @@
+//! The onboard stack as processes (sensors on the simulator, encoder, controller) and a
+//! monitor on the bus that measures what they do.
+
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result, bail};
+use fastrlap_core::bus::{Bus, BusSubscriber, GapCounter, Topic, Wake, wait};
+use fastrlap_core::clock::monotonic_ns;
+use fastrlap_core::messages::{
+    CameraFrame, Command, DriveMode, Features, SimTruth, TelemetryEvent, TelemetryKind,
+};
+use serde::Serialize;
+
+use crate::procs::Service;
+
+/// How the stack is started.
+#[derive(Debug, Clone)]
+pub struct StackOptions {
+    pub car: String,
+    pub config: Option<PathBuf>,
+    pub track: PathBuf,
+    pub actor: PathBuf,
+    pub checkpoints: PathBuf,
+    pub seed: u64,
+    pub lockstep: bool,
+    pub eval: bool,
+    /// Simulated seconds to drive.
+    pub duration_s: f64,
+}
+
+pub fn path_arg(p: &Path) -> Result<String> {
+    p.to_str()
+        .map(str::to_string)
+        .with_context(|| format!("path {} is not UTF-8", p.display()))
+}
+
+fn common(o: &StackOptions) -> Result<Vec<String>> {
+    let mut args = vec!["--car".to_string(), o.car.clone()];
+    if let Some(c) = &o.config {
+        args.extend(["--config".into(), path_arg(c)?]);
+    }
+    Ok(args)
+}
+
+/// Starts the encoder and the controller and waits until they listen.
+pub fn start_consumers(o: &StackOptions, bus: &Bus) -> Result<(Service, Service)> {
+    let mut encoder_args = common(o)?;
+    let mut controller_args = common(o)?;
+    controller_args.extend([
+        "--actor".into(),
+        path_arg(&o.actor)?,
+        "--checkpoints".into(),
+        path_arg(&o.checkpoints)?,
+        "--seed".into(),
+        o.seed.to_string(),
+    ]);
+    if o.lockstep {
+        encoder_args.push("--lockstep".into());
+        controller_args.push("--lockstep".into());
+    }
+    if o.eval {
+        controller_args.push("--eval".into());
+    }
+    let mut encoder = Service::start("fastrlap-encoder", &encoder_args)?;
+    let mut controller = Service::start("fastrlap-controller", &controller_args)?;
+    let start = Instant::now();
+    while bus.subscriber_count::<CameraFrame>()? == 0 || bus.subscriber_count::<Features>()? == 0 {
+        for s in [&mut encoder, &mut controller] {
+            if let Some(status) = s.try_wait()? {
+                bail!("{} exited ({status}) while starting", s.name);
+            }
+        }
+        if start.elapsed() > Duration::from_secs(60) {
+            bail!("the encoder and controller were not listening within 60 s");
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    Ok((encoder, controller))
+}
+
+/// Starts the sensors service driving for the configured duration.
+pub fn start_sensors(o: &StackOptions) -> Result<Service> {
+    let mut args = common(o)?;
+    args.extend([
+        "--track".into(),
+        path_arg(&o.track)?,
+        "--seed".into(),
+        o.seed.to_string(),
+        "--duration".into(),
+        o.duration_s.to_string(),
+    ]);
+    if o.lockstep {
+        args.push("--lockstep".into());
+    }
+    Service::start("fastrlap-sensors", &args)
+}
+
+/// What the monitor saw.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct RunReport {
+    /// Ground-truth lap times, s.
+    pub lap_times_s: Vec<f64>,
+    pub collisions: u32,
+    pub distance_m: f64,
+    pub sim_time_s: f64,
+    /// Laps and collisions as the controller's state machine counted them.
+    pub checkpoint_laps: u32,
+    pub detected_collisions: u32,
+    pub frames: u64,
+    pub frames_dropped: u64,
+    pub commands: u64,
+    /// Commands in STOP mode (the controller's watchdog); not in the latency figures.
+    pub stop_commands: u64,
+    pub frame_to_command_p50_us: f64,
+    pub frame_to_command_p99_us: f64,
+    pub frame_to_command_max_us: f64,
+    pub period_jitter_p99_us: f64,
+}
+
+/// The topics a run is judged by.
+struct Subscribers {
+    truth: BusSubscriber<SimTruth>,
+    telemetry: BusSubscriber<TelemetryEvent>,
+    commands: BusSubscriber<Command>,
+}
+
+/// What has been seen so far.
+#[derive(Default)]
+struct Seen {
+    gaps: GapCounter,
+    last_truth: Option<SimTruth>,
+    truth_times: Vec<u64>,
+    latencies: Vec<u64>,
+    report: RunReport,
+}
+
+/// Subscribes the topics a run is judged by; drains them as the run goes.
+pub struct Monitor {
+    subs: Subscribers,
+    seen: Seen,
+}
+
+fn percentile_us(sorted: &[u64], p: f64) -> f64 {
+    if sorted.is_empty() {
+        return 0.0;
+    }
+    sorted[((sorted.len() - 1) as f64 * p).round() as usize] as f64 / 1000.0
+}
+
+impl Monitor {
+    pub fn new(bus: &Bus) -> Result<Monitor> {
+        Ok(Monitor {
+            subs: Subscribers {
+                truth: bus.subscriber_with_buffer(SimTruth::MAX_BUFFER)?,
+                telemetry: bus.subscriber_with_buffer(TelemetryEvent::MAX_BUFFER)?,
+                commands: bus.subscriber_with_buffer(Command::MAX_BUFFER)?,
+            },
+            seen: Seen::default(),
+        })
+    }
+
+    /// Waits until `sensors` exits (draining as it goes), or `timeout`.
+    pub fn follow(&mut self, bus: &Bus, sensors: &mut Service, timeout: Duration) -> Result<()> {
+        let waitset = bus.waitset()?;
+        let attach = |l| {
+            waitset
+                .attach_notification(l)
+                .map_err(|e| anyhow::anyhow!("cannot wait on a topic: {e:?}"))
+        };
+        let subs = &self.subs;
+        let _g = [
+            attach(subs.truth.listener())?,
+            attach(subs.telemetry.listener())?,
+            attach(subs.commands.listener())?,
+        ];
+        let start = Instant::now();
+        loop {
+            if wait(&waitset, Duration::from_millis(200))? == Wake::Terminate {
+                bail!("interrupted");
+            }
+            self.seen.drain(subs)?;
+            if let Some(status) = sensors.try_wait()? {
+                if !status.success() {
+                    bail!("fastrlap-sensors failed ({status})");
+                }
+                self.seen.drain(subs)?;
+                return Ok(());
+            }
+            if start.elapsed() > timeout {
+                bail!("the run did not finish within {timeout:?}");
+            }
+        }
+    }
+
+    /// The figures, with the frame period the sensors ran at.
+    pub fn finish(self, period_s: f64, lockstep: bool) -> RunReport {
+        self.seen.finish(period_s, lockstep)
+    }
+}
+
+impl Seen {
+    fn drain(&mut self, subs: &Subscribers) -> Result<()> {
+        for l in [
+            subs.truth.listener(),
+            subs.telemetry.listener(),
+            subs.commands.listener(),
+        ] {
+            l.try_wait(|_| {})
+                .map_err(|e| anyhow::anyhow!("reading events: {e:?}"))?;
+        }
+        // In turns, so that no topic starves the others (see `BusSubscriber::take`).
+        const BATCH: usize = 32;
+        loop {
+            let n = subs.truth.take(BATCH, |s| {
+                let t = *s.payload();
+                self.gaps.observe(s, t.stamp.seq);
+                if let Some(prev) = self.last_truth
+                    && t.laps > prev.laps
+                {
+                    self.report.lap_times_s.push(t.last_lap_s);
+                }
+                self.truth_times.push(t.stamp.capture_ns);
+                self.last_truth = Some(t);
+            })? + subs.telemetry.take(BATCH, |s| {
+                let e = s.payload();
+                let from_controller = e.text() != "ground truth";
+                match e.telemetry_kind() {
+                    Some(TelemetryKind::LapCompleted) if from_controller => {
+                        self.report.checkpoint_laps += 1
+                    }
+                    Some(TelemetryKind::Collision) if from_controller => {
+                        self.report.detected_collisions += 1
+                    }
+                    _ => {}
+                }
+            })? + subs.commands.take(BATCH, |s| {
+                let c = s.payload();
+                self.report.commands += 1;
+                if c.drive_mode() == Some(DriveMode::Stop) {
+                    // The watchdog's stops answer the last frame it saw, not a new one.
+                    self.report.stop_commands += 1;
+                } else {
+                    self.latencies
+                        .push(c.stamp.capture_ns.saturating_sub(c.answers.capture_ns));
+                }
+            })?;
+            if n == 0 {
+                break;
+            }
+        }
+        Ok(())
+    }
+
+    fn finish(mut self, period_s: f64, lockstep: bool) -> RunReport {
+        let r = &mut self.report;
+        if let Some(t) = self.last_truth {
+            r.collisions = t.collisions;
+            r.distance_m = t.distance_m;
+            r.sim_time_s = t.sim_time_ns as f64 * 1e-9;
+        }
+        r.frames = self.gaps.received;
+        r.frames_dropped = self.gaps.dropped;
+        let mut lat = std::mem::take(&mut self.latencies);
+        lat.sort_unstable();
+        r.frame_to_command_p50_us = percentile_us(&lat, 0.5);
+        r.frame_to_command_p99_us = percentile_us(&lat, 0.99);
+        r.frame_to_command_max_us = percentile_us(&lat, 1.0);
+        if !lockstep {
+            let period = (period_s * 1e9) as i64;
+            let mut jitter: Vec<u64> = self
+                .truth_times
+                .windows(2)
+                .map(|w| ((w[1] as i64 - w[0] as i64) - period).unsigned_abs())
+                .collect();
+            jitter.sort_unstable();
+            r.period_jitter_p99_us = percentile_us(&jitter, 0.99);
+        }
+        self.report
+    }
+}
+
+/// Runs the whole stack for `o.duration_s` simulated seconds and reports.
+pub fn run(o: &StackOptions, period_s: f64) -> Result<RunReport> {
+    let bus = Bus::open(&o.car, "fastrlap-cli")?;
+    let mut monitor = Monitor::new(&bus)?;
+    let (mut encoder, mut controller) = start_consumers(o, &bus)?;
+    let mut sensors = start_sensors(o)?;
+    let started = monotonic_ns();
+    let budget = if o.lockstep {
+        Duration::from_secs_f64(600.0 + o.duration_s * 2.0)
+    } else {
+        Duration::from_secs_f64(60.0 + o.duration_s * 1.5)
+    };
+    monitor.follow(&bus, &mut sensors, budget)?;
+    for s in [&mut controller, &mut encoder] {
+        let status = s.stop(Duration::from_secs(10))?;
+        if !status.success() {
+            bail!("{} failed ({status})", s.name);
+        }
+    }
+    tracing::info!(
+        wall_s = (monotonic_ns() - started) as f64 * 1e-9,
+        "run finished"
+    );
+    Ok(monitor.finish(period_s, o.lockstep))
+}

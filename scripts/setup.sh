@@ -1,0 +1,44 @@
+#!/usr/bin/env bash
+# Installs what the project needs besides Rust, inside the project only:
+#   .venv/  a Python environment with onnxruntime 1.31.1 (the parity tests compare with it)
+#   .ort/   libonnxruntime.so.1.31.1 taken from that wheel, which the services load
+# Safe to run again: it does nothing when both are in place.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+ORT_VERSION=1.31.1
+lib=".ort/libonnxruntime.so.$ORT_VERSION"
+
+have_venv() { [ -x .venv/bin/python ] && .venv/bin/python -c "import onnxruntime, numpy" 2>/dev/null; }
+
+if [ -f "$lib" ] && have_venv; then
+  exit 0
+fi
+
+if ! command -v python3 >/dev/null 2>&1 || ! python3 -c "import venv, ensurepip" 2>/dev/null; then
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
+    echo "setup: installing python3 and python3-venv with apt-get" >&2
+    apt-get update -qq && apt-get install -y -qq python3 python3-venv >/dev/null
+  else
+    echo "setup: needs python3 with venv (on Debian: sudo apt-get install python3 python3-venv)" >&2
+    exit 1
+  fi
+fi
+
+if ! have_venv; then
+  echo "setup: creating .venv with onnxruntime==$ORT_VERSION" >&2
+  rm -rf .venv
+  python3 -m venv .venv
+  .venv/bin/python -m pip install --quiet --disable-pip-version-check "onnxruntime==$ORT_VERSION"
+fi
+
+if [ ! -f "$lib" ]; then
+  src="$(.venv/bin/python -c 'import onnxruntime, os; print(os.path.join(os.path.dirname(onnxruntime.__file__), "capi"))')/libonnxruntime.so.$ORT_VERSION"
+  if [ ! -f "$src" ]; then
+    echo "setup: the onnxruntime wheel has no $src" >&2
+    exit 1
+  fi
+  mkdir -p .ort
+  cp "$src" "$lib.partial"
+  mv "$lib.partial" "$lib"
+  echo "setup: ONNX Runtime $ORT_VERSION in $lib" >&2
+fi

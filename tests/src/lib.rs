@@ -1,0 +1,190 @@
+//! Helpers for the end-to-end tests: the project's binaries, a car of one's own per test,
+//! models and checkpoints, and a watcher on the bus.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::atomic::{AtomicU32, Ordering};
+use std::time::{Duration, Instant};
+
+use fastrlap_core::bus::{Bus, BusSubscriber, Topic, wait};
+use fastrlap_onnx::nets::{ActorWeights, ModelInfo};
+
+static NEXT: AtomicU32 = AtomicU32::new(0);
+
+/// The repository root.
+pub fn root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+/// A binary of the workspace (`cargo test --workspace` builds them all).
+pub fn bin(name: &str) -> PathBuf {
+    let exe = std::env::current_exe().expect("test binary path");
+    let dir = exe.parent().and_then(Path::parent).expect("target folder");
+    let path = dir.join(name);
+    assert!(
+        path.is_file(),
+        "{} missing: run cargo test --workspace",
+        path.display()
+    );
+    path
+}
+
+/// A car of its own (tests run in parallel) with a config and a scratch folder.
+pub struct TestCar {
+    pub name: String,
+    pub config: PathBuf,
+    pub dir: tempfile::TempDir,
+}
+
+impl TestCar {
+    pub fn new(tag: &str) -> TestCar {
+        let name = format!(
+            "e{}-{tag}-{}",
+            std::process::id(),
+            NEXT.fetch_add(1, Ordering::Relaxed)
+        );
+        let dir = tempfile::tempdir().expect("temp dir");
+        let config = dir.path().join("fastrlap.toml");
+        let r = root();
+        std::fs::write(
+            &config,
+            format!(
+                "[cars.{name}]\nbackend = \"sim\"\nsim_config = {:?}\n\n[onnxruntime]\nlibrary = {:?}\n\n[encoder]\nmodel = {:?}\n",
+                r.join("config/sim.toml"),
+                r.join(".ort/libonnxruntime.so.1.31.1"),
+                r.join("models/encoder.onnx"),
+            ),
+        )
+        .expect("write config");
+        TestCar { name, config, dir }
+    }
+
+    pub fn path(&self, file: &str) -> PathBuf {
+        self.dir.path().join(file)
+    }
+
+    /// Arguments every service takes.
+    pub fn args(&self) -> Vec<String> {
+        vec![
+            "--car".into(),
+            self.name.clone(),
+            "--config".into(),
+            self.config.to_str().expect("utf-8").into(),
+        ]
+    }
+
+    pub fn bus(&self, node: &str) -> Bus {
+        Bus::open(&self.name, node).expect("bus")
+    }
+
+    /// Starts a service binary with the car's arguments and `extra`.
+    pub fn spawn(&self, name: &str, extra: &[&str]) -> Child {
+        Command::new(bin(name))
+            .args(self.args())
+            .args(extra)
+            .env("RUST_LOG", "warn")
+            .stdin(Stdio::null())
+            .spawn()
+            .unwrap_or_else(|e| panic!("start {name}: {e}"))
+    }
+
+    /// Runs the `fastrlap` CLI with the car's arguments and `extra`; returns stdout.
+    pub fn fastrlap(&self, sub: &[&str], extra: &[&str]) -> String {
+        let out = Command::new(bin("fastrlap"))
+            .args(sub)
+            .args(self.args())
+            .args(extra)
+            .env("RUST_LOG", "warn")
+            .output()
+            .expect("run fastrlap");
+        assert!(
+            out.status.success(),
+            "fastrlap {sub:?} failed: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        String::from_utf8_lossy(&out.stdout).into_owned()
+    }
+
+    /// Writes the scripted goal-seeking actor.
+    pub fn goal_seeking_actor(&self, throttle: f32, gain: f32, version: u64) -> PathBuf {
+        let path = self.path(&format!("actor-{version}.onnx"));
+        let info = ModelInfo {
+            version,
+            description: "test actor".into(),
+        };
+        std::fs::write(
+            &path,
+            ActorWeights::goal_seeking(throttle, gain).to_onnx(&info),
+        )
+        .expect("write actor");
+        path
+    }
+
+    /// Writes a checkpoints file.
+    pub fn checkpoints(&self, points: &[[f32; 2]]) -> PathBuf {
+        let path = self.path("checkpoints.toml");
+        fastrlap_controller::checkpoints::Checkpoints {
+            format: 1,
+            source: "test".into(),
+            points: points.to_vec(),
+        }
+        .save(&path)
+        .expect("write checkpoints");
+        path
+    }
+}
+
+/// Stops a child with SIGTERM and checks it exits cleanly.
+pub fn stop(mut child: Child, name: &str) {
+    let _ = nix::sys::signal::kill(
+        nix::unistd::Pid::from_raw(child.id() as i32),
+        nix::sys::signal::Signal::SIGTERM,
+    );
+    let status = child.wait().expect("wait");
+    assert!(status.success(), "{name} exited with {status}");
+}
+
+/// Waits until `ok` holds, draining `sub` into `seen`, or panics after `timeout`.
+pub fn collect_until<T: Topic + Copy>(
+    bus: &Bus,
+    sub: &BusSubscriber<T>,
+    seen: &mut Vec<T>,
+    timeout: Duration,
+    what: &str,
+    mut ok: impl FnMut(&[T]) -> bool,
+) {
+    let waitset = bus.waitset().expect("waitset");
+    let _g = waitset.attach_notification(sub.listener()).expect("attach");
+    let start = Instant::now();
+    loop {
+        sub.clear_events().expect("events");
+        while let Some(s) = sub.receive().expect("receive") {
+            seen.push(*s.payload());
+        }
+        if ok(seen) {
+            return;
+        }
+        assert!(start.elapsed() < timeout, "timed out waiting for {what}");
+        wait(&waitset, Duration::from_millis(50)).expect("wait");
+    }
+}
+
+/// A box-shaped track (walls at |x| <= half_x, |y| <= half_y) with extra TOML appended.
+pub fn box_track(dir: &Path, half_x: f64, half_y: f64, extra: &str) -> PathBuf {
+    let path = dir.join("box.toml");
+    let (x, y) = (half_x, half_y);
+    std::fs::write(
+        &path,
+        format!(
+            "format = 1\nname = \"box\"\n[ground]\ncolor = [120, 120, 120]\nfriction = 0.9\ndrag = 0.15\n\
+             [start]\npose = [0.0, 0.0, 0.0]\n[route]\nwidth = 1.0\n\
+             points = [[0.0, 0.0], [{a}, 0.0], [{a}, {b}], [0.0, {b}]]\n\
+             [[walls]]\nclosed = true\nheight = 0.5\ncolor = [200, 40, 40]\n\
+             points = [[-{x}, -{y}], [{x}, -{y}], [{x}, {y}], [-{x}, {y}]]\n{extra}",
+            a = x / 2.0,
+            b = y / 2.0
+        ),
+    )
+    .expect("write track");
+    path
+}
