@@ -15,4 +15,6 @@ if cargo clippy --version >/dev/null 2>&1; then
 else
   echo "note: clippy is not installed; skipping the lint check" >&2
 fi
+# The end-to-end tests start the service binaries, which `cargo test` alone does not build.
+cargo build --workspace --release --bins
 cargo test --workspace --release
