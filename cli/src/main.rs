@@ -3,8 +3,10 @@
 
 mod bench;
 mod bench_bus;
+mod charts;
 mod demo;
 mod drive;
+mod experiment;
 mod models;
 mod picture;
 mod procs;
@@ -47,6 +49,9 @@ enum Command {
     /// Drive with an actor through the onboard services (sensors, encoder, controller as
     /// processes) and report laps, collisions and the loop's latency.
     Run(runs::RunArgs),
+    /// The whole method in one process in simulated time: demo lap, checkpoints, then
+    /// practice with RLPD; writes DIR/metrics.json and DIR/laps.png.
+    Experiment(experiment::ExperimentArgs),
     /// Write the project's ONNX models.
     #[command(subcommand)]
     Model(models::ModelCommand),
@@ -84,6 +89,10 @@ pub fn parse_driver(s: &str) -> Result<DriverKind, String> {
     s.parse()
 }
 
+// Experiments train in this process; see fastrlap-trainer's allocator note.
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 fn main() {
     fastrlap_core::logging::init();
     let cli = Cli::parse();
@@ -92,6 +101,10 @@ fn main() {
         Command::Checkpoints(args) => runs::checkpoints(args),
         Command::Run(args) => runs::run(args),
         Command::Model(cmd) => models::run(cmd),
+        Command::Experiment(args) => {
+            let out = args.out.clone();
+            experiment::run(args).map(|m| experiment::print(&m, &out))
+        }
         Command::Demo(args) => demo::run(args, "demo", "demo"),
         Command::Expert(args) => demo::run(args, "expert", "expert"),
         Command::CheckTrack { file } => check_track(&file),

@@ -35,6 +35,9 @@ pub struct SensorParams {
     pub yaw_drift: f64,
     /// s, correlation time of the drift
     pub drift_time: f64,
+    /// m/s^2, range of each accelerometer axis (readings saturate there, as a real IMU's
+    /// do in a crash)
+    pub accel_range: f64,
 }
 
 impl Default for SensorParams {
@@ -51,6 +54,7 @@ impl Default for SensorParams {
             position_drift: 0.25,
             yaw_drift: 0.01,
             drift_time: 60.0,
+            accel_range: 8.0 * GRAVITY,
         }
     }
 }
@@ -113,11 +117,13 @@ impl Sensors {
     /// Records one IMU sample of the body's specific force (gravity excluded).
     pub fn imu_sample(&mut self, accel: Vec2) {
         let n = self.params.accel_noise;
+        let range = self.params.accel_range;
         let a = [
             accel.x + self.accel_bias[0] + n * normal(&mut self.rng),
             accel.y + self.accel_bias[1] + n * normal(&mut self.rng),
             GRAVITY + self.accel_bias[2] + n * normal(&mut self.rng),
-        ];
+        ]
+        .map(|v| v.clamp(-range, range));
         for (s, v) in self.sum_accel.iter_mut().zip(a) {
             *s += v;
         }

@@ -61,6 +61,21 @@ fn ns(seconds: f64) -> u64 {
     (seconds * 1e9).round() as u64
 }
 
+/// The bus message for a simulated sensor reading.
+pub fn vehicle_state(r: &fastrlap_sim::Reading, stamp: Stamp, sensor_time_ns: u64) -> VehicleState {
+    let to32 = |v: [f64; 3]| v.map(|x| x as f32);
+    VehicleState {
+        stamp,
+        sensor_time_ns,
+        accel: to32(r.accel),
+        accel_peak_horizontal: r.accel_peak_horizontal as f32,
+        gyro: to32(r.gyro),
+        velocity: to32(r.velocity),
+        pose: to32(r.pose),
+        wheel_speed: r.wheel_speed as f32,
+    }
+}
+
 /// The simulated vehicle behind the bus.
 struct SimVehicle {
     sim: Sim,
@@ -143,20 +158,8 @@ impl Service<'_> {
             seq: self.ports.frames.next_seq(),
             capture_ns: monotonic_ns(),
         };
-        let r = *sim.reading();
-        let to32 = |v: [f64; 3]| v.map(|x| x as f32);
-        self.ports.states.publish(|s, _| {
-            *s = VehicleState {
-                stamp,
-                sensor_time_ns: t_ns,
-                accel: to32(r.accel),
-                accel_peak_horizontal: r.accel_peak_horizontal as f32,
-                gyro: to32(r.gyro),
-                velocity: to32(r.velocity),
-                pose: to32(r.pose),
-                wheel_speed: r.wheel_speed as f32,
-            }
-        })?;
+        let state = vehicle_state(sim.reading(), stamp, t_ns);
+        self.ports.states.publish(|s, _| *s = state)?;
         let car = *sim.car();
         let (laps, collisions) = (sim.lap_times().len() as u32, sim.collisions());
         let last_lap_s = sim.lap_times().last().copied().unwrap_or(0.0);

@@ -1,0 +1,439 @@
+//! `fastrlap experiment`: the whole method in one process, in simulated time. The same
+//! library code as on the car (simulator, encoder through ONNX Runtime, the controller's
+//! state machine and reward) with the trainer, and a fixed number of updates per control
+//! step, so results do not depend on the machine's speed.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use clap::Args;
+use fastrlap_controller::checkpoints::extract;
+use fastrlap_controller::practice::{self, Practice};
+use fastrlap_core::config::{CarConfig, Config};
+use fastrlap_core::messages::{FEATURE_DIM, Stamp, VehicleState, step_flags};
+use fastrlap_encoder::FrameStack;
+use fastrlap_inference::{Encoder, Runtime};
+use fastrlap_sim::{
+    CarInput, Drive, DriverKind, FRAME_BYTES, Scene, ScriptedDriver, Sim, SimParams,
+};
+use fastrlap_trainer::agent::{Agent, AgentConfig};
+use fastrlap_trainer::replay::{Replay, Step, TransitionBuilder, sample_mixed};
+use rand::SeedableRng;
+use serde::Serialize;
+
+#[derive(Args, Clone)]
+pub struct ExperimentArgs {
+    /// Track file (format 1).
+    #[arg(long)]
+    pub track: PathBuf,
+    /// Simulated minutes of practice.
+    #[arg(long, default_value_t = 20.0)]
+    pub minutes: f64,
+    /// Folder for metrics.json, laps.png and checkpoints.
+    #[arg(long)]
+    pub out: PathBuf,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Critic updates per control step (RLPD's update-to-data ratio); each full update is
+    /// 8 critic minibatches and one actor step.
+    #[arg(long, default_value_t = 8)]
+    pub utd: u32,
+    /// Online steps before training starts.
+    #[arg(long, default_value_t = 1024)]
+    pub start_training: u64,
+    /// Ablation: no demo lap in the batches.
+    #[arg(long)]
+    pub no_demo_data: bool,
+    /// Ablation: no scripted pseudo-resets.
+    #[arg(long)]
+    pub no_pseudo_resets: bool,
+    /// Ablation: the pose estimate instead of image features.
+    #[arg(long)]
+    pub state_based: bool,
+    /// Configuration file [default: $FASTRLAP_CONFIG or config/fastrlap.toml].
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Car of the config whose speed and steering ranges to use.
+    #[arg(long, default_value = "sim")]
+    pub car: String,
+}
+
+/// One lap of practice.
+#[derive(Debug, Clone, Serialize)]
+pub struct Lap {
+    /// Practice time when it ended, s.
+    pub t_s: f64,
+    pub lap_s: f64,
+    pub collisions: u32,
+}
+
+/// `metrics.json`: the paper's measures.
+#[derive(Debug, Clone, Serialize)]
+pub struct Metrics {
+    pub track: String,
+    pub seed: u64,
+    pub minutes: f64,
+    pub demo_lap_s: f64,
+    pub expert_lap_s: f64,
+    /// Time to the first lap from the start of practice (null: no lap).
+    pub t2f_s: Option<f64>,
+    pub best_lap_s: Option<f64>,
+    pub median_last5_s: Option<f64>,
+    pub collisions_total: u32,
+    pub collisions_median_last5: Option<f64>,
+    pub laps: Vec<Lap>,
+    pub updates: u64,
+    pub wall_s: f64,
+    pub ablations: Vec<String>,
+}
+
+fn median(mut v: Vec<f64>) -> Option<f64> {
+    if v.is_empty() {
+        return None;
+    }
+    v.sort_by(f64::total_cmp);
+    let n = v.len();
+    Some(if n % 2 == 1 {
+        v[n / 2]
+    } else {
+        0.5 * (v[n / 2 - 1] + v[n / 2])
+    })
+}
+
+impl Metrics {
+    pub fn summarise(&mut self) {
+        self.t2f_s = self.laps.first().map(|l| l.t_s);
+        self.best_lap_s = self.laps.iter().map(|l| l.lap_s).reduce(f64::min);
+        let last5: Vec<&Lap> = self.laps.iter().rev().take(5).collect();
+        self.median_last5_s = median(last5.iter().map(|l| l.lap_s).collect());
+        self.collisions_median_last5 =
+            median(last5.iter().map(|l| f64::from(l.collisions)).collect());
+    }
+}
+
+/// Sensor readings and features for one simulated tick.
+struct Eyes {
+    encoder: Encoder,
+    stack: FrameStack,
+    frame: Vec<u8>,
+    state_based: bool,
+}
+
+impl Eyes {
+    fn features(&mut self, sim: &mut Sim, seq: u64, out: &mut Vec<f32>) -> Result<()> {
+        out.clear();
+        if self.state_based {
+            let p = sim.reading().pose;
+            out.extend([
+                p[0] as f32 / 10.0,
+                p[1] as f32 / 10.0,
+                p[2].cos() as f32,
+                p[2].sin() as f32,
+            ]);
+            out.resize(FEATURE_DIM, 0.0);
+            return Ok(());
+        }
+        sim.render(&mut self.frame);
+        self.stack.push(&self.frame, seq);
+        self.stack.write_input(self.encoder.input_mut());
+        out.extend_from_slice(self.encoder.run()?);
+        Ok(())
+    }
+}
+
+fn state_of(sim: &Sim, seq: u64) -> VehicleState {
+    let t_ns = (sim.time() * 1e9).round() as u64;
+    fastrlap_sensors::vehicle_state(
+        sim.reading(),
+        Stamp {
+            seq,
+            capture_ns: t_ns,
+        },
+        t_ns,
+    )
+}
+
+/// Inverse of the action mapping, for the scripted driver's commands.
+fn action_of(input: &CarInput, car: &CarConfig) -> [f32; 2] {
+    let speed = match input.drive {
+        Drive::Speed(v) => v as f32,
+        Drive::Coast => 0.0,
+    };
+    [
+        (2.0 * (speed - car.min_speed) / (car.max_speed - car.min_speed) - 1.0).clamp(-1.0, 1.0),
+        (input.steering as f32 / car.max_steering).clamp(-1.0, 1.0),
+    ]
+}
+
+/// Best of three laps of the privileged expert.
+fn expert_lap(scene: &Arc<Scene>, params: &SimParams, max_speed: f64) -> Result<f64> {
+    let mut sim = Sim::new(scene.clone(), params.clone(), 0);
+    let mut driver = ScriptedDriver::new(DriverKind::Expert, &scene.world, &params.car, max_speed);
+    while sim.lap_times().len() < 3 {
+        if sim.time() > 900.0 {
+            bail!("the expert did not finish three laps");
+        }
+        let input = driver.command(&scene.world, sim.car(), sim.car_params());
+        sim.step(input);
+    }
+    Ok(sim
+        .lap_times()
+        .iter()
+        .copied()
+        .fold(f64::INFINITY, f64::min))
+}
+
+/// One tick of the demo lap: what the car sensed and saw, and the driver's action.
+type DemoTick = (VehicleState, Vec<f32>, [f32; 2]);
+
+/// The demo lap: its pose estimates (for checkpoints), ticks (for the demo buffer) and time.
+fn demo_lap(
+    scene: &Arc<Scene>,
+    params: &SimParams,
+    eyes: &mut Eyes,
+    car: &CarConfig,
+    seed: u64,
+) -> Result<(Vec<[f32; 2]>, Vec<DemoTick>, f64)> {
+    let mut sim = Sim::new(scene.clone(), params.clone(), seed);
+    let mut driver = ScriptedDriver::new(
+        DriverKind::Demo,
+        &scene.world,
+        &params.car,
+        f64::from(car.max_speed),
+    );
+    let mut poses = Vec::new();
+    let mut ticks = Vec::new();
+    let mut features = Vec::with_capacity(FEATURE_DIM);
+    let mut seq = 0;
+    while sim.lap_times().is_empty() {
+        if sim.time() > 900.0 {
+            bail!("the demo driver did not finish a lap");
+        }
+        eyes.features(&mut sim, seq, &mut features)?;
+        let state = state_of(&sim, seq);
+        poses.push([state.pose[0], state.pose[1]]);
+        let input = driver.command(&scene.world, sim.car(), sim.car_params());
+        ticks.push((state, features.clone(), action_of(&input, car)));
+        sim.step(input);
+        seq += 1;
+    }
+    Ok((poses, ticks, sim.lap_times()[0]))
+}
+
+fn step_record(
+    n: u64,
+    tick: &practice::Tick,
+    features: &[f32],
+    action: [f32; 2],
+    policy: bool,
+) -> Step {
+    Step {
+        step: n,
+        features: features.to_vec(),
+        proprio: tick.proprio,
+        action,
+        reward: tick.reward,
+        flags: tick.flags | if policy { step_flags::POLICY_ACTION } else { 0 },
+    }
+}
+
+pub fn run(args: ExperimentArgs) -> Result<Metrics> {
+    let started = Instant::now();
+    let config = Config::load(args.config.as_deref())?;
+    let car = config.car(&args.car)?.clone();
+    let track = crate::load_track(&args.track)?;
+    let name = track.name.clone();
+    let params = crate::load_sim_params(None)?;
+    let scene = Arc::new(Scene::new(track, &params.camera));
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("cannot create {}", args.out.display()))?;
+    let runtime = Runtime::init(&config)?;
+    let mut eyes = Eyes {
+        encoder: runtime.encoder(&config.resolve(&config.encoder.model))?,
+        stack: FrameStack::default(),
+        frame: vec![0u8; FRAME_BYTES],
+        state_based: args.state_based,
+    };
+    let expert = expert_lap(&scene, &params, f64::from(car.max_speed))?;
+
+    // The demo lap: checkpoints from its pose estimates, transitions for the demo buffer.
+    let (poses, demo_ticks, demo_s) = demo_lap(&scene, &params, &mut eyes, &car, args.seed)?;
+    let checkpoints = extract(&poses, None, config.controller.goal_radius_m)?;
+    tracing::info!(
+        demo_lap_s = demo_s,
+        expert_lap_s = expert,
+        checkpoints = checkpoints.len(),
+        "demo lap recorded"
+    );
+    let options = practice::Options {
+        pseudo_resets: !args.no_pseudo_resets,
+    };
+    let mut demo = Replay::new(demo_ticks.len().max(1));
+    {
+        let mut fsm = Practice::new(
+            config.controller.clone(),
+            car.clone(),
+            checkpoints.clone(),
+            options,
+            args.seed,
+        );
+        let mut builder = TransitionBuilder::default();
+        for (n, (state, features, action)) in demo_ticks.iter().enumerate() {
+            let tick = fsm.observe(state.sensor_time_ns as f64 * 1e-9, state);
+            let policy = tick.policy;
+            fsm.decide(&tick, policy.then_some(*action));
+            if let Some(t) = builder.push(step_record(n as u64, &tick, features, *action, policy)) {
+                demo.push(&t);
+            }
+        }
+    }
+    tracing::info!(transitions = demo.len(), "demo buffer");
+
+    // Practice.
+    let device = candle_core::Device::Cpu;
+    let agent_config = AgentConfig {
+        action_range: config.controller.action_range,
+        ..AgentConfig::default()
+    };
+    let per_update = agent_config.utd as f64;
+    let mut agent = Agent::new(agent_config.clone(), args.seed, &device)?;
+    let mut online = Replay::new(50_000);
+    let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(args.seed ^ 0xBA7C);
+    let mut sim = Sim::new(scene.clone(), params.clone(), args.seed.wrapping_add(1));
+    let mut fsm = Practice::new(
+        config.controller.clone(),
+        car.clone(),
+        checkpoints,
+        options,
+        args.seed,
+    );
+    let mut builder = TransitionBuilder::default();
+    let mut features = Vec::with_capacity(FEATURE_DIM);
+    let steps = (args.minutes * 60.0 * params.control_hz).round() as u64;
+    let mut credit = 0.0;
+    let mut metrics = Metrics {
+        track: name,
+        seed: args.seed,
+        minutes: args.minutes,
+        demo_lap_s: demo_s,
+        expert_lap_s: expert,
+        t2f_s: None,
+        best_lap_s: None,
+        median_last5_s: None,
+        collisions_total: 0,
+        collisions_median_last5: None,
+        laps: Vec::new(),
+        updates: 0,
+        wall_s: 0.0,
+        ablations: [
+            (args.no_demo_data, "no-demo-data"),
+            (args.no_pseudo_resets, "no-pseudo-resets"),
+            (args.state_based, "state-based"),
+        ]
+        .iter()
+        .filter(|(on, _)| *on)
+        .map(|(_, n)| n.to_string())
+        .collect(),
+    };
+    let mut lap_collisions_from = 0;
+    let mut last_report = Instant::now();
+    for n in 0..steps {
+        eyes.features(&mut sim, n, &mut features)?;
+        let state = state_of(&sim, n);
+        let tick = fsm.observe(sim.time(), &state);
+        let action = if tick.policy {
+            Some(agent.act(&features, &tick.proprio, true)?)
+        } else {
+            None
+        };
+        let decision = fsm.decide(&tick, action);
+        if let Some(t) = builder.push(step_record(
+            n,
+            &tick,
+            &features,
+            decision.action,
+            action.is_some(),
+        )) {
+            online.push(&t);
+        }
+        let events = sim.step(CarInput {
+            drive: Drive::Speed(f64::from(decision.actuation.speed)),
+            steering: f64::from(decision.actuation.steering),
+        });
+        if let Some(lap) = events.lap {
+            let collisions = sim.collisions() - lap_collisions_from;
+            lap_collisions_from = sim.collisions();
+            metrics.laps.push(Lap {
+                t_s: sim.time(),
+                lap_s: lap,
+                collisions,
+            });
+            tracing::info!(
+                "lap {} in {lap:.2} s ({collisions} collisions) at {:.0} s",
+                metrics.laps.len(),
+                sim.time()
+            );
+        }
+        if n + 1 >= args.start_training && !online.is_empty() {
+            credit += f64::from(args.utd) / per_update;
+            while credit >= 1.0 {
+                let demo_buf = (!args.no_demo_data).then_some(&demo);
+                let batch = sample_mixed(&online, demo_buf, agent_config.batch_size, &mut rng);
+                agent.update(&batch)?;
+                credit -= 1.0;
+            }
+        }
+        if last_report.elapsed().as_secs_f64() > 10.0 {
+            let best = metrics.laps.iter().map(|l| l.lap_s).reduce(f64::min);
+            tracing::info!(
+                sim_s = sim.time() as u64,
+                of_s = (args.minutes * 60.0) as u64,
+                laps = metrics.laps.len(),
+                best_lap_s = best.unwrap_or(f64::NAN),
+                collisions = sim.collisions(),
+                updates = agent.updates,
+                temperature = agent.temperature().unwrap_or(f32::NAN),
+                "practising"
+            );
+            last_report = Instant::now();
+        }
+    }
+    metrics.collisions_total = sim.collisions();
+    metrics.updates = agent.updates;
+    metrics.wall_s = started.elapsed().as_secs_f64();
+    metrics.summarise();
+    std::fs::write(
+        args.out.join("metrics.json"),
+        serde_json::to_string_pretty(&metrics)? + "\n",
+    )?;
+    crate::charts::laps_chart(&metrics, &args.out.join("laps.png"))?;
+    fastrlap_trainer::checkpoint::save(&agent, &args.out.join("checkpoint"))?;
+    let onnx = fastrlap_trainer::export_actor(
+        &agent,
+        agent.updates,
+        &format!("experiment on {}", metrics.track),
+    )?;
+    std::fs::write(args.out.join("actor.onnx"), onnx)?;
+    Ok(metrics)
+}
+
+pub fn print(m: &Metrics, out: &Path) {
+    let fmt = |v: Option<f64>| v.map_or("-".to_string(), |x| format!("{x:.1}"));
+    println!(
+        "{}: demo {:.1} s, expert {:.1} s; T2F {} s, best {} s, median of last 5 {} s; {} laps, {} collisions ({} median in the last 5); {} updates in {:.0} s -> {}",
+        m.track,
+        m.demo_lap_s,
+        m.expert_lap_s,
+        fmt(m.t2f_s),
+        fmt(m.best_lap_s),
+        fmt(m.median_last5_s),
+        m.laps.len(),
+        m.collisions_total,
+        fmt(m.collisions_median_last5),
+        m.updates,
+        m.wall_s,
+        out.display()
+    );
+}

@@ -1,0 +1,229 @@
+//! Adam, fused and in place: two passes over each parameter (moments, then the step)
+//! instead of the dozen tensor operations candle's optimiser runs per variable.
+
+use candle_core::backprop::GradStore;
+use candle_core::{CpuStorage, InplaceOp2, Layout, Result, Tensor, Var, bail};
+
+use crate::nets::Params;
+
+/// Adam's hyper-parameters.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AdamConfig {
+    pub lr: f64,
+    pub beta1: f64,
+    pub beta2: f64,
+    pub eps: f64,
+}
+
+impl Default for AdamConfig {
+    fn default() -> Self {
+        AdamConfig {
+            lr: 3e-4,
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
+        }
+    }
+}
+
+/// Updates the packed moments [m; v] from a gradient.
+struct Moments {
+    beta1: f32,
+    beta2: f32,
+}
+
+fn slice<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
+    match (s, l.contiguous_offsets()) {
+        (CpuStorage::F32(v), Some((a, b))) => Ok(&v[a..b]),
+        _ => bail!("adam: {what} must be contiguous f32"),
+    }
+}
+
+impl InplaceOp2 for Moments {
+    fn name(&self) -> &'static str {
+        "adam-moments"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &mut CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<()> {
+        let g = slice(s2, l2, "gradient")?;
+        let Some((a, b)) = l1.contiguous_offsets() else {
+            bail!("adam: moments must be contiguous")
+        };
+        let CpuStorage::F32(mv) = s1 else {
+            bail!("adam: moments must be f32")
+        };
+        let mv = &mut mv[a..b];
+        let n = g.len();
+        if mv.len() != 2 * n {
+            bail!("adam: {} moments for {n} parameters", mv.len());
+        }
+        let (m, v) = mv.split_at_mut(n);
+        let (b1, b2) = (self.beta1, self.beta2);
+        for ((m, v), g) in m.iter_mut().zip(v.iter_mut()).zip(g) {
+            *m = b1 * *m + (1.0 - b1) * g;
+            *v = b2 * *v + (1.0 - b2) * g * g;
+        }
+        Ok(())
+    }
+}
+
+/// Moves a parameter by the bias-corrected moments.
+struct Step {
+    /// lr * sqrt(1 - beta2^t) / (1 - beta1^t)
+    lr_t: f32,
+    /// eps * sqrt(1 - beta2^t), so that the correction is exact.
+    eps_t: f32,
+}
+
+impl InplaceOp2 for Step {
+    fn name(&self) -> &'static str {
+        "adam-step"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &mut CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<()> {
+        let mv = slice(s2, l2, "moments")?;
+        let Some((a, b)) = l1.contiguous_offsets() else {
+            bail!("adam: parameters must be contiguous")
+        };
+        let CpuStorage::F32(p) = s1 else {
+            bail!("adam: parameters must be f32")
+        };
+        let p = &mut p[a..b];
+        let (m, v) = mv.split_at(p.len());
+        for ((p, m), v) in p.iter_mut().zip(m).zip(v) {
+            *p -= self.lr_t * m / (v.sqrt() + self.eps_t);
+        }
+        Ok(())
+    }
+}
+
+/// Adam over one network's parameters.
+#[derive(Debug)]
+pub struct Adam {
+    pub config: AdamConfig,
+    params: Vec<(String, Var)>,
+    /// Per parameter, [m; v] flattened.
+    moments: Vec<Tensor>,
+    /// Steps taken.
+    pub t: u64,
+}
+
+impl Adam {
+    pub fn new(params: &Params, config: AdamConfig) -> Result<Adam> {
+        let moments = params
+            .0
+            .iter()
+            .map(|(_, v)| Tensor::zeros(2 * v.elem_count(), v.dtype(), v.device()))
+            .collect::<Result<_>>()?;
+        Ok(Adam {
+            config,
+            params: params.0.clone(),
+            moments,
+            t: 0,
+        })
+    }
+
+    /// One step with the gradients in `grads`; parameters without a gradient stay put.
+    pub fn step(&mut self, grads: &GradStore) -> Result<()> {
+        self.t += 1;
+        let c = self.config;
+        let t = self.t as i32;
+        let bc1 = 1.0 - c.beta1.powi(t);
+        let bc2 = (1.0 - c.beta2.powi(t)).sqrt();
+        let moments = Moments {
+            beta1: c.beta1 as f32,
+            beta2: c.beta2 as f32,
+        };
+        let step = Step {
+            lr_t: (c.lr * bc2 / bc1) as f32,
+            eps_t: (c.eps * bc2) as f32,
+        };
+        for ((_, var), mv) in self.params.iter().zip(&self.moments) {
+            let Some(g) = grads.get(var.as_tensor()) else {
+                continue;
+            };
+            let g = g.flatten_all()?.contiguous()?;
+            mv.inplace_op2(&g, &moments)?;
+            var.as_tensor().inplace_op2(mv, &step)?;
+        }
+        Ok(())
+    }
+
+    /// Named optimiser state, for checkpoints.
+    pub fn state(&self) -> Vec<(String, Tensor)> {
+        self.params
+            .iter()
+            .zip(&self.moments)
+            .map(|((name, _), mv)| (format!("adam.{name}"), mv.clone()))
+            .collect()
+    }
+
+    /// Restores the moments from a checkpoint's tensors.
+    pub fn restore(&mut self, get: &dyn Fn(&str) -> Result<Tensor>, t: u64) -> Result<()> {
+        for ((name, _), mv) in self.params.iter().zip(&mut self.moments) {
+            let saved = get(&format!("adam.{name}"))?;
+            if saved.dims() != mv.dims() {
+                bail!(
+                    "checkpoint: adam.{name} has shape {:?}, expected {:?}",
+                    saved.dims(),
+                    mv.dims()
+                );
+            }
+            *mv = saved.copy()?;
+        }
+        self.t = t;
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    /// The fused step against Adam written out by hand.
+    #[test]
+    fn matches_the_textbook_update() {
+        let dev = Device::Cpu;
+        let var = Var::from_tensor(&Tensor::new(&[1.0f32, -2.0, 0.5], &dev).unwrap()).unwrap();
+        let params = Params(vec![("x".into(), var.clone())]);
+        let mut adam = Adam::new(&params, AdamConfig::default()).unwrap();
+        let mut x = [1.0f64, -2.0, 0.5];
+        let (mut m, mut v) = ([0.0f64; 3], [0.0f64; 3]);
+        for t in 1..=5 {
+            // f(x) = sum(x^2 * w): gradient 2 x w.
+            let w = Tensor::new(&[1.0f32, 3.0, -0.5], &dev).unwrap();
+            let loss = (var.as_tensor().sqr().unwrap() * &w)
+                .unwrap()
+                .sum_all()
+                .unwrap();
+            let grads = loss.backward().unwrap();
+            adam.step(&grads).unwrap();
+            let c = AdamConfig::default();
+            for k in 0..3 {
+                let g = 2.0 * x[k] * [1.0, 3.0, -0.5][k];
+                m[k] = c.beta1 * m[k] + (1.0 - c.beta1) * g;
+                v[k] = c.beta2 * v[k] + (1.0 - c.beta2) * g * g;
+                let mh = m[k] / (1.0 - c.beta1.powi(t));
+                let vh = v[k] / (1.0 - c.beta2.powi(t));
+                x[k] -= c.lr * mh / (vh.sqrt() + c.eps);
+            }
+        }
+        let got: Vec<f32> = var.as_tensor().to_vec1().unwrap();
+        for k in 0..3 {
+            assert!((got[k] as f64 - x[k]).abs() < 1e-6, "{got:?} vs {x:?}");
+        }
+    }
+}

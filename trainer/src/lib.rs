@@ -1,0 +1,32 @@
+//! fastrlap-trainer: RLPD on the encoder's features in candle, the replay buffers it learns
+//! from, checkpoints, and the export of the actor as ONNX for the car.
+
+pub mod adam;
+pub mod agent;
+pub mod checkpoint;
+pub mod fused;
+pub mod nets;
+pub mod replay;
+
+use fastrlap_onnx::nets::ModelInfo;
+
+/// The actor as an ONNX model (the project's writer), with its version.
+pub fn export_actor(
+    agent: &agent::Agent,
+    version: u64,
+    note: &str,
+) -> candle_core::Result<Vec<u8>> {
+    let weights = agent.actor.to_weights()?;
+    Ok(weights.to_onnx(&ModelInfo {
+        version,
+        description: format!(
+            "fastrlap actor, RLPD after {} updates{}",
+            agent.updates,
+            if note.is_empty() {
+                String::new()
+            } else {
+                format!("; {note}")
+            }
+        ),
+    }))
+}

@@ -1,0 +1,349 @@
+//! The actor and the critic ensemble in candle, built from differentiable ops only
+//! (candle's own LayerNorm has no backward), with the ensemble's heads as batched matmuls.
+
+use candle_core::{D, DType, Device, Result, Tensor, Var};
+use fastrlap_onnx::nets::{
+    ACTIONS, ActorWeights, Dense, FEATURES, HIDDEN, LN_EPSILON, LOG_STD_MAX, LOG_STD_MIN,
+    LayerNorm as OnnxLayerNorm, PROJECTION, PROPRIO,
+};
+use rand::SeedableRng;
+use rand_distr::{Distribution, Normal};
+use rand_xoshiro::Xoshiro256PlusPlus;
+
+/// Heads of the critic ensemble.
+pub const ENSEMBLE: usize = 10;
+
+/// Named trainable variables of a network, in a fixed order.
+#[derive(Debug, Clone, Default)]
+pub struct Params(pub Vec<(String, Var)>);
+
+impl Params {
+    fn add(&mut self, name: String, v: Var) -> Var {
+        self.0.push((name, v.clone()));
+        v
+    }
+
+    pub fn count(&self) -> usize {
+        self.0.iter().map(|(_, v)| v.elem_count()).sum()
+    }
+}
+
+/// Seeded LeCun-normal initialisation (std 1/sqrt(fan_in)), as flax does for Dense.
+pub struct Init {
+    rng: Xoshiro256PlusPlus,
+    device: Device,
+}
+
+impl Init {
+    pub fn new(seed: u64, device: &Device) -> Init {
+        Init {
+            rng: Xoshiro256PlusPlus::seed_from_u64(seed),
+            device: device.clone(),
+        }
+    }
+
+    fn normal(&mut self, shape: &[usize], fan_in: usize) -> Result<Var> {
+        let n = Normal::new(0.0f32, 1.0 / (fan_in as f32).sqrt()).expect("finite std");
+        let count: usize = shape.iter().product();
+        let data: Vec<f32> = (0..count).map(|_| n.sample(&mut self.rng)).collect();
+        Var::from_tensor(&Tensor::from_vec(data, shape, &self.device)?)
+    }
+
+    fn constant(&self, shape: &[usize], value: f32) -> Result<Var> {
+        Var::from_tensor(&Tensor::full(value, shape, &self.device)?)
+    }
+}
+
+/// A dense layer, `x @ w + b`, w [in, out].
+#[derive(Debug, Clone)]
+pub struct Linear {
+    pub w: Var,
+    pub b: Var,
+}
+
+impl Linear {
+    fn new(
+        p: &mut Params,
+        name: &str,
+        init: &mut Init,
+        inputs: usize,
+        outputs: usize,
+    ) -> Result<Linear> {
+        Ok(Linear {
+            w: p.add(
+                format!("{name}.w"),
+                init.normal(&[inputs, outputs], inputs)?,
+            ),
+            b: p.add(format!("{name}.b"), init.constant(&[outputs], 0.0)?),
+        })
+    }
+
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        x.matmul(self.w.as_tensor())?
+            .broadcast_add(self.b.as_tensor())
+    }
+
+    fn to_dense(&self) -> Result<Dense> {
+        let (inputs, outputs) = self.w.dims2()?;
+        Ok(Dense {
+            inputs,
+            outputs,
+            w: self.w.flatten_all()?.to_vec1()?,
+            b: self.b.to_vec1()?,
+        })
+    }
+}
+
+/// Layer normalisation over the last axis (fused on the CPU).
+pub fn layer_norm(x: &Tensor, gain: &Tensor, bias: &Tensor) -> Result<Tensor> {
+    crate::fused::layer_norm(x, gain, bias)
+}
+
+/// Layer normalisation over the last axis, from differentiable ops (devices without the
+/// fused kernel, and the reference the kernel is tested against).
+pub fn layer_norm_composed(x: &Tensor, gain: &Tensor, bias: &Tensor) -> Result<Tensor> {
+    let mean = x.mean_keepdim(D::Minus1)?;
+    let centred = x.broadcast_sub(&mean)?;
+    let var = centred.sqr()?.mean_keepdim(D::Minus1)?;
+    let normed = centred.broadcast_div(&(var + f64::from(LN_EPSILON))?.sqrt()?)?;
+    normed.broadcast_mul(gain)?.broadcast_add(bias)
+}
+
+/// LayerNorm gain and bias.
+#[derive(Debug, Clone)]
+pub struct Norm {
+    pub gain: Var,
+    pub bias: Var,
+}
+
+impl Norm {
+    fn new(p: &mut Params, name: &str, init: &Init, shape: &[usize]) -> Result<Norm> {
+        Ok(Norm {
+            gain: p.add(format!("{name}.gain"), init.constant(shape, 1.0)?),
+            bias: p.add(format!("{name}.bias"), init.constant(shape, 0.0)?),
+        })
+    }
+
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        layer_norm(x, self.gain.as_tensor(), self.bias.as_tensor())
+    }
+
+    fn to_onnx(&self) -> Result<OnnxLayerNorm> {
+        Ok(OnnxLayerNorm {
+            gain: self.gain.flatten_all()?.to_vec1()?,
+            bias: self.bias.flatten_all()?.to_vec1()?,
+        })
+    }
+}
+
+/// Image features and proprioception, each Dense(50) -> LayerNorm -> tanh, concatenated.
+#[derive(Debug, Clone)]
+pub struct Projection {
+    pub features: Linear,
+    pub features_norm: Norm,
+    pub proprio: Linear,
+    pub proprio_norm: Norm,
+}
+
+impl Projection {
+    fn new(p: &mut Params, name: &str, init: &mut Init) -> Result<Projection> {
+        Ok(Projection {
+            features: Linear::new(p, &format!("{name}.features"), init, FEATURES, PROJECTION)?,
+            features_norm: Norm::new(p, &format!("{name}.features_norm"), init, &[PROJECTION])?,
+            proprio: Linear::new(p, &format!("{name}.proprio"), init, PROPRIO, PROJECTION)?,
+            proprio_norm: Norm::new(p, &format!("{name}.proprio_norm"), init, &[PROJECTION])?,
+        })
+    }
+
+    /// [B, 1568], [B, 14] -> [B, 100].
+    pub fn forward(&self, features: &Tensor, proprio: &Tensor) -> Result<Tensor> {
+        let f = self
+            .features_norm
+            .forward(&self.features.forward(features)?)?
+            .tanh()?;
+        let p = self
+            .proprio_norm
+            .forward(&self.proprio.forward(proprio)?)?
+            .tanh()?;
+        Tensor::cat(&[&f, &p], 1)
+    }
+}
+
+/// The policy: mean and log-std of a Gaussian before the shifted-tanh squashing.
+#[derive(Debug, Clone)]
+pub struct Actor {
+    pub projection: Projection,
+    pub hidden1: Linear,
+    pub hidden2: Linear,
+    pub head: Linear,
+    pub params: Params,
+}
+
+impl Actor {
+    pub fn new(init: &mut Init) -> Result<Actor> {
+        let mut p = Params::default();
+        Ok(Actor {
+            projection: Projection::new(&mut p, "actor.projection", init)?,
+            hidden1: Linear::new(&mut p, "actor.hidden1", init, 2 * PROJECTION, HIDDEN)?,
+            hidden2: Linear::new(&mut p, "actor.hidden2", init, HIDDEN, HIDDEN)?,
+            head: Linear::new(&mut p, "actor.head", init, HIDDEN, 2 * ACTIONS)?,
+            params: p,
+        })
+    }
+
+    /// -> (mean [B, 2], log_std [B, 2]).
+    pub fn forward(&self, features: &Tensor, proprio: &Tensor) -> Result<(Tensor, Tensor)> {
+        let x = self.projection.forward(features, proprio)?;
+        let x = self.hidden1.forward(&x)?.relu()?;
+        let x = self.hidden2.forward(&x)?.relu()?;
+        let out = self.head.forward(&x)?;
+        let mean = out.narrow(1, 0, ACTIONS)?;
+        let log_std = out
+            .narrow(1, ACTIONS, ACTIONS)?
+            .clamp(LOG_STD_MIN, LOG_STD_MAX)?;
+        Ok((mean, log_std))
+    }
+
+    /// The same network as plain weights, for the ONNX writer.
+    pub fn to_weights(&self) -> Result<ActorWeights> {
+        let pr = &self.projection;
+        Ok(ActorWeights {
+            feature_proj: pr.features.to_dense()?,
+            feature_norm: pr.features_norm.to_onnx()?,
+            proprio_proj: pr.proprio.to_dense()?,
+            proprio_norm: pr.proprio_norm.to_onnx()?,
+            hidden1: self.hidden1.to_dense()?,
+            hidden2: self.hidden2.to_dense()?,
+            head: self.head.to_dense()?,
+        })
+    }
+}
+
+/// A dense layer per ensemble head: w [E, in, out], b [E, 1, out].
+#[derive(Debug, Clone)]
+pub struct EnsembleLinear {
+    pub w: Var,
+    pub b: Var,
+}
+
+impl EnsembleLinear {
+    fn new(
+        p: &mut Params,
+        name: &str,
+        init: &mut Init,
+        inputs: usize,
+        outputs: usize,
+    ) -> Result<EnsembleLinear> {
+        Ok(EnsembleLinear {
+            w: p.add(
+                format!("{name}.w"),
+                init.normal(&[ENSEMBLE, inputs, outputs], inputs)?,
+            ),
+            b: p.add(
+                format!("{name}.b"),
+                init.constant(&[ENSEMBLE, 1, outputs], 0.0)?,
+            ),
+        })
+    }
+
+    /// [E, B, in] -> [E, B, out], one batched matmul for all heads.
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        x.matmul(self.w.as_tensor())?
+            .broadcast_add(self.b.as_tensor())
+    }
+}
+
+/// Ten Q heads on one shared input projection.
+#[derive(Debug, Clone)]
+pub struct Critic {
+    pub projection: Projection,
+    pub hidden1: EnsembleLinear,
+    pub norm1: Norm,
+    pub hidden2: EnsembleLinear,
+    pub norm2: Norm,
+    pub head: EnsembleLinear,
+    pub params: Params,
+}
+
+impl Critic {
+    pub fn new(init: &mut Init) -> Result<Critic> {
+        let mut p = Params::default();
+        let input = 2 * PROJECTION + ACTIONS;
+        Ok(Critic {
+            projection: Projection::new(&mut p, "critic.projection", init)?,
+            hidden1: EnsembleLinear::new(&mut p, "critic.hidden1", init, input, HIDDEN)?,
+            norm1: Norm::new(&mut p, "critic.norm1", init, &[ENSEMBLE, 1, HIDDEN])?,
+            hidden2: EnsembleLinear::new(&mut p, "critic.hidden2", init, HIDDEN, HIDDEN)?,
+            norm2: Norm::new(&mut p, "critic.norm2", init, &[ENSEMBLE, 1, HIDDEN])?,
+            head: EnsembleLinear::new(&mut p, "critic.head", init, HIDDEN, 1)?,
+            params: p,
+        })
+    }
+
+    /// Q of every head: [E, B].
+    pub fn forward(&self, features: &Tensor, proprio: &Tensor, action: &Tensor) -> Result<Tensor> {
+        self.forward_impl(features, proprio, action, false)
+    }
+
+    /// Q of every head with the weights held constant: gradients flow to the inputs (the
+    /// action, for the actor's loss) but none is computed for the critic's parameters.
+    pub fn forward_frozen(
+        &self,
+        features: &Tensor,
+        proprio: &Tensor,
+        action: &Tensor,
+    ) -> Result<Tensor> {
+        self.forward_impl(features, proprio, action, true)
+    }
+
+    fn forward_impl(
+        &self,
+        features: &Tensor,
+        proprio: &Tensor,
+        action: &Tensor,
+        frozen: bool,
+    ) -> Result<Tensor> {
+        let w = |v: &Var| {
+            if frozen {
+                v.as_tensor().detach()
+            } else {
+                v.as_tensor().clone()
+            }
+        };
+        let pr = &self.projection;
+        let dense = |x: &Tensor, l: &Linear| x.matmul(&w(&l.w))?.broadcast_add(&w(&l.b));
+        let norm = |x: &Tensor, n: &Norm| layer_norm(x, &w(&n.gain), &w(&n.bias));
+        let f = norm(&dense(features, &pr.features)?, &pr.features_norm)?.tanh()?;
+        let p = norm(&dense(proprio, &pr.proprio)?, &pr.proprio_norm)?.tanh()?;
+        let x = Tensor::cat(&[&f, &p, action], 1)?;
+        let (b, width) = x.dims2()?;
+        let x = x
+            .unsqueeze(0)?
+            .broadcast_as((ENSEMBLE, b, width))?
+            .contiguous()?;
+        let ens = |x: &Tensor, l: &EnsembleLinear| x.matmul(&w(&l.w))?.broadcast_add(&w(&l.b));
+        let x = norm(&ens(&x, &self.hidden1)?, &self.norm1)?.relu()?;
+        let x = norm(&ens(&x, &self.hidden2)?, &self.norm2)?.relu()?;
+        ens(&x, &self.head)?.squeeze(2)
+    }
+
+    /// A copy with its own variables (the target network).
+    pub fn duplicate(&self) -> Result<Critic> {
+        let device = self.head.w.device().clone();
+        let copy = Critic::new(&mut Init::new(0, &device))?;
+        for ((_, dst), (_, src)) in copy.params.0.iter().zip(&self.params.0) {
+            dst.set(src.as_tensor())?;
+        }
+        Ok(copy)
+    }
+}
+
+/// Every parameter in creation order must be float32 (checked when loading checkpoints).
+pub fn check_dtype(p: &Params) -> Result<()> {
+    for (name, v) in &p.0 {
+        if v.dtype() != DType::F32 {
+            candle_core::bail!("{name} is {:?}, expected f32", v.dtype());
+        }
+    }
+    Ok(())
+}
