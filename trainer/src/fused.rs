@@ -31,28 +31,90 @@ fn geometry(x: &[f32], g: &[f32], n: usize) -> Result<(usize, usize)> {
     Ok((rows, rows / groups))
 }
 
-/// Sum in eight lanes, so that the compiler vectorises it.
-fn sum(values: impl ExactSizeIterator<Item = f32>) -> f32 {
+/// Sum of `f(i)` over 0..n in eight lanes, so that the compiler vectorises it.
+#[inline(always)]
+fn lanes_sum(n: usize, f: impl Fn(usize) -> f32) -> f32 {
     let mut lanes = [0.0f32; 8];
-    for (i, v) in values.enumerate() {
-        lanes[i % 8] += v;
+    let full = n - n % 8;
+    let mut i = 0;
+    while i < full {
+        for (k, lane) in lanes.iter_mut().enumerate() {
+            *lane += f(i + k);
+        }
+        i += 8;
     }
-    lanes.iter().sum()
+    let mut total: f32 = lanes.iter().sum();
+    for j in full..n {
+        total += f(j);
+    }
+    total
 }
 
 fn row_stats(row: &[f32]) -> (f32, f32) {
-    let n = row.len() as f32;
-    let mean = sum(row.iter().copied()) / n;
-    let var = sum(row.iter().map(|v| (v - mean) * (v - mean))) / n;
+    let n = row.len();
+    let mean = lanes_sum(n, |i| row[i]) / n as f32;
+    let var = lanes_sum(n, |i| (row[i] - mean) * (row[i] - mean)) / n as f32;
     (mean, 1.0 / (var + LN_EPSILON).sqrt())
 }
 
-/// y = (x - mean) / sqrt(var + eps) * gain + bias over the last axis.
-struct LayerNormOp;
+/// Runs `f(group, rows of that group)` for each group of `rows_per_group` rows of width
+/// `n` in `out`, on all cores when there are several groups (the ensemble's heads).
+fn per_group(
+    out: &mut [f32],
+    rows_per_group: usize,
+    n: usize,
+    f: impl Fn(usize, &mut [f32]) + Sync,
+) {
+    use rayon::prelude::*;
+    let chunk = rows_per_group * n;
+    if out.len() > chunk {
+        out.par_chunks_mut(chunk)
+            .enumerate()
+            .for_each(|(g, c)| f(g, c));
+    } else {
+        f(0, out);
+    }
+}
+
+/// What follows a layer norm.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Activation {
+    Identity,
+    Relu,
+    Tanh,
+}
+
+impl Activation {
+    fn apply(self, z: f32) -> f32 {
+        match self {
+            Activation::Identity => z,
+            Activation::Relu => z.max(0.0),
+            Activation::Tanh => z.tanh(),
+        }
+    }
+
+    /// d act / dz, from z and act(z).
+    fn slope(self, z: f32, y: f32) -> f32 {
+        match self {
+            Activation::Identity => 1.0,
+            Activation::Relu => {
+                if z > 0.0 {
+                    1.0
+                } else {
+                    0.0
+                }
+            }
+            Activation::Tanh => 1.0 - y * y,
+        }
+    }
+}
+
+/// y = act((x - mean) / sqrt(var + eps) * gain + bias) over the last axis.
+struct LayerNormOp(Activation);
 
 impl CustomOp3 for LayerNormOp {
     fn name(&self) -> &'static str {
-        "fused-layer-norm"
+        "fused-layer-norm-activation"
     }
 
     fn cpu_fwd(
@@ -68,20 +130,24 @@ impl CustomOp3 for LayerNormOp {
         let g = contiguous(s2, l2, "gain")?;
         let b = contiguous(s3, l3, "bias")?;
         let n = *l1.dims().last().unwrap_or(&0);
-        let (rows, per_group) = geometry(x, g, n)?;
-        let mut y = Vec::with_capacity(x.len());
-        for r in 0..rows {
-            let row = &x[r * n..(r + 1) * n];
-            let (mean, inv) = row_stats(row);
-            let k = (r / per_group) * n;
-            let (gr, br) = (&g[k..k + n], &b[k..k + n]);
-            y.extend(
-                row.iter()
-                    .zip(gr)
-                    .zip(br)
-                    .map(|((v, gv), bv)| (v - mean) * inv * gv + bv),
+        let (_, rows_per_group) = geometry(x, g, n)?;
+        let act = self.0;
+        let mut y = vec![0.0f32; x.len()];
+        per_group(&mut y, rows_per_group, n, |group, out| {
+            let (gr, br) = (
+                &g[group * n..(group + 1) * n],
+                &b[group * n..(group + 1) * n],
             );
-        }
+            let rows_here = out.len() / n;
+            for (k, yr) in out.chunks_exact_mut(n).enumerate() {
+                let r = group * rows_here + k;
+                let row = &x[r * n..(r + 1) * n];
+                let (mean, inv) = row_stats(row);
+                for i in 0..n {
+                    yr[i] = act.apply((row[i] - mean) * inv * gr[i] + br[i]);
+                }
+            }
+        });
         Ok((CpuStorage::F32(y), l1.shape().clone()))
     }
 
@@ -89,11 +155,15 @@ impl CustomOp3 for LayerNormOp {
         &self,
         x: &Tensor,
         gain: &Tensor,
-        _bias: &Tensor,
+        bias: &Tensor,
         _y: &Tensor,
         dy: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let packed = x.apply_op3_no_bwd(gain, &dy.contiguous()?, &LayerNormGrad)?;
+        let packed = x.apply_op3_no_bwd(
+            gain,
+            &Tensor::cat(&[&bias.flatten_all()?, &dy.flatten_all()?], 0)?,
+            &LayerNormGrad(self.0),
+        )?;
         let (nx, ng) = (x.elem_count(), gain.elem_count());
         let dx = packed.narrow(0, 0, nx)?.reshape(x.shape())?;
         let dg = packed.narrow(0, nx, ng)?.reshape(gain.shape())?;
@@ -102,8 +172,9 @@ impl CustomOp3 for LayerNormOp {
     }
 }
 
-/// Gradients of the layer norm, packed as [dx, dgain, dbias] (flattened).
-struct LayerNormGrad;
+/// Gradients of the layer norm and its activation, packed as [dx, dgain, dbias]
+/// (flattened); its third input is [bias, dy] (flattened).
+struct LayerNormGrad(Activation);
 
 impl CustomOp3 for LayerNormGrad {
     fn name(&self) -> &'static str {
@@ -121,49 +192,304 @@ impl CustomOp3 for LayerNormGrad {
     ) -> Result<(CpuStorage, Shape)> {
         let x = contiguous(s1, l1, "x")?;
         let g = contiguous(s2, l2, "gain")?;
-        let dy = contiguous(s3, l3, "gradient")?;
+        let (b, dy) = contiguous(s3, l3, "bias and gradient")?.split_at(g.len());
         let n = *l1.dims().last().unwrap_or(&0);
-        let (rows, per_group) = geometry(x, g, n)?;
-        let mut out = Vec::with_capacity(x.len() + 2 * g.len());
-        let mut dg = vec![0.0f32; g.len()];
-        let mut db = vec![0.0f32; g.len()];
-        let mut xhat = vec![0.0f32; n];
-        let mut dxhat = vec![0.0f32; n];
-        for r in 0..rows {
-            let row = &x[r * n..(r + 1) * n];
-            let dyr = &dy[r * n..(r + 1) * n];
-            let (mean, inv) = row_stats(row);
-            let k = (r / per_group) * n;
-            let (gk, dgk, dbk) = (&g[k..k + n], &mut dg[k..k + n], &mut db[k..k + n]);
-            for i in 0..n {
-                xhat[i] = (row[i] - mean) * inv;
-                dxhat[i] = dyr[i] * gk[i];
-                dgk[i] += dyr[i] * xhat[i];
-                dbk[i] += dyr[i];
-            }
-            let m1 = sum(dxhat.iter().copied()) / n as f32;
-            let m2 = sum(dxhat.iter().zip(&xhat).map(|(a, b)| a * b)) / n as f32;
-            out.extend(
-                dxhat
-                    .iter()
-                    .zip(&xhat)
-                    .map(|(d, xh)| inv * (d - m1 - xh * m2)),
+        let (_, rows_per_group) = geometry(x, g, n)?;
+        let act = self.0;
+        // [dx, dgain, dbias], each split by group so that groups run in parallel.
+        use rayon::prelude::*;
+        let mut out = vec![0.0f32; x.len() + 2 * g.len()];
+        let (dx_all, rest) = out.split_at_mut(x.len());
+        let (dg_all, db_all) = rest.split_at_mut(g.len());
+        let work = |group: usize, dx: &mut [f32], dgk: &mut [f32], dbk: &mut [f32]| {
+            let (gk, bk) = (
+                &g[group * n..(group + 1) * n],
+                &b[group * n..(group + 1) * n],
             );
+            let mut xhat = vec![0.0f32; n];
+            let mut dxhat = vec![0.0f32; n];
+            for k in 0..rows_per_group {
+                let r = group * rows_per_group + k;
+                let row = &x[r * n..(r + 1) * n];
+                let dyr = &dy[r * n..(r + 1) * n];
+                let (mean, inv) = row_stats(row);
+                for i in 0..n {
+                    xhat[i] = (row[i] - mean) * inv;
+                    let z = xhat[i] * gk[i] + bk[i];
+                    let dz = dyr[i] * act.slope(z, act.apply(z));
+                    dxhat[i] = dz * gk[i];
+                    dgk[i] += dz * xhat[i];
+                    dbk[i] += dz;
+                }
+                let m1 = lanes_sum(n, |i| dxhat[i]) / n as f32;
+                let m2 = lanes_sum(n, |i| dxhat[i] * xhat[i]) / n as f32;
+                for (i, d) in dx[k * n..(k + 1) * n].iter_mut().enumerate() {
+                    *d = inv * (dxhat[i] - m1 - xhat[i] * m2);
+                }
+            }
+        };
+        if g.len() > n {
+            dx_all
+                .par_chunks_mut(rows_per_group * n)
+                .zip(dg_all.par_chunks_mut(n))
+                .zip(db_all.par_chunks_mut(n))
+                .enumerate()
+                .for_each(|(group, ((dx, dg), db))| work(group, dx, dg, db));
+        } else {
+            work(0, dx_all, dg_all, db_all);
         }
-        out.extend_from_slice(&dg);
-        out.extend_from_slice(&db);
         let len = out.len();
         Ok((CpuStorage::F32(out), Shape::from(len)))
     }
 }
 
-/// Layer normalisation over the last axis: fused on the CPU, composed elsewhere.
-pub fn layer_norm(x: &Tensor, gain: &Tensor, bias: &Tensor) -> Result<Tensor> {
+/// Layer normalisation over the last axis followed by `act`: one fused op on the CPU,
+/// composed elsewhere.
+pub fn layer_norm_act(x: &Tensor, gain: &Tensor, bias: &Tensor, act: Activation) -> Result<Tensor> {
     if x.device().is_cpu() {
         x.contiguous()?
-            .apply_op3(&gain.contiguous()?, &bias.contiguous()?, LayerNormOp)
+            .apply_op3(&gain.contiguous()?, &bias.contiguous()?, LayerNormOp(act))
     } else {
-        crate::nets::layer_norm_composed(x, gain, bias)
+        let y = crate::nets::layer_norm_composed(x, gain, bias)?;
+        match act {
+            Activation::Identity => Ok(y),
+            Activation::Relu => y.relu(),
+            Activation::Tanh => y.tanh(),
+        }
+    }
+}
+
+/// y = x @ w + b, for x [B, in] with w [in, out] and b [out], or per ensemble head for
+/// x [E, B, in] with w [E, in, out] and b [E, 1, out].
+struct DenseOp;
+
+fn dense_dims(lx: &Layout, lw: &Layout) -> Result<(usize, usize, usize, usize)> {
+    match (lx.dims(), lw.dims()) {
+        ([b, i], [i2, o]) if i == i2 => Ok((1, *b, *i, *o)),
+        ([e, b, i], [e2, i2, o]) if e == e2 && i == i2 => Ok((*e, *b, *i, *o)),
+        (x, w) => bail!("dense: input {x:?} does not match weights {w:?}"),
+    }
+}
+
+impl CustomOp3 for DenseOp {
+    fn name(&self) -> &'static str {
+        "fused-dense"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let x = contiguous(s1, l1, "input")?;
+        let w = contiguous(s2, l2, "weights")?;
+        let b = contiguous(s3, l3, "bias")?;
+        let (heads, rows, inputs, outputs) = dense_dims(l1, l2)?;
+        if b.len() != heads * outputs {
+            bail!("dense: {} biases for {heads} x {outputs} outputs", b.len());
+        }
+        let mut y = Vec::with_capacity(heads * rows * outputs);
+        for e in 0..heads {
+            let be = &b[e * outputs..(e + 1) * outputs];
+            for _ in 0..rows {
+                y.extend_from_slice(be);
+            }
+        }
+        let work = |e: usize, ye: &mut [f32]| {
+            let xe = &x[e * rows * inputs..(e + 1) * rows * inputs];
+            let we = &w[e * inputs * outputs..(e + 1) * inputs * outputs];
+            // SAFETY: the slices hold exactly rows x inputs, inputs x outputs and
+            // rows x outputs row-major values, as the strides say.
+            unsafe {
+                gemm::gemm(
+                    rows,
+                    outputs,
+                    inputs,
+                    ye.as_mut_ptr(),
+                    1,
+                    outputs as isize,
+                    true,
+                    xe.as_ptr(),
+                    1,
+                    inputs as isize,
+                    we.as_ptr(),
+                    1,
+                    outputs as isize,
+                    1.0,
+                    1.0,
+                    false,
+                    false,
+                    false,
+                    gemm::Parallelism::None,
+                );
+            }
+        };
+        if heads > 1 {
+            use rayon::prelude::*;
+            y.par_chunks_mut(rows * outputs)
+                .enumerate()
+                .for_each(|(e, c)| work(e, c));
+        } else {
+            work(0, &mut y);
+        }
+        let shape = if heads == 1 && l1.dims().len() == 2 {
+            Shape::from((rows, outputs))
+        } else {
+            Shape::from((heads, rows, outputs))
+        };
+        Ok((CpuStorage::F32(y), shape))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        b: &Tensor,
+        _y: &Tensor,
+        dy: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let packed = x.apply_op3_no_bwd(w, &dy.contiguous()?, &DenseGrad)?;
+        let (nx, nw) = (x.elem_count(), w.elem_count());
+        let dx = packed.narrow(0, 0, nx)?.reshape(x.shape())?;
+        let dw = packed.narrow(0, nx, nw)?.reshape(w.shape())?;
+        let db = packed
+            .narrow(0, nx + nw, b.elem_count())?
+            .reshape(b.shape())?;
+        Ok((Some(dx), Some(dw), Some(db)))
+    }
+}
+
+/// Gradients of the dense layer, packed as [dx, dw, db] (flattened), head by head on all
+/// cores.
+struct DenseGrad;
+
+/// C = A B for row-major slices with explicit strides (as the gemm crate takes them):
+/// `lhs`/`rhs` strides are (row, column) of the matrices as multiplied.
+#[allow(clippy::too_many_arguments)]
+fn matmul(
+    m: usize,
+    n: usize,
+    k: usize,
+    dst: &mut [f32],
+    lhs: &[f32],
+    lhs_rs: isize,
+    lhs_cs: isize,
+    rhs: &[f32],
+    rhs_rs: isize,
+    rhs_cs: isize,
+) {
+    debug_assert_eq!(dst.len(), m * n);
+    // SAFETY: the callers pass slices that hold every element the strides reach.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            1,
+            n as isize,
+            false,
+            lhs.as_ptr(),
+            lhs_cs,
+            lhs_rs,
+            rhs.as_ptr(),
+            rhs_cs,
+            rhs_rs,
+            0.0,
+            1.0,
+            false,
+            false,
+            false,
+            gemm::Parallelism::None,
+        );
+    }
+}
+
+impl CustomOp3 for DenseGrad {
+    fn name(&self) -> &'static str {
+        "fused-dense-grad"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        use rayon::prelude::*;
+        let x = contiguous(s1, l1, "input")?;
+        let w = contiguous(s2, l2, "weights")?;
+        let dy = contiguous(s3, l3, "gradient")?;
+        let (heads, rows, inputs, outputs) = dense_dims(l1, l2)?;
+        let (sx, sw) = (rows * inputs, inputs * outputs);
+        // [dx, dw, db], each split by head so that heads run in parallel.
+        let mut out = vec![0.0f32; heads * (sx + sw + outputs)];
+        let (dx_all, rest) = out.split_at_mut(heads * sx);
+        let (dw_all, db_all) = rest.split_at_mut(heads * sw);
+        let work = |e: usize, dx: &mut [f32], dw: &mut [f32], db: &mut [f32]| {
+            let xe = &x[e * sx..(e + 1) * sx];
+            let we = &w[e * sw..(e + 1) * sw];
+            let dye = &dy[e * rows * outputs..(e + 1) * rows * outputs];
+            // dx = dy w^T; dw = x^T dy; db = column sums of dy.
+            matmul(
+                rows,
+                inputs,
+                outputs,
+                dx,
+                dye,
+                outputs as isize,
+                1,
+                we,
+                1,
+                outputs as isize,
+            );
+            matmul(
+                inputs,
+                outputs,
+                rows,
+                dw,
+                xe,
+                1,
+                inputs as isize,
+                dye,
+                outputs as isize,
+                1,
+            );
+            for row in dye.chunks_exact(outputs) {
+                for (d, g) in db.iter_mut().zip(row) {
+                    *d += g;
+                }
+            }
+        };
+        if heads > 1 {
+            dx_all
+                .par_chunks_mut(sx)
+                .zip(dw_all.par_chunks_mut(sw))
+                .zip(db_all.par_chunks_mut(outputs))
+                .enumerate()
+                .for_each(|(e, ((dx, dw), db))| work(e, dx, dw, db));
+        } else {
+            work(0, dx_all, dw_all, db_all);
+        }
+        let len = out.len();
+        Ok((CpuStorage::F32(out), Shape::from(len)))
+    }
+}
+
+/// x @ w + b as one op (one node in the graph instead of a matmul and a broadcast add).
+pub fn dense(x: &Tensor, w: &Tensor, b: &Tensor) -> Result<Tensor> {
+    if x.device().is_cpu() {
+        x.contiguous()?
+            .apply_op3(&w.contiguous()?, &b.contiguous()?, DenseOp)
+    } else {
+        x.matmul(w)?.broadcast_add(b)
     }
 }
 
@@ -237,22 +563,65 @@ mod tests {
             let b =
                 Var::from_tensor(&Tensor::randn(0f32, 0.3, gs.as_slice(), &dev).unwrap()).unwrap();
             let w = Tensor::randn(0f32, 1.0, xs.as_slice(), &dev).unwrap();
-            let fused = layer_norm(x.as_tensor(), g.as_tensor(), b.as_tensor()).unwrap();
-            let composed =
-                crate::nets::layer_norm_composed(x.as_tensor(), g.as_tensor(), b.as_tensor())
+            for act in [Activation::Identity, Activation::Relu, Activation::Tanh] {
+                let fused =
+                    layer_norm_act(x.as_tensor(), g.as_tensor(), b.as_tensor(), act).unwrap();
+                let composed =
+                    crate::nets::layer_norm_composed(x.as_tensor(), g.as_tensor(), b.as_tensor())
+                        .unwrap();
+                let composed = match act {
+                    Activation::Identity => composed,
+                    Activation::Relu => composed.relu().unwrap(),
+                    Activation::Tanh => composed.tanh().unwrap(),
+                };
+                close(&fused, &composed, 1e-5);
+                let gf = (fused * &w).unwrap().sum_all().unwrap().backward().unwrap();
+                let gc = (composed * &w)
+                    .unwrap()
+                    .sum_all()
+                    .unwrap()
+                    .backward()
                     .unwrap();
-            close(&fused, &composed, 1e-5);
-            let gf = (fused * &w).unwrap().sum_all().unwrap().backward().unwrap();
-            let gc = (composed * &w)
+                for v in [&x, &g, &b] {
+                    close(
+                        gf.get(v.as_tensor()).unwrap(),
+                        gc.get(v.as_tensor()).unwrap(),
+                        1e-4,
+                    );
+                }
+            }
+        }
+    }
+
+    /// The fused dense layer against matmul + broadcast add, both shapes, with gradients.
+    #[test]
+    fn fused_dense_matches_matmul_and_add() {
+        let dev = Device::Cpu;
+        for (xs, ws, bs) in [
+            (vec![5, 7], vec![7, 3], vec![3]),
+            (vec![4, 5, 7], vec![4, 7, 3], vec![4, 1, 3]),
+        ] {
+            let x =
+                Var::from_tensor(&Tensor::randn(0f32, 1.0, xs.as_slice(), &dev).unwrap()).unwrap();
+            let w =
+                Var::from_tensor(&Tensor::randn(0f32, 1.0, ws.as_slice(), &dev).unwrap()).unwrap();
+            let b =
+                Var::from_tensor(&Tensor::randn(0f32, 1.0, bs.as_slice(), &dev).unwrap()).unwrap();
+            let fused = dense(x.as_tensor(), w.as_tensor(), b.as_tensor()).unwrap();
+            let plain = x
+                .as_tensor()
+                .matmul(w.as_tensor())
                 .unwrap()
-                .sum_all()
-                .unwrap()
-                .backward()
+                .broadcast_add(b.as_tensor())
                 .unwrap();
-            for v in [&x, &g, &b] {
+            close(&fused, &plain, 1e-5);
+            let r = Tensor::randn(0f32, 1.0, fused.shape(), &dev).unwrap();
+            let gf = (fused * &r).unwrap().sum_all().unwrap().backward().unwrap();
+            let gp = (plain * &r).unwrap().sum_all().unwrap().backward().unwrap();
+            for v in [&x, &w, &b] {
                 close(
                     gf.get(v.as_tensor()).unwrap(),
-                    gc.get(v.as_tensor()).unwrap(),
+                    gp.get(v.as_tensor()).unwrap(),
                     1e-4,
                 );
             }

@@ -30,3 +30,14 @@ pub fn export_actor(
         ),
     }))
 }
+
+/// Keeps candle's element-wise ops on one thread unless `CANDLE_NUM_THREADS` says otherwise.
+/// Its spinning thread pool costs more than it saves on these small tensors; the ensemble's
+/// matmuls and layer norms run head by head on all cores instead. Call at the start of
+/// `main`, before any thread exists.
+pub fn single_threaded_elementwise() {
+    if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
+        // SAFETY: called first thing in main, while the process has one thread.
+        unsafe { std::env::set_var("CANDLE_NUM_THREADS", "1") };
+    }
+}

@@ -112,6 +112,7 @@ fn bench(seconds: f64, json: bool) -> Result<()> {
 }
 
 fn main() {
+    fastrlap_trainer::single_threaded_elementwise();
     fastrlap_core::logging::init();
     let cli = Cli::parse();
     let result = match cli.command {

@@ -2,6 +2,8 @@
 //! (candle's own LayerNorm has no backward), with the ensemble's heads as batched matmuls.
 
 use candle_core::{D, DType, Device, Result, Tensor, Var};
+
+use crate::fused::{Activation, dense, layer_norm_act};
 use fastrlap_onnx::nets::{
     ACTIONS, ActorWeights, Dense, FEATURES, HIDDEN, LN_EPSILON, LOG_STD_MAX, LOG_STD_MIN,
     LayerNorm as OnnxLayerNorm, PROJECTION, PROPRIO,
@@ -79,8 +81,7 @@ impl Linear {
     }
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        x.matmul(self.w.as_tensor())?
-            .broadcast_add(self.b.as_tensor())
+        dense(x, self.w.as_tensor(), self.b.as_tensor())
     }
 
     fn to_dense(&self) -> Result<Dense> {
@@ -96,7 +97,7 @@ impl Linear {
 
 /// Layer normalisation over the last axis (fused on the CPU).
 pub fn layer_norm(x: &Tensor, gain: &Tensor, bias: &Tensor) -> Result<Tensor> {
-    crate::fused::layer_norm(x, gain, bias)
+    crate::fused::layer_norm_act(x, gain, bias, Activation::Identity)
 }
 
 /// Layer normalisation over the last axis, from differentiable ops (devices without the
@@ -124,8 +125,9 @@ impl Norm {
         })
     }
 
-    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        layer_norm(x, self.gain.as_tensor(), self.bias.as_tensor())
+    /// LayerNorm then `act`, as one op.
+    pub fn forward(&self, x: &Tensor, act: Activation) -> Result<Tensor> {
+        layer_norm_act(x, self.gain.as_tensor(), self.bias.as_tensor(), act)
     }
 
     fn to_onnx(&self) -> Result<OnnxLayerNorm> {
@@ -159,12 +161,10 @@ impl Projection {
     pub fn forward(&self, features: &Tensor, proprio: &Tensor) -> Result<Tensor> {
         let f = self
             .features_norm
-            .forward(&self.features.forward(features)?)?
-            .tanh()?;
+            .forward(&self.features.forward(features)?, Activation::Tanh)?;
         let p = self
             .proprio_norm
-            .forward(&self.proprio.forward(proprio)?)?
-            .tanh()?;
+            .forward(&self.proprio.forward(proprio)?, Activation::Tanh)?;
         Tensor::cat(&[&f, &p], 1)
     }
 }
@@ -248,8 +248,7 @@ impl EnsembleLinear {
 
     /// [E, B, in] -> [E, B, out], one batched matmul for all heads.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        x.matmul(self.w.as_tensor())?
-            .broadcast_add(self.b.as_tensor())
+        dense(x, self.w.as_tensor(), self.b.as_tensor())
     }
 }
 
@@ -311,19 +310,27 @@ impl Critic {
             }
         };
         let pr = &self.projection;
-        let dense = |x: &Tensor, l: &Linear| x.matmul(&w(&l.w))?.broadcast_add(&w(&l.b));
-        let norm = |x: &Tensor, n: &Norm| layer_norm(x, &w(&n.gain), &w(&n.bias));
-        let f = norm(&dense(features, &pr.features)?, &pr.features_norm)?.tanh()?;
-        let p = norm(&dense(proprio, &pr.proprio)?, &pr.proprio_norm)?.tanh()?;
+        let lin = |x: &Tensor, l: &Linear| dense(x, &w(&l.w), &w(&l.b));
+        let ens = |x: &Tensor, l: &EnsembleLinear| dense(x, &w(&l.w), &w(&l.b));
+        let norm = |x: &Tensor, n: &Norm, act| layer_norm_act(x, &w(&n.gain), &w(&n.bias), act);
+        let f = norm(
+            &lin(features, &pr.features)?,
+            &pr.features_norm,
+            Activation::Tanh,
+        )?;
+        let p = norm(
+            &lin(proprio, &pr.proprio)?,
+            &pr.proprio_norm,
+            Activation::Tanh,
+        )?;
         let x = Tensor::cat(&[&f, &p, action], 1)?;
         let (b, width) = x.dims2()?;
         let x = x
             .unsqueeze(0)?
             .broadcast_as((ENSEMBLE, b, width))?
             .contiguous()?;
-        let ens = |x: &Tensor, l: &EnsembleLinear| x.matmul(&w(&l.w))?.broadcast_add(&w(&l.b));
-        let x = norm(&ens(&x, &self.hidden1)?, &self.norm1)?.relu()?;
-        let x = norm(&ens(&x, &self.hidden2)?, &self.norm2)?.relu()?;
+        let x = norm(&ens(&x, &self.hidden1)?, &self.norm1, Activation::Relu)?;
+        let x = norm(&ens(&x, &self.hidden2)?, &self.norm2, Activation::Relu)?;
         ens(&x, &self.head)?.squeeze(2)
     }
 
