@@ -5,6 +5,7 @@ use candle_core::backprop::GradStore;
 use candle_core::{CpuStorage, InplaceOp2, Layout, Result, Tensor, Var, bail};
 
 use crate::nets::Params;
+use crate::storage::{f32_values, f32_values_mut};
 
 /// Adam's hyper-parameters.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -32,13 +33,6 @@ struct Moments {
     beta2: f32,
 }
 
-fn slice<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
-    match (s, l.contiguous_offsets()) {
-        (CpuStorage::F32(v), Some((a, b))) => Ok(&v[a..b]),
-        _ => bail!("adam: {what} must be contiguous f32"),
-    }
-}
-
 impl InplaceOp2 for Moments {
     fn name(&self) -> &'static str {
         "adam-moments"
@@ -51,14 +45,8 @@ impl InplaceOp2 for Moments {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> Result<()> {
-        let g = slice(s2, l2, "gradient")?;
-        let Some((a, b)) = l1.contiguous_offsets() else {
-            bail!("adam: moments must be contiguous")
-        };
-        let CpuStorage::F32(mv) = s1 else {
-            bail!("adam: moments must be f32")
-        };
-        let mv = &mut mv[a..b];
+        let g = f32_values(s2, l2, "adam: gradient")?;
+        let mv = f32_values_mut(s1, l1, "adam: moments")?;
         let n = g.len();
         if mv.len() != 2 * n {
             bail!("adam: {} moments for {n} parameters", mv.len());
@@ -93,14 +81,8 @@ impl InplaceOp2 for Step {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> Result<()> {
-        let mv = slice(s2, l2, "moments")?;
-        let Some((a, b)) = l1.contiguous_offsets() else {
-            bail!("adam: parameters must be contiguous")
-        };
-        let CpuStorage::F32(p) = s1 else {
-            bail!("adam: parameters must be f32")
-        };
-        let p = &mut p[a..b];
+        let mv = f32_values(s2, l2, "adam: moments")?;
+        let p = f32_values_mut(s1, l1, "adam: parameters")?;
         let (m, v) = mv.split_at(p.len());
         for ((p, m), v) in p.iter_mut().zip(m).zip(v) {
             *p -= self.lr_t * m / (v.sqrt() + self.eps_t);

@@ -6,12 +6,7 @@ use candle_core::{CpuStorage, CustomOp3, InplaceOp2, Layout, Result, Shape, Tens
 
 use fastrlap_onnx::nets::LN_EPSILON;
 
-fn contiguous<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
-    match (s, l.contiguous_offsets()) {
-        (CpuStorage::F32(v), Some((a, b))) => Ok(&v[a..b]),
-        _ => bail!("fused op: {what} must be contiguous f32"),
-    }
-}
+use crate::storage::{f32_values, f32_values_mut};
 
 /// Rows of width `n` of `x`, and how many rows share one set of gains (the gains are
 /// either one vector [n] or one per leading index, [G, 1, n] for x [G, R, n]).
@@ -126,9 +121,9 @@ impl CustomOp3 for LayerNormOp {
         s3: &CpuStorage,
         l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let x = contiguous(s1, l1, "x")?;
-        let g = contiguous(s2, l2, "gain")?;
-        let b = contiguous(s3, l3, "bias")?;
+        let x = f32_values(s1, l1, "layer norm: x")?;
+        let g = f32_values(s2, l2, "layer norm: gain")?;
+        let b = f32_values(s3, l3, "layer norm: bias")?;
         let n = *l1.dims().last().unwrap_or(&0);
         let (_, rows_per_group) = geometry(x, g, n)?;
         let act = self.0;
@@ -190,9 +185,9 @@ impl CustomOp3 for LayerNormGrad {
         s3: &CpuStorage,
         l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let x = contiguous(s1, l1, "x")?;
-        let g = contiguous(s2, l2, "gain")?;
-        let (b, dy) = contiguous(s3, l3, "bias and gradient")?.split_at(g.len());
+        let x = f32_values(s1, l1, "layer norm: x")?;
+        let g = f32_values(s2, l2, "layer norm: gain")?;
+        let (b, dy) = f32_values(s3, l3, "layer norm: bias and gradient")?.split_at(g.len());
         let n = *l1.dims().last().unwrap_or(&0);
         let (_, rows_per_group) = geometry(x, g, n)?;
         let act = self.0;
@@ -285,9 +280,9 @@ impl CustomOp3 for DenseOp {
         s3: &CpuStorage,
         l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let x = contiguous(s1, l1, "input")?;
-        let w = contiguous(s2, l2, "weights")?;
-        let b = contiguous(s3, l3, "bias")?;
+        let x = f32_values(s1, l1, "dense: input")?;
+        let w = f32_values(s2, l2, "dense: weights")?;
+        let b = f32_values(s3, l3, "dense: bias")?;
         let (heads, rows, inputs, outputs) = dense_dims(l1, l2)?;
         if b.len() != heads * outputs {
             bail!("dense: {} biases for {heads} x {outputs} outputs", b.len());
@@ -424,9 +419,9 @@ impl CustomOp3 for DenseGrad {
         l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
         use rayon::prelude::*;
-        let x = contiguous(s1, l1, "input")?;
-        let w = contiguous(s2, l2, "weights")?;
-        let dy = contiguous(s3, l3, "gradient")?;
+        let x = f32_values(s1, l1, "dense: input")?;
+        let w = f32_values(s2, l2, "dense: weights")?;
+        let dy = f32_values(s3, l3, "dense: gradient")?;
         let (heads, rows, inputs, outputs) = dense_dims(l1, l2)?;
         let (sx, sw) = (rows * inputs, inputs * outputs);
         // [dx, dw, db], each split by head so that heads run in parallel.
@@ -510,14 +505,9 @@ impl InplaceOp2 for Polyak {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> Result<()> {
-        let src = contiguous(s2, l2, "source")?;
-        let Some((a, b)) = l1.contiguous_offsets() else {
-            bail!("polyak: target must be contiguous")
-        };
-        let CpuStorage::F32(dst) = s1 else {
-            bail!("polyak: target must be f32")
-        };
-        for (t, s) in dst[a..b].iter_mut().zip(src) {
+        let src = f32_values(s2, l2, "polyak: source")?;
+        let dst = f32_values_mut(s1, l1, "polyak: target")?;
+        for (t, s) in dst.iter_mut().zip(src) {
             *t += self.tau * (s - *t);
         }
         Ok(())
@@ -549,20 +539,33 @@ mod tests {
         assert!(d <= tol, "max diff {d}");
     }
 
+    fn random_var(mean: f32, std: f32, shape: &[usize]) -> Var {
+        Var::from_tensor(&Tensor::randn(mean, std, shape, &Device::Cpu).unwrap()).unwrap()
+    }
+
+    /// Both outputs agree, and so do their gradients with respect to `vars` under the same
+    /// random weighting of the outputs.
+    fn same_values_and_gradients(a: Tensor, b: Tensor, vars: &[&Var], tol: f32) {
+        close(&a, &b, tol);
+        let r = Tensor::randn(0f32, 1.0, a.shape(), &Device::Cpu).unwrap();
+        let ga = (a * &r).unwrap().sum_all().unwrap().backward().unwrap();
+        let gb = (b * &r).unwrap().sum_all().unwrap().backward().unwrap();
+        for v in vars {
+            close(
+                ga.get(v.as_tensor()).unwrap(),
+                gb.get(v.as_tensor()).unwrap(),
+                tol * 10.0,
+            );
+        }
+    }
+
     /// The fused op and the composed ops agree, forward and backward, for both gain layouts.
     #[test]
     fn fused_layer_norm_matches_the_composed_one() {
-        let dev = Device::Cpu;
         for (xs, gs) in [(vec![6, 5], vec![5]), (vec![3, 4, 7], vec![3, 1, 7])] {
-            let x = Var::from_tensor(
-                &(Tensor::randn(0f32, 2.0, xs.as_slice(), &dev).unwrap() + 0.5).unwrap(),
-            )
-            .unwrap();
-            let g =
-                Var::from_tensor(&Tensor::randn(1f32, 0.3, gs.as_slice(), &dev).unwrap()).unwrap();
-            let b =
-                Var::from_tensor(&Tensor::randn(0f32, 0.3, gs.as_slice(), &dev).unwrap()).unwrap();
-            let w = Tensor::randn(0f32, 1.0, xs.as_slice(), &dev).unwrap();
+            let x = random_var(0.5, 2.0, &xs);
+            let g = random_var(1.0, 0.3, &gs);
+            let b = random_var(0.0, 0.3, &gs);
             for act in [Activation::Identity, Activation::Relu, Activation::Tanh] {
                 let fused =
                     layer_norm_act(x.as_tensor(), g.as_tensor(), b.as_tensor(), act).unwrap();
@@ -574,21 +577,7 @@ mod tests {
                     Activation::Relu => composed.relu().unwrap(),
                     Activation::Tanh => composed.tanh().unwrap(),
                 };
-                close(&fused, &composed, 1e-5);
-                let gf = (fused * &w).unwrap().sum_all().unwrap().backward().unwrap();
-                let gc = (composed * &w)
-                    .unwrap()
-                    .sum_all()
-                    .unwrap()
-                    .backward()
-                    .unwrap();
-                for v in [&x, &g, &b] {
-                    close(
-                        gf.get(v.as_tensor()).unwrap(),
-                        gc.get(v.as_tensor()).unwrap(),
-                        1e-4,
-                    );
-                }
+                same_values_and_gradients(fused, composed, &[&x, &g, &b], 1e-5);
             }
         }
     }
@@ -596,17 +585,15 @@ mod tests {
     /// The fused dense layer against matmul + broadcast add, both shapes, with gradients.
     #[test]
     fn fused_dense_matches_matmul_and_add() {
-        let dev = Device::Cpu;
         for (xs, ws, bs) in [
             (vec![5, 7], vec![7, 3], vec![3]),
             (vec![4, 5, 7], vec![4, 7, 3], vec![4, 1, 3]),
         ] {
-            let x =
-                Var::from_tensor(&Tensor::randn(0f32, 1.0, xs.as_slice(), &dev).unwrap()).unwrap();
-            let w =
-                Var::from_tensor(&Tensor::randn(0f32, 1.0, ws.as_slice(), &dev).unwrap()).unwrap();
-            let b =
-                Var::from_tensor(&Tensor::randn(0f32, 1.0, bs.as_slice(), &dev).unwrap()).unwrap();
+            let (x, w, b) = (
+                random_var(0.0, 1.0, &xs),
+                random_var(0.0, 1.0, &ws),
+                random_var(0.0, 1.0, &bs),
+            );
             let fused = dense(x.as_tensor(), w.as_tensor(), b.as_tensor()).unwrap();
             let plain = x
                 .as_tensor()
@@ -614,17 +601,7 @@ mod tests {
                 .unwrap()
                 .broadcast_add(b.as_tensor())
                 .unwrap();
-            close(&fused, &plain, 1e-5);
-            let r = Tensor::randn(0f32, 1.0, fused.shape(), &dev).unwrap();
-            let gf = (fused * &r).unwrap().sum_all().unwrap().backward().unwrap();
-            let gp = (plain * &r).unwrap().sum_all().unwrap().backward().unwrap();
-            for v in [&x, &w, &b] {
-                close(
-                    gf.get(v.as_tensor()).unwrap(),
-                    gp.get(v.as_tensor()).unwrap(),
-                    1e-4,
-                );
-            }
+            same_values_and_gradients(fused, plain, &[&x, &w, &b], 1e-5);
         }
     }
 

@@ -7,6 +7,7 @@ pub mod checkpoint;
 pub mod fused;
 pub mod nets;
 pub mod replay;
+mod storage;
 
 use fastrlap_onnx::nets::ModelInfo;
 
