@@ -113,10 +113,7 @@ fn main() {
         Command::Map(args) => picture::map(args),
         Command::Bench(cmd) => bench::run(cmd),
     };
-    if let Err(e) = result {
-        eprintln!("error: {e:#}");
-        std::process::exit(1);
-    }
+    fastrlap_core::logging::exit_on_error("fastrlap", result);
 }
 
 fn check_track(file: &std::path::Path) -> Result<()> {

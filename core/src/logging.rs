@@ -12,3 +12,13 @@ pub fn init() {
         .with_env_filter(filter)
         .init();
 }
+
+/// Ends a binary that failed: the error chain goes to the log and, in case the log is
+/// filtered, as one plain line on stderr; the exit status is 1.
+pub fn exit_on_error<E: std::fmt::Display>(program: &str, result: Result<(), E>) {
+    if let Err(e) = result {
+        tracing::error!("{e:#}");
+        eprintln!("{program}: error: {e:#}");
+        std::process::exit(1);
+    }
+}

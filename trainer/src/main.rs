@@ -118,8 +118,5 @@ fn main() {
     let result = match cli.command {
         Command::Bench { seconds, json } => bench(seconds, json),
     };
-    if let Err(e) = result {
-        eprintln!("fastrlap-trainer: error: {e:#}");
-        std::process::exit(1);
-    }
+    fastrlap_core::logging::exit_on_error("fastrlap-trainer", result);
 }

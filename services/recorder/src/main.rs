@@ -31,11 +31,7 @@ struct Args {
 
 fn main() {
     fastrlap_core::logging::init();
-    if let Err(e) = real_main(Args::parse()) {
-        tracing::error!("{e:#}");
-        eprintln!("fastrlap-recorder: error: {e:#}");
-        std::process::exit(1);
-    }
+    fastrlap_core::logging::exit_on_error("fastrlap-recorder", real_main(Args::parse()));
 }
 
 fn real_main(args: Args) -> Result<()> {

@@ -56,11 +56,7 @@ fn parse_driver(s: &str) -> Result<DriverKind, String> {
 
 fn main() {
     fastrlap_core::logging::init();
-    if let Err(e) = real_main(Args::parse()) {
-        tracing::error!("{e:#}");
-        eprintln!("fastrlap-sensors: error: {e:#}");
-        std::process::exit(1);
-    }
+    fastrlap_core::logging::exit_on_error("fastrlap-sensors", real_main(Args::parse()));
 }
 
 fn real_main(args: Args) -> Result<()> {
