@@ -19,9 +19,10 @@ use fastrlap_sim::{
     CarInput, Drive, DriverKind, FRAME_BYTES, Scene, ScriptedDriver, Sim, SimParams,
 };
 use fastrlap_trainer::agent::{Agent, AgentConfig};
+use fastrlap_trainer::demo::{self, DemoTick};
 use fastrlap_trainer::replay::{Replay, Step, TransitionBuilder, sample_mixed};
 use rand::SeedableRng;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 #[derive(Args, Clone)]
 pub struct ExperimentArgs {
@@ -61,7 +62,7 @@ pub struct ExperimentArgs {
 }
 
 /// One lap of practice.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Lap {
     /// Practice time when it ended, s.
     pub t_s: f64,
@@ -70,7 +71,7 @@ pub struct Lap {
 }
 
 /// `metrics.json`: the paper's measures.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Metrics {
     pub track: String,
     pub seed: u64,
@@ -161,10 +162,7 @@ fn action_of(input: &CarInput, car: &CarConfig) -> [f32; 2] {
         Drive::Speed(v) => v as f32,
         Drive::Coast => 0.0,
     };
-    [
-        (2.0 * (speed - car.min_speed) / (car.max_speed - car.min_speed) - 1.0).clamp(-1.0, 1.0),
-        (input.steering as f32 / car.max_steering).clamp(-1.0, 1.0),
-    ]
+    demo::action_of(speed, input.steering as f32, car)
 }
 
 /// Best of three laps of the privileged expert.
@@ -184,9 +182,6 @@ fn expert_lap(scene: &Arc<Scene>, params: &SimParams, max_speed: f64) -> Result<
         .copied()
         .fold(f64::INFINITY, f64::min))
 }
-
-/// One tick of the demo lap: what the car sensed and saw, and the driver's action.
-type DemoTick = (VehicleState, Vec<f32>, [f32; 2]);
 
 /// The demo lap: its pose estimates (for checkpoints), ticks (for the demo buffer) and time.
 fn demo_lap(
@@ -215,7 +210,11 @@ fn demo_lap(
         let state = state_of(&sim, seq);
         poses.push([state.pose[0], state.pose[1]]);
         let input = driver.command(&scene.world, sim.car(), sim.car_params());
-        ticks.push((state, features.clone(), action_of(&input, car)));
+        ticks.push(DemoTick {
+            state,
+            features: features.clone(),
+            action: action_of(&input, car),
+        });
         sim.step(input);
         seq += 1;
     }
@@ -270,25 +269,14 @@ pub fn run(args: ExperimentArgs) -> Result<Metrics> {
     let options = practice::Options {
         pseudo_resets: !args.no_pseudo_resets,
     };
-    let mut demo = Replay::new(demo_ticks.len().max(1));
-    {
-        let mut fsm = Practice::new(
-            config.controller.clone(),
-            car.clone(),
-            checkpoints.clone(),
-            options,
-            args.seed,
-        );
-        let mut builder = TransitionBuilder::default();
-        for (n, (state, features, action)) in demo_ticks.iter().enumerate() {
-            let tick = fsm.observe(state.sensor_time_ns as f64 * 1e-9, state);
-            let policy = tick.policy;
-            fsm.decide(&tick, policy.then_some(*action));
-            if let Some(t) = builder.push(step_record(n as u64, &tick, features, *action, policy)) {
-                demo.push(&t);
-            }
-        }
-    }
+    let demo = demo::demo_replay(
+        &demo_ticks,
+        &config.controller,
+        &car,
+        checkpoints.clone(),
+        options,
+        args.seed,
+    );
     tracing::info!(transitions = demo.len(), "demo buffer");
 
     // Practice.
@@ -417,6 +405,19 @@ pub fn run(args: ExperimentArgs) -> Result<Metrics> {
     )?;
     std::fs::write(args.out.join("actor.onnx"), onnx)?;
     Ok(metrics)
+}
+
+/// Draws `DIR/laps.png` again from `DIR/metrics.json` (after a change to the chart).
+pub fn chart(dir: &Path) -> Result<()> {
+    let path = dir.join("metrics.json");
+    let text = std::fs::read_to_string(&path)
+        .with_context(|| format!("cannot read {}", path.display()))?;
+    let metrics: Metrics = serde_json::from_str(&text)
+        .with_context(|| format!("{} is not an experiment's metrics", path.display()))?;
+    let png = dir.join("laps.png");
+    crate::charts::laps_chart(&metrics, &png)?;
+    println!("{}", png.display());
+    Ok(())
 }
 
 pub fn print(m: &Metrics, out: &Path) {

@@ -52,6 +52,11 @@ enum Command {
     /// The whole method in one process in simulated time: demo lap, checkpoints, then
     /// practice with RLPD; writes DIR/metrics.json and DIR/laps.png.
     Experiment(experiment::ExperimentArgs),
+    /// Draw an experiment's lap chart (DIR/laps.png) again from its DIR/metrics.json.
+    Chart {
+        /// The experiment's --out folder.
+        dir: std::path::PathBuf,
+    },
     /// Write the project's ONNX models.
     #[command(subcommand)]
     Model(models::ModelCommand),
@@ -106,6 +111,7 @@ fn main() {
             let out = args.out.clone();
             experiment::run(args).map(|m| experiment::print(&m, &out))
         }
+        Command::Chart { dir } => experiment::chart(&dir),
         Command::Demo(args) => demo::run(args, "demo", "demo"),
         Command::Expert(args) => demo::run(args, "expert", "expert"),
         Command::CheckTrack { file } => check_track(&file),

@@ -4,6 +4,7 @@
 pub mod adam;
 pub mod agent;
 pub mod checkpoint;
+pub mod demo;
 pub mod fused;
 pub mod nets;
 pub mod replay;
