@@ -25,6 +25,9 @@ pub enum BenchCommand {
     /// controller with a scripted goal-seeking actor) in real time, and the 10 Hz period's
     /// jitter.
     Loop(LoopBenchArgs),
+    /// Bytes per second one car puts on its zenoh steps key: real features, batched and
+    /// encoded as the uplink sends them.
+    Link(crate::bench_link::LinkBenchArgs),
     /// The publishing side of `bench bus` (started by it).
     #[command(hide = true)]
     BusPeer(BusPeerArgs),
@@ -63,6 +66,7 @@ pub fn run(cmd: BenchCommand) -> Result<()> {
         BenchCommand::Bus(args) => crate::bench_bus::run(args),
         BenchCommand::BusPeer(args) => crate::bench_bus::peer(args),
         BenchCommand::Loop(args) => bench_loop(args),
+        BenchCommand::Link(args) => crate::bench_link::run(args),
     }
 }
 

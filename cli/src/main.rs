@@ -3,6 +3,7 @@
 
 mod bench;
 mod bench_bus;
+mod bench_link;
 mod charts;
 mod demo;
 mod drive;

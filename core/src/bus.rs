@@ -121,7 +121,8 @@ topic!(CameraFrame, "camera", history 1, buffer 4, max_buffer 64);
 topic!(VehicleState, "state", history 1, buffer 16, max_buffer 256);
 topic!(Command, "command", history 1, buffer 16, max_buffer 256, publishers 4);
 topic!(Features, "features", history 1, buffer 8, max_buffer 64);
-topic!(StepRecord, "steps", history 0, buffer 256, max_buffer 256);
+// History: a restarted uplink gets the last 25 s of steps again (it drops those it spooled).
+topic!(StepRecord, "steps", history 256, buffer 256, max_buffer 256);
 topic!(TelemetryEvent, "telemetry", history 16, buffer 256, max_buffer 256, publishers 8);
 topic!(SimTruth, "truth", history 1, buffer 16, max_buffer 256);
 topic!(ModelUpdate, "model", history 1, buffer 4, max_buffer 4);

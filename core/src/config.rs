@@ -14,6 +14,9 @@ pub const DEFAULT_PATH: &str = "config/fastrlap.toml";
 /// Environment variable naming the configuration file.
 pub const ENV_VAR: &str = "FASTRLAP_CONFIG";
 
+/// Most step records in one uplink message.
+pub const MAX_BATCH_STEPS: usize = 1000;
+
 /// Why a configuration was refused.
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
@@ -196,6 +199,126 @@ impl Default for ControllerConfig {
     }
 }
 
+/// Whether a zenoh session joins the network as a peer or through a router.
+#[derive(Debug, Clone, Copy, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "lowercase")]
+pub enum ZenohMode {
+    Peer,
+    Client,
+}
+
+/// TLS material for `tls/...` endpoints (zenoh built with `transport_tls`).
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct TlsConfig {
+    /// CA certificate that signed the other side's certificate (PEM).
+    pub root_ca: PathBuf,
+    /// This side's certificate and private key (PEM), for a listener or mutual TLS.
+    pub cert: Option<PathBuf>,
+    pub key: Option<PathBuf>,
+}
+
+/// One side's zenoh session: how it finds the other side.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct ZenohConfig {
+    #[serde(default = "default_zenoh_mode")]
+    pub mode: ZenohMode,
+    /// Endpoints to listen on, e.g. `tcp/0.0.0.0:7447`.
+    #[serde(default)]
+    pub listen: Vec<String>,
+    /// Endpoints to connect to, e.g. `tcp/192.168.1.10:7447`.
+    #[serde(default)]
+    pub connect: Vec<String>,
+    /// Find peers by UDP multicast; off, only the endpoints above are used.
+    #[serde(default)]
+    pub multicast_scouting: bool,
+    #[serde(default)]
+    pub tls: Option<TlsConfig>,
+}
+
+fn default_zenoh_mode() -> ZenohMode {
+    ZenohMode::Peer
+}
+
+/// The trainer's default endpoint: one machine, loopback, nothing to set up.
+pub const DEFAULT_TRAINER_ENDPOINT: &str = "tcp/127.0.0.1:7447";
+
+/// Settings of the uplink service (on the car).
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct UplinkConfig {
+    pub zenoh: ZenohConfig,
+    /// Step records per zenoh message.
+    pub batch_steps: usize,
+    /// LZ4-compress batches (features are mostly zeros after the ReLU).
+    pub compress: bool,
+    /// Batches not yet acknowledged by the trainer live here (relative to this file).
+    pub spool_dir: PathBuf,
+    /// Largest spool, MiB: when full, new steps are refused (and logged), old ones kept.
+    pub spool_max_mib: u64,
+    /// Resend batches the trainer has not acknowledged after this long, ms.
+    pub resend_after_ms: u64,
+    /// Verified actors are written here (relative to this file).
+    pub models_dir: PathBuf,
+    /// The trainer's public key (`fastrlap-trainer keygen`): actors it did not sign are refused.
+    pub public_key: PathBuf,
+}
+
+impl Default for UplinkConfig {
+    fn default() -> Self {
+        UplinkConfig {
+            zenoh: ZenohConfig {
+                mode: ZenohMode::Peer,
+                listen: Vec::new(),
+                connect: vec![DEFAULT_TRAINER_ENDPOINT.to_string()],
+                multicast_scouting: false,
+                tls: None,
+            },
+            batch_steps: 10,
+            compress: true,
+            spool_dir: PathBuf::from("../var/spool"),
+            spool_max_mib: 1024,
+            resend_after_ms: 2000,
+            models_dir: PathBuf::from("../var/models"),
+            public_key: PathBuf::from("../var/keys/actor.pub"),
+        }
+    }
+}
+
+/// Settings of `fastrlap-trainer serve` (on the workstation).
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrainerConfig {
+    pub zenoh: ZenohConfig,
+    /// The key actors are signed with (`fastrlap-trainer keygen`; keep it off the car).
+    pub signing_key: PathBuf,
+    /// Every step received is stored here before it is acknowledged (relative to this file).
+    pub data_dir: PathBuf,
+    /// A new actor goes to the cars this often, s (the paper: 2 s).
+    pub publish_every_s: f64,
+    /// Steps received before training starts.
+    pub start_training: usize,
+}
+
+impl Default for TrainerConfig {
+    fn default() -> Self {
+        TrainerConfig {
+            zenoh: ZenohConfig {
+                mode: ZenohMode::Peer,
+                listen: vec![DEFAULT_TRAINER_ENDPOINT.to_string()],
+                connect: Vec::new(),
+                multicast_scouting: false,
+                tls: None,
+            },
+            signing_key: PathBuf::from("../var/keys/actor.key"),
+            data_dir: PathBuf::from("../var/trainer"),
+            publish_every_s: 2.0,
+            start_training: 1024,
+        }
+    }
+}
+
 /// The whole configuration file.
 #[derive(Debug, Clone, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
@@ -209,6 +332,10 @@ pub struct Config {
     pub encoder: EncoderConfig,
     #[serde(default)]
     pub controller: ControllerConfig,
+    #[serde(default)]
+    pub uplink: UplinkConfig,
+    #[serde(default)]
+    pub trainer: TrainerConfig,
     /// Folder of the file, for resolving relative paths in it.
     #[serde(skip)]
     pub base_dir: PathBuf,
@@ -233,6 +360,8 @@ impl Default for Config {
             onnxruntime: OnnxRuntimeConfig::default(),
             encoder: EncoderConfig::default(),
             controller: ControllerConfig::default(),
+            uplink: UplinkConfig::default(),
+            trainer: TrainerConfig::default(),
             base_dir: PathBuf::new(),
             path: PathBuf::from("(built-in configuration)"),
         }
@@ -323,6 +452,25 @@ impl Config {
         }
         if c.watchdog_ms == 0 {
             return Err(invalid("[controller] watchdog_ms must be > 0".into()));
+        }
+        let u = &config.uplink;
+        if u.batch_steps == 0 || u.batch_steps > MAX_BATCH_STEPS {
+            return Err(invalid(format!(
+                "[uplink] batch_steps must be 1..={MAX_BATCH_STEPS}, got {}",
+                u.batch_steps
+            )));
+        }
+        if u.spool_max_mib == 0 || u.resend_after_ms == 0 {
+            return Err(invalid(
+                "[uplink] spool_max_mib and resend_after_ms must be > 0".into(),
+            ));
+        }
+        let t = &config.trainer;
+        if !(t.publish_every_s.is_finite() && t.publish_every_s > 0.0) {
+            return Err(invalid(format!(
+                "[trainer] publish_every_s must be > 0, got {}",
+                t.publish_every_s
+            )));
         }
         Ok(config)
     }

@@ -354,13 +354,30 @@ pub struct ModelUpdate {
     pub path: [u8; MODEL_PATH],
 }
 
+impl ModelUpdate {
+    /// The model file's path.
+    pub fn path(&self) -> String {
+        let len = (self.path_len as usize).min(MODEL_PATH);
+        String::from_utf8_lossy(&self.path[..len]).into_owned()
+    }
+
+    /// Stores `path`; `false` (and nothing stored) if it does not fit.
+    pub fn set_path(&mut self, path: &str) -> bool {
+        if path.len() > MODEL_PATH {
+            return false;
+        }
+        self.path[..path.len()].copy_from_slice(path.as_bytes());
+        self.path_len = path.len() as u32;
+        true
+    }
+}
+
 impl fmt::Debug for ModelUpdate {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        let len = (self.path_len as usize).min(MODEL_PATH);
         f.debug_struct("ModelUpdate")
             .field("stamp", &self.stamp)
             .field("version", &self.version)
-            .field("path", &String::from_utf8_lossy(&self.path[..len]))
+            .field("path", &self.path())
             .finish()
     }
 }

@@ -188,3 +188,163 @@ pub fn box_track(dir: &Path, half_x: f64, half_y: f64, extra: &str) -> PathBuf {
     .expect("write track");
     path
 }
+
+/// A TCP port nothing listens on now.
+pub fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .and_then(|l| l.local_addr())
+        .expect("a free port")
+        .port()
+}
+
+/// A car and a trainer on one loopback port, with a signing key of their own.
+pub struct LinkedCar {
+    pub car: TestCar,
+    pub endpoint: String,
+}
+
+impl LinkedCar {
+    pub fn new(tag: &str) -> LinkedCar {
+        let car = TestCar::new(tag);
+        let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+        let d = car.dir.path();
+        let mut config = std::fs::read_to_string(&car.config).expect("config");
+        config += &format!(
+            "\n[uplink]\nspool_dir = {:?}\nmodels_dir = {:?}\npublic_key = {:?}\nresend_after_ms = 1000\n\
+             [uplink.zenoh]\nconnect = [{endpoint:?}]\n\n\
+             [trainer]\nsigning_key = {:?}\ndata_dir = {:?}\npublish_every_s = 1.0\nstart_training = 40\n\
+             [trainer.zenoh]\nlisten = [{endpoint:?}]\n",
+            d.join("spool"),
+            d.join("models"),
+            d.join("keys/actor.pub"),
+            d.join("keys/actor.key"),
+            d.join("trainer"),
+        );
+        std::fs::write(&car.config, config).expect("write config");
+        let out = Command::new(bin("fastrlap-trainer"))
+            .args(["keygen", "--config", car.config.to_str().expect("utf-8")])
+            .output()
+            .expect("run keygen");
+        assert!(
+            out.status.success(),
+            "keygen: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        LinkedCar { car, endpoint }
+    }
+
+    /// Starts a service with its log (at info) in `<name>.log` of the car's folder.
+    pub fn spawn_logged(&self, name: &str, sub: &[&str], extra: &[&str]) -> Child {
+        let log = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(self.log_path(name))
+            .expect("log file");
+        Command::new(bin(name))
+            .args(sub)
+            .args(self.car.args())
+            .args(extra)
+            .env("RUST_LOG", "info")
+            .env("NO_COLOR", "1")
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(log)
+            .spawn()
+            .unwrap_or_else(|e| panic!("start {name}: {e}"))
+    }
+
+    pub fn log_path(&self, name: &str) -> PathBuf {
+        self.car.path(&format!("{name}.log"))
+    }
+
+    pub fn log(&self, name: &str) -> String {
+        std::fs::read_to_string(self.log_path(name)).unwrap_or_default()
+    }
+
+    pub fn trainer(&self, extra: &[&str]) -> Child {
+        self.spawn_logged("fastrlap-trainer", &["serve"], extra)
+    }
+
+    pub fn uplink(&self) -> Child {
+        self.spawn_logged("fastrlap-uplink", &[], &[])
+    }
+
+    /// A zenoh session of the test's own, connected to the trainer's port.
+    pub fn session(&self) -> zenoh::Session {
+        use zenoh::Wait;
+        let mut c = zenoh::Config::default();
+        c.insert_json5("mode", "\"peer\"").unwrap();
+        c.insert_json5("scouting/multicast/enabled", "false")
+            .unwrap();
+        c.insert_json5("connect/endpoints", &format!("[{:?}]", self.endpoint))
+            .unwrap();
+        zenoh::open(c).wait().expect("zenoh session")
+    }
+
+    /// The steps the trainer stored, in file order.
+    pub fn stored_steps(&self) -> Vec<u64> {
+        let path = self
+            .car
+            .path("trainer")
+            .join(&self.car.name)
+            .join("steps.log");
+        let (frames, _) = fastrlap_link::framed::read_all(&path).expect("trainer's steps.log");
+        frames
+            .iter()
+            .flat_map(|f| {
+                let b: fastrlap_link::wire::StepBatch =
+                    fastrlap_link::wire::decode(fastrlap_link::wire::Kind::Steps, &f.payload)
+                        .expect("stored batch");
+                b.steps.into_iter().map(|s| s.step).collect::<Vec<_>>()
+            })
+            .collect()
+    }
+}
+
+/// The trainer's status as it publishes it.
+pub struct StatusWatch {
+    sub: zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>,
+    pub last: Option<fastrlap_link::wire::TrainerStatus>,
+}
+
+impl StatusWatch {
+    pub fn new(session: &zenoh::Session) -> StatusWatch {
+        use zenoh::Wait;
+        StatusWatch {
+            sub: session
+                .declare_subscriber(fastrlap_link::keys::TRAINER_STATUS)
+                .wait()
+                .expect("subscribe status"),
+            last: None,
+        }
+    }
+
+    /// Waits until a status satisfies `ok`, or panics after `timeout` naming `what`.
+    pub fn wait_for(
+        &mut self,
+        timeout: Duration,
+        what: &str,
+        mut ok: impl FnMut(&fastrlap_link::wire::TrainerStatus) -> bool,
+    ) -> fastrlap_link::wire::TrainerStatus {
+        let start = Instant::now();
+        loop {
+            if let Ok(Some(s)) = self.sub.recv_timeout(Duration::from_millis(200)) {
+                let status: fastrlap_link::wire::TrainerStatus = fastrlap_link::wire::decode(
+                    fastrlap_link::wire::Kind::Status,
+                    &s.payload().to_bytes(),
+                )
+                .expect("status decodes");
+                let done = ok(&status);
+                self.last = Some(status.clone());
+                if done {
+                    return status;
+                }
+            }
+            assert!(
+                start.elapsed() < timeout,
+                "timed out waiting for {what}; last status {:?}",
+                self.last
+            );
+        }
+    }
+}

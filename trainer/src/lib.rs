@@ -8,7 +8,9 @@ pub mod demo;
 pub mod fused;
 pub mod nets;
 pub mod replay;
+pub mod serve;
 mod storage;
+pub mod store;
 
 use fastrlap_onnx::nets::ModelInfo;
 

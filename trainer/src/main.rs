@@ -1,12 +1,20 @@
 //! `fastrlap-trainer`: the workstation side (see the library).
 
-use std::time::Instant;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use candle_core::Device;
-use clap::{Parser, Subcommand};
+use clap::{Args, Parser, Subcommand};
+use fastrlap_controller::checkpoints::Checkpoints;
+use fastrlap_controller::practice::Options;
+use fastrlap_core::config::Config;
 use fastrlap_core::messages::{FEATURE_DIM, PROPRIO_DIM};
+use fastrlap_core::recording::Recording;
+use fastrlap_inference::Runtime;
 use fastrlap_trainer::agent::{Agent, AgentConfig, Batch};
+use fastrlap_trainer::demo;
+use fastrlap_trainer::serve::{self, ServeOptions};
 use rand::{RngExt, SeedableRng};
 use serde::Serialize;
 
@@ -38,6 +46,137 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Trains on the step records that cars send over zenoh and sends them signed actors
+    /// every few seconds, until SIGINT/SIGTERM. Every step is stored before it is
+    /// acknowledged; a restarted trainer resumes from its data folder.
+    Serve(ServeArgs),
+    /// Writes a new key pair for signing actors: the .key stays with the trainer, the .pub
+    /// goes to each car (its [uplink] public_key).
+    Keygen {
+        /// Configuration file [default: $FASTRLAP_CONFIG or config/fastrlap.toml].
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Secret key to write; the public key goes beside it as .pub [default: the
+        /// config's [trainer] signing_key].
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+}
+
+#[derive(Args)]
+struct ServeArgs {
+    /// Configuration file [default: $FASTRLAP_CONFIG or config/fastrlap.toml].
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// A car to train for (repeatable): its keys fastrlap/NAME/...
+    #[arg(long = "car", required = true)]
+    cars: Vec<String>,
+    /// The demo lap (`fastrlap demo`): half of every batch comes from it. Its
+    /// checkpoints are read from checkpoints.toml beside it unless --checkpoints says.
+    #[arg(long)]
+    demo: Option<PathBuf>,
+    /// Checkpoints of the demo lap (`fastrlap checkpoints`).
+    #[arg(long)]
+    checkpoints: Option<PathBuf>,
+    /// Zenoh endpoint to listen on (repeatable) [default: the config's [trainer.zenoh]].
+    #[arg(long)]
+    listen: Vec<String>,
+    /// Data folder: received steps, checkpoint, actor version [default: the config's
+    /// [trainer] data_dir].
+    #[arg(long)]
+    data: Option<PathBuf>,
+    /// Signing key [default: the config's [trainer] signing_key].
+    #[arg(long)]
+    signing_key: Option<PathBuf>,
+    /// At most this many updates per transition received; default: as fast as it can
+    /// (the paper's asynchronous trainer).
+    #[arg(long)]
+    updates_per_step: Option<f64>,
+    /// Online transitions kept.
+    #[arg(long, default_value_t = 100_000)]
+    replay_capacity: usize,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+}
+
+fn keygen(config: Option<PathBuf>, out: Option<PathBuf>) -> Result<()> {
+    let config = Config::load(config.as_deref())?;
+    let out = out.unwrap_or_else(|| config.resolve(&config.trainer.signing_key));
+    let dir = out.parent().map(Path::to_path_buf).unwrap_or_default();
+    let stem = out
+        .file_stem()
+        .and_then(|s| s.to_str())
+        .context("the key needs a file name")?;
+    let (secret, public) = fastrlap_link::signing::generate(&dir, stem)?;
+    println!(
+        "signing key {} (keep it here)\npublic key  {} (copy it to each car: [uplink] public_key)",
+        secret.display(),
+        public.display()
+    );
+    Ok(())
+}
+
+fn serve(args: ServeArgs) -> Result<()> {
+    let config = Config::load(args.config.as_deref())?;
+    let mut cars = Vec::new();
+    for name in &args.cars {
+        cars.push(config.car(name)?.clone());
+    }
+    let demo = match &args.demo {
+        Some(path) => {
+            let checkpoints_path = args.checkpoints.clone().unwrap_or_else(|| {
+                path.parent()
+                    .map(Path::to_path_buf)
+                    .unwrap_or_default()
+                    .join("checkpoints.toml")
+            });
+            let checkpoints = Checkpoints::load(&checkpoints_path).with_context(|| {
+                format!(
+                    "the demo's checkpoints: run `fastrlap checkpoints --demo {} --out {}`",
+                    path.display(),
+                    checkpoints_path.display()
+                )
+            })?;
+            let recording = Recording::read(path, Some(&args.cars[0]), true)?;
+            let runtime = Runtime::init(&config)?;
+            let mut encoder = runtime.encoder(&config.resolve(&config.encoder.model))?;
+            let ticks = demo::ticks_from_recording(&recording, &mut encoder, &cars[0])?;
+            let replay = demo::demo_replay(
+                &ticks,
+                &config.controller,
+                &cars[0],
+                checkpoints.points,
+                Options::default(),
+                args.seed,
+            );
+            tracing::info!(ticks = ticks.len(), transitions = replay.len(), demo = %path.display(), "demo buffer");
+            Some(replay)
+        }
+        None => None,
+    };
+    let t = &config.trainer;
+    let mut zenoh = t.zenoh.clone();
+    if !args.listen.is_empty() {
+        zenoh.listen = args.listen;
+    }
+    serve::serve(ServeOptions {
+        cars: args.cars,
+        zenoh,
+        data_dir: args.data.unwrap_or_else(|| config.resolve(&t.data_dir)),
+        signing_key: args
+            .signing_key
+            .unwrap_or_else(|| config.resolve(&t.signing_key)),
+        publish_every: Duration::from_secs_f64(t.publish_every_s),
+        start_training: t.start_training,
+        updates_per_step: args.updates_per_step,
+        replay_capacity: args.replay_capacity,
+        demo,
+        agent: AgentConfig {
+            action_range: config.controller.action_range,
+            ..AgentConfig::default()
+        },
+        seed: args.seed,
+    })
 }
 
 #[derive(Serialize)]
@@ -117,6 +256,8 @@ fn main() {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Bench { seconds, json } => bench(seconds, json),
+        Command::Serve(args) => serve(args),
+        Command::Keygen { config, out } => keygen(config, out),
     };
     fastrlap_core::logging::exit_on_error("fastrlap-trainer", result);
 }

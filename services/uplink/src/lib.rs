@@ -1,0 +1,326 @@
+//! The uplink service: the car's end of the zenoh link.
+//!
+//! Steps from the controller are batched, spooled to disk, then sent on
+//! `fastrlap/<car>/steps` and sent again until the trainer acknowledges them; telemetry goes
+//! on `fastrlap/<car>/telemetry` (best effort, not spooled). Actors arriving on
+//! `fastrlap/<car>/actor` are verified against the trainer's public key, written atomically
+//! into the models folder and announced to the controller over iceoryx2.
+
+pub mod actors;
+pub mod spool;
+
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+use anyhow::Result;
+use fastrlap_core::bus::{Bus, BusPublisher, BusSubscriber, Wake, wait};
+use fastrlap_core::clock::monotonic_ns;
+use fastrlap_core::config::{UplinkConfig, ZenohConfig};
+use fastrlap_core::messages::{ModelUpdate, Stamp, StepRecord, TelemetryEvent};
+use fastrlap_link::wire::{self, Ack, Kind, StepBatch, TelemetryBatch, WireStep, WireTelemetry};
+use fastrlap_link::{keys, session};
+use zenoh::Wait;
+
+use crate::actors::ActorInbox;
+use crate::spool::{Spool, SpoolError};
+
+/// What the binary resolved from config and command line.
+#[derive(Debug, Clone)]
+pub struct Options {
+    pub car: String,
+    pub uplink: UplinkConfig,
+    pub zenoh: ZenohConfig,
+    pub spool_dir: PathBuf,
+    pub models_dir: PathBuf,
+    pub public_key: PathBuf,
+}
+
+/// A partial batch is sent after this long even if it is not full (the car stopped).
+const FLUSH_AFTER: Duration = Duration::from_millis(1500);
+/// Most batches put on the link in one pass (after an outage the backlog goes in bursts).
+const SENDS_PER_PASS: usize = 50;
+const REPORT_EVERY: Duration = Duration::from_secs(10);
+
+/// Counters for the log and for tests.
+#[derive(Debug, Default, Clone)]
+pub struct Counts {
+    pub steps: u64,
+    pub batches: u64,
+    pub resent: u64,
+    pub replayed_duplicates: u64,
+    pub lost: u64,
+    pub refused_full: u64,
+    pub bytes_sent: u64,
+    pub bytes_first_send: u64,
+}
+
+struct Batcher {
+    car: String,
+    compress: bool,
+    size: usize,
+    steps: Vec<WireStep>,
+    lost_before: u64,
+    started: Option<Instant>,
+}
+
+impl Batcher {
+    fn take(&mut self) -> Option<(u64, u64, Vec<u8>)> {
+        if self.steps.is_empty() {
+            return None;
+        }
+        let batch = StepBatch {
+            car: self.car.clone(),
+            lost_before: std::mem::take(&mut self.lost_before),
+            steps: std::mem::take(&mut self.steps),
+        };
+        self.started = None;
+        let (first, last) = batch.range();
+        Some((
+            first,
+            last,
+            wire::encode(Kind::Steps, &batch, self.compress),
+        ))
+    }
+}
+
+fn spool_batch(
+    spool: &mut Spool,
+    counts: &mut Counts,
+    batch: Option<(u64, u64, Vec<u8>)>,
+) -> Result<()> {
+    let Some((first, last, payload)) = batch else {
+        return Ok(());
+    };
+    match spool.append(first, last, payload) {
+        Ok(()) => {
+            counts.batches += 1;
+            Ok(())
+        }
+        Err(e @ SpoolError::Full { .. }) => {
+            counts.refused_full += last - first + 1;
+            tracing::error!(first, last, "steps refused: {e}");
+            Ok(())
+        }
+        Err(e) => Err(e.into()),
+    }
+}
+
+/// Runs until SIGINT/SIGTERM.
+pub fn run(bus: &Bus, options: &Options) -> Result<()> {
+    let car = &options.car;
+    let mut spool = Spool::open(&options.spool_dir, options.uplink.spool_max_mib << 20)?;
+    let mut inbox = ActorInbox::new(car, &options.models_dir, &options.public_key)?;
+    let session = session::open(&options.zenoh)?;
+    let z = |what: &str, e: zenoh::Error| anyhow::anyhow!("zenoh: cannot {what}: {e}");
+    let steps_pub = session
+        .declare_publisher(keys::steps(car))
+        .wait()
+        .map_err(|e| z("declare the steps publisher", e))?;
+    let telemetry_pub = session
+        .declare_publisher(keys::telemetry(car))
+        .wait()
+        .map_err(|e| z("declare the telemetry publisher", e))?;
+    let acks = session
+        .declare_subscriber(keys::ack(car))
+        .wait()
+        .map_err(|e| z("subscribe acknowledgements", e))?;
+    let actors = session
+        .declare_subscriber(keys::actor(car))
+        .wait()
+        .map_err(|e| z("subscribe actors", e))?;
+
+    let steps: BusSubscriber<StepRecord> = bus.subscriber()?;
+    let telemetry: BusSubscriber<TelemetryEvent> = bus.subscriber()?;
+    let mut models: BusPublisher<ModelUpdate> = bus.publisher()?;
+    let waitset = bus.waitset()?;
+    let attach = |l| {
+        waitset
+            .attach_notification(l)
+            .map_err(|e| anyhow::anyhow!("cannot wait on a topic: {e:?}"))
+    };
+    let _guards = [attach(steps.listener())?, attach(telemetry.listener())?];
+    let resend_after = Duration::from_millis(options.uplink.resend_after_ms);
+    tracing::info!(
+        car = %car,
+        connect = ?options.zenoh.connect,
+        listen = ?options.zenoh.listen,
+        spool = %options.spool_dir.display(),
+        spooled_batches = spool.pending_len(),
+        next_step = spool.next_step(),
+        models = %options.models_dir.display(),
+        actor_version = inbox.version(),
+        "uplink ready"
+    );
+
+    let mut batcher = Batcher {
+        car: car.clone(),
+        compress: options.uplink.compress,
+        size: options.uplink.batch_steps,
+        steps: Vec::with_capacity(options.uplink.batch_steps),
+        lost_before: 0,
+        started: None,
+    };
+    let mut events: Vec<WireTelemetry> = Vec::new();
+    let mut counts = Counts::default();
+    let mut last_report = Instant::now();
+    let mut reported = Counts::default();
+    let mut acked: Option<u64> = None;
+
+    loop {
+        let wake = wait(&waitset, Duration::from_millis(50))?;
+        let stopping = wake == Wake::Terminate || bus.termination_requested();
+
+        steps.clear_events()?;
+        while let Some(sample) = steps.receive()? {
+            let r = sample.payload();
+            let expected = spool.next_step() + batcher.steps.len() as u64;
+            if r.step < expected {
+                // Replayed from the topic's history after a restart: already spooled.
+                counts.replayed_duplicates += 1;
+                continue;
+            }
+            if r.step > expected {
+                let lost = r.step - expected;
+                spool_batch(&mut spool, &mut counts, batcher.take())?;
+                tracing::warn!(
+                    lost,
+                    from = expected,
+                    "steps lost before reaching the uplink"
+                );
+                counts.lost += lost;
+                batcher.lost_before = lost;
+                // The spool's numbering moves on past the hole.
+                spool.skip_to(r.step);
+            }
+            batcher.steps.push(WireStep::from(r));
+            batcher.started.get_or_insert_with(Instant::now);
+            counts.steps += 1;
+            if batcher.steps.len() >= batcher.size {
+                spool_batch(&mut spool, &mut counts, batcher.take())?;
+            }
+        }
+        if batcher.started.is_some_and(|t| t.elapsed() >= FLUSH_AFTER) || stopping {
+            spool_batch(&mut spool, &mut counts, batcher.take())?;
+        }
+
+        telemetry.clear_events()?;
+        while let Some(sample) = telemetry.receive()? {
+            events.push(WireTelemetry::from(sample.payload()));
+        }
+        if !events.is_empty() {
+            let batch = TelemetryBatch {
+                car: car.clone(),
+                events: std::mem::take(&mut events),
+            };
+            let payload = wire::encode(Kind::Telemetry, &batch, false);
+            if let Err(e) = telemetry_pub.put(payload).wait() {
+                tracing::debug!("telemetry not sent: {e}");
+            }
+        }
+
+        while let Ok(Some(sample)) = acks.try_recv() {
+            match wire::decode::<Ack>(Kind::Ack, &sample.payload().to_bytes()) {
+                Ok(ack) if ack.car == *car => {
+                    spool.acknowledge(ack.through);
+                    acked = Some(acked.map_or(ack.through, |a: u64| a.max(ack.through)));
+                }
+                Ok(ack) => {
+                    tracing::warn!(car = %ack.car, "refused an acknowledgement for another car")
+                }
+                Err(e) => tracing::warn!(key = %keys::ack(car), "refused a message: {e}"),
+            }
+        }
+
+        let mut sent = 0;
+        for p in spool.pending_mut() {
+            if sent >= SENDS_PER_PASS {
+                break;
+            }
+            let due = p.sent.is_none_or(|t| t.elapsed() >= resend_after);
+            if !due {
+                continue;
+            }
+            if p.sent.is_some() {
+                counts.resent += 1;
+            } else {
+                counts.bytes_first_send += p.payload.len() as u64;
+            }
+            if let Err(e) = steps_pub.put(p.payload.clone()).wait() {
+                tracing::debug!("batch {}..={} not sent: {e}", p.first, p.last);
+            }
+            counts.bytes_sent += p.payload.len() as u64;
+            p.sent = Some(Instant::now());
+            sent += 1;
+        }
+
+        while let Ok(Some(sample)) = actors.try_recv() {
+            let payload = sample.payload().to_bytes();
+            match inbox.accept(&payload) {
+                Ok(accepted) => {
+                    let stamp = Stamp {
+                        seq: models.next_seq(),
+                        capture_ns: monotonic_ns(),
+                    };
+                    let path = accepted.path.display().to_string();
+                    models.publish(|m, _| {
+                        m.stamp = stamp;
+                        m.version = accepted.version;
+                        m.sha256 = accepted.sha256;
+                        m.set_path(&path);
+                    })?;
+                    tracing::info!(version = accepted.version, path = %path, "verified actor handed to the controller");
+                }
+                Err(e) => {
+                    tracing::warn!(key = %keys::actor(car), "refused an actor, keeping version {}: {e:#}", inbox.version())
+                }
+            }
+        }
+
+        if last_report.elapsed() >= REPORT_EVERY || stopping {
+            let dt = last_report.elapsed().as_secs_f64();
+            let new_steps = counts.steps - reported.steps;
+            let new_bytes = counts.bytes_first_send - reported.bytes_first_send;
+            tracing::info!(
+                steps = counts.steps,
+                acked_through = ?acked,
+                unacknowledged_batches = spool.pending_len(),
+                spool_bytes = spool.used(),
+                resent = counts.resent,
+                lost = counts.lost,
+                refused_full = counts.refused_full,
+                steps_key_bytes_per_s = (new_bytes as f64 / dt).round(),
+                bytes_per_step = new_bytes.checked_div(new_steps).unwrap_or(0),
+                "uplink"
+            );
+            reported = counts.clone();
+            last_report = Instant::now();
+        }
+        if stopping {
+            tracing::info!(
+                steps = counts.steps,
+                unacknowledged_batches = spool.pending_len(),
+                "termination requested: unacknowledged batches stay in the spool"
+            );
+            return Ok(());
+        }
+    }
+}
+
+/// The models folder and public key of `options`, resolved against the config file.
+pub fn resolve_paths(config: &fastrlap_core::config::Config) -> (PathBuf, PathBuf, PathBuf) {
+    let u = &config.uplink;
+    (
+        config.resolve(&u.spool_dir),
+        config.resolve(&u.models_dir),
+        config.resolve(&u.public_key),
+    )
+}
+
+/// Context for errors about the public key, which a new user most often lacks.
+pub fn key_hint(path: &std::path::Path) -> String {
+    format!(
+        "the trainer's public key {} is needed to verify actors: run `fastrlap-trainer keygen` \
+         on the trainer's machine and copy its .pub file here (or pass --public-key)",
+        path.display()
+    )
+}

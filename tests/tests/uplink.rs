@@ -1,0 +1,345 @@
+//! The link with real processes on loopback: sensors (simulator), encoder, controller,
+//! uplink and `fastrlap-trainer serve`, zenoh between them.
+
+use std::process::Child;
+use std::time::{Duration, Instant};
+
+use fastrlap_core::bus::{Bus, BusSubscriber};
+use fastrlap_core::messages::{StepRecord, TelemetryEvent, TelemetryKind};
+use fastrlap_e2e::{LinkedCar, StatusWatch, root, stop};
+use fastrlap_link::keys;
+use fastrlap_link::signing::{ActorSigner, generate};
+use fastrlap_link::wire::{self, ActorRelease, Kind, StepBatch, WireStep};
+use zenoh::Wait;
+
+fn track() -> String {
+    root()
+        .join("tracks/outdoor-d.toml")
+        .to_str()
+        .unwrap()
+        .to_string()
+}
+
+const CHECKPOINTS: [[f32; 2]; 6] = [
+    [0.0, 0.0],
+    [9.7, 1.9],
+    [16.4, 8.8],
+    [10.4, 15.7],
+    [0.8, 14.1],
+    [-5.7, 7.0],
+];
+
+/// What the test sees on the car's bus.
+struct Watch {
+    _bus: Bus,
+    steps: BusSubscriber<StepRecord>,
+    telemetry: BusSubscriber<TelemetryEvent>,
+    last_step: Option<u64>,
+    step_count: u64,
+    events: Vec<TelemetryEvent>,
+}
+
+impl Watch {
+    fn new(l: &LinkedCar) -> Watch {
+        let bus = l.car.bus("test-watch");
+        Watch {
+            steps: bus.subscriber_with_buffer(256).unwrap(),
+            telemetry: bus.subscriber_with_buffer(256).unwrap(),
+            _bus: bus,
+            last_step: None,
+            step_count: 0,
+            events: Vec::new(),
+        }
+    }
+
+    fn drain(&mut self) {
+        while let Some(s) = self.steps.receive().unwrap() {
+            let step = s.payload().step;
+            if self.last_step.is_none_or(|l| step > l) {
+                self.last_step = Some(step);
+                self.step_count += 1;
+            }
+        }
+        while let Some(e) = self.telemetry.receive().unwrap() {
+            self.events.push(*e.payload());
+        }
+    }
+
+    fn loaded_versions(&self) -> Vec<i64> {
+        self.events
+            .iter()
+            .filter(|e| e.telemetry_kind() == Some(TelemetryKind::ModelLoaded))
+            .map(|e| e.index)
+            .collect()
+    }
+}
+
+/// Waits while watching, draining the bus.
+fn watch_for(w: &mut Watch, timeout: Duration, what: &str, mut ok: impl FnMut(&Watch) -> bool) {
+    let start = Instant::now();
+    loop {
+        w.drain();
+        if ok(w) {
+            return;
+        }
+        assert!(start.elapsed() < timeout, "timed out waiting for {what}");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+fn alive(child: &mut Child, name: &str) {
+    assert!(
+        child.try_wait().unwrap().is_none(),
+        "{name} exited: {:?}",
+        child.try_wait()
+    );
+}
+
+/// The car and its services, started in the order a car boots.
+fn start_car(l: &LinkedCar) -> (Child, Child, Child) {
+    let actor = l.car.goal_seeking_actor(-0.35, 3.0, 0);
+    let cp = l.car.checkpoints(&CHECKPOINTS);
+    let encoder = l.spawn_logged("fastrlap-encoder", &[], &[]);
+    let controller = l.spawn_logged(
+        "fastrlap-controller",
+        &[],
+        &[
+            "--actor",
+            actor.to_str().unwrap(),
+            "--checkpoints",
+            cp.to_str().unwrap(),
+        ],
+    );
+    let uplink = l.uplink();
+    (encoder, controller, uplink)
+}
+
+/// After the car stops: the trainer has every step the controller published, once.
+fn every_step_arrived_once(l: &LinkedCar, w: &mut Watch, status: &mut StatusWatch) {
+    std::thread::sleep(Duration::from_millis(500));
+    w.drain();
+    let last = w.last_step.expect("the controller published steps");
+    let s = status.wait_for(Duration::from_secs(60), "every step at the trainer", |s| {
+        s.cars[0].through == Some(last)
+    });
+    let car = &s.cars[0];
+    assert_eq!(car.lost, 0, "{car:?}");
+    assert_eq!(car.steps, last + 1, "{car:?}");
+    let mut stored = l.stored_steps();
+    let n = stored.len();
+    stored.sort_unstable();
+    stored.dedup();
+    assert_eq!(stored.len(), n, "a step was stored twice");
+    assert_eq!(
+        stored,
+        (0..=last).collect::<Vec<_>>(),
+        "0 lost, 0 duplicated"
+    );
+}
+
+fn release(signer: &ActorSigner, car: &str, version: u64, onnx: &[u8]) -> ActorRelease {
+    let (signature, sha256) = signer.sign(car, version, onnx);
+    ActorRelease {
+        car: car.into(),
+        version,
+        sha256,
+        signature: signature.to_vec(),
+        onnx: onnx.to_vec(),
+    }
+}
+
+#[test]
+fn the_trainer_gets_every_step_and_the_car_drives_its_signed_actors() {
+    let l = LinkedCar::new("link");
+    let name = l.car.name.clone();
+    let demo = l.car.path("demo");
+    l.car.fastrlap(
+        &["demo"],
+        &["--track", &track(), "--out", demo.to_str().unwrap()],
+    );
+    let cp = l.car.checkpoints(&CHECKPOINTS);
+    let mut trainer = l.trainer(&[
+        "--demo",
+        demo.join("demo.mcap").to_str().unwrap(),
+        "--checkpoints",
+        cp.to_str().unwrap(),
+    ]);
+    let mut w = Watch::new(&l);
+    let (mut encoder, mut controller, mut uplink) = start_car(&l);
+    let mut sensors = l.spawn_logged("fastrlap-sensors", &[], &["--track", &track()]);
+    let session = l.session();
+    let mut status = StatusWatch::new(&session);
+
+    // The trainer learns and its actors reach the controller.
+    watch_for(&mut w, Duration::from_secs(240), "a trained actor", |w| {
+        w.loaded_versions().iter().any(|&v| v >= 1)
+    });
+    assert!(l.log("fastrlap-trainer").contains("demo buffer"));
+
+    // Garbage and forged actors on every key: refused, logged, nobody falls over.
+    let put = |key: String, payload: Vec<u8>| session.put(key, payload).wait().unwrap();
+    let good = wire::encode(
+        Kind::Steps,
+        &StepBatch {
+            car: name.clone(),
+            lost_before: 0,
+            steps: vec![WireStep {
+                step: 1_000_000,
+                episode: 0,
+                frame_seq: 0,
+                capture_ns: 0,
+                sensor_time_ns: 0,
+                actor_version: 0,
+                features: vec![0.0; 1568],
+                proprio: vec![0.0; 14],
+                action: [0.0; 2],
+                reward: 0.0,
+                flags: 0,
+                checkpoint: 0,
+            }],
+        },
+        false,
+    );
+    let mut wrong_version = good.clone();
+    wrong_version[4] = 99;
+    for key in [
+        keys::steps(&name),
+        keys::telemetry(&name),
+        keys::ack(&name),
+        keys::actor(&name),
+    ] {
+        put(key.clone(), b"\x00\x01random bytes\xff".to_vec());
+        put(key.clone(), good[..good.len() / 2].to_vec());
+        put(key, wrong_version.clone());
+    }
+    let onnx = std::fs::read(l.car.goal_seeking_actor(0.0, 1.0, 7)).unwrap();
+    let keys_dir = l.car.path("other-keys");
+    let (other_key, _) = generate(&keys_dir, "other").unwrap();
+    let other = ActorSigner::load(&other_key).unwrap();
+    let ours = ActorSigner::load(&l.car.path("keys/actor.key")).unwrap();
+    let forged = 1_000_000;
+    let mut flipped = release(&ours, &name, forged, &onnx);
+    let mid = flipped.onnx.len() / 2;
+    flipped.onnx[mid] ^= 1;
+    let mut unsigned = release(&ours, &name, forged, &onnx);
+    unsigned.signature.clear();
+    for r in [flipped, unsigned, release(&other, &name, forged, &onnx)] {
+        put(keys::actor(&name), wire::encode(Kind::Actor, &r, false));
+    }
+    let loaded_before = w.loaded_versions().len();
+    watch_for(
+        &mut w,
+        Duration::from_secs(60),
+        "another genuine actor",
+        |w| w.loaded_versions().len() > loaded_before,
+    );
+    for (child, n) in [
+        (&mut trainer, "trainer"),
+        (&mut encoder, "encoder"),
+        (&mut controller, "controller"),
+        (&mut uplink, "uplink"),
+        (&mut sensors, "sensors"),
+    ] {
+        alive(child, n);
+    }
+    assert!(
+        !w.loaded_versions().contains(&(forged as i64)),
+        "a forged actor was loaded"
+    );
+    let uplink_log = l.log("fastrlap-uplink");
+    let refused_actors = uplink_log.matches("refused an actor").count();
+    assert!(
+        refused_actors >= 6,
+        "{refused_actors} actors refused:\n{uplink_log}"
+    );
+    assert!(
+        uplink_log.contains("the signature does not verify"),
+        "{uplink_log}"
+    );
+    assert!(uplink_log.contains("unsigned"), "{uplink_log}");
+    assert!(uplink_log.contains("SHA-256"), "{uplink_log}");
+    assert!(
+        uplink_log.contains("refused a message"),
+        "ack garbage: {uplink_log}"
+    );
+    let trainer_log = l.log("fastrlap-trainer");
+    assert!(
+        trainer_log.matches("refused a message").count() >= 6,
+        "{trainer_log}"
+    );
+    let models: Vec<String> = std::fs::read_dir(l.car.path("models").join(&name))
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    assert!(
+        !models.iter().any(|m| m.contains(&forged.to_string())),
+        "{models:?}"
+    );
+
+    stop(sensors, "sensors");
+    every_step_arrived_once(&l, &mut w, &mut status);
+    stop(uplink, "uplink");
+    stop(controller, "controller");
+    stop(encoder, "encoder");
+    stop(trainer, "trainer");
+}
+
+#[test]
+fn a_dropped_link_and_a_crashed_uplink_lose_nothing() {
+    let l = LinkedCar::new("drop");
+    let mut trainer = l.trainer(&["--updates-per-step", "0.2"]);
+    let mut w = Watch::new(&l);
+    let (encoder, controller, mut uplink) = start_car(&l);
+    let sensors = l.spawn_logged("fastrlap-sensors", &[], &["--track", &track()]);
+    let session = l.session();
+    let mut status = StatusWatch::new(&session);
+    status.wait_for(Duration::from_secs(90), "steps at the trainer", |s| {
+        s.cars[0].through.is_some_and(|t| t >= 50)
+    });
+
+    // kill -9 the uplink mid-run; its successor replays the spool and the topic's history.
+    uplink.kill().unwrap();
+    uplink.wait().unwrap();
+    std::thread::sleep(Duration::from_secs(2));
+    let mut uplink = l.uplink();
+    w.drain();
+    let before = w.last_step.unwrap();
+    status.wait_for(Duration::from_secs(60), "steps after the crash", |s| {
+        s.cars[0].through.is_some_and(|t| t > before + 20)
+    });
+
+    // The trainer goes away for 20 s while the car keeps driving.
+    trainer.kill().unwrap();
+    trainer.wait().unwrap();
+    let down = Instant::now();
+    while down.elapsed() < Duration::from_secs(20) {
+        w.drain();
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let during = w.step_count;
+    alive(&mut uplink, "uplink");
+    let trainer = l.trainer(&["--updates-per-step", "0.2"]);
+    w.drain();
+    let after_restart = w.last_step.unwrap();
+    assert!(
+        during > 0 && after_restart > before + 150,
+        "the car kept driving"
+    );
+    status.wait_for(Duration::from_secs(60), "the backlog at the trainer", |s| {
+        s.cars[0].through.is_some_and(|t| t >= after_restart)
+    });
+    stop(sensors, "sensors");
+    every_step_arrived_once(&l, &mut w, &mut status);
+    let log = l.log("fastrlap-uplink");
+    let ready: Vec<&str> = log.lines().filter(|l| l.contains("uplink ready")).collect();
+    assert_eq!(ready.len(), 2, "{log}");
+    assert!(
+        !ready[1].contains("next_step=0 "),
+        "the restarted uplink continued from its spool: {}",
+        ready[1]
+    );
+    stop(uplink, "uplink");
+    stop(controller, "controller");
+    stop(encoder, "encoder");
+    stop(trainer, "trainer");
+}

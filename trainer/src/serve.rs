@@ -1,0 +1,356 @@
+//! `fastrlap-trainer serve`: the long-running trainer. Receives step batches from one or
+//! more cars over zenoh, stores and acknowledges them, trains continuously (the paper's
+//! asynchronous set-up: the cars never wait for it), and every few seconds signs the
+//! current actor and sends it to each car.
+
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result};
+use candle_core::Device;
+use fastrlap_core::config::ZenohConfig;
+use fastrlap_core::messages::TelemetryKind;
+use fastrlap_link::signing::ActorSigner;
+use fastrlap_link::wire::{
+    self, Ack, ActorRelease, Kind, StepBatch, TelemetryBatch, TrainerStatus, WireStep,
+};
+use fastrlap_link::{keys, session};
+use rand::SeedableRng;
+use zenoh::Wait;
+
+use crate::agent::{Agent, AgentConfig};
+use crate::replay::{Replay, Step, TransitionBuilder, sample_mixed};
+use crate::store::CarStore;
+
+pub struct ServeOptions {
+    pub cars: Vec<String>,
+    pub zenoh: ZenohConfig,
+    pub data_dir: PathBuf,
+    pub signing_key: PathBuf,
+    pub publish_every: Duration,
+    /// Steps received (from all cars) before the first update.
+    pub start_training: usize,
+    /// At most this many updates per online transition received (`None`: as fast as it
+    /// can). With a lockstep simulator this keeps the run's ratio fixed on any machine.
+    pub updates_per_step: Option<f64>,
+    pub replay_capacity: usize,
+    pub demo: Option<Replay>,
+    pub agent: AgentConfig,
+    pub seed: u64,
+}
+
+const STATUS_EVERY: Duration = Duration::from_secs(1);
+const CHECKPOINT_EVERY: Duration = Duration::from_secs(60);
+const REPORT_EVERY: Duration = Duration::from_secs(10);
+
+fn to_step(s: WireStep) -> Step {
+    let mut proprio = [0.0; fastrlap_core::messages::PROPRIO_DIM];
+    proprio.copy_from_slice(&s.proprio);
+    Step {
+        step: s.step,
+        features: s.features,
+        proprio,
+        action: s.action,
+        reward: s.reward,
+        flags: s.flags,
+    }
+}
+
+/// One car's end at the trainer.
+struct CarLink {
+    name: String,
+    store: CarStore,
+    builder: TransitionBuilder,
+    steps: zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>,
+    telemetry:
+        zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>,
+    ack: zenoh::pubsub::Publisher<'static>,
+    actor: zenoh::pubsub::Publisher<'static>,
+    laps: u32,
+}
+
+/// Logs refused payloads without letting a flood of garbage flood the log.
+#[derive(Default)]
+struct Refusals {
+    count: u64,
+}
+
+impl Refusals {
+    fn refuse(&mut self, key: &str, why: &dyn std::fmt::Display) {
+        self.count += 1;
+        if self.count <= 20 || self.count.is_power_of_two() {
+            tracing::warn!(key, refused = self.count, "refused a message: {why}");
+        }
+    }
+}
+
+fn version_file(options: &ServeOptions) -> PathBuf {
+    options.data_dir.join("actor_version")
+}
+
+/// Runs until SIGINT/SIGTERM, then saves a checkpoint.
+pub fn serve(options: ServeOptions) -> Result<()> {
+    let signer = ActorSigner::load(&options.signing_key).with_context(|| {
+        format!(
+            "actors are signed with {}: create it with `fastrlap-trainer keygen`",
+            options.signing_key.display()
+        )
+    })?;
+    std::fs::create_dir_all(&options.data_dir).with_context(|| {
+        format!(
+            "cannot create the data folder {}",
+            options.data_dir.display()
+        )
+    })?;
+    let device = Device::Cpu;
+    let checkpoint_dir = options.data_dir.join("checkpoint");
+    let mut agent = if checkpoint_dir.join("checkpoint.json").exists() {
+        let a = crate::checkpoint::load(&checkpoint_dir, &device)?;
+        tracing::info!(updates = a.updates, dir = %checkpoint_dir.display(), "resumed from the checkpoint");
+        a
+    } else {
+        Agent::new(options.agent.clone(), options.seed, &device)?
+    };
+    let mut version: u64 = std::fs::read_to_string(version_file(&options))
+        .ok()
+        .and_then(|t| t.trim().parse().ok())
+        .unwrap_or(0);
+
+    // Terminates cleanly on SIGINT/SIGTERM (installs the handlers).
+    let stop = iceoryx2_bb_posix::signal::SignalHandler::termination_requested;
+    let _ = stop();
+
+    let session = session::open(&options.zenoh)?;
+    let z = |what: String, e: zenoh::Error| anyhow::anyhow!("zenoh: cannot {what}: {e}");
+    let mut online = Replay::new(options.replay_capacity);
+    let mut cars = Vec::new();
+    for name in &options.cars {
+        let (store, stored) = CarStore::open(&options.data_dir, name)?;
+        let mut builder = TransitionBuilder::default();
+        let n = stored.len();
+        for s in stored {
+            if let Some(t) = builder.push(to_step(s)) {
+                online.push(&t);
+            }
+        }
+        if n > 0 {
+            tracing::info!(car = %name, steps = n, through = ?store.through(), "steps from before loaded");
+        }
+        cars.push(CarLink {
+            steps: session
+                .declare_subscriber(keys::steps(name))
+                .wait()
+                .map_err(|e| z(format!("subscribe {}", keys::steps(name)), e))?,
+            telemetry: session
+                .declare_subscriber(keys::telemetry(name))
+                .wait()
+                .map_err(|e| z(format!("subscribe {}", keys::telemetry(name)), e))?,
+            ack: session
+                .declare_publisher(keys::ack(name))
+                .wait()
+                .map_err(|e| z(format!("publish {}", keys::ack(name)), e))?,
+            actor: session
+                .declare_publisher(keys::actor(name))
+                .wait()
+                .map_err(|e| z(format!("publish {}", keys::actor(name)), e))?,
+            name: name.clone(),
+            store,
+            builder,
+            laps: 0,
+        });
+    }
+    let status_pub = session
+        .declare_publisher(keys::TRAINER_STATUS)
+        .wait()
+        .map_err(|e| z("publish the status".into(), e))?;
+    tracing::info!(
+        cars = ?options.cars,
+        listen = ?options.zenoh.listen,
+        connect = ?options.zenoh.connect,
+        demo_transitions = options.demo.as_ref().map_or(0, Replay::len),
+        online_transitions = online.len(),
+        updates = agent.updates,
+        actor_version = version,
+        data = %options.data_dir.display(),
+        "trainer serving"
+    );
+    if options.demo.is_none() {
+        tracing::warn!("no demo lap: every batch is online data (the paper's no-demo ablation)");
+    }
+
+    let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(options.seed ^ 0x5e4e);
+    let mut refusals = Refusals::default();
+    let mut received_transitions = 0u64;
+    let mut last_status = Instant::now();
+    let mut last_publish = Instant::now();
+    let mut last_checkpoint = Instant::now();
+    let mut last_report = Instant::now();
+    let mut published_updates = agent.updates;
+    let mut updates_at_start = agent.updates;
+    let mut transitions_at_start = online.len() as u64;
+    let started = Instant::now();
+
+    loop {
+        if stop() {
+            tracing::info!("termination requested: saving a checkpoint");
+            crate::checkpoint::save(&agent, &checkpoint_dir)?;
+            return Ok(());
+        }
+        let mut got_any = false;
+        for car in &mut cars {
+            while let Ok(Some(sample)) = car.steps.try_recv() {
+                got_any = true;
+                let payload = sample.payload().to_bytes();
+                let key = keys::steps(&car.name);
+                let batch = match wire::decode::<StepBatch>(Kind::Steps, &payload)
+                    .and_then(|b| b.validate().map(|()| b))
+                {
+                    Ok(b) if b.car == car.name => b,
+                    Ok(b) => {
+                        refusals.refuse(&key, &format!("a batch of car {:?}", b.car));
+                        continue;
+                    }
+                    Err(e) => {
+                        refusals.refuse(&key, &e);
+                        continue;
+                    }
+                };
+                let ingested = car.store.ingest(batch, payload.len())?;
+                for s in ingested.ready {
+                    if let Some(t) = car.builder.push(to_step(s)) {
+                        online.push(&t);
+                        received_transitions += 1;
+                    }
+                }
+                if let Some(through) = car.store.through() {
+                    let ack = Ack {
+                        car: car.name.clone(),
+                        through,
+                    };
+                    let _ = car.ack.put(wire::encode(Kind::Ack, &ack, false)).wait();
+                }
+            }
+            while let Ok(Some(sample)) = car.telemetry.try_recv() {
+                let key = keys::telemetry(&car.name);
+                match wire::decode::<TelemetryBatch>(Kind::Telemetry, &sample.payload().to_bytes())
+                {
+                    Ok(b) => {
+                        for e in b.events {
+                            if e.kind == TelemetryKind::LapCompleted as u32 {
+                                car.laps += 1;
+                                tracing::info!(car = %car.name, lap = e.index, lap_s = e.value, "lap completed");
+                            }
+                        }
+                    }
+                    Err(e) => refusals.refuse(&key, &e),
+                }
+            }
+        }
+
+        let received: u64 = cars.iter().map(|c| c.store.status().steps).sum();
+        let training = received >= options.start_training as u64 && !online.is_empty();
+        let allowed = match options.updates_per_step {
+            Some(r) => {
+                let online_new =
+                    online.len() as u64 - transitions_at_start.min(online.len() as u64);
+                ((online_new as f64) * r) as u64 > agent.updates - updates_at_start
+            }
+            None => true,
+        };
+        if training && allowed {
+            let batch = sample_mixed(
+                &online,
+                options.demo.as_ref(),
+                agent.config.batch_size,
+                &mut rng,
+            );
+            agent.update(&batch)?;
+        } else if !got_any {
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        if !training {
+            // The ratio counts from the first update.
+            updates_at_start = agent.updates;
+            transitions_at_start = online.len() as u64;
+        }
+
+        if last_publish.elapsed() >= options.publish_every && agent.updates > published_updates {
+            version += 1;
+            let onnx = crate::export_actor(&agent, version, "online RLPD")?;
+            for car in &cars {
+                let (signature, sha256) = signer.sign(&car.name, version, &onnx);
+                let release = ActorRelease {
+                    car: car.name.clone(),
+                    version,
+                    sha256,
+                    signature: signature.to_vec(),
+                    onnx: onnx.clone(),
+                };
+                if let Err(e) = car
+                    .actor
+                    .put(wire::encode(Kind::Actor, &release, true))
+                    .wait()
+                {
+                    tracing::warn!(car = %car.name, "actor not sent: {e}");
+                }
+            }
+            std::fs::write(version_file(&options), format!("{version}\n"))?;
+            tracing::debug!(version, updates = agent.updates, "signed actor sent");
+            published_updates = agent.updates;
+            last_publish = Instant::now();
+        }
+
+        if last_status.elapsed() >= STATUS_EVERY {
+            let status = TrainerStatus {
+                updates: agent.updates,
+                actor_version: version,
+                refused: refusals.count,
+                cars: cars.iter().map(|c| c.store.status()).collect(),
+            };
+            let _ = status_pub
+                .put(wire::encode(Kind::Status, &status, false))
+                .wait();
+            for car in &cars {
+                if let Some(through) = car.store.through() {
+                    let ack = Ack {
+                        car: car.name.clone(),
+                        through,
+                    };
+                    let _ = car.ack.put(wire::encode(Kind::Ack, &ack, false)).wait();
+                }
+            }
+            last_status = Instant::now();
+        }
+        if last_report.elapsed() >= REPORT_EVERY {
+            for car in &cars {
+                let s = car.store.status();
+                tracing::info!(
+                    car = %car.name,
+                    steps = s.steps,
+                    through = ?s.through,
+                    duplicates = s.duplicates,
+                    lost = s.lost,
+                    laps = car.laps,
+                    "received"
+                );
+            }
+            tracing::info!(
+                updates = agent.updates,
+                updates_per_s = ((agent.updates - updates_at_start) as f64
+                    / started.elapsed().as_secs_f64().max(1e-9))
+                .round(),
+                online_transitions = online.len(),
+                new_transitions = received_transitions,
+                actor_version = version,
+                temperature = agent.temperature().unwrap_or(f32::NAN),
+                refused = refusals.count,
+                "training"
+            );
+            last_report = Instant::now();
+        }
+        if last_checkpoint.elapsed() >= CHECKPOINT_EVERY && agent.updates > 0 {
+            crate::checkpoint::save(&agent, &checkpoint_dir)?;
+            last_checkpoint = Instant::now();
+        }
+    }
+}
