@@ -18,7 +18,8 @@ use iceoryx2::sample::Sample;
 use iceoryx2::waitset::WaitSetRunResult;
 
 use crate::messages::{
-    CameraFrame, Command, Features, ModelUpdate, SimTruth, StepRecord, TelemetryEvent, VehicleState,
+    CameraFrame, Command, Features, ModelUpdate, SimTruth, StepRecord, TelemetryEvent,
+    TrainerProgress, VehicleState,
 };
 
 /// The iceoryx2 service flavour used everywhere: inter-process, single-threaded ports.
@@ -126,6 +127,7 @@ topic!(StepRecord, "steps", history 256, buffer 256, max_buffer 256);
 topic!(TelemetryEvent, "telemetry", history 16, buffer 256, max_buffer 256, publishers 8);
 topic!(SimTruth, "truth", history 1, buffer 16, max_buffer 256);
 topic!(ModelUpdate, "model", history 1, buffer 4, max_buffer 4);
+topic!(TrainerProgress, "trainer", history 1, buffer 4, max_buffer 16);
 
 /// Checks a car name for use in service names and zenoh keys.
 pub fn validate_car_name(car: &str) -> Result<(), BusError> {

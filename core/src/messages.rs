@@ -339,6 +339,22 @@ pub struct SimTruth {
     pub collisions: u32,
 }
 
+/// The trainer's progress with this car, relayed from zenoh by the uplink: what a
+/// lockstep simulation waits on to keep a fixed number of updates per control step.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, PlacementDefault)]
+#[type_name("fastrlap::TrainerProgress/1")]
+pub struct TrainerProgress {
+    pub stamp: Stamp,
+    pub updates: u64,
+    pub actor_version: u64,
+    /// Steps of this car the trainer has stored (every step below this count).
+    pub steps_through: u64,
+    /// 1 when the trainer has done every update it owes for the steps it has.
+    pub caught_up: u32,
+    pub _pad: u32,
+}
+
 /// Bytes of a model path in a [`ModelUpdate`].
 pub const MODEL_PATH: usize = 256;
 

@@ -274,6 +274,9 @@ pub struct CarStatus {
     pub steps: u64,
     /// Every step up to this one is stored (the acknowledgement).
     pub through: Option<u64>,
+    /// The trainer has done every update it owes for the steps it has (always, unless it
+    /// keeps a fixed number of updates per step).
+    pub caught_up: bool,
     /// Steps that arrived again and were dropped.
     pub duplicates: u64,
     /// Steps the car declared lost (never reached its uplink).

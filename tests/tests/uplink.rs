@@ -343,3 +343,94 @@ fn a_dropped_link_and_a_crashed_uplink_lose_nothing() {
     stop(encoder, "encoder");
     stop(trainer, "trainer");
 }
+
+#[test]
+fn a_lockstep_run_waits_for_the_trainer_and_keeps_its_updates_per_step() {
+    let l = LinkedCar::new("pace");
+    let ratio = 0.25;
+    let trainer = l.trainer(&["--updates-per-step", &ratio.to_string()]);
+    let actor = l.car.goal_seeking_actor(-0.35, 3.0, 0);
+    let cp = l.car.checkpoints(&CHECKPOINTS);
+    let encoder = l.spawn_logged("fastrlap-encoder", &[], &["--lockstep"]);
+    let controller = l.spawn_logged(
+        "fastrlap-controller",
+        &[],
+        &[
+            "--lockstep",
+            "--actor",
+            actor.to_str().unwrap(),
+            "--checkpoints",
+            cp.to_str().unwrap(),
+        ],
+    );
+    let uplink = l.uplink();
+    let bus = l.car.bus("test-watch");
+    let start = Instant::now();
+    while bus
+        .subscriber_count::<fastrlap_core::messages::Features>()
+        .unwrap()
+        == 0
+        || bus
+            .subscriber_count::<fastrlap_core::messages::CameraFrame>()
+            .unwrap()
+            == 0
+        || bus.subscriber_count::<StepRecord>().unwrap() == 0
+    {
+        assert!(
+            start.elapsed() < Duration::from_secs(60),
+            "services did not start"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let session = l.session();
+    let mut status = StatusWatch::new(&session);
+    status.wait_for(Duration::from_secs(60), "the trainer", |_| true);
+    let mut sensors = l.spawn_logged(
+        "fastrlap-sensors",
+        &[],
+        &[
+            "--track",
+            &track(),
+            "--lockstep",
+            "--wait-for-trainer",
+            "--duration",
+            "30",
+        ],
+    );
+    // Lockstep alone runs these 300 steps in a second or two; waiting for the trainer,
+    // the run goes at the trainer's pace.
+    let mut at_end = None;
+    let run = Instant::now();
+    while at_end.is_none() {
+        let s = status.wait_for(Duration::from_secs(60), "status while driving", |_| true);
+        if sensors.try_wait().unwrap().is_some() {
+            at_end = Some(s);
+        }
+        assert!(
+            run.elapsed() < Duration::from_secs(400),
+            "the paced run did not end"
+        );
+    }
+    assert!(sensors.wait().unwrap().success(), "sensors failed");
+    let at_end = at_end.unwrap();
+    let steps = at_end.cars[0].through.map_or(0, |t| t + 1);
+    let owed = ((steps.saturating_sub(40)) as f64 * ratio).floor() as u64;
+    let slack = (2.0 * 10.0 * ratio) as u64 + 2;
+    assert!(steps >= 250, "{at_end:?}");
+    assert!(
+        at_end.updates + slack >= owed,
+        "the simulator ran ahead of the trainer: {} updates for {steps} steps (owed {owed})",
+        at_end.updates
+    );
+    // And the trainer keeps to the ratio: no more updates than owed.
+    let settled = status.wait_for(Duration::from_secs(60), "the last updates", |s| {
+        s.cars[0].caught_up && s.cars[0].through >= at_end.cars[0].through
+    });
+    let steps = settled.cars[0].through.map_or(0, |t| t + 1);
+    let owed = ((steps.saturating_sub(40)) as f64 * ratio).floor() as u64;
+    assert!(settled.updates <= owed, "{settled:?}, owed {owed}");
+    stop(uplink, "uplink");
+    stop(controller, "controller");
+    stop(encoder, "encoder");
+    stop(trainer, "trainer");
+}

@@ -12,7 +12,7 @@ use fastrlap_core::config::ZenohConfig;
 use fastrlap_core::messages::TelemetryKind;
 use fastrlap_link::signing::ActorSigner;
 use fastrlap_link::wire::{
-    self, Ack, ActorRelease, Kind, StepBatch, TelemetryBatch, TrainerStatus, WireStep,
+    self, Ack, ActorRelease, CarStatus, Kind, StepBatch, TelemetryBatch, TrainerStatus, WireStep,
 };
 use fastrlap_link::{keys, session};
 use rand::SeedableRng;
@@ -30,8 +30,9 @@ pub struct ServeOptions {
     pub publish_every: Duration,
     /// Steps received (from all cars) before the first update.
     pub start_training: usize,
-    /// At most this many updates per online transition received (`None`: as fast as it
-    /// can). With a lockstep simulator this keeps the run's ratio fixed on any machine.
+    /// At most this many updates per step received after `start_training` (`None`: as
+    /// fast as it can). With a lockstep simulator waiting on the status
+    /// (`fastrlap-sensors --wait-for-trainer`) the run keeps this ratio on any machine.
     pub updates_per_step: Option<f64>,
     pub replay_capacity: usize,
     pub demo: Option<Replay>,
@@ -40,6 +41,8 @@ pub struct ServeOptions {
 }
 
 const STATUS_EVERY: Duration = Duration::from_secs(1);
+/// With a fixed ratio a lockstep simulator waits on the status: send it promptly.
+const PACED_STATUS_EVERY: Duration = Duration::from_millis(20);
 const CHECKPOINT_EVERY: Duration = Duration::from_secs(60);
 const REPORT_EVERY: Duration = Duration::from_secs(10);
 
@@ -187,8 +190,8 @@ pub fn serve(options: ServeOptions) -> Result<()> {
     let mut last_report = Instant::now();
     let mut published_updates = agent.updates;
     let mut updates_at_start = agent.updates;
-    let mut transitions_at_start = online.len() as u64;
     let started = Instant::now();
+    let mut status_sent = None;
 
     loop {
         if stop() {
@@ -249,15 +252,13 @@ pub fn serve(options: ServeOptions) -> Result<()> {
 
         let received: u64 = cars.iter().map(|c| c.store.status().steps).sum();
         let training = received >= options.start_training as u64 && !online.is_empty();
-        let allowed = match options.updates_per_step {
-            Some(r) => {
-                let online_new =
-                    online.len() as u64 - transitions_at_start.min(online.len() as u64);
-                ((online_new as f64) * r) as u64 > agent.updates - updates_at_start
-            }
-            None => true,
-        };
-        if training && allowed {
+        // Updates owed for the steps so far, with a fixed ratio.
+        let owed = options.updates_per_step.map(|r| {
+            let steps = received.saturating_sub(options.start_training as u64);
+            (steps as f64 * r).floor() as u64
+        });
+        let owes = |updates: u64, from: u64| owed.is_some_and(|o| updates - from < o);
+        if training && (owed.is_none() || owes(agent.updates, updates_at_start)) {
             let batch = sample_mixed(
                 &online,
                 options.demo.as_ref(),
@@ -271,7 +272,6 @@ pub fn serve(options: ServeOptions) -> Result<()> {
         if !training {
             // The ratio counts from the first update.
             updates_at_start = agent.updates;
-            transitions_at_start = online.len() as u64;
         }
 
         if last_publish.elapsed() >= options.publish_every && agent.updates > published_updates {
@@ -300,12 +300,25 @@ pub fn serve(options: ServeOptions) -> Result<()> {
             last_publish = Instant::now();
         }
 
-        if last_status.elapsed() >= STATUS_EVERY {
+        let caught_up = !(training && owes(agent.updates, updates_at_start));
+        let through_sum: u64 = cars.iter().filter_map(|c| c.store.through()).sum();
+        let state = (agent.updates, through_sum, caught_up);
+        let paced_due = options.updates_per_step.is_some()
+            && last_status.elapsed() >= PACED_STATUS_EVERY
+            && status_sent != Some(state);
+        if last_status.elapsed() >= STATUS_EVERY || paced_due {
+            status_sent = Some(state);
             let status = TrainerStatus {
                 updates: agent.updates,
                 actor_version: version,
                 refused: refusals.count,
-                cars: cars.iter().map(|c| c.store.status()).collect(),
+                cars: cars
+                    .iter()
+                    .map(|c| CarStatus {
+                        caught_up,
+                        ..c.store.status()
+                    })
+                    .collect(),
             };
             let _ = status_pub
                 .put(wire::encode(Kind::Status, &status, false))

@@ -161,6 +161,7 @@ impl CarStore {
             car: self.car.clone(),
             steps: self.steps,
             through: self.through,
+            caught_up: true,
             duplicates: self.duplicates,
             lost: self.lost,
             bytes: self.bytes,

@@ -13,7 +13,7 @@ use fastrlap_core::clock::monotonic_ns;
 use fastrlap_core::config::{Backend, CarConfig, Config, SensorsConfig};
 use fastrlap_core::messages::{
     CameraFrame, Command, DriveMode, FRAME_SIZE, SimTruth, Stamp, TelemetryEvent, TelemetryKind,
-    VehicleState,
+    TrainerProgress, VehicleState,
 };
 use fastrlap_sim::{CarInput, Drive, DriverKind, Scene, ScriptedDriver, Sim, SimParams, Track};
 
@@ -40,6 +40,10 @@ pub struct Options {
     pub laps: Option<usize>,
     /// Stop after this many simulated seconds.
     pub duration_s: Option<f64>,
+    /// Lockstep only: before each step, wait until the trainer has the steps up to
+    /// `wait_slack` ago and has done the updates it owes for them (`TrainerProgress`,
+    /// relayed by the uplink), so a run keeps the trainer's updates per step.
+    pub wait_for_trainer: Option<u64>,
 }
 
 /// What a run did.
@@ -341,6 +345,43 @@ impl Service<'_> {
     }
 }
 
+/// Waits until the trainer has caught up with frame `seq` (see
+/// [`Options::wait_for_trainer`]). False when termination was requested.
+fn wait_for_trainer(
+    bus: &Bus,
+    progress: &BusSubscriber<TrainerProgress>,
+    latest: &mut Option<TrainerProgress>,
+    seq: u64,
+    slack: u64,
+) -> Result<bool> {
+    let waitset = bus.waitset()?;
+    let _guard = waitset
+        .attach_notification(progress.listener())
+        .map_err(|e| anyhow::anyhow!("cannot wait on the trainer's progress: {e:?}"))?;
+    let mut last_note = Instant::now();
+    loop {
+        progress.clear_events()?;
+        if let Some(p) = progress.latest()? {
+            *latest = Some(*p.payload());
+        }
+        let ready = latest.is_some_and(|p| p.caught_up == 1 && p.steps_through + slack >= seq);
+        if ready {
+            return Ok(true);
+        }
+        if last_note.elapsed() > REPORT_EVERY {
+            tracing::info!(
+                frame = seq,
+                trainer = ?latest.map(|p| (p.steps_through, p.updates, p.caught_up == 1)),
+                "lockstep: waiting for the trainer (steps it has, updates, caught up)"
+            );
+            last_note = Instant::now();
+        }
+        if wait(&waitset, REPORT_EVERY)? == Wake::Terminate || bus.termination_requested() {
+            return Ok(false);
+        }
+    }
+}
+
 /// Runs the service until its laps or duration are done, or SIGINT/SIGTERM.
 pub fn run(bus: &Bus, config: &Config, options: Options) -> Result<Summary> {
     let car = config.car(&options.car)?;
@@ -365,6 +406,11 @@ pub fn run(bus: &Bus, config: &Config, options: Options) -> Result<Summary> {
         },
     };
     let commands = bus.subscriber::<Command>()?;
+    let progress = match options.wait_for_trainer {
+        Some(_) => Some(bus.subscriber::<TrainerProgress>()?),
+        None => None,
+    };
+    let mut trainer = None;
     let waitset = bus.waitset()?;
     // Commands wake the WaitSet for as long as this guard lives.
     let _guard = waitset
@@ -403,7 +449,11 @@ pub fn run(bus: &Bus, config: &Config, options: Options) -> Result<Summary> {
     let mut stamp = service.publish_observation()?;
     loop {
         let deadline = wall_period.map(|p| start + p.mul_f64((stamp.seq + 1) as f64));
-        if !service.wait(&commands, &waitset, stamp.seq, deadline)? {
+        let mut go = service.wait(&commands, &waitset, stamp.seq, deadline)?;
+        if let (true, Some(p), Some(slack)) = (go, &progress, service.options.wait_for_trainer) {
+            go = wait_for_trainer(bus, p, &mut trainer, stamp.seq, slack)?;
+        }
+        if !go {
             tracing::info!("termination requested");
             break;
         }

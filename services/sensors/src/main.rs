@@ -48,6 +48,10 @@ struct Args {
     /// Stop after this many simulated seconds.
     #[arg(long)]
     duration: Option<f64>,
+    /// With --lockstep: step only as fast as the trainer keeps up with its fixed updates
+    /// per step (`fastrlap-trainer serve --updates-per-step`), through the uplink.
+    #[arg(long, requires = "lockstep")]
+    wait_for_trainer: bool,
 }
 
 fn parse_driver(s: &str) -> Result<DriverKind, String> {
@@ -86,6 +90,10 @@ fn real_main(args: Args) -> Result<()> {
             driver: args.driver,
             laps: args.laps,
             duration_s: args.duration,
+            // A batch in the making and one in flight may still be on their way.
+            wait_for_trainer: args
+                .wait_for_trainer
+                .then_some(2 * config.uplink.batch_steps as u64),
         },
     )?;
     tracing::info!(

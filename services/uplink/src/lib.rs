@@ -16,8 +16,10 @@ use anyhow::Result;
 use fastrlap_core::bus::{Bus, BusPublisher, BusSubscriber, Wake, wait};
 use fastrlap_core::clock::monotonic_ns;
 use fastrlap_core::config::{UplinkConfig, ZenohConfig};
-use fastrlap_core::messages::{ModelUpdate, Stamp, StepRecord, TelemetryEvent};
-use fastrlap_link::wire::{self, Ack, Kind, StepBatch, TelemetryBatch, WireStep, WireTelemetry};
+use fastrlap_core::messages::{ModelUpdate, Stamp, StepRecord, TelemetryEvent, TrainerProgress};
+use fastrlap_link::wire::{
+    self, Ack, Kind, StepBatch, TelemetryBatch, TrainerStatus, WireStep, WireTelemetry,
+};
 use fastrlap_link::{keys, session};
 use zenoh::Wait;
 
@@ -128,10 +130,15 @@ pub fn run(bus: &Bus, options: &Options) -> Result<()> {
         .declare_subscriber(keys::actor(car))
         .wait()
         .map_err(|e| z("subscribe actors", e))?;
+    let statuses = session
+        .declare_subscriber(keys::TRAINER_STATUS)
+        .wait()
+        .map_err(|e| z("subscribe the trainer's status", e))?;
 
     let steps: BusSubscriber<StepRecord> = bus.subscriber()?;
     let telemetry: BusSubscriber<TelemetryEvent> = bus.subscriber()?;
     let mut models: BusPublisher<ModelUpdate> = bus.publisher()?;
+    let mut progress: BusPublisher<TrainerProgress> = bus.publisher()?;
     let waitset = bus.waitset()?;
     let attach = |l| {
         waitset
@@ -228,6 +235,26 @@ pub fn run(bus: &Bus, options: &Options) -> Result<()> {
                     tracing::warn!(car = %ack.car, "refused an acknowledgement for another car")
                 }
                 Err(e) => tracing::warn!(key = %keys::ack(car), "refused a message: {e}"),
+            }
+        }
+
+        while let Ok(Some(sample)) = statuses.try_recv() {
+            match wire::decode::<TrainerStatus>(Kind::Status, &sample.payload().to_bytes()) {
+                Ok(status) => {
+                    if let Some(c) = status.cars.iter().find(|c| c.car == *car) {
+                        progress.publish(|p, seq| {
+                            p.stamp = Stamp {
+                                seq,
+                                capture_ns: monotonic_ns(),
+                            };
+                            p.updates = status.updates;
+                            p.actor_version = status.actor_version;
+                            p.steps_through = c.through.map_or(0, |t| t + 1);
+                            p.caught_up = u32::from(c.caught_up);
+                        })?;
+                    }
+                }
+                Err(e) => tracing::warn!(key = keys::TRAINER_STATUS, "refused a message: {e}"),
             }
         }
 
