@@ -10,6 +10,8 @@ use std::path::{Path, PathBuf};
 use ed25519_dalek::{Signature, Signer, SigningKey, VerifyingKey};
 use sha2::{Digest, Sha256};
 
+use crate::wire::ActorRelease;
+
 const DOMAIN: &[u8] = b"fastrlap actor release 1\0";
 
 /// Why a key could not be used or a signature was refused.
@@ -95,6 +97,18 @@ impl ActorSigner {
         let digest = sha256(onnx);
         let signature = self.key.sign(&message(car, version, &digest));
         (signature.to_bytes(), digest)
+    }
+
+    /// `onnx` signed as version `version` for `car`, ready to send.
+    pub fn release(&self, car: &str, version: u64, onnx: &[u8]) -> ActorRelease {
+        let (signature, sha256) = self.sign(car, version, onnx);
+        ActorRelease {
+            car: car.to_string(),
+            version,
+            sha256,
+            signature: signature.to_vec(),
+            onnx: onnx.to_vec(),
+        }
     }
 }
 

@@ -348,3 +348,16 @@ impl StatusWatch {
         }
     }
 }
+
+/// Waits until the lockstep consumers have joined the bus (the encoder the camera, the
+/// controller the features), so that the first frame is not missed.
+pub fn wait_for_consumers(bus: &Bus, timeout: Duration) {
+    use fastrlap_core::messages::{CameraFrame, Features};
+    let start = Instant::now();
+    while bus.subscriber_count::<Features>().expect("count") == 0
+        || bus.subscriber_count::<CameraFrame>().expect("count") == 0
+    {
+        assert!(start.elapsed() < timeout, "services did not start");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}

@@ -7,7 +7,7 @@ use fastrlap_core::messages::{
     Command, DriveMode, MODEL_PATH, ModelUpdate, Stamp, StepRecord, TelemetryEvent, TelemetryKind,
     step_flags,
 };
-use fastrlap_e2e::{TestCar, box_track, collect_until, root, stop};
+use fastrlap_e2e::{TestCar, box_track, collect_until, root, stop, wait_for_consumers};
 
 fn track(name: &str) -> String {
     root()
@@ -132,21 +132,7 @@ fn lockstep(
         &["--lockstep", "--actor", actor, "--checkpoints", cp],
     );
     let start = Instant::now();
-    while bus
-        .subscriber_count::<fastrlap_core::messages::Features>()
-        .unwrap()
-        == 0
-        || bus
-            .subscriber_count::<fastrlap_core::messages::CameraFrame>()
-            .unwrap()
-            == 0
-    {
-        assert!(
-            start.elapsed() < Duration::from_secs(30),
-            "services did not start"
-        );
-        std::thread::sleep(Duration::from_millis(20));
-    }
+    wait_for_consumers(&bus, Duration::from_secs(30));
     let mut sensors = car.spawn(
         "fastrlap-sensors",
         &[

@@ -6,10 +6,10 @@ use std::time::{Duration, Instant};
 
 use fastrlap_core::bus::{Bus, BusSubscriber};
 use fastrlap_core::messages::{StepRecord, TelemetryEvent, TelemetryKind};
-use fastrlap_e2e::{LinkedCar, StatusWatch, root, stop};
+use fastrlap_e2e::{LinkedCar, StatusWatch, root, stop, wait_for_consumers};
 use fastrlap_link::keys;
 use fastrlap_link::signing::{ActorSigner, generate};
-use fastrlap_link::wire::{self, ActorRelease, Kind, StepBatch, WireStep};
+use fastrlap_link::wire::{self, Kind, StepBatch, WireStep};
 use zenoh::Wait;
 
 fn track() -> String {
@@ -137,17 +137,6 @@ fn every_step_arrived_once(l: &LinkedCar, w: &mut Watch, status: &mut StatusWatc
     );
 }
 
-fn release(signer: &ActorSigner, car: &str, version: u64, onnx: &[u8]) -> ActorRelease {
-    let (signature, sha256) = signer.sign(car, version, onnx);
-    ActorRelease {
-        car: car.into(),
-        version,
-        sha256,
-        signature: signature.to_vec(),
-        onnx: onnx.to_vec(),
-    }
-}
-
 #[test]
 fn the_trainer_gets_every_step_and_the_car_drives_its_signed_actors() {
     let l = LinkedCar::new("link");
@@ -218,12 +207,12 @@ fn the_trainer_gets_every_step_and_the_car_drives_its_signed_actors() {
     let other = ActorSigner::load(&other_key).unwrap();
     let ours = ActorSigner::load(&l.car.path("keys/actor.key")).unwrap();
     let forged = 1_000_000;
-    let mut flipped = release(&ours, &name, forged, &onnx);
+    let mut flipped = ours.release(&name, forged, &onnx);
     let mid = flipped.onnx.len() / 2;
     flipped.onnx[mid] ^= 1;
-    let mut unsigned = release(&ours, &name, forged, &onnx);
+    let mut unsigned = ours.release(&name, forged, &onnx);
     unsigned.signature.clear();
-    for r in [flipped, unsigned, release(&other, &name, forged, &onnx)] {
+    for r in [flipped, unsigned, other.release(&name, forged, &onnx)] {
         put(keys::actor(&name), wire::encode(Kind::Actor, &r, false));
     }
     let loaded_before = w.loaded_versions().len();
@@ -365,20 +354,12 @@ fn a_lockstep_run_waits_for_the_trainer_and_keeps_its_updates_per_step() {
     );
     let uplink = l.uplink();
     let bus = l.car.bus("test-watch");
+    wait_for_consumers(&bus, Duration::from_secs(60));
     let start = Instant::now();
-    while bus
-        .subscriber_count::<fastrlap_core::messages::Features>()
-        .unwrap()
-        == 0
-        || bus
-            .subscriber_count::<fastrlap_core::messages::CameraFrame>()
-            .unwrap()
-            == 0
-        || bus.subscriber_count::<StepRecord>().unwrap() == 0
-    {
+    while bus.subscriber_count::<StepRecord>().unwrap() == 0 {
         assert!(
             start.elapsed() < Duration::from_secs(60),
-            "services did not start"
+            "the uplink did not start"
         );
         std::thread::sleep(Duration::from_millis(20));
     }

@@ -12,7 +12,7 @@ use fastrlap_core::config::ZenohConfig;
 use fastrlap_core::messages::TelemetryKind;
 use fastrlap_link::signing::ActorSigner;
 use fastrlap_link::wire::{
-    self, Ack, ActorRelease, CarStatus, Kind, StepBatch, TelemetryBatch, TrainerStatus, WireStep,
+    self, Ack, CarStatus, Kind, StepBatch, TelemetryBatch, TrainerStatus, WireStep,
 };
 use fastrlap_link::{keys, session};
 use rand::SeedableRng;
@@ -278,14 +278,7 @@ pub fn serve(options: ServeOptions) -> Result<()> {
             version += 1;
             let onnx = crate::export_actor(&agent, version, "online RLPD")?;
             for car in &cars {
-                let (signature, sha256) = signer.sign(&car.name, version, &onnx);
-                let release = ActorRelease {
-                    car: car.name.clone(),
-                    version,
-                    sha256,
-                    signature: signature.to_vec(),
-                    onnx: onnx.clone(),
-                };
+                let release = signer.release(&car.name, version, &onnx);
                 if let Err(e) = car
                     .actor
                     .put(wire::encode(Kind::Actor, &release, true))

@@ -137,17 +137,6 @@ mod tests {
     use super::*;
     use fastrlap_link::signing::{ActorSigner, generate};
 
-    fn release(signer: &ActorSigner, car: &str, version: u64, onnx: &[u8]) -> ActorRelease {
-        let (signature, sha256) = signer.sign(car, version, onnx);
-        ActorRelease {
-            car: car.into(),
-            version,
-            sha256,
-            signature: signature.to_vec(),
-            onnx: onnx.to_vec(),
-        }
-    }
-
     #[test]
     fn only_newer_actors_signed_for_this_car_are_written() {
         let dir = tempfile::tempdir().unwrap();
@@ -160,20 +149,20 @@ mod tests {
         let enc = |r: &ActorRelease| wire::encode(Kind::Actor, r, false);
 
         let ok = inbox
-            .accept(&enc(&release(&signer, "sim", 3, b"model three")))
+            .accept(&enc(&signer.release("sim", 3, b"model three")))
             .unwrap();
         assert_eq!(std::fs::read(&ok.path).unwrap(), b"model three");
 
-        let mut flipped = release(&signer, "sim", 4, b"model four");
+        let mut flipped = signer.release("sim", 4, b"model four");
         flipped.onnx[0] ^= 1;
-        let mut unsigned = release(&signer, "sim", 4, b"model four");
+        let mut unsigned = signer.release("sim", 4, b"model four");
         unsigned.signature.clear();
         let refused = [
             (enc(&flipped), "SHA-256"),
             (enc(&unsigned), "unsigned"),
-            (enc(&release(&other, "sim", 4, b"model four")), "signature"),
-            (enc(&release(&signer, "sim", 3, b"again")), "not newer"),
-            (enc(&release(&signer, "car2", 4, b"model four")), "car"),
+            (enc(&other.release("sim", 4, b"model four")), "signature"),
+            (enc(&signer.release("sim", 3, b"again")), "not newer"),
+            (enc(&signer.release("car2", 4, b"model four")), "car"),
             (b"garbage, not a release".to_vec(), "bad magic"),
         ];
         for (payload, why) in refused {
@@ -185,7 +174,7 @@ mod tests {
         assert_eq!(files.len(), 1, "nothing else was written");
         for v in 4..=9 {
             inbox
-                .accept(&enc(&release(&signer, "sim", v, b"model")))
+                .accept(&enc(&signer.release("sim", v, b"model")))
                 .unwrap();
         }
         let mut kept: Vec<u64> = std::fs::read_dir(&models)
