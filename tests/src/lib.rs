@@ -329,15 +329,17 @@ impl StatusWatch {
         let start = Instant::now();
         loop {
             if let Ok(Some(s)) = self.sub.recv_timeout(Duration::from_millis(200)) {
-                let status: fastrlap_link::wire::TrainerStatus = fastrlap_link::wire::decode(
+                // Tests put garbage on this key too: only the trainer's statuses count.
+                let decoded = fastrlap_link::wire::decode::<fastrlap_link::wire::TrainerStatus>(
                     fastrlap_link::wire::Kind::Status,
                     &s.payload().to_bytes(),
-                )
-                .expect("status decodes");
-                let done = ok(&status);
-                self.last = Some(status.clone());
-                if done {
-                    return status;
+                );
+                if let Ok(status) = decoded {
+                    let done = ok(&status);
+                    self.last = Some(status.clone());
+                    if done {
+                        return status;
+                    }
                 }
             }
             assert!(

@@ -196,6 +196,7 @@ fn the_trainer_gets_every_step_and_the_car_drives_its_signed_actors() {
         keys::telemetry(&name),
         keys::ack(&name),
         keys::actor(&name),
+        keys::TRAINER_STATUS.to_string(),
     ] {
         put(key.clone(), b"\x00\x01random bytes\xff".to_vec());
         put(key.clone(), good[..good.len() / 2].to_vec());
@@ -248,8 +249,8 @@ fn the_trainer_gets_every_step_and_the_car_drives_its_signed_actors() {
     assert!(uplink_log.contains("unsigned"), "{uplink_log}");
     assert!(uplink_log.contains("SHA-256"), "{uplink_log}");
     assert!(
-        uplink_log.contains("refused a message"),
-        "ack garbage: {uplink_log}"
+        uplink_log.matches("refused a message").count() >= 6,
+        "garbage on the ack and status keys: {uplink_log}"
     );
     let trainer_log = l.log("fastrlap-trainer");
     assert!(
