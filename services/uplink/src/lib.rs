@@ -172,6 +172,7 @@ pub fn run(bus: &Bus, options: &Options) -> Result<()> {
     let mut last_report = Instant::now();
     let mut reported = Counts::default();
     let mut acked: Option<u64> = None;
+    let mut restart_warned = false;
 
     loop {
         let wake = wait(&waitset, Duration::from_millis(50))?;
@@ -184,8 +185,19 @@ pub fn run(bus: &Bus, options: &Options) -> Result<()> {
             if r.step < expected {
                 // Replayed from the topic's history after a restart: already spooled.
                 counts.replayed_duplicates += 1;
+                let history = <StepRecord as fastrlap_core::bus::Topic>::HISTORY as u64;
+                if r.step + history < expected && !restart_warned {
+                    tracing::error!(
+                        step = r.step,
+                        expected,
+                        "the controller's step numbers went back (was it restarted?): its \
+                         steps are dropped as duplicates until they pass {expected}"
+                    );
+                    restart_warned = true;
+                }
                 continue;
             }
+            restart_warned = false;
             if r.step > expected {
                 let lost = r.step - expected;
                 spool_batch(&mut spool, &mut counts, batcher.take())?;
