@@ -252,13 +252,14 @@ pub fn serve(options: ServeOptions) -> Result<()> {
 
         let received: u64 = cars.iter().map(|c| c.store.status().steps).sum();
         let training = received >= options.start_training as u64 && !online.is_empty();
-        // Updates owed for the steps so far, with a fixed ratio.
+        // Updates owed for the steps so far, with a fixed ratio (the run's total: a resumed
+        // trainer owes nothing for the updates its checkpoint already holds).
         let owed = options.updates_per_step.map(|r| {
             let steps = received.saturating_sub(options.start_training as u64);
             (steps as f64 * r).floor() as u64
         });
-        let owes = |updates: u64, from: u64| owed.is_some_and(|o| updates - from < o);
-        if training && (owed.is_none() || owes(agent.updates, updates_at_start)) {
+        let owes = |updates: u64| owed.is_some_and(|o| updates < o);
+        if training && (owed.is_none() || owes(agent.updates)) {
             let batch = sample_mixed(
                 &online,
                 options.demo.as_ref(),
@@ -270,7 +271,7 @@ pub fn serve(options: ServeOptions) -> Result<()> {
             std::thread::sleep(Duration::from_millis(10));
         }
         if !training {
-            // The ratio counts from the first update.
+            // Updates per second count from the first update.
             updates_at_start = agent.updates;
         }
 
@@ -293,7 +294,7 @@ pub fn serve(options: ServeOptions) -> Result<()> {
             last_publish = Instant::now();
         }
 
-        let caught_up = !(training && owes(agent.updates, updates_at_start));
+        let caught_up = !(training && owes(agent.updates));
         let through_sum: u64 = cars.iter().filter_map(|c| c.store.through()).sum();
         let state = (agent.updates, through_sum, caught_up);
         let paced_due = options.updates_per_step.is_some()
