@@ -16,6 +16,25 @@ pub fn root() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
 }
 
+/// The path of shipped track `name` (`tracks/NAME.toml`), as an argument.
+pub fn track(name: &str) -> String {
+    root()
+        .join(format!("tracks/{name}.toml"))
+        .to_str()
+        .expect("utf-8")
+        .to_string()
+}
+
+/// Checkpoints around outdoor-d, start first (from its demo lap).
+pub const OUTDOOR_D_CHECKPOINTS: [[f32; 2]; 6] = [
+    [0.0, 0.0],
+    [9.7, 1.9],
+    [16.4, 8.8],
+    [10.4, 15.7],
+    [0.8, 14.1],
+    [-5.7, 7.0],
+];
+
 /// A binary of the workspace (`cargo test --workspace` builds them all).
 pub fn bin(name: &str) -> PathBuf {
     let exe = std::env::current_exe().expect("test binary path");

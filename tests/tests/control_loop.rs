@@ -7,15 +7,9 @@ use fastrlap_core::messages::{
     Command, DriveMode, MODEL_PATH, ModelUpdate, Stamp, StepRecord, TelemetryEvent, TelemetryKind,
     step_flags,
 };
-use fastrlap_e2e::{TestCar, box_track, collect_until, root, stop, wait_for_consumers};
-
-fn track(name: &str) -> String {
-    root()
-        .join(format!("tracks/{name}.toml"))
-        .to_str()
-        .unwrap()
-        .to_string()
-}
+use fastrlap_e2e::{
+    OUTDOOR_D_CHECKPOINTS, TestCar, box_track, collect_until, root, stop, track, wait_for_consumers,
+};
 
 fn json(text: &str) -> serde_json::Value {
     serde_json::from_str(text.trim()).expect("one JSON object")
@@ -29,14 +23,7 @@ fn num(v: &serde_json::Value, key: &str) -> f64 {
 fn thirty_seconds_at_ten_hertz_every_frame_answered() {
     let car = TestCar::new("loop");
     let actor = car.goal_seeking_actor(-0.35, 3.0, 1);
-    let cp = car.checkpoints(&[
-        [0.0, 0.0],
-        [9.7, 1.9],
-        [16.4, 8.8],
-        [10.4, 15.7],
-        [0.8, 14.1],
-        [-5.7, 7.0],
-    ]);
+    let cp = car.checkpoints(&OUTDOOR_D_CHECKPOINTS);
     let out = car.fastrlap(
         &["run"],
         &[
@@ -266,13 +253,7 @@ fn a_pinned_car_is_stuck_and_recovers() {
 fn killing_the_encoder_stops_the_car_and_a_restart_resumes() {
     let car = TestCar::new("kill");
     let actor = car.goal_seeking_actor(-0.5, 2.0, 1);
-    let cp = car.checkpoints(&[
-        [0.0, 0.0],
-        [9.7, 1.9],
-        [16.4, 8.8],
-        [10.4, 15.7],
-        [0.8, 14.1],
-    ]);
+    let cp = car.checkpoints(&OUTDOOR_D_CHECKPOINTS[..5]);
     let bus = car.bus("test-watch");
     let commands = bus.subscriber_with_buffer::<Command>(256).unwrap();
     let mut encoder = car.spawn("fastrlap-encoder", &[]);
@@ -368,13 +349,7 @@ fn the_controller_refuses_a_bad_actor_and_keeps_driving() {
     let next = car.goal_seeking_actor(-0.4, 2.0, 2);
     let junk = car.path("junk.onnx");
     std::fs::write(&junk, b"not a model").unwrap();
-    let cp = car.checkpoints(&[
-        [0.0, 0.0],
-        [9.7, 1.9],
-        [16.4, 8.8],
-        [10.4, 15.7],
-        [0.8, 14.1],
-    ]);
+    let cp = car.checkpoints(&OUTDOOR_D_CHECKPOINTS[..5]);
     let bus = car.bus("test-swap");
     let telemetry = bus.subscriber_with_buffer::<TelemetryEvent>(256).unwrap();
     let mut models = bus.publisher::<ModelUpdate>().unwrap();

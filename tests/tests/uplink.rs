@@ -6,28 +6,13 @@ use std::time::{Duration, Instant};
 
 use fastrlap_core::bus::{Bus, BusSubscriber};
 use fastrlap_core::messages::{StepRecord, TelemetryEvent, TelemetryKind};
-use fastrlap_e2e::{LinkedCar, StatusWatch, root, stop, wait_for_consumers};
+use fastrlap_e2e::{
+    LinkedCar, OUTDOOR_D_CHECKPOINTS, StatusWatch, stop, track, wait_for_consumers,
+};
 use fastrlap_link::keys;
 use fastrlap_link::signing::{ActorSigner, generate};
 use fastrlap_link::wire::{self, Kind, StepBatch, WireStep};
 use zenoh::Wait;
-
-fn track() -> String {
-    root()
-        .join("tracks/outdoor-d.toml")
-        .to_str()
-        .unwrap()
-        .to_string()
-}
-
-const CHECKPOINTS: [[f32; 2]; 6] = [
-    [0.0, 0.0],
-    [9.7, 1.9],
-    [16.4, 8.8],
-    [10.4, 15.7],
-    [0.8, 14.1],
-    [-5.7, 7.0],
-];
 
 /// What the test sees on the car's bus.
 struct Watch {
@@ -98,7 +83,7 @@ fn alive(child: &mut Child, name: &str) {
 /// The car and its services, started in the order a car boots.
 fn start_car(l: &LinkedCar) -> (Child, Child, Child) {
     let actor = l.car.goal_seeking_actor(-0.35, 3.0, 0);
-    let cp = l.car.checkpoints(&CHECKPOINTS);
+    let cp = l.car.checkpoints(&OUTDOOR_D_CHECKPOINTS);
     let encoder = l.spawn_logged("fastrlap-encoder", &[], &[]);
     let controller = l.spawn_logged(
         "fastrlap-controller",
@@ -144,9 +129,14 @@ fn the_trainer_gets_every_step_and_the_car_drives_its_signed_actors() {
     let demo = l.car.path("demo");
     l.car.fastrlap(
         &["demo"],
-        &["--track", &track(), "--out", demo.to_str().unwrap()],
+        &[
+            "--track",
+            &track("outdoor-d"),
+            "--out",
+            demo.to_str().unwrap(),
+        ],
     );
-    let cp = l.car.checkpoints(&CHECKPOINTS);
+    let cp = l.car.checkpoints(&OUTDOOR_D_CHECKPOINTS);
     let mut trainer = l.trainer(&[
         "--demo",
         demo.join("demo.mcap").to_str().unwrap(),
@@ -155,7 +145,7 @@ fn the_trainer_gets_every_step_and_the_car_drives_its_signed_actors() {
     ]);
     let mut w = Watch::new(&l);
     let (mut encoder, mut controller, mut uplink) = start_car(&l);
-    let mut sensors = l.spawn_logged("fastrlap-sensors", &[], &["--track", &track()]);
+    let mut sensors = l.spawn_logged("fastrlap-sensors", &[], &["--track", &track("outdoor-d")]);
     let session = l.session();
     let mut status = StatusWatch::new(&session);
 
@@ -280,7 +270,7 @@ fn a_dropped_link_and_a_crashed_uplink_lose_nothing() {
     let mut trainer = l.trainer(&["--updates-per-step", "0.2"]);
     let mut w = Watch::new(&l);
     let (encoder, controller, mut uplink) = start_car(&l);
-    let sensors = l.spawn_logged("fastrlap-sensors", &[], &["--track", &track()]);
+    let sensors = l.spawn_logged("fastrlap-sensors", &[], &["--track", &track("outdoor-d")]);
     let session = l.session();
     let mut status = StatusWatch::new(&session);
     status.wait_for(Duration::from_secs(90), "steps at the trainer", |s| {
@@ -340,7 +330,7 @@ fn a_lockstep_run_waits_for_the_trainer_and_keeps_its_updates_per_step() {
     let ratio = 0.25;
     let trainer = l.trainer(&["--updates-per-step", &ratio.to_string()]);
     let actor = l.car.goal_seeking_actor(-0.35, 3.0, 0);
-    let cp = l.car.checkpoints(&CHECKPOINTS);
+    let cp = l.car.checkpoints(&OUTDOOR_D_CHECKPOINTS);
     let encoder = l.spawn_logged("fastrlap-encoder", &[], &["--lockstep"]);
     let controller = l.spawn_logged(
         "fastrlap-controller",
@@ -372,7 +362,7 @@ fn a_lockstep_run_waits_for_the_trainer_and_keeps_its_updates_per_step() {
         &[],
         &[
             "--track",
-            &track(),
+            &track("outdoor-d"),
             "--lockstep",
             "--wait-for-trainer",
             "--duration",
