@@ -17,9 +17,10 @@ use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample;
 use iceoryx2::waitset::WaitSetRunResult;
 
+use crate::clock::monotonic_ns;
 use crate::messages::{
-    CameraFrame, Command, Features, ModelUpdate, SimTruth, StepRecord, TelemetryEvent,
-    TrainerProgress, VehicleState,
+    CameraFrame, Command, Features, ModelUpdate, SimTruth, Stamp, StepRecord, TelemetryEvent,
+    TelemetryKind, TrainerProgress, VehicleState,
 };
 
 /// The iceoryx2 service flavour used everywhere: inter-process, single-threaded ports.
@@ -343,6 +344,30 @@ impl<T: Topic> BusPublisher<T> {
             .notify()
             .map_err(|e| fail("notify subscribers", e))?;
         Ok(seq)
+    }
+}
+
+impl BusPublisher<TelemetryEvent> {
+    /// Publishes one event, captured now, that happened at `sensor_time_ns`.
+    pub fn event(
+        &mut self,
+        sensor_time_ns: u64,
+        kind: TelemetryKind,
+        index: i64,
+        value: f64,
+        text: &str,
+    ) -> Result<u64, BusError> {
+        self.publish(|e, seq| {
+            e.stamp = Stamp {
+                seq,
+                capture_ns: monotonic_ns(),
+            };
+            e.sensor_time_ns = sensor_time_ns;
+            e.kind = kind as u32;
+            e.index = index;
+            e.value = value;
+            e.set_text(text);
+        })
     }
 }
 

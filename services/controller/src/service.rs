@@ -75,17 +75,8 @@ impl Ports {
         value: f64,
         text: &str,
     ) -> Result<()> {
-        self.telemetry.publish(|e, seq| {
-            e.stamp = Stamp {
-                seq,
-                capture_ns: monotonic_ns(),
-            };
-            e.sensor_time_ns = sensor_time_ns;
-            e.kind = kind as u32;
-            e.index = index;
-            e.value = value;
-            e.set_text(text);
-        })?;
+        self.telemetry
+            .event(sensor_time_ns, kind, index, value, text)?;
         Ok(())
     }
 }

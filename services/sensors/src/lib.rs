@@ -222,17 +222,7 @@ impl Service<'_> {
 
     fn telemetry(&mut self, kind: TelemetryKind, index: i64, value: f64, text: &str) -> Result<()> {
         let t_ns = self.sensor_time_ns();
-        self.ports.telemetry.publish(|e, seq| {
-            e.stamp = Stamp {
-                seq,
-                capture_ns: monotonic_ns(),
-            };
-            e.sensor_time_ns = t_ns;
-            e.kind = kind as u32;
-            e.index = index;
-            e.value = value;
-            e.set_text(text);
-        })?;
+        self.ports.telemetry.event(t_ns, kind, index, value, text)?;
         Ok(())
     }
 
