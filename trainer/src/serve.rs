@@ -250,7 +250,7 @@ pub fn serve(options: ServeOptions) -> Result<()> {
             }
         }
 
-        let received: u64 = cars.iter().map(|c| c.store.status().steps).sum();
+        let received: u64 = cars.iter().map(|c| c.store.steps()).sum();
         let training = received >= options.start_training as u64 && !online.is_empty();
         // Updates owed for the steps so far, with a fixed ratio (the run's total: a resumed
         // trainer owes nothing for the updates its checkpoint already holds).

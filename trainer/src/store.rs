@@ -156,6 +156,11 @@ impl CarStore {
         self.through
     }
 
+    /// Distinct steps stored.
+    pub fn steps(&self) -> u64 {
+        self.steps
+    }
+
     pub fn status(&self) -> CarStatus {
         CarStatus {
             car: self.car.clone(),

@@ -339,15 +339,12 @@ impl Service<'_> {
 /// [`Options::wait_for_trainer`]). False when termination was requested.
 fn wait_for_trainer(
     bus: &Bus,
+    waitset: &WaitSet<Ipc>,
     progress: &BusSubscriber<TrainerProgress>,
     latest: &mut Option<TrainerProgress>,
     seq: u64,
     slack: u64,
 ) -> Result<bool> {
-    let waitset = bus.waitset()?;
-    let _guard = waitset
-        .attach_notification(progress.listener())
-        .map_err(|e| anyhow::anyhow!("cannot wait on the trainer's progress: {e:?}"))?;
     let mut last_note = Instant::now();
     loop {
         progress.clear_events()?;
@@ -366,7 +363,7 @@ fn wait_for_trainer(
             );
             last_note = Instant::now();
         }
-        if wait(&waitset, REPORT_EVERY)? == Wake::Terminate || bus.termination_requested() {
+        if wait(waitset, REPORT_EVERY)? == Wake::Terminate || bus.termination_requested() {
             return Ok(false);
         }
     }
@@ -401,6 +398,18 @@ pub fn run(bus: &Bus, config: &Config, options: Options) -> Result<Summary> {
         None => None,
     };
     let mut trainer = None;
+    // The trainer's progress wakes a WaitSet of its own: commands are not taken meanwhile.
+    let trainer_waitset = match progress {
+        Some(_) => Some(bus.waitset()?),
+        None => None,
+    };
+    let _trainer_guard = match (&trainer_waitset, &progress) {
+        (Some(w), Some(p)) => Some(
+            w.attach_notification(p.listener())
+                .map_err(|e| anyhow::anyhow!("cannot wait on the trainer's progress: {e:?}"))?,
+        ),
+        _ => None,
+    };
     let waitset = bus.waitset()?;
     // Commands wake the WaitSet for as long as this guard lives.
     let _guard = waitset
@@ -440,8 +449,13 @@ pub fn run(bus: &Bus, config: &Config, options: Options) -> Result<Summary> {
     loop {
         let deadline = wall_period.map(|p| start + p.mul_f64((stamp.seq + 1) as f64));
         let mut go = service.wait(&commands, &waitset, stamp.seq, deadline)?;
-        if let (true, Some(p), Some(slack)) = (go, &progress, service.options.wait_for_trainer) {
-            go = wait_for_trainer(bus, p, &mut trainer, stamp.seq, slack)?;
+        if let (true, Some(p), Some(w), Some(slack)) = (
+            go,
+            &progress,
+            &trainer_waitset,
+            service.options.wait_for_trainer,
+        ) {
+            go = wait_for_trainer(bus, w, p, &mut trainer, stamp.seq, slack)?;
         }
         if !go {
             tracing::info!("termination requested");
