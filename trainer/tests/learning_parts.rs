@@ -27,6 +27,18 @@ fn batch(n: usize, seed: u64) -> Batch {
     }
 }
 
+/// The largest element-wise difference of two tensors.
+fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
+    (a - b)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap()
+}
+
 fn small_config() -> AgentConfig {
     AgentConfig {
         batch_size: 64,
@@ -145,14 +157,7 @@ fn gradients_reach_every_parameter() {
         (&agent.critic.params.0, &critic0),
     ] {
         for ((name, v), (_, o)) in params.iter().zip(old) {
-            let diff = (v.as_tensor() - o)
-                .unwrap()
-                .abs()
-                .unwrap()
-                .max_all()
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap();
+            let diff = max_abs_diff(v.as_tensor(), o);
             assert!(diff > 0.0, "{name} did not change");
         }
     }
@@ -182,25 +187,11 @@ fn a_checkpoint_resumes_to_the_identical_next_update() {
         .chain(&a.critic.params.0)
         .zip(b.actor.params.0.iter().chain(&b.critic.params.0))
     {
-        let d = (va.as_tensor() - vb.as_tensor())
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let d = max_abs_diff(va.as_tensor(), vb.as_tensor());
         assert_eq!(d, 0.0, "{name} differs after resuming");
     }
     for ((_, ta), (_, tb)) in a.target.params.0.iter().zip(&b.target.params.0) {
-        let d = (ta.as_tensor() - tb.as_tensor())
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let d = max_abs_diff(ta.as_tensor(), tb.as_tensor());
         assert_eq!(d, 0.0);
     }
 }
