@@ -125,6 +125,27 @@ pub fn decode<T: DeserializeOwned>(kind: Kind, payload: &[u8]) -> Result<T, Wire
     Ok(message)
 }
 
+/// Logs refused payloads (one line each, then every power of two) without letting a
+/// flood of garbage flood the log.
+#[derive(Debug, Default)]
+pub struct Refusals {
+    count: u64,
+}
+
+impl Refusals {
+    pub fn refuse(&mut self, key: &str, why: &dyn std::fmt::Display) {
+        self.count += 1;
+        if self.count <= 20 || self.count.is_power_of_two() {
+            tracing::warn!(key, refused = self.count, "refused a message: {why}");
+        }
+    }
+
+    /// Payloads refused so far.
+    pub fn count(&self) -> u64 {
+        self.count
+    }
+}
+
 /// One [`StepRecord`] on the wire.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct WireStep {

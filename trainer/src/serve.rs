@@ -11,6 +11,7 @@ use candle_core::Device;
 use fastrlap_core::config::ZenohConfig;
 use fastrlap_core::messages::TelemetryKind;
 use fastrlap_link::signing::ActorSigner;
+use fastrlap_link::wire::Refusals;
 use fastrlap_link::wire::{
     self, Ack, CarStatus, Kind, StepBatch, TelemetryBatch, TrainerStatus, WireStep,
 };
@@ -70,21 +71,6 @@ struct CarLink {
     ack: zenoh::pubsub::Publisher<'static>,
     actor: zenoh::pubsub::Publisher<'static>,
     laps: u32,
-}
-
-/// Logs refused payloads without letting a flood of garbage flood the log.
-#[derive(Default)]
-struct Refusals {
-    count: u64,
-}
-
-impl Refusals {
-    fn refuse(&mut self, key: &str, why: &dyn std::fmt::Display) {
-        self.count += 1;
-        if self.count <= 20 || self.count.is_power_of_two() {
-            tracing::warn!(key, refused = self.count, "refused a message: {why}");
-        }
-    }
 }
 
 fn version_file(options: &ServeOptions) -> PathBuf {
@@ -305,7 +291,7 @@ pub fn serve(options: ServeOptions) -> Result<()> {
             let status = TrainerStatus {
                 updates: agent.updates,
                 actor_version: version,
-                refused: refusals.count,
+                refused: refusals.count(),
                 cars: cars
                     .iter()
                     .map(|c| CarStatus {
@@ -350,7 +336,7 @@ pub fn serve(options: ServeOptions) -> Result<()> {
                 new_transitions = received_transitions,
                 actor_version = version,
                 temperature = agent.temperature().unwrap_or(f32::NAN),
-                refused = refusals.count,
+                refused = refusals.count(),
                 "training"
             );
             last_report = Instant::now();

@@ -18,7 +18,7 @@ use fastrlap_core::clock::monotonic_ns;
 use fastrlap_core::config::{UplinkConfig, ZenohConfig};
 use fastrlap_core::messages::{ModelUpdate, Stamp, StepRecord, TelemetryEvent, TrainerProgress};
 use fastrlap_link::wire::{
-    self, Ack, Kind, StepBatch, TelemetryBatch, TrainerStatus, WireStep, WireTelemetry,
+    self, Ack, Kind, Refusals, StepBatch, TelemetryBatch, TrainerStatus, WireStep, WireTelemetry,
 };
 use fastrlap_link::{keys, session};
 use zenoh::Wait;
@@ -173,6 +173,7 @@ pub fn run(bus: &Bus, options: &Options) -> Result<()> {
     let mut reported = Counts::default();
     let mut acked: Option<u64> = None;
     let mut restart_warned = false;
+    let mut refusals = Refusals::default();
 
     loop {
         let wake = wait(&waitset, Duration::from_millis(50))?;
@@ -246,7 +247,7 @@ pub fn run(bus: &Bus, options: &Options) -> Result<()> {
                 Ok(ack) => {
                     tracing::warn!(car = %ack.car, "refused an acknowledgement for another car")
                 }
-                Err(e) => tracing::warn!(key = %keys::ack(car), "refused a message: {e}"),
+                Err(e) => refusals.refuse(&keys::ack(car), &e),
             }
         }
 
@@ -266,7 +267,7 @@ pub fn run(bus: &Bus, options: &Options) -> Result<()> {
                         })?;
                     }
                 }
-                Err(e) => tracing::warn!(key = keys::TRAINER_STATUS, "refused a message: {e}"),
+                Err(e) => refusals.refuse(keys::TRAINER_STATUS, &e),
             }
         }
 
@@ -327,6 +328,7 @@ pub fn run(bus: &Bus, options: &Options) -> Result<()> {
                 resent = counts.resent,
                 lost = counts.lost,
                 refused_full = counts.refused_full,
+                refused_messages = refusals.count(),
                 steps_key_bytes_per_s = (new_bytes as f64 / dt).round(),
                 bytes_per_step = new_bytes.checked_div(new_steps).unwrap_or(0),
                 "uplink"
