@@ -13,6 +13,13 @@ pub const FRAME_SIZE: usize = 128;
 pub const FRAME_BYTES: usize = FRAME_SIZE * FRAME_SIZE * 3;
 /// Encoder output per step: 7 x 7 x 32.
 pub const FEATURE_DIM: usize = 1568;
+/// The state-based ablation's features: the pose estimate (position in tens of metres,
+/// heading as cosine and sine) in place of the image features, zero beyond.
+pub fn pose_features(pose: [f32; 3], out: &mut [f32]) {
+    out.fill(0.0);
+    out[..4].copy_from_slice(&[pose[0] / 10.0, pose[1] / 10.0, pose[2].cos(), pose[2].sin()]);
+}
+
 /// Proprioception: acceleration 3, body velocity 3, angular velocity 3, goal 3, previous
 /// action 2.
 pub const PROPRIO_DIM: usize = 14;
@@ -350,7 +357,8 @@ pub struct TrainerProgress {
     pub actor_version: u64,
     /// Steps of this car the trainer has stored (every step below this count).
     pub steps_through: u64,
-    /// 1 when the trainer has done every update it owes for the steps it has.
+    /// 1 when the trainer has done every update it owes for the steps it has but the last
+    /// few (`fastrlap_link::wire::PACED_LEAD_STEPS`).
     pub caught_up: u32,
     pub _pad: u32,
 }

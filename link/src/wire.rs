@@ -7,6 +7,10 @@ use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 
 const MAGIC: &[u8; 4] = b"FRLP";
+/// Steps whose updates a paced trainer may still owe when it reports itself caught up, so
+/// that it keeps training while the car's next steps travel to it.
+pub const PACED_LEAD_STEPS: u64 = 10;
+
 /// Format version; a receiver refuses any other.
 pub const VERSION: u8 = 1;
 const HEADER: usize = 8;
@@ -295,8 +299,8 @@ pub struct CarStatus {
     pub steps: u64,
     /// Every step up to this one is stored (the acknowledgement).
     pub through: Option<u64>,
-    /// The trainer has done every update it owes for the steps it has (always, unless it
-    /// keeps a fixed number of updates per step).
+    /// The trainer has done every update it owes for the steps it has but the last
+    /// [`PACED_LEAD_STEPS`] (always, unless it keeps a fixed number of updates per step).
     pub caught_up: bool,
     /// Steps that arrived again and were dropped.
     pub duplicates: u64,

@@ -387,7 +387,9 @@ fn a_lockstep_run_waits_for_the_trainer_and_keeps_its_updates_per_step() {
     let at_end = at_end.unwrap();
     let steps = at_end.cars[0].through.map_or(0, |t| t + 1);
     let owed = ((steps.saturating_sub(40)) as f64 * ratio).floor() as u64;
-    let slack = (2.0 * 10.0 * ratio) as u64 + 2;
+    // Two batches on their way and the steps a paced trainer may still owe.
+    let lead = fastrlap_link::wire::PACED_LEAD_STEPS as f64;
+    let slack = ((2.0 * 10.0 + lead) * ratio) as u64 + 2;
     assert!(steps >= 250, "{at_end:?}");
     assert!(
         at_end.updates + slack >= owed,

@@ -280,7 +280,14 @@ pub fn serve(options: ServeOptions) -> Result<()> {
             last_publish = Instant::now();
         }
 
-        let caught_up = !(training && owes(agent.updates));
+        // The car may go on once the updates owed for all but its last `PACED_LEAD_STEPS`
+        // steps are done: the trainer keeps training while the next steps travel.
+        let owed_but_lead = options.updates_per_step.map(|r| {
+            let steps =
+                received.saturating_sub(options.start_training as u64 + wire::PACED_LEAD_STEPS);
+            (steps as f64 * r).floor() as u64
+        });
+        let caught_up = !(training && owed_but_lead.is_some_and(|o| agent.updates < o));
         let through_sum: u64 = cars.iter().filter_map(|c| c.store.through()).sum();
         let state = (agent.updates, through_sum, caught_up);
         let paced_due = options.updates_per_step.is_some()
