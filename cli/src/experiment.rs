@@ -12,7 +12,7 @@ use clap::Args;
 use fastrlap_controller::checkpoints::extract;
 use fastrlap_controller::practice::{self, Practice};
 use fastrlap_core::config::{CarConfig, Config};
-use fastrlap_core::messages::{FEATURE_DIM, Stamp, VehicleState, step_flags};
+use fastrlap_core::messages::{FEATURE_DIM, Stamp, VehicleState, pose_features, step_flags};
 use fastrlap_encoder::FrameStack;
 use fastrlap_inference::{Encoder, Runtime};
 use fastrlap_sim::{
@@ -126,14 +126,8 @@ impl Eyes {
     fn features(&mut self, sim: &mut Sim, seq: u64, out: &mut Vec<f32>) -> Result<()> {
         out.clear();
         if self.state_based {
-            let p = sim.reading().pose;
-            out.extend([
-                p[0] as f32 / 10.0,
-                p[1] as f32 / 10.0,
-                p[2].cos() as f32,
-                p[2].sin() as f32,
-            ]);
             out.resize(FEATURE_DIM, 0.0);
+            pose_features(sim.reading().pose.map(|x| x as f32), out);
             return Ok(());
         }
         sim.render(&mut self.frame);
@@ -166,7 +160,7 @@ fn action_of(input: &CarInput, car: &CarConfig) -> [f32; 2] {
 }
 
 /// Best of three laps of the privileged expert.
-fn expert_lap(scene: &Arc<Scene>, params: &SimParams, max_speed: f64) -> Result<f64> {
+pub fn expert_lap(scene: &Arc<Scene>, params: &SimParams, max_speed: f64) -> Result<f64> {
     let mut sim = Sim::new(scene.clone(), params.clone(), 0);
     let mut driver = ScriptedDriver::new(DriverKind::Expert, &scene.world, &params.car, max_speed);
     while sim.lap_times().len() < 3 {

@@ -345,6 +345,20 @@ impl<T: Topic> BusPublisher<T> {
             .map_err(|e| fail("notify subscribers", e))?;
         Ok(seq)
     }
+
+    /// Connects subscribers that joined since the last send, hands them the history and
+    /// wakes them. Publishers that wait in lockstep call it while idle: a consumer restarted
+    /// meanwhile gets the sample the car is waiting on instead of waiting for the next one.
+    pub fn offer_history(&self) -> Result<(), BusError> {
+        use iceoryx2::port::update_connections::UpdateConnections;
+        self.publisher
+            .update_connections()
+            .map_err(|e| fail("update connections", e))?;
+        self.notifier
+            .notify()
+            .map_err(|e| fail("notify subscribers", e))?;
+        Ok(())
+    }
 }
 
 impl BusPublisher<TelemetryEvent> {

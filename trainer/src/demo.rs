@@ -64,10 +64,12 @@ pub fn demo_replay(
 }
 
 /// The ticks of a recorded demo lap (`fastrlap demo`): each frame with its state, its
-/// features from `encoder`, and the command that answered it.
+/// features from `encoder` (or, `state_based`, from the pose estimate as the car's encoder
+/// service computes them then), and the command that answered it.
 pub fn ticks_from_recording(
     recording: &Recording,
     encoder: &mut Encoder,
+    state_based: bool,
     car: &CarConfig,
 ) -> Result<Vec<DemoTick>> {
     let states: HashMap<u64, &fastrlap_core::recording::StateRecord> =
@@ -93,9 +95,18 @@ pub fn ticks_from_recording(
                 frame.height
             );
         }
-        stack.push(&frame.rgb, state.seq);
-        stack.write_input(encoder.input_mut());
-        let features = encoder.run().context("cannot encode a demo frame")?;
+        let features = if state_based {
+            let mut f = vec![0.0; FEATURE_DIM];
+            fastrlap_core::messages::pose_features(state.pose, &mut f);
+            f
+        } else {
+            stack.push(&frame.rgb, state.seq);
+            stack.write_input(encoder.input_mut());
+            encoder
+                .run()
+                .context("cannot encode a demo frame")?
+                .to_vec()
+        };
         debug_assert_eq!(features.len(), FEATURE_DIM);
         ticks.push(DemoTick {
             state: VehicleState {
@@ -111,7 +122,7 @@ pub fn ticks_from_recording(
                 pose: state.pose,
                 wheel_speed: state.wheel_speed,
             },
-            features: features.to_vec(),
+            features,
             action: action_of(command.speed, command.steering, car),
         });
     }

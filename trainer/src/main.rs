@@ -97,6 +97,14 @@ struct ServeArgs {
     replay_capacity: usize,
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Ablation: the demo's transitions without pseudo-resets (as the car practises with
+    /// `fastrlap-controller --no-pseudo-resets`).
+    #[arg(long)]
+    no_pseudo_resets: bool,
+    /// Ablation: the demo's features are its pose estimates (as the car's with
+    /// `fastrlap-encoder --state-based`).
+    #[arg(long)]
+    state_based: bool,
 }
 
 fn keygen(config: Option<PathBuf>, out: Option<PathBuf>) -> Result<()> {
@@ -140,13 +148,16 @@ fn serve(args: ServeArgs) -> Result<()> {
             let recording = Recording::read(path, Some(&args.cars[0]), true)?;
             let runtime = Runtime::init(&config)?;
             let mut encoder = runtime.encoder(&config.resolve(&config.encoder.model))?;
-            let ticks = demo::ticks_from_recording(&recording, &mut encoder, &cars[0])?;
+            let ticks =
+                demo::ticks_from_recording(&recording, &mut encoder, args.state_based, &cars[0])?;
             let replay = demo::demo_replay(
                 &ticks,
                 &config.controller,
                 &cars[0],
                 checkpoints.points,
-                Options::default(),
+                Options {
+                    pseudo_resets: !args.no_pseudo_resets,
+                },
                 args.seed,
             );
             tracing::info!(ticks = ticks.len(), transitions = replay.len(), demo = %path.display(), "demo buffer");

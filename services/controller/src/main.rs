@@ -39,12 +39,17 @@ struct Args {
     /// Seed of the exploration noise and the recovery steering.
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// Never drop commands, steps or telemetry (lockstep simulation).
+    /// Lockstep simulation: never drop commands, steps or telemetry, and no wall-clock
+    /// watchdog (the car waits for each command).
     #[arg(long)]
     lockstep: bool,
     /// Ablation: no scripted pseudo-resets after collisions or getting stuck.
     #[arg(long)]
     no_pseudo_resets: bool,
+    /// Number of the first step record: a restarted controller continues where the last
+    /// one stopped, since the uplink and trainer count each step number once.
+    #[arg(long, default_value_t = 0)]
+    first_step: u64,
 }
 
 fn main() {
@@ -67,6 +72,7 @@ fn real_main(args: Args) -> Result<()> {
             eval: args.eval,
             seed: args.seed,
             lossless: args.lockstep,
+            first_step: args.first_step,
             practice: practice::Options {
                 pseudo_resets: !args.no_pseudo_resets,
             },

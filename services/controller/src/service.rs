@@ -30,11 +30,16 @@ pub struct Options {
     /// Act with the policy's mean instead of sampling.
     pub eval: bool,
     pub seed: u64,
-    /// Never drop commands, steps or telemetry (lockstep simulation).
+    /// Lockstep simulation: never drop commands, steps or telemetry, and no wall-clock
+    /// watchdog (the car waits for each command, so nothing goes stale).
     pub lossless: bool,
+    /// Number of the first step record (see `--first-step`).
+    pub first_step: u64,
     pub practice: PracticeOptions,
 }
 
+/// With nothing to do for this long, the newest steps are offered to late subscribers.
+const IDLE_OFFER_EVERY: Duration = Duration::from_millis(500);
 /// States kept to pair with features (which follow their frame by a few ms).
 const STATES_KEPT: usize = 32;
 
@@ -148,12 +153,13 @@ pub fn run(bus: &Bus, config: &Config, car: &CarConfig, options: &Options) -> Re
     let mut rng = Xoshiro256PlusPlus::seed_from_u64(options.seed ^ 0x5eed_ac70);
     let mut recent: VecDeque<VehicleState> = VecDeque::with_capacity(STATES_KEPT);
     let mut pending = None;
-    let mut step = 0u64;
+    let mut step = options.first_step;
     let mut episode = 0u64;
     let mut last_features_ns: Option<u64> = None;
     let mut stopped_for: Option<u64> = None;
     let mut mode = DriveMode::Stop;
     let mut last_report = Instant::now();
+    let mut last_offer = Instant::now();
     let mut ticks = 0u64;
     let poll = Duration::from_millis((config.controller.watchdog_ms / 4).max(5));
 
@@ -167,6 +173,11 @@ pub fn run(bus: &Bus, config: &Config, car: &CarConfig, options: &Options) -> Re
         if wake == Wake::Terminate || bus.termination_requested() {
             tracing::info!("termination requested");
             return Ok(());
+        }
+        if wake == Wake::Timeout && last_offer.elapsed() >= IDLE_OFFER_EVERY {
+            // An uplink restarted meanwhile gets the steps it missed (the topic's history).
+            ports.steps.offer_history()?;
+            last_offer = Instant::now();
         }
         models.clear_events()?;
         while let Some(sample) = models.receive()? {
@@ -225,7 +236,9 @@ pub fn run(bus: &Bus, config: &Config, car: &CarConfig, options: &Options) -> Re
         let newest = if matched { pending.take() } else { None };
         let Some(sample) = newest else {
             // No new features: stop the car if they have gone stale while frames go on.
-            let stale = last_features_ns.is_none_or(|t| now.saturating_sub(t) >= watchdog_ns);
+            // In lockstep the car waits for its command: time stands still, nothing is stale.
+            let stale = !options.lossless
+                && last_features_ns.is_none_or(|t| now.saturating_sub(t) >= watchdog_ns);
             if let Some(s) = recent.back()
                 && stale
                 && last_features_ns.is_some()
@@ -257,7 +270,7 @@ pub fn run(bus: &Bus, config: &Config, car: &CarConfig, options: &Options) -> Re
             continue;
         };
         let age = now.saturating_sub(f.stamp.capture_ns);
-        if age > watchdog_ns {
+        if age > watchdog_ns && !options.lossless {
             if mode != DriveMode::Stop {
                 tracing::warn!(age_ms = age / 1_000_000, "watchdog: features stale: stop");
                 ports.telemetry(

@@ -6,11 +6,15 @@ use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
-use fastrlap_core::bus::{Bus, Delivery, Wake, wait};
+use fastrlap_core::bus::{Bus, BusPublisher, Delivery, Wake, wait};
 use fastrlap_core::config::Config;
-use fastrlap_core::messages::{CameraFrame, FEATURE_DIM, FRAME_BYTES, FRAME_SIZE, Features};
+use fastrlap_core::messages::{
+    CameraFrame, FEATURE_DIM, FRAME_BYTES, FRAME_SIZE, Features, VehicleState, pose_features,
+};
 use fastrlap_inference::{Encoder, Runtime};
 
+/// With no frame for this long, the newest features are offered to late subscribers.
+const IDLE_OFFER_EVERY: Duration = Duration::from_millis(500);
 /// Frames per observation.
 pub const STACK: usize = 3;
 const PLANE: usize = FRAME_SIZE * FRAME_SIZE;
@@ -82,6 +86,8 @@ pub struct Options {
     pub model: Option<PathBuf>,
     /// Publish without ever dropping (lockstep simulation).
     pub lossless: bool,
+    /// The state-based ablation: publish the pose estimate as the features, no camera.
+    pub state_based: bool,
 }
 
 /// Loads the encoder named by the options or the config.
@@ -96,13 +102,16 @@ pub fn load_encoder(config: &Config, options: &Options) -> Result<Encoder> {
 
 /// Runs until SIGINT/SIGTERM.
 pub fn run(bus: &Bus, mut encoder: Encoder, options: &Options) -> Result<()> {
-    let frames = bus.subscriber::<CameraFrame>()?;
     let delivery = if options.lossless {
         Delivery::Lossless
     } else {
         Delivery::Lossy
     };
     let mut features = bus.publisher_with::<Features>(delivery)?;
+    if options.state_based {
+        return run_state_based(bus, &mut features);
+    }
+    let frames = bus.subscriber::<CameraFrame>()?;
     let waitset = bus.waitset()?;
     let _guard = waitset
         .attach_notification(frames.listener())
@@ -120,10 +129,14 @@ pub fn run(bus: &Bus, mut encoder: Encoder, options: &Options) -> Result<()> {
     let mut last_report = Instant::now();
     let (mut count, mut busy) = (0u64, Duration::ZERO);
     loop {
-        let wake = wait(&waitset, Duration::from_secs(1))?;
+        let wake = wait(&waitset, IDLE_OFFER_EVERY)?;
         if wake == Wake::Terminate || bus.termination_requested() {
             tracing::info!("termination requested");
             return Ok(());
+        }
+        if wake == Wake::Timeout {
+            // A controller restarted meanwhile gets the features a lockstep car waits on.
+            features.offer_history()?;
         }
         frames.clear_events()?;
         while let Some(sample) = frames.receive()? {
@@ -154,6 +167,36 @@ pub fn run(bus: &Bus, mut encoder: Encoder, options: &Options) -> Result<()> {
             );
             (count, busy) = (0, Duration::ZERO);
             last_report = Instant::now();
+        }
+    }
+}
+
+/// The state-based ablation: each state's pose estimate becomes its step's features.
+fn run_state_based(bus: &Bus, features: &mut BusPublisher<Features>) -> Result<()> {
+    let states = bus.subscriber::<VehicleState>()?;
+    let waitset = bus.waitset()?;
+    let _guard = waitset
+        .attach_notification(states.listener())
+        .map_err(|e| anyhow::anyhow!("cannot wait on states: {e:?}"))?;
+    tracing::info!("encoder ready: state-based (pose estimate as features, no camera)");
+    loop {
+        let wake = wait(&waitset, IDLE_OFFER_EVERY)?;
+        if wake == Wake::Terminate || bus.termination_requested() {
+            tracing::info!("termination requested");
+            return Ok(());
+        }
+        if wake == Wake::Timeout {
+            features.offer_history()?;
+        }
+        states.clear_events()?;
+        while let Some(sample) = states.receive()? {
+            let state = sample.payload();
+            features.publish(|f, _| {
+                f.stamp = state.stamp;
+                f.sensor_time_ns = state.sensor_time_ns;
+                f.encoder_version = 0;
+                pose_features(state.pose, &mut f.values);
+            })?;
         }
     }
 }

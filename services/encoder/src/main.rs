@@ -30,6 +30,9 @@ struct Args {
     /// Never drop features when a consumer falls behind (lockstep simulation).
     #[arg(long)]
     lockstep: bool,
+    /// Ablation: publish the pose estimate as the features instead of encoding frames.
+    #[arg(long)]
+    state_based: bool,
 }
 
 fn main() {
@@ -43,6 +46,7 @@ fn real_main(args: Args) -> Result<()> {
     let options = Options {
         model: args.model,
         lossless: args.lockstep,
+        state_based: args.state_based,
     };
     // The model is loaded and warmed up before joining the bus: no frame waits for it.
     let encoder = load_encoder(&config, &options)?;

@@ -58,6 +58,9 @@ pub struct Summary {
 
 /// Frames whose stamps a command may answer: the most recent ones.
 const ANSWERABLE_FRAMES: usize = 64;
+/// How often a lockstep car waiting for its command offers the frame again (see
+/// `BusPublisher::offer_history`).
+const LOCKSTEP_OFFER_EVERY: Duration = Duration::from_millis(250);
 /// How often the service reports its rates.
 const REPORT_EVERY: Duration = Duration::from_secs(5);
 
@@ -318,6 +321,9 @@ impl Service<'_> {
                     if answered {
                         return Ok(true);
                     }
+                    // A consumer restarted since the frame went out gets it now.
+                    self.ports.frames.offer_history()?;
+                    self.ports.states.offer_history()?;
                     if last_note.elapsed() > REPORT_EVERY {
                         tracing::info!(
                             frame = seq,
@@ -325,7 +331,7 @@ impl Service<'_> {
                         );
                         last_note = Instant::now();
                     }
-                    REPORT_EVERY
+                    LOCKSTEP_OFFER_EVERY
                 }
             };
             if wait(waitset, timeout)? == Wake::Terminate || self.bus.termination_requested() {
