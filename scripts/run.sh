@@ -1,23 +1,24 @@
 #!/usr/bin/env bash
-# The main job: build everything and drive the simulated car on a shipped track.
-# Usage: scripts/run.sh [TRACK]   (default: tracks/indoor-c.toml); results land in out/.
+# The main job: build everything, then the whole system practises on a shipped track in
+# simulation: every service a process of its own, the slow demo lap, checkpoints, the
+# trainer, and autonomous practice with a live view of the lap times.
+# Usage: scripts/run.sh [TRACK [MINUTES]]   (default: tracks/indoor-c.toml, 10 simulated
+# minutes); results land in out/<track>/ (an earlier run there is moved aside).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 track="${1:-tracks/indoor-c.toml}"
+minutes="${2:-10}"
 name="$(basename "$track" .toml)"
 out="out/$name"
-mkdir -p "$out"
 
 scripts/setup.sh
 cargo build --release --workspace
 bin=target/release/fastrlap
 
 "$bin" check-track "$track"
-echo "== slow demo lap through the onboard services (sensors and recorder as processes)"
-"$bin" demo --track "$track" --out "$out"
-echo "== privileged expert (the reference lap time learned driving is compared against)"
-"$bin" drive --track "$track" --driver expert --laps 3 --trajectory "$out/expert.csv"
-"$bin" map --track "$track" --trajectory "$out/expert.csv" --out "$out/map.png"
-"$bin" render --track "$track" --scale 4 --out "$out/camera.png"
-echo "== results in $out/: demo.mcap (open in Foxglove), demo.json, map.png (top-down, expert"
-echo "   path in red), camera.png (first-person view)"
+if [ -e "$out" ]; then
+    mv "$out" "$out.$(date +%Y%m%d-%H%M%S)"
+fi
+"$bin" practice --track "$track" --minutes "$minutes" --out "$out"
+echo "== results in $out/: metrics.json, laps.png (lap times), paths.png (paths driven),"
+echo "   practice.mcap and demo.mcap (open in Foxglove), logs/ (each service's log)"

@@ -10,7 +10,9 @@ mod drive;
 mod experiment;
 mod models;
 mod picture;
+mod practice;
 mod procs;
+mod report;
 mod runs;
 mod stack;
 
@@ -53,6 +55,14 @@ enum Command {
     /// The whole method in one process in simulated time: demo lap, checkpoints, then
     /// practice with RLPD; writes DIR/metrics.json and DIR/laps.png.
     Experiment(experiment::ExperimentArgs),
+    /// The whole system practising: every service as a supervised process (sensors on the
+    /// simulator, encoder, controller, uplink, recorder, trainer), the demo lap, checkpoints,
+    /// then autonomous practice with a live view; writes DIR/metrics.json, DIR/laps.png,
+    /// DIR/paths.png and DIR/practice.mcap.
+    Practice(practice::PracticeArgs),
+    /// Several runs' metrics side by side as a markdown table, and their best lap so far in
+    /// one chart.
+    Report(report::ReportArgs),
     /// Draw an experiment's lap chart (DIR/laps.png) again from its DIR/metrics.json.
     Chart {
         /// The experiment's --out folder.
@@ -112,6 +122,8 @@ fn main() {
             let out = args.out.clone();
             experiment::run(args).map(|m| experiment::print(&m, &out))
         }
+        Command::Practice(args) => practice::run(args),
+        Command::Report(args) => report::run(args),
         Command::Chart { dir } => experiment::chart(&dir),
         Command::Demo(args) => demo::run(args, "demo", "demo"),
         Command::Expert(args) => demo::run(args, "expert", "expert"),

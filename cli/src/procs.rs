@@ -46,6 +46,44 @@ impl Service {
         })
     }
 
+    /// Starts binary `name` with `args` under supervision: its output appended to `log`, in
+    /// a process group of its own (a Ctrl-C reaches the supervisor, which stops the services
+    /// in order), and sent SIGTERM if the supervisor dies.
+    pub fn start_supervised(name: &str, args: &[String], log: &Path) -> Result<Service> {
+        use std::os::unix::process::CommandExt;
+        let path = sibling(name)?;
+        let file = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(log)
+            .with_context(|| format!("cannot open {}", log.display()))?;
+        tracing::debug!(%name, ?args, "starting");
+        let mut command = Command::new(&path);
+        command
+            .args(args)
+            .stdin(Stdio::null())
+            .stdout(file.try_clone()?)
+            .stderr(file)
+            .env("NO_COLOR", "1")
+            .process_group(0);
+        if std::env::var_os("RUST_LOG").is_none() {
+            command.env("RUST_LOG", "info");
+        }
+        // SAFETY: between fork and exec only prctl(2), which is async-signal-safe, runs.
+        unsafe {
+            command.pre_exec(|| {
+                nix::sys::prctl::set_pdeathsig(Signal::SIGTERM).map_err(std::io::Error::from)
+            });
+        }
+        let child = command
+            .spawn()
+            .with_context(|| format!("cannot start {}", path.display()))?;
+        Ok(Service {
+            name: name.to_string(),
+            child: Some(child),
+        })
+    }
+
     pub fn pid(&self) -> Option<u32> {
         self.child.as_ref().map(Child::id)
     }

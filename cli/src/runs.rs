@@ -1,6 +1,6 @@
 //! `fastrlap checkpoints` and `fastrlap run`.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
 use clap::Args;
@@ -29,20 +29,30 @@ pub struct CheckpointArgs {
     car: Option<String>,
 }
 
+/// Checkpoints from a demo recording's pose estimates (as the car itself knows them: never
+/// ground truth).
+pub fn checkpoints_from_demo(
+    demo: &Path,
+    car: Option<&str>,
+    spacing: Option<f32>,
+    config: &Config,
+) -> Result<Checkpoints> {
+    let rec = Recording::read(demo, car, false)?;
+    if rec.states.is_empty() {
+        bail!("{} holds no vehicle states", demo.display());
+    }
+    let path: Vec<[f32; 2]> = rec.states.iter().map(|s| [s.pose[0], s.pose[1]]).collect();
+    let points = extract(&path, spacing, config.controller.goal_radius_m)?;
+    Ok(Checkpoints {
+        format: 1,
+        source: demo.display().to_string(),
+        points,
+    })
+}
+
 pub fn checkpoints(args: CheckpointArgs) -> Result<()> {
     let config = Config::load(args.config.as_deref())?;
-    let rec = Recording::read(&args.demo, args.car.as_deref(), false)?;
-    if rec.states.is_empty() {
-        bail!("{} holds no vehicle states", args.demo.display());
-    }
-    // The pose estimate, as the car itself knows it: never ground truth.
-    let path: Vec<[f32; 2]> = rec.states.iter().map(|s| [s.pose[0], s.pose[1]]).collect();
-    let points = extract(&path, args.spacing, config.controller.goal_radius_m)?;
-    let c = Checkpoints {
-        format: 1,
-        source: args.demo.display().to_string(),
-        points,
-    };
+    let c = checkpoints_from_demo(&args.demo, args.car.as_deref(), args.spacing, &config)?;
     c.save(&args.out)?;
     println!(
         "{}: {} checkpoints from {}",

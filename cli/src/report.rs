@@ -1,0 +1,158 @@
+//! `fastrlap report`: several runs' metrics side by side (the paper's Tab. 2) and their
+//! running-minimum lap times in one chart (its Fig. 9).
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result, bail};
+use clap::Args;
+use tiny_skia::Color;
+
+use crate::charts::Chart;
+use crate::experiment::Metrics;
+
+#[derive(Args)]
+pub struct ReportArgs {
+    /// Run folders, each with the metrics.json of `fastrlap practice` or `fastrlap
+    /// experiment`.
+    #[arg(required = true)]
+    pub dirs: Vec<PathBuf>,
+    /// Where to draw the running-minimum chart.
+    #[arg(long, default_value = "report.png")]
+    pub chart: PathBuf,
+}
+
+fn load(dir: &Path) -> Result<Metrics> {
+    let path = dir.join("metrics.json");
+    let text = std::fs::read_to_string(&path)
+        .with_context(|| format!("cannot read {}", path.display()))?;
+    serde_json::from_str(&text)
+        .with_context(|| format!("{} is not a run's metrics", path.display()))
+}
+
+fn label(dir: &Path) -> String {
+    dir.file_name().map_or_else(
+        || dir.display().to_string(),
+        |n| n.to_string_lossy().into_owned(),
+    )
+}
+
+/// The markdown table, one row per run.
+pub fn table(runs: &[(String, Metrics)]) -> String {
+    let fmt = |v: Option<f64>| v.map_or("-".to_string(), |x| format!("{x:.1}"));
+    let mut t = String::from(
+        "| run | track | ablations | seed | demo (s) | expert (s) | T2F (s) | best (s) | best/demo | median last 5 (s) | collisions | collisions median last 5 | laps | sim min | wall (s) |\n\
+         | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |\n",
+    );
+    for (name, m) in runs {
+        let ablations = if m.ablations.is_empty() {
+            "none".to_string()
+        } else {
+            m.ablations.join(", ")
+        };
+        t += &format!(
+            "| {name} | {} | {ablations} | {} | {:.1} | {:.1} | {} | {} | {} | {} | {} | {} | {} | {:.0} | {:.0} |\n",
+            m.track,
+            m.seed,
+            m.demo_lap_s,
+            m.expert_lap_s,
+            fmt(m.t2f_s),
+            fmt(m.best_lap_s),
+            m.best_lap_s
+                .map_or("-".to_string(), |b| format!("{:.2}", b / m.demo_lap_s)),
+            fmt(m.median_last5_s),
+            m.collisions_total,
+            fmt(m.collisions_median_last5),
+            m.laps.len(),
+            m.minutes,
+            m.wall_s,
+        );
+    }
+    t
+}
+
+/// The best lap so far against practice time (minutes), in seconds or, `relative`, as a
+/// fraction of the demo lap.
+fn running_min(m: &Metrics, relative: bool) -> Vec<(f64, f64)> {
+    let scale = if relative { 1.0 / m.demo_lap_s } else { 1.0 };
+    let mut best = f64::INFINITY;
+    let mut pts = Vec::new();
+    for l in &m.laps {
+        if l.lap_s < best {
+            if best.is_finite() {
+                pts.push((l.t_s / 60.0, best * scale));
+            }
+            best = l.lap_s;
+            pts.push((l.t_s / 60.0, best * scale));
+        }
+    }
+    if let Some(&(_, y)) = pts.last() {
+        pts.push((m.minutes, y));
+    }
+    pts
+}
+
+const PALETTE: [(u8, u8, u8); 8] = [
+    (40, 90, 200),
+    (200, 40, 40),
+    (30, 150, 60),
+    (150, 60, 180),
+    (230, 140, 20),
+    (20, 160, 170),
+    (120, 80, 40),
+    (90, 90, 90),
+];
+
+/// One chart of every run's running-minimum lap time.
+pub fn chart(runs: &[(String, Metrics)], path: &Path) -> Result<()> {
+    let one_track = runs.windows(2).all(|w| w[0].1.track == w[1].1.track);
+    let relative = !one_track;
+    let series: Vec<Vec<(f64, f64)>> = runs.iter().map(|(_, m)| running_min(m, relative)).collect();
+    let minutes = runs.iter().map(|(_, m)| m.minutes).fold(0.1, f64::max);
+    let demo = if relative { 1.0 } else { runs[0].1.demo_lap_s };
+    let all_y = series.iter().flatten().map(|p| p.1);
+    let lowest = all_y.clone().fold(demo, f64::min);
+    let (lo, hi) = ((lowest * 0.8).max(0.0), demo * 2.5);
+    let (title, y_label) = if relative {
+        (
+            "best lap so far, runs on several tracks",
+            "best lap / demo lap",
+        )
+    } else {
+        ("best lap so far", "lap time (s)")
+    };
+    let title = if one_track {
+        format!("{}: {title}", runs[0].1.track)
+    } else {
+        title.to_string()
+    };
+    let mut c = Chart::new(
+        &title,
+        "practice time (min)",
+        y_label,
+        (0.0, minutes),
+        (lo, hi),
+    )?;
+    c.level(demo, "demo lap", Color::from_rgba8(120, 120, 120, 255));
+    for (i, ((name, _), pts)) in runs.iter().zip(&series).enumerate() {
+        let (r, g, b) = PALETTE[i % PALETTE.len()];
+        let color = Color::from_rgba8(r, g, b, 255);
+        let clipped: Vec<(f64, f64)> = pts.iter().map(|(x, y)| (*x, y.min(hi))).collect();
+        c.line(&clipped, color, 2.5);
+        c.legend(i, name, color);
+    }
+    c.save(path)
+}
+
+pub fn run(args: ReportArgs) -> Result<()> {
+    let mut runs = Vec::new();
+    for dir in &args.dirs {
+        runs.push((label(dir), load(dir)?));
+    }
+    if runs.is_empty() {
+        bail!("no runs given");
+    }
+    print!("{}", table(&runs));
+    chart(&runs, &args.chart)?;
+    println!("\nrunning-minimum chart: {}", args.chart.display());
+    Ok(())
+}

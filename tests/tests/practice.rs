@@ -1,0 +1,170 @@
+//! `fastrlap practice` as a user runs it: every service a process of its own under the
+//! supervisor, the trainer learning from the demo lap, laps driven and measured. Two
+//! services are killed with SIGKILL on the way; they must come back and lose no step.
+
+use std::path::Path;
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+use fastrlap_core::recording::Recording;
+use fastrlap_e2e::{TestCar, bin, track};
+use nix::sys::signal::{Signal, kill};
+use nix::unistd::Pid;
+use serde_json::Value;
+
+fn read_json(path: &Path) -> Option<Value> {
+    serde_json::from_str(&std::fs::read_to_string(path).ok()?).ok()
+}
+
+/// The pid of `service` as the supervisor last wrote it.
+fn pid_of(out: &Path, service: &str) -> Option<i32> {
+    read_json(&out.join("services.json"))?["services"][service]["pid"]
+        .as_i64()
+        .map(|p| p as i32)
+}
+
+/// The steps the trainer stored, in file order.
+fn stored_steps(out: &Path, car: &str) -> Vec<u64> {
+    let path = out.join("trainer").join(car).join("steps.log");
+    let (frames, _) = fastrlap_link::framed::read_all(&path).expect("the trainer's steps.log");
+    frames
+        .iter()
+        .flat_map(|f| {
+            let b: fastrlap_link::wire::StepBatch =
+                fastrlap_link::wire::decode(fastrlap_link::wire::Kind::Steps, &f.payload)
+                    .expect("stored batch");
+            b.steps.into_iter().map(|s| s.step).collect::<Vec<_>>()
+        })
+        .collect()
+}
+
+/// Processes whose command line names this test's car.
+fn processes_of(car: &str) -> Vec<String> {
+    let mut found = Vec::new();
+    for entry in std::fs::read_dir("/proc").expect("/proc").flatten() {
+        if let Ok(cmdline) = std::fs::read(entry.path().join("cmdline")) {
+            let cmdline = String::from_utf8_lossy(&cmdline).replace('\0', " ");
+            if cmdline.contains(car) && cmdline.contains("fastrlap") {
+                found.push(cmdline);
+            }
+        }
+    }
+    found
+}
+
+#[test]
+fn practice_learns_to_lap_and_survives_killed_services() {
+    let car = TestCar::new("practice");
+    let out = car.path("run");
+    let mut practice = Command::new(bin("fastrlap"))
+        .args(["practice", "--track", &track("indoor-c"), "--minutes", "6"])
+        .args(["--start-training", "256", "--out", out.to_str().unwrap()])
+        .args(car.args())
+        .env("RUST_LOG", "warn")
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .spawn()
+        .expect("start fastrlap practice");
+
+    // Once the car drives, kill the encoder, then the uplink, each once.
+    let start = Instant::now();
+    let mut killed = Vec::new();
+    for service in ["fastrlap-encoder", "fastrlap-uplink"] {
+        loop {
+            assert!(
+                practice.try_wait().unwrap().is_none(),
+                "practice ended before {service} was killed"
+            );
+            assert!(
+                start.elapsed() < Duration::from_secs(600),
+                "the car did not start driving"
+            );
+            let driving = read_json(&out.join("services.json")).is_some_and(|s| {
+                s["steps_published"].as_u64().unwrap_or(0) > 300 * (killed.len() as u64 + 1)
+            });
+            if let (true, Some(pid)) = (driving, pid_of(&out, service)) {
+                kill(Pid::from_raw(pid), Signal::SIGKILL).expect("kill");
+                killed.push(pid);
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(200));
+        }
+    }
+
+    let status = loop {
+        if let Some(s) = practice.try_wait().unwrap() {
+            break s;
+        }
+        assert!(
+            start.elapsed() < Duration::from_secs(1500),
+            "practice did not end"
+        );
+        std::thread::sleep(Duration::from_millis(500));
+    };
+    assert!(status.success(), "fastrlap practice failed ({status})");
+
+    // Every service ended with the run.
+    let leftover = processes_of(&car.name);
+    assert!(leftover.is_empty(), "still running: {leftover:?}");
+
+    // The killed services came back, and the trainer has every step once, in order.
+    let state = read_json(&out.join("services.json")).expect("services.json");
+    for service in ["fastrlap-encoder", "fastrlap-uplink"] {
+        assert_eq!(state["services"][service]["restarts"], 1, "{state}");
+    }
+    let published = state["steps_published"].as_u64().unwrap();
+    let stored = stored_steps(&out, &car.name);
+    assert!(published > 3000, "{published} steps in 6 minutes");
+    assert_eq!(stored.len() as u64, published, "steps lost or duplicated");
+    assert!(
+        stored.iter().enumerate().all(|(i, s)| *s == i as u64),
+        "the trainer's steps are not 0..{published} in order"
+    );
+
+    // The metrics are complete and agree with the recording's ground truth.
+    let m = read_json(&out.join("metrics.json")).expect("metrics.json");
+    for key in [
+        "demo_lap_s",
+        "expert_lap_s",
+        "t2f_s",
+        "best_lap_s",
+        "median_last5_s",
+        "collisions_total",
+        "collisions_median_last5",
+        "laps",
+    ] {
+        assert!(m.get(key).is_some(), "metrics.json lacks {key}: {m}");
+    }
+    let laps = m["laps"].as_array().unwrap();
+    assert!(!laps.is_empty(), "no lap in 6 minutes of practice: {m}");
+    let rec =
+        Recording::read(&out.join("practice.mcap"), Some(&car.name), false).expect("practice.mcap");
+    let truth_laps: Vec<f64> = rec
+        .truth
+        .windows(2)
+        .filter(|w| w[1].laps > w[0].laps)
+        .map(|w| w[1].last_lap_s)
+        .collect();
+    let metric_laps: Vec<f64> = laps.iter().map(|l| l["lap_s"].as_f64().unwrap()).collect();
+    assert_eq!(
+        truth_laps, metric_laps,
+        "metrics.json against practice.mcap"
+    );
+    let last = rec.truth.last().expect("ground truth recorded");
+    assert_eq!(
+        m["collisions_total"].as_u64().unwrap(),
+        u64::from(last.collisions)
+    );
+    let best = metric_laps.iter().copied().fold(f64::INFINITY, f64::min);
+    assert_eq!(m["best_lap_s"].as_f64().unwrap(), best);
+    assert_eq!(
+        m["t2f_s"].as_f64().unwrap(),
+        laps[0]["t_s"].as_f64().unwrap()
+    );
+    for picture in ["laps.png", "paths.png"] {
+        assert!(
+            std::fs::metadata(out.join(picture)).is_ok_and(|f| f.len() > 1000),
+            "{picture} missing"
+        );
+    }
+}
