@@ -486,8 +486,8 @@ impl Supervisor {
         self.write_state(seen)
     }
 
-    /// `DIR/services.json`: each service's pid, restarts and log, and the steps the
-    /// controller published and the trainer has stored, for operators and tests.
+    /// `DIR/services.json` (every second): each service's pid, restarts and log, and the
+    /// steps the controller published and the trainer has stored, for operators and tests.
     fn write_state(&self, seen: &Seen) -> Result<()> {
         let services: BTreeMap<&str, ServiceState> = Role::ALL
             .iter()
@@ -842,6 +842,7 @@ pub fn run(args: PracticeArgs) -> Result<()> {
         &scene.world,
         &metrics,
         &seen.lap_paths,
+        &seen.path,
         &out.join("paths.png"),
     )?;
     crate::experiment::print(&metrics, &out);
@@ -888,6 +889,7 @@ fn practise(
         attach(watch.progress.listener())?,
     ];
     let mut view = View::new(minutes);
+    let mut state_written = Instant::now();
     loop {
         if wait(&waitset, Duration::from_millis(200))? == Wake::Terminate
             || bus.termination_requested()
@@ -897,6 +899,10 @@ fn practise(
         }
         watch.drain(seen)?;
         view.draw(seen);
+        if state_written.elapsed() >= Duration::from_secs(1) {
+            supervisor.write_state(seen)?;
+            state_written = Instant::now();
+        }
         if supervisor.check(seen)? {
             view.finish();
             settle(&waitset, watch, seen, supervisor)?;
@@ -934,8 +940,15 @@ fn settle(
     }
 }
 
-/// `paths.png`: the track from above with an early, a middle and the best lap's path.
-fn paths_picture(world: &World, m: &Metrics, paths: &[Vec<Vec2>], out: &Path) -> Result<()> {
+/// `paths.png`: the track from above with an early, a middle and the best lap's path (or,
+/// with no lap, the path driven since the last start).
+fn paths_picture(
+    world: &World,
+    m: &Metrics,
+    paths: &[Vec<Vec2>],
+    driven: &[Vec2],
+    out: &Path,
+) -> Result<()> {
     use crate::charts::{blue, green, red, text};
     let mut canvas = crate::picture::MapCanvas::new(world, 900)?;
     canvas.draw_track(world);
@@ -969,13 +982,14 @@ fn paths_picture(world: &World, m: &Metrics, paths: &[Vec<Vec2>], out: &Path) ->
         );
     }
     if picks.is_empty() {
+        canvas.stroke(driven, false, blue(), 3.0);
         text(
             &mut canvas.pixmap,
             12.0,
             12.0,
-            "no lap completed",
+            "no lap completed: the path driven",
             2.0,
-            tiny_skia::Color::BLACK,
+            blue(),
         );
     }
     canvas.save(out)
