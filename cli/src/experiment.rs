@@ -44,21 +44,43 @@ pub struct ExperimentArgs {
     /// Online steps before training starts.
     #[arg(long, default_value_t = 1024)]
     pub start_training: u64,
-    /// Ablation: no demo lap in the batches.
-    #[arg(long)]
-    pub no_demo_data: bool,
-    /// Ablation: no scripted pseudo-resets.
-    #[arg(long)]
-    pub no_pseudo_resets: bool,
-    /// Ablation: the pose estimate instead of image features.
-    #[arg(long)]
-    pub state_based: bool,
+    #[command(flatten)]
+    pub ablations: Ablations,
     /// Configuration file [default: $FASTRLAP_CONFIG or config/fastrlap.toml].
     #[arg(long)]
     pub config: Option<PathBuf>,
     /// Car of the config whose speed and steering ranges to use.
     #[arg(long, default_value = "sim")]
     pub car: String,
+}
+
+/// The paper's ablations, shared by `fastrlap experiment` and `fastrlap practice`.
+#[derive(Args, Clone, Debug, Default)]
+pub struct Ablations {
+    /// Ablation: no demo lap in the trainer's batches.
+    #[arg(long)]
+    pub no_demo_data: bool,
+    /// Ablation: no scripted pseudo-resets after collisions or getting stuck.
+    #[arg(long)]
+    pub no_pseudo_resets: bool,
+    /// Ablation: the pose estimate instead of image features.
+    #[arg(long)]
+    pub state_based: bool,
+}
+
+impl Ablations {
+    /// The names of those in use, for metrics.json.
+    pub fn names(&self) -> Vec<String> {
+        [
+            (self.no_demo_data, "no-demo-data"),
+            (self.no_pseudo_resets, "no-pseudo-resets"),
+            (self.state_based, "state-based"),
+        ]
+        .iter()
+        .filter(|(on, _)| *on)
+        .map(|(_, n)| n.to_string())
+        .collect()
+    }
 }
 
 /// One lap of practice.
@@ -247,7 +269,7 @@ pub fn run(args: ExperimentArgs) -> Result<Metrics> {
         encoder: runtime.encoder(&config.resolve(&config.encoder.model))?,
         stack: FrameStack::default(),
         frame: vec![0u8; FRAME_BYTES],
-        state_based: args.state_based,
+        state_based: args.ablations.state_based,
     };
     let expert = expert_lap(&scene, &params, f64::from(car.max_speed))?;
 
@@ -261,7 +283,7 @@ pub fn run(args: ExperimentArgs) -> Result<Metrics> {
         "demo lap recorded"
     );
     let options = practice::Options {
-        pseudo_resets: !args.no_pseudo_resets,
+        pseudo_resets: !args.ablations.no_pseudo_resets,
     };
     let demo = demo::demo_replay(
         &demo_ticks,
@@ -309,15 +331,7 @@ pub fn run(args: ExperimentArgs) -> Result<Metrics> {
         laps: Vec::new(),
         updates: 0,
         wall_s: 0.0,
-        ablations: [
-            (args.no_demo_data, "no-demo-data"),
-            (args.no_pseudo_resets, "no-pseudo-resets"),
-            (args.state_based, "state-based"),
-        ]
-        .iter()
-        .filter(|(on, _)| *on)
-        .map(|(_, n)| n.to_string())
-        .collect(),
+        ablations: args.ablations.names(),
     };
     let mut lap_collisions_from = 0;
     let mut last_report = Instant::now();
@@ -361,7 +375,7 @@ pub fn run(args: ExperimentArgs) -> Result<Metrics> {
         if n + 1 >= args.start_training && !online.is_empty() {
             credit += f64::from(args.utd) / per_update;
             while credit >= 1.0 {
-                let demo_buf = (!args.no_demo_data).then_some(&demo);
+                let demo_buf = (!args.ablations.no_demo_data).then_some(&demo);
                 let batch = sample_mixed(&online, demo_buf, agent_config.batch_size, &mut rng);
                 agent.update(&batch)?;
                 credit -= 1.0;

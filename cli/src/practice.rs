@@ -25,7 +25,7 @@ use fastrlap_sim::world::World;
 use fastrlap_trainer::agent::{Agent, AgentConfig};
 use serde::Serialize;
 
-use crate::experiment::{Lap, Metrics};
+use crate::experiment::{Ablations, Lap, Metrics};
 use crate::procs::{Service, wait_for_file};
 use crate::stack::path_arg;
 
@@ -59,15 +59,8 @@ pub struct PracticeArgs {
     pub start_training: Option<u64>,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Ablation: no demo lap in the trainer's batches.
-    #[arg(long)]
-    pub no_demo_data: bool,
-    /// Ablation: no scripted pseudo-resets after collisions or getting stuck.
-    #[arg(long)]
-    pub no_pseudo_resets: bool,
-    /// Ablation: the pose estimate instead of image features.
-    #[arg(long)]
-    pub state_based: bool,
+    #[command(flatten)]
+    pub ablations: Ablations,
     /// Configuration file [default: $FASTRLAP_CONFIG or config/fastrlap.toml].
     #[arg(long)]
     pub config: Option<PathBuf>,
@@ -171,7 +164,7 @@ impl Plan {
             }
             Role::Trainer => {
                 a.extend(["--seed".into(), seed]);
-                if !self.args.no_demo_data {
+                if !self.args.ablations.no_demo_data {
                     a.extend([
                         "--demo".into(),
                         path_arg(&self.demo)?,
@@ -183,10 +176,10 @@ impl Plan {
                     let per_step = f64::from(self.args.utd) / AgentConfig::default().utd as f64;
                     a.extend(["--updates-per-step".into(), per_step.to_string()]);
                 }
-                if self.args.no_pseudo_resets {
+                if self.args.ablations.no_pseudo_resets {
                     a.push("--no-pseudo-resets".into());
                 }
-                if self.args.state_based {
+                if self.args.ablations.state_based {
                     a.push("--state-based".into());
                 }
             }
@@ -195,7 +188,7 @@ impl Plan {
                 if lockstep {
                     a.push("--lockstep".into());
                 }
-                if self.args.state_based {
+                if self.args.ablations.state_based {
                     a.push("--state-based".into());
                 }
             }
@@ -214,7 +207,7 @@ impl Plan {
                 if lockstep {
                     a.push("--lockstep".into());
                 }
-                if self.args.no_pseudo_resets {
+                if self.args.ablations.no_pseudo_resets {
                     a.push("--no-pseudo-resets".into());
                 }
             }
@@ -803,15 +796,6 @@ pub fn run(args: PracticeArgs) -> Result<()> {
     supervisor.stop_all(&seen);
     let completed = result?;
 
-    let ablations = [
-        (args.no_demo_data, "no-demo-data"),
-        (args.no_pseudo_resets, "no-pseudo-resets"),
-        (args.state_based, "state-based"),
-    ]
-    .iter()
-    .filter(|(on, _)| *on)
-    .map(|(_, n)| n.to_string())
-    .collect();
     let mut metrics = Metrics {
         track: scene.world.track.name.clone(),
         seed: args.seed,
@@ -830,7 +814,7 @@ pub fn run(args: PracticeArgs) -> Result<()> {
         laps: seen.laps.clone(),
         updates: seen.progress.map_or(0, |p| p.updates),
         wall_s: started.elapsed().as_secs_f64(),
-        ablations,
+        ablations: args.ablations.names(),
     };
     metrics.summarise();
     std::fs::write(
@@ -1046,9 +1030,7 @@ mod tests {
             utd: 8,
             start_training: Some(100),
             seed: 0,
-            no_demo_data: false,
-            no_pseudo_resets: false,
-            state_based: false,
+            ablations: Ablations::default(),
             config: None,
             car: "sim".into(),
             name: Some("run-a".into()),

@@ -302,22 +302,23 @@ impl LinkedCar {
 
     /// The steps the trainer stored, in file order.
     pub fn stored_steps(&self) -> Vec<u64> {
-        let path = self
-            .car
-            .path("trainer")
-            .join(&self.car.name)
-            .join("steps.log");
-        let (frames, _) = fastrlap_link::framed::read_all(&path).expect("trainer's steps.log");
-        frames
-            .iter()
-            .flat_map(|f| {
-                let b: fastrlap_link::wire::StepBatch =
-                    fastrlap_link::wire::decode(fastrlap_link::wire::Kind::Steps, &f.payload)
-                        .expect("stored batch");
-                b.steps.into_iter().map(|s| s.step).collect::<Vec<_>>()
-            })
-            .collect()
+        stored_steps(&self.car.path("trainer"), &self.car.name)
     }
+}
+
+/// The steps a trainer with data folder `data` stored for `car`, in file order.
+pub fn stored_steps(data: &Path, car: &str) -> Vec<u64> {
+    let path = data.join(car).join("steps.log");
+    let (frames, _) = fastrlap_link::framed::read_all(&path).expect("trainer's steps.log");
+    frames
+        .iter()
+        .flat_map(|f| {
+            let b: fastrlap_link::wire::StepBatch =
+                fastrlap_link::wire::decode(fastrlap_link::wire::Kind::Steps, &f.payload)
+                    .expect("stored batch");
+            b.steps.into_iter().map(|s| s.step).collect::<Vec<_>>()
+        })
+        .collect()
 }
 
 /// The trainer's status as it publishes it.

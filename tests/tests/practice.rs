@@ -7,7 +7,7 @@ use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use fastrlap_core::recording::Recording;
-use fastrlap_e2e::{TestCar, bin, track};
+use fastrlap_e2e::{TestCar, bin, stored_steps, track};
 use nix::sys::signal::{Signal, kill};
 use nix::unistd::Pid;
 use serde_json::Value;
@@ -21,21 +21,6 @@ fn pid_of(out: &Path, service: &str) -> Option<i32> {
     read_json(&out.join("services.json"))?["services"][service]["pid"]
         .as_i64()
         .map(|p| p as i32)
-}
-
-/// The steps the trainer stored, in file order.
-fn stored_steps(out: &Path, car: &str) -> Vec<u64> {
-    let path = out.join("trainer").join(car).join("steps.log");
-    let (frames, _) = fastrlap_link::framed::read_all(&path).expect("the trainer's steps.log");
-    frames
-        .iter()
-        .flat_map(|f| {
-            let b: fastrlap_link::wire::StepBatch =
-                fastrlap_link::wire::decode(fastrlap_link::wire::Kind::Steps, &f.payload)
-                    .expect("stored batch");
-            b.steps.into_iter().map(|s| s.step).collect::<Vec<_>>()
-        })
-        .collect()
 }
 
 /// Processes whose command line names this test's car.
@@ -113,7 +98,7 @@ fn practice_learns_to_lap_and_survives_killed_services() {
         assert_eq!(state["services"][service]["restarts"], 1, "{state}");
     }
     let published = state["steps_published"].as_u64().unwrap();
-    let stored = stored_steps(&out, &car.name);
+    let stored = stored_steps(&out.join("trainer"), &car.name);
     assert!(published > 3000, "{published} steps in 6 minutes");
     assert_eq!(stored.len() as u64, published, "steps lost or duplicated");
     assert!(
