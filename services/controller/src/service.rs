@@ -38,8 +38,8 @@ pub struct Options {
     pub practice: PracticeOptions,
 }
 
-/// With nothing to do for this long, the newest steps are offered to late subscribers.
-const IDLE_OFFER_EVERY: Duration = Duration::from_millis(500);
+/// This often the newest steps are offered to late subscribers.
+const OFFER_HISTORY_EVERY: Duration = Duration::from_millis(500);
 /// States kept to pair with features (which follow their frame by a few ms).
 const STATES_KEPT: usize = 32;
 
@@ -174,7 +174,7 @@ pub fn run(bus: &Bus, config: &Config, car: &CarConfig, options: &Options) -> Re
             tracing::info!("termination requested");
             return Ok(());
         }
-        if wake == Wake::Timeout && last_offer.elapsed() >= IDLE_OFFER_EVERY {
+        if last_offer.elapsed() >= OFFER_HISTORY_EVERY {
             // An uplink restarted meanwhile gets the steps it missed (the topic's history).
             ports.steps.offer_history()?;
             last_offer = Instant::now();

@@ -13,8 +13,8 @@ use fastrlap_core::messages::{
 };
 use fastrlap_inference::{Encoder, Runtime};
 
-/// With no frame for this long, the newest features are offered to late subscribers.
-const IDLE_OFFER_EVERY: Duration = Duration::from_millis(500);
+/// This often the newest features are offered to late subscribers.
+const OFFER_HISTORY_EVERY: Duration = Duration::from_millis(500);
 /// Frames per observation.
 pub const STACK: usize = 3;
 const PLANE: usize = FRAME_SIZE * FRAME_SIZE;
@@ -127,16 +127,19 @@ pub fn run(bus: &Bus, mut encoder: Encoder, options: &Options) -> Result<()> {
 
     let mut stack = FrameStack::default();
     let mut last_report = Instant::now();
+    let mut last_offer = Instant::now();
     let (mut count, mut busy) = (0u64, Duration::ZERO);
     loop {
-        let wake = wait(&waitset, IDLE_OFFER_EVERY)?;
+        let wake = wait(&waitset, OFFER_HISTORY_EVERY)?;
         if wake == Wake::Terminate || bus.termination_requested() {
             tracing::info!("termination requested");
             return Ok(());
         }
-        if wake == Wake::Timeout {
-            // A controller restarted meanwhile gets the features a lockstep car waits on.
+        if last_offer.elapsed() >= OFFER_HISTORY_EVERY {
+            // A controller restarted meanwhile gets the features a lockstep car waits on (by
+            // the clock: the car's own offers of its frame wake this loop without a frame).
             features.offer_history()?;
+            last_offer = Instant::now();
         }
         frames.clear_events()?;
         while let Some(sample) = frames.receive()? {
@@ -179,14 +182,16 @@ fn run_state_based(bus: &Bus, features: &mut BusPublisher<Features>) -> Result<(
         .attach_notification(states.listener())
         .map_err(|e| anyhow::anyhow!("cannot wait on states: {e:?}"))?;
     tracing::info!("encoder ready: state-based (pose estimate as features, no camera)");
+    let mut last_offer = Instant::now();
     loop {
-        let wake = wait(&waitset, IDLE_OFFER_EVERY)?;
+        let wake = wait(&waitset, OFFER_HISTORY_EVERY)?;
         if wake == Wake::Terminate || bus.termination_requested() {
             tracing::info!("termination requested");
             return Ok(());
         }
-        if wake == Wake::Timeout {
+        if last_offer.elapsed() >= OFFER_HISTORY_EVERY {
             features.offer_history()?;
+            last_offer = Instant::now();
         }
         states.clear_events()?;
         while let Some(sample) = states.receive()? {
