@@ -568,7 +568,7 @@ impl Supervisor {
 struct View {
     tty: bool,
     started: Instant,
-    last_draw: Instant,
+    last_draw: Option<Instant>,
     last_updates: Option<(Instant, u64)>,
     updates_per_s: f64,
     minutes: f64,
@@ -580,7 +580,7 @@ impl View {
         View {
             tty: std::io::stdout().is_terminal(),
             started: now,
-            last_draw: now - Duration::from_secs(3600),
+            last_draw: None,
             last_updates: None,
             updates_per_s: 0.0,
             minutes,
@@ -642,7 +642,7 @@ impl View {
         } else {
             Duration::from_secs(30)
         };
-        if self.last_draw.elapsed() >= every {
+        if self.last_draw.is_none_or(|t| t.elapsed() >= every) {
             let line = self.line(seen);
             let _ = if self.tty {
                 write!(out, "\r\x1b[2K{line}")
@@ -650,7 +650,7 @@ impl View {
                 writeln!(out, "{line}")
             };
             let _ = out.flush();
-            self.last_draw = Instant::now();
+            self.last_draw = Some(Instant::now());
         }
     }
 
