@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
-use fastrlap_core::bus::{Bus, BusPublisher, Delivery, Wake, wait};
+use fastrlap_core::bus::{Bus, BusPublisher, Delivery, Ipc, WaitSet, Wake, wait};
 use fastrlap_core::config::Config;
 use fastrlap_core::messages::{
     CameraFrame, FEATURE_DIM, FRAME_BYTES, FRAME_SIZE, Features, VehicleState, pose_features,
@@ -129,18 +129,7 @@ pub fn run(bus: &Bus, mut encoder: Encoder, options: &Options) -> Result<()> {
     let mut last_report = Instant::now();
     let mut last_offer = Instant::now();
     let (mut count, mut busy) = (0u64, Duration::ZERO);
-    loop {
-        let wake = wait(&waitset, OFFER_HISTORY_EVERY)?;
-        if wake == Wake::Terminate || bus.termination_requested() {
-            tracing::info!("termination requested");
-            return Ok(());
-        }
-        if last_offer.elapsed() >= OFFER_HISTORY_EVERY {
-            // A controller restarted meanwhile gets the features a lockstep car waits on (by
-            // the clock: the car's own offers of its frame wake this loop without a frame).
-            features.offer_history()?;
-            last_offer = Instant::now();
-        }
+    while next_wake(bus, &waitset, &features, &mut last_offer)? {
         frames.clear_events()?;
         while let Some(sample) = frames.receive()? {
             let started = Instant::now();
@@ -172,6 +161,28 @@ pub fn run(bus: &Bus, mut encoder: Encoder, options: &Options) -> Result<()> {
             last_report = Instant::now();
         }
     }
+    Ok(())
+}
+
+/// Waits for input; false when termination was requested. Offers the newest features by
+/// the clock, so that a controller restarted meanwhile gets the features a lockstep car waits
+/// on (the car's own offers of its frame wake this loop without a frame).
+fn next_wake(
+    bus: &Bus,
+    waitset: &WaitSet<Ipc>,
+    features: &BusPublisher<Features>,
+    last_offer: &mut Instant,
+) -> Result<bool> {
+    let wake = wait(waitset, OFFER_HISTORY_EVERY)?;
+    if wake == Wake::Terminate || bus.termination_requested() {
+        tracing::info!("termination requested");
+        return Ok(false);
+    }
+    if last_offer.elapsed() >= OFFER_HISTORY_EVERY {
+        features.offer_history()?;
+        *last_offer = Instant::now();
+    }
+    Ok(true)
 }
 
 /// The state-based ablation: each state's pose estimate becomes its step's features.
@@ -183,16 +194,7 @@ fn run_state_based(bus: &Bus, features: &mut BusPublisher<Features>) -> Result<(
         .map_err(|e| anyhow::anyhow!("cannot wait on states: {e:?}"))?;
     tracing::info!("encoder ready: state-based (pose estimate as features, no camera)");
     let mut last_offer = Instant::now();
-    loop {
-        let wake = wait(&waitset, OFFER_HISTORY_EVERY)?;
-        if wake == Wake::Terminate || bus.termination_requested() {
-            tracing::info!("termination requested");
-            return Ok(());
-        }
-        if last_offer.elapsed() >= OFFER_HISTORY_EVERY {
-            features.offer_history()?;
-            last_offer = Instant::now();
-        }
+    while next_wake(bus, &waitset, features, &mut last_offer)? {
         states.clear_events()?;
         while let Some(sample) = states.receive()? {
             let state = sample.payload();
@@ -204,6 +206,7 @@ fn run_state_based(bus: &Bus, features: &mut BusPublisher<Features>) -> Result<(
             })?;
         }
     }
+    Ok(())
 }
 
 #[cfg(test)]
