@@ -2,16 +2,28 @@
 # Installs what the project needs besides Rust, inside the project only:
 #   .venv/  a Python environment with onnxruntime 1.31.1 (the parity tests compare with it)
 #   .ort/   libonnxruntime.so.1.31.1 taken from that wheel, which the services load
-# Safe to run again: it does nothing when both are in place.
+# and, from Debian's packages, the HDF5 library the RECON importer links (libhdf5-dev).
+# Safe to run again: it does nothing when all are in place.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 ORT_VERSION=1.31.1
 lib=".ort/libonnxruntime.so.$ORT_VERSION"
 
 have_venv() { [ -x .venv/bin/python ] && .venv/bin/python -c "import onnxruntime, numpy" 2>/dev/null; }
+have_hdf5() { command -v pkg-config >/dev/null 2>&1 && pkg-config --exists hdf5; }
 
-if [ -f "$lib" ] && have_venv; then
+if [ -f "$lib" ] && have_venv && have_hdf5; then
   exit 0
+fi
+
+if ! have_hdf5; then
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
+    echo "setup: installing libhdf5-dev and pkg-config with apt-get (the RECON importer)" >&2
+    apt-get update -qq && apt-get install -y -qq --no-install-recommends libhdf5-dev pkg-config >/dev/null
+  else
+    echo "setup: needs the HDF5 library (on Debian: sudo apt-get install libhdf5-dev pkg-config)" >&2
+    exit 1
+  fi
 fi
 
 if ! command -v python3 >/dev/null 2>&1 || ! python3 -c "import venv, ensurepip" 2>/dev/null; then

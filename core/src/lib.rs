@@ -1,11 +1,12 @@
 //! fastrlap-core: what the onboard services share, so that no service reaches into another:
 //! the bus message types and helpers, configuration, the clock, logging, and the layout of
-//! recordings.
+//! recordings and of prior datasets.
 
 pub mod bus;
 pub mod clock;
 pub mod config;
 pub mod control;
+pub mod dataset;
 pub mod logging;
 pub mod messages;
 pub mod recording;

@@ -365,7 +365,7 @@ struct DenseGrad;
 /// C = A B for row-major slices with explicit strides (as the gemm crate takes them):
 /// `lhs`/`rhs` strides are (row, column) of the matrices as multiplied.
 #[allow(clippy::too_many_arguments)]
-fn matmul(
+pub(crate) fn matmul(
     m: usize,
     n: usize,
     k: usize,

@@ -1,12 +1,17 @@
 //! fastrlap-trainer: RLPD on the encoder's features in candle, the replay buffers it learns
-//! from, checkpoints, and the export of the actor as ONNX for the car.
+//! from, checkpoints, and the export of the actor as ONNX for the car; and offline, the prior
+//! dataset and the encoder's pre-training on it.
 
 pub mod adam;
 pub mod agent;
 pub mod checkpoint;
+pub mod conv;
+pub mod dataset;
 pub mod demo;
 pub mod fused;
 pub mod nets;
+pub mod pretrain;
+pub mod progress;
 pub mod replay;
 pub mod serve;
 mod storage;

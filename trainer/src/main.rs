@@ -13,8 +13,8 @@ use fastrlap_core::messages::{FEATURE_DIM, PROPRIO_DIM};
 use fastrlap_core::recording::Recording;
 use fastrlap_inference::Runtime;
 use fastrlap_trainer::agent::{Agent, AgentConfig, Batch};
-use fastrlap_trainer::demo;
 use fastrlap_trainer::serve::{self, ServeOptions};
+use fastrlap_trainer::{dataset, demo};
 use rand::{RngExt, SeedableRng};
 use serde::Serialize;
 
@@ -52,6 +52,15 @@ enum Command {
     Serve(ServeArgs),
     /// Writes a new key pair for signing actors: the .key stays with the trainer, the .pub
     /// goes to each car (its [uplink] public_key).
+    /// Pre-trains the conv encoder with goal-conditioned IQL on a prior dataset and exports
+    /// it as OUT/encoder.onnx with its model card OUT/encoder.md. Checkpoints every
+    /// --checkpoint-every steps into --work (with state.json, holding the losses, and
+    /// losses.png); --resume
+    /// continues from there.
+    Pretrain(PretrainArgs),
+    /// The prior dataset the encoder is pre-trained on.
+    #[command(subcommand)]
+    Dataset(DatasetCommand),
     Keygen {
         /// Configuration file [default: $FASTRLAP_CONFIG or config/fastrlap.toml].
         #[arg(long)]
@@ -60,6 +69,82 @@ enum Command {
         /// config's [trainer] signing_key].
         #[arg(long)]
         out: Option<PathBuf>,
+    },
+}
+
+#[derive(Args)]
+struct PretrainArgs {
+    /// Dataset folder (`fastrlap-trainer dataset generate` or `dataset import-recon`).
+    #[arg(long)]
+    data: PathBuf,
+    /// Gradient steps in all (a resumed run continues up to this many).
+    #[arg(long, default_value_t = 20_000)]
+    steps: u64,
+    /// Folder for encoder.onnx and encoder.md.
+    #[arg(long, default_value = "models")]
+    out: PathBuf,
+    /// Folder for checkpoints, state.json (with the losses) and losses.png.
+    #[arg(long, default_value = "var/pretrain")]
+    work: PathBuf,
+    #[arg(long, default_value_t = 500)]
+    checkpoint_every: u64,
+    /// Continue the run in --work.
+    #[arg(long)]
+    resume: bool,
+    /// Transitions per gradient step.
+    #[arg(long, default_value_t = 64)]
+    batch: usize,
+    /// Seed of the heads' initialisation and of the sampling.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Version written into the model's metadata.
+    #[arg(long, default_value_t = 2)]
+    version: u64,
+}
+
+#[derive(Subcommand)]
+enum DatasetCommand {
+    /// Drives a slow differential-drive robot (at most 1.5 m/s, camera at 0.45 m) with a
+    /// noisy goal-seeking explorer through procedurally generated worlds (corridors, yards
+    /// with trees and buildings, grounds of different friction and drag), and writes one
+    /// MCAP file per world (camera, state, pose, command, ground truth; opens in Foxglove)
+    /// and dataset.json. The same seed gives the same dataset.
+    Generate {
+        /// Worlds, one drive each.
+        #[arg(long, default_value_t = 40)]
+        worlds: usize,
+        /// Hours of driving in all (10 steps a second), split evenly over the worlds.
+        #[arg(long, default_value_t = 1.0)]
+        hours: f64,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Folder to create (it must not hold a dataset already).
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Converts RECON (HDF5 files of a Clearpath Jackal: images/rgb_left JPEGs,
+    /// jackal/position, jackal/yaw, jackal/linear_velocity, jackal/angular_velocity,
+    /// commands/linear_velocity, commands/angular_velocity, optionally
+    /// imu/linear_acceleration and collision/any) into a dataset folder like `generate`'s.
+    ImportRecon {
+        /// An .hdf5 file, or a folder searched for them (e.g. recon_release/).
+        #[arg(long)]
+        input: PathBuf,
+        /// Folder to create (it must not hold a dataset already).
+        #[arg(long)]
+        out: PathBuf,
+        /// Steps per second of the files (they hold no clock of their own).
+        #[arg(long, default_value_t = 5.0)]
+        rate_hz: f64,
+        /// The Jackal's top speed, m/s (scales the commanded speed to an action in [-1, 1]).
+        #[arg(long, default_value_t = 2.0)]
+        max_speed: f64,
+        /// The Jackal's top yaw rate, rad/s.
+        #[arg(long, default_value_t = 2.0)]
+        max_yaw_rate: f64,
+        /// Camera height above the ground, m (recorded in dataset.json).
+        #[arg(long, default_value_t = 0.35)]
+        camera_height: f64,
     },
 }
 
@@ -105,6 +190,87 @@ struct ServeArgs {
     /// `fastrlap-encoder --state-based`).
     #[arg(long)]
     state_based: bool,
+}
+
+fn pretrain(args: PretrainArgs) -> Result<()> {
+    use fastrlap_trainer::pretrain::{self, PretrainConfig, PretrainOptions};
+    if args.steps == 0 || args.batch == 0 || args.checkpoint_every == 0 {
+        anyhow::bail!("--steps, --batch and --checkpoint-every must be positive");
+    }
+    let opts = PretrainOptions {
+        data: args.data,
+        steps: args.steps,
+        out: args.out,
+        work: args.work,
+        checkpoint_every: args.checkpoint_every,
+        resume: args.resume,
+        version: args.version,
+        config: PretrainConfig {
+            batch: args.batch,
+            seed: args.seed,
+            ..PretrainConfig::default()
+        },
+    };
+    let mut bar = fastrlap_trainer::progress::Progress::new("pre-training", args.steps);
+    let mut first = true;
+    let state = pretrain::run(&opts, |s| {
+        if first && s.step > pretrain::LOG_EVERY {
+            bar.resume_at(s.step - pretrain::LOG_EVERY);
+        }
+        first = false;
+        let l = s.losses.last().copied().unwrap_or_default();
+        bar.set(
+            s.step,
+            &format!(
+                "critic {:.3} value {:.3} actor {:.3} V {:.2}",
+                l.critic, l.value, l.actor, l.mean_v
+            ),
+        );
+    })?;
+    tracing::info!(
+        steps = state.step,
+        wall_s = format!("{:.0}", state.wall_s),
+        out = %opts.out.join("encoder.onnx").display(),
+        "pre-training done"
+    );
+    Ok(())
+}
+
+fn import_recon(opts: fastrlap_recon::ImportOptions) -> Result<()> {
+    let mut bar: Option<fastrlap_trainer::progress::Progress> = None;
+    let m = fastrlap_recon::import(&opts, |done, total| {
+        bar.get_or_insert_with(|| {
+            fastrlap_trainer::progress::Progress::new("importing", total as u64)
+        })
+        .set(done as u64, "files");
+    })?;
+    tracing::info!(
+        out = %opts.out.display(),
+        drives = m.drives.len(),
+        steps = m.steps(),
+        "RECON converted"
+    );
+    Ok(())
+}
+
+fn generate_dataset(worlds: usize, hours: f64, seed: u64, out: PathBuf) -> Result<()> {
+    let started = Instant::now();
+    let m = dataset::generate(&dataset::GenerateOptions {
+        worlds,
+        hours,
+        seed,
+        out: out.clone(),
+    })?;
+    let collisions: u32 = m.drives.iter().map(|d| d.collisions).sum();
+    tracing::info!(
+        out = %out.display(),
+        drives = m.drives.len(),
+        steps = m.steps(),
+        collisions,
+        wall_s = format!("{:.0}", started.elapsed().as_secs_f64()),
+        "dataset written"
+    );
+    Ok(())
 }
 
 fn keygen(config: Option<PathBuf>, out: Option<PathBuf>) -> Result<()> {
@@ -269,6 +435,28 @@ fn main() {
         Command::Bench { seconds, json } => bench(seconds, json),
         Command::Serve(args) => serve(args),
         Command::Keygen { config, out } => keygen(config, out),
+        Command::Pretrain(args) => pretrain(args),
+        Command::Dataset(DatasetCommand::Generate {
+            worlds,
+            hours,
+            seed,
+            out,
+        }) => generate_dataset(worlds, hours, seed, out),
+        Command::Dataset(DatasetCommand::ImportRecon {
+            input,
+            out,
+            rate_hz,
+            max_speed,
+            max_yaw_rate,
+            camera_height,
+        }) => import_recon(fastrlap_recon::ImportOptions {
+            input,
+            out,
+            rate_hz,
+            max_speed,
+            max_yaw_rate,
+            camera_height,
+        }),
     };
     fastrlap_core::logging::exit_on_error("fastrlap-trainer", result);
 }

@@ -25,6 +25,10 @@ impl Params {
         v
     }
 
+    pub(crate) fn push(&mut self, name: String, v: Var) {
+        self.0.push((name, v));
+    }
+
     pub fn count(&self) -> usize {
         self.0.iter().map(|(_, v)| v.elem_count()).sum()
     }
@@ -216,6 +220,37 @@ impl Actor {
             hidden2: self.hidden2.to_dense()?,
             head: self.head.to_dense()?,
         })
+    }
+}
+
+/// The state value V(s, g) of IQL's pre-training: the actor's architecture with one output.
+#[derive(Debug, Clone)]
+pub struct Value {
+    pub projection: Projection,
+    pub hidden1: Linear,
+    pub hidden2: Linear,
+    pub head: Linear,
+    pub params: Params,
+}
+
+impl Value {
+    pub fn new(init: &mut Init) -> Result<Value> {
+        let mut p = Params::default();
+        Ok(Value {
+            projection: Projection::new(&mut p, "value.projection", init)?,
+            hidden1: Linear::new(&mut p, "value.hidden1", init, 2 * PROJECTION, HIDDEN)?,
+            hidden2: Linear::new(&mut p, "value.hidden2", init, HIDDEN, HIDDEN)?,
+            head: Linear::new(&mut p, "value.head", init, HIDDEN, 1)?,
+            params: p,
+        })
+    }
+
+    /// -> [B].
+    pub fn forward(&self, features: &Tensor, proprio: &Tensor) -> Result<Tensor> {
+        let x = self.projection.forward(features, proprio)?;
+        let x = self.hidden1.forward(&x)?.relu()?;
+        let x = self.hidden2.forward(&x)?.relu()?;
+        self.head.forward(&x)?.squeeze(1)
     }
 }
 

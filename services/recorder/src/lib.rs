@@ -87,7 +87,13 @@ fn pose(capture_ns: u64, frame: &str, x: f64, y: f64, yaw: f64) -> PoseInFrame {
     }
 }
 
-struct Channels {
+/// An MCAP file in the recording layout (`fastrlap_core::recording`): one car's channels
+/// with Foxglove schemas, each record logged at its capture time. The recorder writes the
+/// bus through it; the prior dataset generator writes its drives the same way.
+pub struct McapLog {
+    /// Owns the channels: they close when it goes.
+    _context: Arc<Context>,
+    writer: foxglove::McapWriterHandle<BufWriter<File>>,
     camera: Channel<RawImage>,
     pose: Channel<PoseInFrame>,
     state: Channel<Json<StateRecord>>,
@@ -95,6 +101,84 @@ struct Channels {
     telemetry: Channel<Json<TelemetryRecord>>,
     truth: Channel<Json<TruthRecord>>,
     truth_pose: Channel<PoseInFrame>,
+    path: std::path::PathBuf,
+}
+
+impl McapLog {
+    pub fn create(path: &Path, car: &str) -> Result<McapLog> {
+        let file =
+            File::create(path).with_context(|| format!("cannot create {}", path.display()))?;
+        let ctx: Arc<Context> = Context::new();
+        let writer = ctx
+            .mcap_writer()
+            .create(BufWriter::with_capacity(1 << 20, file))
+            .with_context(|| format!("cannot start an MCAP file at {}", path.display()))?;
+        let topic = |name: &str| channel(car, name);
+        Ok(McapLog {
+            _context: ctx.clone(),
+            writer,
+            camera: ctx.channel_builder(topic(channels::CAMERA)).build(),
+            pose: ctx.channel_builder(topic(channels::POSE)).build(),
+            state: ctx.channel_builder(topic(channels::STATE)).build(),
+            command: ctx.channel_builder(topic(channels::COMMAND)).build(),
+            telemetry: ctx.channel_builder(topic(channels::TELEMETRY)).build(),
+            truth: ctx.channel_builder(topic(channels::TRUTH)).build(),
+            truth_pose: ctx.channel_builder(topic(channels::TRUTH_POSE)).build(),
+            path: path.to_path_buf(),
+        })
+    }
+
+    /// An rgb8 frame.
+    pub fn camera(&self, capture_ns: u64, width: u32, height: u32, rgb: &[u8]) {
+        self.camera.log_with_time(
+            &RawImage {
+                timestamp: Some(timestamp(capture_ns)),
+                frame_id: "camera".to_string(),
+                width,
+                height,
+                encoding: "rgb8".to_string(),
+                step: width * 3,
+                data: bytes::Bytes::copy_from_slice(rgb),
+            },
+            capture_ns,
+        );
+    }
+
+    /// The state, and its pose estimate as a pose in frame `odom`.
+    pub fn state(&self, state: StateRecord) {
+        let t = state.capture_ns;
+        let [x, y, yaw] = state.pose.map(f64::from);
+        self.state.log_with_time(&Json(state), t);
+        self.pose.log_with_time(&pose(t, "odom", x, y, yaw), t);
+    }
+
+    pub fn command(&self, command: CommandRecord) {
+        let t = command.capture_ns;
+        self.command.log_with_time(&Json(command), t);
+    }
+
+    pub fn telemetry(&self, event: TelemetryRecord) {
+        let t = event.capture_ns;
+        self.telemetry.log_with_time(&Json(event), t);
+    }
+
+    /// The ground truth, and its pose in frame `world`.
+    pub fn truth(&self, truth: TruthRecord) {
+        let t = truth.capture_ns;
+        let [x, y, yaw] = truth.pose;
+        self.truth.log_with_time(&Json(truth), t);
+        self.truth_pose
+            .log_with_time(&pose(t, "world", x, y, yaw), t);
+    }
+
+    /// Writes the summary and footer: without them readers that need the index refuse
+    /// the file.
+    pub fn close(self) -> Result<()> {
+        self.writer
+            .close()
+            .with_context(|| format!("cannot finish {}", self.path.display()))?;
+        Ok(())
+    }
 }
 
 struct Subscribers {
@@ -116,7 +200,7 @@ impl Subscribers {
     /// Writes everything pending, topic by topic in turns of at most `BATCH` samples, so that
     /// a busy topic (the camera in lockstep) never starves the others (see
     /// `BusSubscriber::take`). Returns how many messages it wrote.
-    fn drain(&self, ch: &Channels, stats: &mut Stats) -> Result<u64> {
+    fn drain(&self, log: &McapLog, stats: &mut Stats) -> Result<u64> {
         for s in [
             self.camera.listener(),
             self.state.listener(),
@@ -132,42 +216,23 @@ impl Subscribers {
             let n = self.camera.take(BATCH, |s| {
                 let f = s.payload();
                 stats.camera.observe(s, f.stamp.seq);
-                ch.camera.log_with_time(
-                    &RawImage {
-                        timestamp: Some(timestamp(f.stamp.capture_ns)),
-                        frame_id: "camera".to_string(),
-                        width: f.width,
-                        height: f.height,
-                        encoding: "rgb8".to_string(),
-                        step: f.width * 3,
-                        data: bytes::Bytes::copy_from_slice(&f.rgb),
-                    },
-                    f.stamp.capture_ns,
-                );
+                log.camera(f.stamp.capture_ns, f.width, f.height, &f.rgb);
             })? + self.state.take(BATCH, |s| {
                 let v = s.payload();
                 stats.state.observe(s, v.stamp.seq);
-                let t = v.stamp.capture_ns;
-                ch.state.log_with_time(&Json(StateRecord::from(v)), t);
-                let [x, y, yaw] = v.pose.map(f64::from);
-                ch.pose.log_with_time(&pose(t, "odom", x, y, yaw), t);
+                log.state(StateRecord::from(v));
             })? + self.command.take(BATCH, |s| {
                 let c = s.payload();
                 stats.command.observe(s, c.stamp.seq);
-                ch.command
-                    .log_with_time(&Json(CommandRecord::from(c)), c.stamp.capture_ns);
+                log.command(CommandRecord::from(c));
             })? + self.telemetry.take(BATCH, |s| {
                 let e = s.payload();
                 stats.telemetry.observe(s, e.stamp.seq);
-                ch.telemetry
-                    .log_with_time(&Json(TelemetryRecord::from(e)), e.stamp.capture_ns);
+                log.telemetry(TelemetryRecord::from(e));
             })? + self.truth.take(BATCH, |s| {
                 let g = s.payload();
                 stats.truth.observe(s, g.stamp.seq);
-                let t = g.stamp.capture_ns;
-                ch.truth.log_with_time(&Json(TruthRecord::from(g)), t);
-                let [x, y, yaw] = g.pose;
-                ch.truth_pose.log_with_time(&pose(t, "world", x, y, yaw), t);
+                log.truth(TruthRecord::from(g));
             })?;
             if n == 0 {
                 return Ok(total);
@@ -181,22 +246,7 @@ impl Subscribers {
 /// the file and returns what it recorded. `ready` is called once every subscriber is up.
 pub fn record(bus: &Bus, out: &Path, ready: impl FnOnce() -> Result<()>) -> Result<Stats> {
     let car = bus.car().to_string();
-    let file = File::create(out).with_context(|| format!("cannot create {}", out.display()))?;
-    let ctx: Arc<Context> = Context::new();
-    let writer = ctx
-        .mcap_writer()
-        .create(BufWriter::with_capacity(1 << 20, file))
-        .with_context(|| format!("cannot start an MCAP file at {}", out.display()))?;
-    let topic = |name: &str| channel(&car, name);
-    let ch = Channels {
-        camera: ctx.channel_builder(topic(channels::CAMERA)).build(),
-        pose: ctx.channel_builder(topic(channels::POSE)).build(),
-        state: ctx.channel_builder(topic(channels::STATE)).build(),
-        command: ctx.channel_builder(topic(channels::COMMAND)).build(),
-        telemetry: ctx.channel_builder(topic(channels::TELEMETRY)).build(),
-        truth: ctx.channel_builder(topic(channels::TRUTH)).build(),
-        truth_pose: ctx.channel_builder(topic(channels::TRUTH_POSE)).build(),
-    };
+    let log = McapLog::create(out, &car)?;
     let subs = Subscribers {
         camera: deepest(bus)?,
         state: deepest(bus)?,
@@ -225,7 +275,7 @@ pub fn record(bus: &Bus, out: &Path, ready: impl FnOnce() -> Result<()>) -> Resu
     let mut written = 0u64;
     loop {
         let wake = wait(&waitset, Duration::from_secs(1))?;
-        written += subs.drain(&ch, &mut stats)?;
+        written += subs.drain(&log, &mut stats)?;
         if last_report.0.elapsed() >= Duration::from_secs(5) {
             tracing::info!(
                 messages_per_s =
@@ -241,10 +291,8 @@ pub fn record(bus: &Bus, out: &Path, ready: impl FnOnce() -> Result<()>) -> Resu
         }
     }
     // Whatever the publishers sent before we were asked to stop is still queued.
-    subs.drain(&ch, &mut stats)?;
-    writer
-        .close()
-        .with_context(|| format!("cannot finish {}", out.display()))?;
+    subs.drain(&log, &mut stats)?;
+    log.close()?;
     tracing::info!(
         frames = stats.camera.received,
         states = stats.state.received,

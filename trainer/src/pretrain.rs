@@ -1,0 +1,830 @@
+//! Pre-training the conv encoder with goal-conditioned IQL (Kostrikov et al.) on a prior
+//! dataset, as the paper does on RECON: goals are a 1:1 mix of random states of the same
+//! drive and states from the drive's future, the reward is the online one (speed made good
+//! toward the goal, minus the penalties), and the encoder learns through the critic's loss
+//! only. Value and policy see its features with the gradient stopped.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result, bail};
+use candle_core::{D, DType, Device, Tensor};
+use fastrlap_core::config::{Config, RewardConfig};
+use fastrlap_core::control::{goal_in_car_frame, proprio, reward};
+use fastrlap_core::messages::VehicleState;
+use fastrlap_onnx::nets::{
+    ACTIONS, ENCODER_CHANNELS, EncoderWeights, IMAGE_SIZE, ModelInfo, PROPRIO,
+};
+use rand::{Rng, RngExt, SeedableRng};
+use rand_distr::{Distribution, Geometric};
+use rand_xoshiro::Xoshiro256PlusPlus;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use crate::adam::{Adam, AdamConfig};
+use crate::conv::TrainableEncoder;
+use crate::dataset::{Drive, MODE_RECOVER, Manifest};
+use crate::nets::{Actor, Critic, ENSEMBLE, Init, Value};
+
+/// Hyper-parameters of a pre-training run.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct PretrainConfig {
+    pub batch: usize,
+    pub lr: f64,
+    /// IQL's expectile for V (paper: 0.7).
+    pub expectile: f64,
+    /// IQL's inverse temperature of the advantage-weighted policy (paper: 3.0).
+    pub temperature: f64,
+    pub gamma: f64,
+    /// Polyak rate of the target critic.
+    pub tau: f64,
+    /// Share of goals from the same drive's future (the rest: random states of the drive).
+    pub future_goals: f64,
+    /// Mean steps ahead of a future goal (geometric).
+    pub future_mean_steps: f64,
+    /// Seed of the random encoder training starts from.
+    pub encoder_seed: u64,
+    pub seed: u64,
+}
+
+impl Default for PretrainConfig {
+    fn default() -> Self {
+        PretrainConfig {
+            batch: 64,
+            lr: 3e-4,
+            expectile: 0.7,
+            temperature: 3.0,
+            gamma: 0.99,
+            tau: 0.005,
+            future_goals: 0.5,
+            future_mean_steps: 50.0,
+            encoder_seed: 0,
+            seed: 0,
+        }
+    }
+}
+
+/// IQL's asymmetric squared loss: |tau - 1(u < 0)| u^2, averaged.
+pub fn expectile_loss(u: &Tensor, tau: f64) -> candle_core::Result<Tensor> {
+    let below = u.lt(0.0)?.to_dtype(DType::F32)?;
+    // weight = tau + (1 - 2 tau) * below
+    let weight = ((below * (1.0 - 2.0 * tau))? + tau)?;
+    (weight * u.sqr()?)?.mean_all()
+}
+
+/// Where a relabelled goal came from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum GoalSource {
+    Future,
+    Random,
+}
+
+/// One sampled transition: drive `drive`, step `i` -> `i + 1`, goal the pose of step `goal`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Sample {
+    pub drive: usize,
+    pub i: usize,
+    pub goal: usize,
+    pub source: GoalSource,
+}
+
+/// Draws transitions uniformly over all drives' steps and relabels each with a goal.
+#[derive(Debug, Clone)]
+pub struct Relabeller {
+    /// Cumulative transitions before each drive.
+    starts: Vec<usize>,
+    lengths: Vec<usize>,
+    future_goals: f64,
+    future: Geometric,
+}
+
+impl Relabeller {
+    pub fn new(lengths: &[usize], future_goals: f64, future_mean_steps: f64) -> Result<Self> {
+        let mut starts = Vec::with_capacity(lengths.len());
+        let mut total = 0;
+        for &n in lengths {
+            starts.push(total);
+            total += n.saturating_sub(1);
+        }
+        if total == 0 {
+            bail!("the dataset holds no transitions");
+        }
+        let future = Geometric::new(1.0 / future_mean_steps.max(1.0))
+            .map_err(|e| anyhow::anyhow!("future_mean_steps: {e}"))?;
+        Ok(Relabeller {
+            starts,
+            lengths: lengths.to_vec(),
+            future_goals,
+            future,
+        })
+    }
+
+    pub fn transitions(&self) -> usize {
+        self.starts.last().copied().unwrap_or(0)
+            + self.lengths.last().copied().unwrap_or(0).saturating_sub(1)
+    }
+
+    pub fn sample(&self, rng: &mut impl Rng) -> Sample {
+        let k = rng.random_range(0..self.transitions());
+        let drive = self.starts.partition_point(|&s| s <= k) - 1;
+        let i = k - self.starts[drive];
+        let len = self.lengths[drive];
+        if rng.random_bool(self.future_goals) {
+            let ahead = 1 + self.future.sample(rng) as usize;
+            Sample {
+                drive,
+                i,
+                goal: (i + ahead).min(len - 1),
+                source: GoalSource::Future,
+            }
+        } else {
+            Sample {
+                drive,
+                i,
+                goal: rng.random_range(0..len),
+                source: GoalSource::Random,
+            }
+        }
+    }
+}
+
+/// Turns dataset steps into the networks' inputs, as the car's controller would.
+struct Inputs<'a> {
+    drives: &'a [Drive],
+    max_speed: f32,
+    max_yaw_rate: f32,
+    collision_accel: f32,
+    reward: RewardConfig,
+}
+
+impl Inputs<'_> {
+    fn action(&self, d: &Drive, i: usize) -> [f32; ACTIONS] {
+        let c = &d.commands[i];
+        [
+            (c.speed / self.max_speed).clamp(-1.0, 1.0),
+            (c.steering / self.max_yaw_rate).clamp(-1.0, 1.0),
+        ]
+    }
+
+    fn proprio(&self, d: &Drive, i: usize, goal: [f32; 2]) -> [f32; PROPRIO] {
+        let s = &d.states[i];
+        let state = VehicleState {
+            accel: s.accel,
+            gyro: s.gyro,
+            velocity: s.velocity,
+            pose: s.pose,
+            ..VehicleState::default()
+        };
+        let prev = if i > 0 {
+            self.action(d, i - 1)
+        } else {
+            [0.0; ACTIONS]
+        };
+        proprio(&state, &goal_in_car_frame(s.pose, goal), prev)
+    }
+
+    /// The reward of step i -> i + 1 toward `goal`.
+    fn reward(&self, d: &Drive, i: usize, goal: [f32; 2]) -> f32 {
+        let next = &d.states[i + 1];
+        let recovering = d.commands[i].mode == MODE_RECOVER;
+        let peak = next.accel_peak_horizontal;
+        reward(
+            next.velocity,
+            &goal_in_car_frame(next.pose, goal),
+            recovering,
+            (peak >= self.collision_accel).then_some(peak),
+            &self.reward,
+        )
+    }
+
+    /// Frames i-2, i-1, i (the first repeated at a drive's start) as NHWC /255.
+    fn stack(&self, d: &Drive, i: usize, out: &mut [f32]) {
+        let frames = [i.saturating_sub(2), i.saturating_sub(1), i].map(|k| d.frame(k));
+        for (p, px) in out.chunks_exact_mut(ENCODER_CHANNELS).enumerate() {
+            for (f, frame) in frames.iter().enumerate() {
+                for k in 0..3 {
+                    px[f * 3 + k] = f32::from(frame[p * 3 + k]) / 255.0;
+                }
+            }
+        }
+    }
+}
+
+/// A training batch as tensors.
+struct Batch {
+    frames: Tensor,
+    next_frames: Tensor,
+    proprio: Tensor,
+    next_proprio: Tensor,
+    actions: Tensor,
+    /// atanh of the actions (clipped inside (-1, 1)): the policy's Gaussian lives there.
+    unsquashed: Tensor,
+    rewards: Tensor,
+}
+
+fn build_batch(inputs: &Inputs, samples: &[Sample], device: &Device) -> Result<Batch> {
+    let n = samples.len();
+    let px = IMAGE_SIZE * IMAGE_SIZE * ENCODER_CHANNELS;
+    let mut frames = vec![0.0f32; n * px];
+    let mut next_frames = vec![0.0f32; n * px];
+    frames
+        .par_chunks_mut(px)
+        .zip(next_frames.par_chunks_mut(px))
+        .zip(samples)
+        .for_each(|((f, nf), s)| {
+            let d = &inputs.drives[s.drive];
+            inputs.stack(d, s.i, f);
+            inputs.stack(d, s.i + 1, nf);
+        });
+    let mut proprio = Vec::with_capacity(n * PROPRIO);
+    let mut next_proprio = Vec::with_capacity(n * PROPRIO);
+    let mut actions = Vec::with_capacity(n * ACTIONS);
+    let mut rewards = Vec::with_capacity(n);
+    for s in samples {
+        let d = &inputs.drives[s.drive];
+        let g = d.states[s.goal].pose;
+        let goal = [g[0], g[1]];
+        proprio.extend_from_slice(&inputs.proprio(d, s.i, goal));
+        next_proprio.extend_from_slice(&inputs.proprio(d, s.i + 1, goal));
+        actions.extend_from_slice(&inputs.action(d, s.i));
+        rewards.push(inputs.reward(d, s.i, goal));
+    }
+    let shape = (n, IMAGE_SIZE, IMAGE_SIZE, ENCODER_CHANNELS);
+    Ok(Batch {
+        frames: Tensor::from_vec(frames, shape, device)?,
+        next_frames: Tensor::from_vec(next_frames, shape, device)?,
+        proprio: Tensor::from_vec(proprio, (n, PROPRIO), device)?,
+        next_proprio: Tensor::from_vec(next_proprio, (n, PROPRIO), device)?,
+        unsquashed: Tensor::from_vec(
+            actions
+                .iter()
+                .map(|a| a.clamp(-0.999, 0.999).atanh())
+                .collect(),
+            (n, ACTIONS),
+            device,
+        )?,
+        actions: Tensor::from_vec(actions, (n, ACTIONS), device)?,
+        rewards: Tensor::from_vec(rewards, n, device)?,
+    })
+}
+
+/// Losses of one step.
+#[derive(Debug, Clone, Copy, Default, Serialize, Deserialize, PartialEq)]
+pub struct Losses {
+    pub step: u64,
+    pub critic: f32,
+    pub value: f32,
+    pub actor: f32,
+    pub mean_v: f32,
+}
+
+/// The networks and their optimisers.
+pub struct Learner {
+    pub config: PretrainConfig,
+    pub encoder: TrainableEncoder,
+    pub critic: Critic,
+    pub target: Critic,
+    pub value: Value,
+    pub actor: Actor,
+    encoder_opt: Adam,
+    critic_opt: Adam,
+    value_opt: Adam,
+    actor_opt: Adam,
+    pub step: u64,
+}
+
+fn gaussian_log_prob(u: &Tensor, mean: &Tensor, log_std: &Tensor) -> candle_core::Result<Tensor> {
+    let z = ((u - mean)? / log_std.exp()?)?;
+    let per = ((z.sqr()? * -0.5)? - log_std)? - 0.5 * (2.0 * std::f64::consts::PI).ln();
+    per?.sum(D::Minus1)
+}
+
+impl Learner {
+    pub fn new(config: PretrainConfig, device: &Device) -> Result<Learner> {
+        let encoder =
+            TrainableEncoder::from_weights(&EncoderWeights::random(config.encoder_seed), device)?;
+        let mut init = Init::new(config.seed, device);
+        let critic = Critic::new(&mut init)?;
+        let target = critic.duplicate()?;
+        let value = Value::new(&mut init)?;
+        let actor = Actor::new(&mut init)?;
+        let adam = AdamConfig {
+            lr: config.lr,
+            ..AdamConfig::default()
+        };
+        Ok(Learner {
+            encoder_opt: Adam::new(&encoder.params, adam)?,
+            critic_opt: Adam::new(&critic.params, adam)?,
+            value_opt: Adam::new(&value.params, adam)?,
+            actor_opt: Adam::new(&actor.params, adam)?,
+            config,
+            encoder,
+            critic,
+            target,
+            value,
+            actor,
+            step: 0,
+        })
+    }
+
+    fn update(&mut self, b: &Batch, rng: &mut impl Rng) -> Result<Losses> {
+        let c = &self.config;
+        let features = self.encoder.forward(&b.frames)?;
+        let next_features = self.encoder.forward(&b.next_frames)?.detach();
+        let frozen = features.detach();
+
+        // Q(s, a, g) -> r + gamma V(s', g); the encoder learns from this loss alone.
+        let next_v = self
+            .value
+            .forward(&next_features, &b.next_proprio)?
+            .detach();
+        let y = (&b.rewards + (next_v * c.gamma)?)?;
+        let q = self.critic.forward(&features, &b.proprio, &b.actions)?;
+        let critic_loss = q.broadcast_sub(&y.unsqueeze(0)?)?.sqr()?.mean_all()?;
+
+        // V(s, g) -> expectile of the target critic (the lower of two random heads).
+        let qt = self
+            .target
+            .forward(&frozen, &b.proprio, &b.actions)?
+            .detach();
+        let i = rng.random_range(0..ENSEMBLE);
+        let j = (i + 1 + rng.random_range(0..ENSEMBLE - 1)) % ENSEMBLE;
+        let qt = qt.get(i)?.minimum(&qt.get(j)?)?;
+        let v = self.value.forward(&frozen, &b.proprio)?;
+        let value_loss = expectile_loss(&(&qt - &v)?, c.expectile)?;
+
+        // Advantage-weighted regression onto the dataset's actions (before the squashing).
+        let weights = ((&qt - v.detach())? * c.temperature)?
+            .exp()?
+            .clamp(0.0, 100.0)?;
+        let (mean, log_std) = self.actor.forward(&frozen, &b.proprio)?;
+        let log_prob = gaussian_log_prob(&b.unsquashed, &mean, &log_std)?;
+        let actor_loss = (weights * log_prob)?.mean_all()?.neg()?;
+
+        // The three graphs share no parameters: one backward pass serves all optimisers.
+        let total = ((&critic_loss + &value_loss)? + &actor_loss)?;
+        let grads = total.backward()?;
+        self.encoder_opt.step(&grads)?;
+        self.critic_opt.step(&grads)?;
+        self.value_opt.step(&grads)?;
+        self.actor_opt.step(&grads)?;
+        for ((_, t), (_, s)) in self.target.params.0.iter().zip(&self.critic.params.0) {
+            crate::fused::polyak(t.as_tensor(), s.as_tensor(), self.config.tau)?;
+        }
+        self.step += 1;
+        Ok(Losses {
+            step: self.step,
+            critic: critic_loss.to_scalar()?,
+            value: value_loss.to_scalar()?,
+            actor: actor_loss.to_scalar()?,
+            mean_v: v.mean_all()?.to_scalar()?,
+        })
+    }
+
+    fn named_tensors(&self) -> std::collections::HashMap<String, Tensor> {
+        let mut map = std::collections::HashMap::new();
+        let nets = [
+            &self.encoder.params,
+            &self.critic.params,
+            &self.value.params,
+            &self.actor.params,
+        ];
+        for p in nets {
+            for (name, v) in &p.0 {
+                map.insert(name.clone(), v.as_tensor().clone());
+            }
+        }
+        for (name, v) in &self.target.params.0 {
+            map.insert(format!("target.{name}"), v.as_tensor().clone());
+        }
+        for (prefix, opt) in [
+            ("encoder_opt", &self.encoder_opt),
+            ("critic_opt", &self.critic_opt),
+            ("value_opt", &self.value_opt),
+            ("actor_opt", &self.actor_opt),
+        ] {
+            for (name, t) in opt.state() {
+                map.insert(format!("{prefix}.{name}"), t);
+            }
+        }
+        map
+    }
+
+    fn restore(
+        &mut self,
+        saved: &std::collections::HashMap<String, Tensor>,
+        step: u64,
+    ) -> Result<()> {
+        let get = |name: &str| -> candle_core::Result<Tensor> {
+            saved
+                .get(name)
+                .cloned()
+                .ok_or_else(|| candle_core::Error::Msg(format!("the checkpoint lacks {name}")))
+        };
+        let restore = |name: &str, v: &candle_core::Var| -> Result<()> {
+            let t = get(name)?;
+            if t.dims() != v.dims() {
+                bail!(
+                    "checkpoint: {name} has shape {:?}, expected {:?}",
+                    t.dims(),
+                    v.dims()
+                );
+            }
+            v.set(&t)?;
+            Ok(())
+        };
+        for p in [
+            &self.encoder.params,
+            &self.critic.params,
+            &self.value.params,
+            &self.actor.params,
+        ] {
+            for (name, v) in &p.0 {
+                restore(name, v)?;
+            }
+        }
+        for (name, v) in &self.target.params.0 {
+            restore(&format!("target.{name}"), v)?;
+        }
+        for (prefix, opt) in [
+            ("encoder_opt", &mut self.encoder_opt),
+            ("critic_opt", &mut self.critic_opt),
+            ("value_opt", &mut self.value_opt),
+            ("actor_opt", &mut self.actor_opt),
+        ] {
+            opt.restore(&|n| get(&format!("{prefix}.{n}")), step)?;
+        }
+        self.step = step;
+        Ok(())
+    }
+}
+
+/// What a run writes beside its checkpoint: enough to resume and to describe the model.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct RunState {
+    pub format: u32,
+    pub config: PretrainConfig,
+    pub data: PathBuf,
+    pub data_steps: u64,
+    pub step: u64,
+    pub wall_s: f64,
+    /// Losses every `LOG_EVERY` steps (averaged over them).
+    pub losses: Vec<Losses>,
+}
+
+/// Steps averaged into one logged loss point.
+pub const LOG_EVERY: u64 = 50;
+
+/// A pre-training run.
+pub struct PretrainOptions {
+    pub data: PathBuf,
+    pub steps: u64,
+    /// The encoder goes here as encoder.onnx, with encoder.md.
+    pub out: PathBuf,
+    /// Checkpoints, state.json (with the losses) and losses.png.
+    pub work: PathBuf,
+    pub checkpoint_every: u64,
+    pub resume: bool,
+    pub version: u64,
+    pub config: PretrainConfig,
+}
+
+const CHECKPOINT: &str = "checkpoint.safetensors";
+const STATE: &str = "state.json";
+
+fn save(work: &Path, learner: &Learner, state: &RunState) -> Result<()> {
+    std::fs::create_dir_all(work).with_context(|| format!("cannot create {}", work.display()))?;
+    let tmp = work.join(format!("{CHECKPOINT}.partial"));
+    candle_core::safetensors::save(&learner.named_tensors(), &tmp)?;
+    let tmp_state = work.join(format!("{STATE}.partial"));
+    std::fs::write(&tmp_state, serde_json::to_string_pretty(state)?)?;
+    std::fs::rename(&tmp, work.join(CHECKPOINT))?;
+    std::fs::rename(&tmp_state, work.join(STATE))?;
+    loss_chart(state, &work.join("losses.png"))
+}
+
+/// The critic's and the value's losses against steps, on a log scale (they span decades;
+/// the actor's AWR loss can be negative and is in state.json only).
+pub fn loss_chart(state: &RunState, path: &Path) -> Result<()> {
+    use fastrlap_plot::{Chart, Color, blue, green};
+    type Series = (&'static str, fn(&Losses) -> f32, Color);
+    let series: [Series; 2] = [
+        ("critic (TD)", |l| l.critic, blue()),
+        ("value (expectile)", |l| l.value, green()),
+    ];
+    let last = state.losses.last().map_or(1, |l| l.step).max(1) as f64;
+    let log = |v: f32| f64::from(v.max(1e-4)).log10();
+    let values: Vec<f64> = state
+        .losses
+        .iter()
+        .flat_map(|l| series.iter().map(move |(_, f, _)| log(f(l))))
+        .collect();
+    let lo = values
+        .iter()
+        .copied()
+        .fold(f64::INFINITY, f64::min)
+        .min(-1.0)
+        .floor();
+    let hi = values
+        .iter()
+        .copied()
+        .fold(f64::NEG_INFINITY, f64::max)
+        .max(0.0)
+        .ceil();
+    let mut chart = Chart::new(
+        "pre-training losses (log10)",
+        "gradient steps",
+        "log10 loss",
+        (0.0, last),
+        (lo, hi),
+    )?;
+    for (row, (name, f, color)) in series.iter().enumerate() {
+        let pts: Vec<(f64, f64)> = state
+            .losses
+            .iter()
+            .map(|l| (l.step as f64, log(f(l))))
+            .collect();
+        chart.line(&pts, *color, 2.0);
+        chart.legend(row, name, *color);
+    }
+    chart.save(path)
+}
+
+/// Runs (or resumes) pre-training, writing checkpoints as it goes, then exports the encoder.
+/// `on_step` sees each logged loss point (the progress bar).
+pub fn run(opts: &PretrainOptions, mut on_step: impl FnMut(&RunState)) -> Result<RunState> {
+    let device = Device::Cpu;
+    let (manifest, drives) = crate::dataset::load(&opts.data)?;
+    let mut state = if opts.resume {
+        let path = opts.work.join(STATE);
+        let text = std::fs::read_to_string(&path).with_context(|| {
+            format!(
+                "--resume: cannot read {} (no run to resume there)",
+                path.display()
+            )
+        })?;
+        let s: RunState = serde_json::from_str(&text)
+            .with_context(|| format!("{} is not a pre-training state", path.display()))?;
+        if s.data_steps != manifest.steps() {
+            bail!(
+                "--resume: the checkpoint was trained on {} steps of data, {} holds {}",
+                s.data_steps,
+                opts.data.display(),
+                manifest.steps()
+            );
+        }
+        s
+    } else {
+        if opts.work.join(STATE).exists() {
+            bail!(
+                "{} already holds a run; pass --resume to continue it or choose another --work",
+                opts.work.display()
+            );
+        }
+        RunState {
+            format: 1,
+            config: opts.config.clone(),
+            data: opts.data.clone(),
+            data_steps: manifest.steps(),
+            step: 0,
+            wall_s: 0.0,
+            losses: Vec::new(),
+        }
+    };
+    let mut learner = Learner::new(state.config.clone(), &device)?;
+    if opts.resume {
+        let path = opts.work.join(CHECKPOINT);
+        let saved = candle_core::safetensors::load(&path, &device)
+            .with_context(|| format!("cannot read {}", path.display()))?;
+        learner.restore(&saved, state.step)?;
+        tracing::info!(step = state.step, "resumed");
+    }
+    let defaults = Config::default();
+    let inputs = inputs_for(&manifest, &drives, &defaults);
+    let lengths: Vec<usize> = drives.iter().map(Drive::len).collect();
+    let relabeller = Relabeller::new(
+        &lengths,
+        state.config.future_goals,
+        state.config.future_mean_steps,
+    )?;
+    tracing::info!(
+        drives = drives.len(),
+        transitions = relabeller.transitions(),
+        frames_mib = drives.iter().map(|d| d.frames.len()).sum::<usize>() >> 20,
+        from = state.step,
+        to = opts.steps,
+        "pre-training"
+    );
+    let started = std::time::Instant::now();
+    let wall_before = state.wall_s;
+    let mut sum = Losses::default();
+    let mut count = 0u64;
+    while learner.step < opts.steps {
+        // Per-step randomness, so a resumed run draws what the uninterrupted one would.
+        let mut rng = Xoshiro256PlusPlus::seed_from_u64(
+            state.config.seed ^ learner.step.wrapping_mul(0x9E37_79B9_7F4A_7C15),
+        );
+        let samples: Vec<Sample> = (0..state.config.batch)
+            .map(|_| relabeller.sample(&mut rng))
+            .collect();
+        let batch = build_batch(&inputs, &samples, &device)?;
+        let l = learner.update(&batch, &mut rng)?;
+        if !(l.critic.is_finite() && l.value.is_finite()) {
+            bail!("step {}: the losses diverged ({l:?})", learner.step);
+        }
+        sum.critic += l.critic;
+        sum.value += l.value;
+        sum.actor += l.actor;
+        sum.mean_v += l.mean_v;
+        count += 1;
+        if learner.step.is_multiple_of(LOG_EVERY) || learner.step == opts.steps {
+            let k = count as f32;
+            state.losses.push(Losses {
+                step: learner.step,
+                critic: sum.critic / k,
+                value: sum.value / k,
+                actor: sum.actor / k,
+                mean_v: sum.mean_v / k,
+            });
+            sum = Losses::default();
+            count = 0;
+            state.step = learner.step;
+            state.wall_s = wall_before + started.elapsed().as_secs_f64();
+            on_step(&state);
+        }
+        if learner.step.is_multiple_of(opts.checkpoint_every) || learner.step == opts.steps {
+            state.step = learner.step;
+            state.wall_s = wall_before + started.elapsed().as_secs_f64();
+            save(&opts.work, &learner, &state)?;
+        }
+    }
+    state.step = learner.step;
+    loss_chart(&state, &opts.work.join("losses.png"))?;
+    export(opts, &learner, &state, &manifest)?;
+    Ok(state)
+}
+
+fn inputs_for<'a>(manifest: &Manifest, drives: &'a [Drive], config: &Config) -> Inputs<'a> {
+    Inputs {
+        drives,
+        max_speed: manifest.vehicle.max_speed as f32,
+        max_yaw_rate: manifest.vehicle.max_yaw_rate as f32,
+        collision_accel: config.controller.collision_accel,
+        reward: config.controller.reward.clone(),
+    }
+}
+
+/// Writes OUT/encoder.onnx and OUT/encoder.md (the model card).
+fn export(
+    opts: &PretrainOptions,
+    learner: &Learner,
+    state: &RunState,
+    manifest: &Manifest,
+) -> Result<()> {
+    let weights = learner.encoder.to_weights()?;
+    crate::conv::check_architecture(&weights)?;
+    let description = format!(
+        "fastrlap encoder, goal-conditioned IQL pre-training: {} steps of batch {} on {} \
+         ({} drives, {} steps, source {}), seed {}",
+        state.step,
+        state.config.batch,
+        opts.data.display(),
+        manifest.drives.len(),
+        manifest.steps(),
+        manifest.source,
+        state.config.seed
+    );
+    let bytes = weights.to_onnx(&ModelInfo {
+        version: opts.version,
+        description,
+    });
+    std::fs::create_dir_all(&opts.out)
+        .with_context(|| format!("cannot create {}", opts.out.display()))?;
+    let path = opts.out.join("encoder.onnx");
+    let tmp = opts.out.join("encoder.onnx.partial");
+    std::fs::write(&tmp, &bytes).with_context(|| format!("cannot write {}", tmp.display()))?;
+    std::fs::rename(&tmp, &path).with_context(|| format!("cannot write {}", path.display()))?;
+    std::fs::write(
+        opts.out.join("encoder.md"),
+        model_card(&bytes, state, manifest, opts),
+    )?;
+    tracing::info!(model = %path.display(), "encoder exported");
+    Ok(())
+}
+
+fn model_card(
+    bytes: &[u8],
+    state: &RunState,
+    manifest: &Manifest,
+    opts: &PretrainOptions,
+) -> String {
+    use sha2::Digest;
+    let sha = sha2::Sha256::digest(bytes);
+    let hex: String = sha.iter().map(|b| format!("{b:02x}")).collect();
+    let c = &state.config;
+    let first = state.losses.first().copied().unwrap_or_default();
+    let last = state.losses.last().copied().unwrap_or_default();
+    let collisions: u32 = manifest.drives.iter().map(|d| d.collisions).sum();
+    format!(
+        "# models/encoder.onnx\n\n\
+The frozen conv encoder the car runs (`fastrlap-encoder`).\n\n\
+- **What it is**: 4 x (Conv 3x3, stride 2, 32 filters, VALID padding, ReLU), flattened:\n  \
+frames `[N, 9, 128, 128]` float32 (the last three RGB frames, oldest first, divided by 255)\n  \
+-> features `[N, 1568]`. 30,464 weights. ONNX IR 8, opset 17; metadata\n  \
+`fastrlap.kind = encoder`, `fastrlap.version = {version}`.\n\
+- **How it was made**: `fastrlap-trainer pretrain --data {data} --steps {steps}` \
+(goal-conditioned IQL: expectile {expectile}, inverse temperature {temperature}, gamma {gamma}, \
+batch {batch}, Adam lr {lr}, 10 critic heads, target critic tau {tau}; goals {future:.0}% from \
+the drive's future (geometric, mean {mean} steps), the rest random states of the same drive; \
+the online reward; the encoder trained through the critic's loss, starting from the random \
+encoder of seed {encoder_seed}; seed {seed}).\n\
+- **Data**: {drives} drives, {data_steps} steps at {rate} Hz ({hours:.1} h), source \
+`{source}`{gen_seed}; vehicle `{vehicle}` (at most {max_speed} m/s, camera at {cam} m); \
+{collisions} collisions.\n\
+- **Training**: {steps} steps in {wall:.0} s of wall time. Losses (mean over {log_every} \
+steps) first -> last: critic {c0:.3} -> {c1:.3}, value {v0:.3} -> {v1:.3}, actor {a0:.3} -> \
+{a1:.3}; mean V {m0:.2} -> {m1:.2}.\n\
+- **SHA-256**: {hex}\n",
+        version = opts.version,
+        data = opts.data.display(),
+        steps = state.step,
+        expectile = c.expectile,
+        temperature = c.temperature,
+        gamma = c.gamma,
+        batch = c.batch,
+        lr = c.lr,
+        tau = c.tau,
+        future = 100.0 * c.future_goals,
+        mean = c.future_mean_steps,
+        encoder_seed = c.encoder_seed,
+        seed = c.seed,
+        drives = manifest.drives.len(),
+        data_steps = manifest.steps(),
+        rate = manifest.rate_hz,
+        hours = manifest.steps() as f64 / manifest.rate_hz / 3600.0,
+        source = manifest.source,
+        gen_seed = manifest
+            .seed
+            .map(|s| format!(" (generator seed {s})"))
+            .unwrap_or_default(),
+        vehicle = manifest.vehicle.name,
+        max_speed = manifest.vehicle.max_speed,
+        cam = manifest.vehicle.camera_height,
+        wall = state.wall_s,
+        log_every = LOG_EVERY,
+        c0 = first.critic,
+        c1 = last.critic,
+        v0 = first.value,
+        v1 = last.value,
+        a0 = first.actor,
+        a1 = last.actor,
+        m0 = first.mean_v,
+        m1 = last.mean_v,
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn expectile_loss_matches_a_hand_computation() {
+        let u = Tensor::new(&[2.0f32, -1.0, 0.5, -3.0], &Device::Cpu).unwrap();
+        // tau 0.7: positives weigh 0.7, negatives 0.3.
+        let want = (0.7 * 4.0 + 0.3 * 1.0 + 0.7 * 0.25 + 0.3 * 9.0) / 4.0;
+        let got: f32 = expectile_loss(&u, 0.7).unwrap().to_scalar().unwrap();
+        assert!((got - want as f32).abs() < 1e-6, "{got} vs {want}");
+        // tau 0.5 is half the mean squared error.
+        let got: f32 = expectile_loss(&u, 0.5).unwrap().to_scalar().unwrap();
+        assert!((got - 0.5 * (4.0 + 1.0 + 0.25 + 9.0) / 4.0).abs() < 1e-6);
+    }
+
+    #[test]
+    fn goals_are_half_future_half_random_and_stay_in_their_drive() {
+        let lengths = [300, 50, 1000];
+        let r = Relabeller::new(&lengths, 0.5, 20.0).unwrap();
+        assert_eq!(r.transitions(), 299 + 49 + 999);
+        let mut rng = Xoshiro256PlusPlus::seed_from_u64(9);
+        let n = 20_000;
+        let (mut future, mut ahead, mut per_drive) = (0, 0usize, [0usize; 3]);
+        for _ in 0..n {
+            let s = r.sample(&mut rng);
+            let len = lengths[s.drive];
+            assert!(s.i + 1 < len && s.goal < len, "{s:?}");
+            per_drive[s.drive] += 1;
+            if s.source == GoalSource::Future {
+                future += 1;
+                assert!(s.goal > s.i, "a future goal lies ahead: {s:?}");
+                ahead += s.goal - s.i;
+            }
+        }
+        let share = future as f64 / n as f64;
+        assert!((share - 0.5).abs() < 0.02, "{share}");
+        // Mean 20 steps ahead (a little less where the drive ends first).
+        let mean = ahead as f64 / future as f64;
+        assert!((15.0..=21.5).contains(&mean), "{mean}");
+        // Transitions drawn in proportion to each drive's length.
+        let long = per_drive[2] as f64 / n as f64;
+        assert!((long - 999.0 / 1347.0).abs() < 0.02, "{long}");
+        assert!(Relabeller::new(&[1, 1], 0.5, 20.0).is_err());
+    }
+}
