@@ -52,6 +52,10 @@ pub struct ExperimentArgs {
     /// Car of the config whose speed and steering ranges to use.
     #[arg(long, default_value = "sim")]
     pub car: String,
+    /// Encoder model instead of the config's [encoder] model (to compare encoders, e.g. a
+    /// pre-trained one with `fastrlap model random-encoder`'s).
+    #[arg(long)]
+    pub encoder: Option<PathBuf>,
 }
 
 /// The paper's ablations, shared by `fastrlap experiment` and `fastrlap practice`.
@@ -110,6 +114,9 @@ pub struct Metrics {
     pub updates: u64,
     pub wall_s: f64,
     pub ablations: Vec<String>,
+    /// The encoder model the features came from (absent in older files).
+    #[serde(default)]
+    pub encoder: String,
 }
 
 fn median(mut v: Vec<f64>) -> Option<f64> {
@@ -265,8 +272,12 @@ pub fn run(args: ExperimentArgs) -> Result<Metrics> {
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("cannot create {}", args.out.display()))?;
     let runtime = Runtime::init(&config)?;
+    let encoder_model = args
+        .encoder
+        .clone()
+        .unwrap_or_else(|| config.resolve(&config.encoder.model));
     let mut eyes = Eyes {
-        encoder: runtime.encoder(&config.resolve(&config.encoder.model))?,
+        encoder: runtime.encoder(&encoder_model)?,
         stack: FrameStack::default(),
         frame: vec![0u8; FRAME_BYTES],
         state_based: args.ablations.state_based,
@@ -332,6 +343,7 @@ pub fn run(args: ExperimentArgs) -> Result<Metrics> {
         updates: 0,
         wall_s: 0.0,
         ablations: args.ablations.names(),
+        encoder: encoder_model.display().to_string(),
     };
     let mut lap_collisions_from = 0;
     let mut last_report = Instant::now();

@@ -815,6 +815,7 @@ pub fn run(args: PracticeArgs) -> Result<()> {
         updates: seen.progress.map_or(0, |p| p.updates),
         wall_s: started.elapsed().as_secs_f64(),
         ablations: args.ablations.names(),
+        encoder: config.resolve(&config.encoder.model).display().to_string(),
     };
     metrics.summarise();
     std::fs::write(
