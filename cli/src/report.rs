@@ -40,8 +40,8 @@ fn label(dir: &Path) -> String {
 pub fn table(runs: &[(String, Metrics)]) -> String {
     let fmt = |v: Option<f64>| v.map_or("-".to_string(), |x| format!("{x:.1}"));
     let mut t = String::from(
-        "| run | track | ablations | seed | demo (s) | expert (s) | T2F (s) | best (s) | best/demo | median last 5 (s) | collisions | collisions median last 5 | laps | sim min | wall (s) |\n\
-         | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |\n",
+        "| run | track | ablations | seed | demo (s) | expert (s) | T2F (s) | to <= demo (s) | to <= 0.6 demo (s) | best (s) | best/demo | median last 5 (s) | collisions | collisions median last 5 | laps | sim min | wall (s) |\n\
+         | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |\n",
     );
     for (name, m) in runs {
         let ablations = if m.ablations.is_empty() {
@@ -50,12 +50,14 @@ pub fn table(runs: &[(String, Metrics)]) -> String {
             m.ablations.join(", ")
         };
         t += &format!(
-            "| {name} | {} | {ablations} | {} | {:.1} | {:.1} | {} | {} | {} | {} | {} | {} | {} | {:.0} | {:.0} |\n",
+            "| {name} | {} | {ablations} | {} | {:.1} | {:.1} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {:.0} | {:.0} |\n",
             m.track,
             m.seed,
             m.demo_lap_s,
             m.expert_lap_s,
             fmt(m.t2f_s),
+            fmt(time_to(m, 1.0)),
+            fmt(time_to(m, 0.6)),
             fmt(m.best_lap_s),
             m.best_lap_s
                 .map_or("-".to_string(), |b| format!("{:.2}", b / m.demo_lap_s)),
@@ -68,6 +70,15 @@ pub fn table(runs: &[(String, Metrics)]) -> String {
         );
     }
     t
+}
+
+/// Practice time at the end of the first lap at most `fraction` of the demo lap: how soon
+/// a run reaches a given lap time.
+pub fn time_to(m: &Metrics, fraction: f64) -> Option<f64> {
+    m.laps
+        .iter()
+        .find(|l| l.lap_s <= fraction * m.demo_lap_s)
+        .map(|l| l.t_s)
 }
 
 /// The best lap so far against practice time (minutes), in seconds or, `relative`, as a
@@ -155,4 +166,29 @@ pub fn run(args: ReportArgs) -> Result<()> {
     chart(&runs, &args.chart)?;
     println!("\nrunning-minimum chart: {}", args.chart.display());
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn time_to_a_lap_time_is_the_first_lap_at_or_under_it() {
+        let m: Metrics = serde_json::from_value(serde_json::json!({
+            "track": "t", "seed": 0, "minutes": 10.0, "demo_lap_s": 30.0, "expert_lap_s": 10.0,
+            "t2f_s": 100.0, "best_lap_s": 15.0, "median_last5_s": 20.0, "collisions_total": 0,
+            "collisions_median_last5": 0.0, "updates": 0, "wall_s": 0.0, "ablations": [],
+            "laps": [
+                {"t_s": 100.0, "lap_s": 100.0, "collisions": 0},
+                {"t_s": 130.0, "lap_s": 30.0, "collisions": 0},
+                {"t_s": 150.0, "lap_s": 20.0, "collisions": 0},
+                {"t_s": 165.0, "lap_s": 15.0, "collisions": 0}
+            ]
+        }))
+        .unwrap();
+        assert_eq!(time_to(&m, 1.0), Some(130.0));
+        assert_eq!(time_to(&m, 0.6), Some(165.0));
+        assert_eq!(time_to(&m, 0.4), None);
+        assert!(table(&[("run".into(), m)]).contains("| 100.0 | 130.0 | 165.0 |"));
+    }
 }
