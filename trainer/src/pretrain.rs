@@ -798,6 +798,53 @@ mod tests {
         assert!((got - 0.5 * (4.0 + 1.0 + 0.25 + 9.0) / 4.0).abs() < 1e-6);
     }
 
+    /// A run stopped after its checkpoint and resumed ends with the weights of a run that
+    /// never stopped; the exported model loads as an encoder.
+    #[test]
+    fn a_resumed_run_ends_where_an_uninterrupted_one_does() {
+        let dir = tempfile::tempdir().unwrap();
+        let data = dir.path().join("data");
+        crate::dataset::generate(&crate::dataset::GenerateOptions {
+            worlds: 2,
+            hours: 20.0 / 3600.0,
+            seed: 1,
+            out: data.clone(),
+        })
+        .unwrap();
+        let opts = |name: &str, steps: u64, resume: bool| PretrainOptions {
+            data: data.clone(),
+            steps,
+            out: dir.path().join(name).join("models"),
+            work: dir.path().join(name).join("work"),
+            checkpoint_every: 2,
+            resume,
+            version: 2,
+            config: PretrainConfig {
+                batch: 4,
+                ..PretrainConfig::default()
+            },
+        };
+        let straight = run(&opts("straight", 4, false), |_| {}).unwrap();
+        run(&opts("resumed", 2, false), |_| {}).unwrap();
+        let again = run(&opts("resumed", 2, false), |_| {}).unwrap_err();
+        assert!(format!("{again:#}").contains("--resume"), "{again:#}");
+        let resumed = run(&opts("resumed", 4, true), |_| {}).unwrap();
+        assert_eq!(resumed.step, 4);
+        let model =
+            |name: &str| std::fs::read(dir.path().join(name).join("models/encoder.onnx")).unwrap();
+        assert_eq!(model("straight"), model("resumed"));
+        // The resumed run keeps the first part's loss history.
+        let steps: Vec<u64> = resumed.losses.iter().map(|l| l.step).collect();
+        assert_eq!(steps, [2, 4]);
+        assert_eq!(straight.losses.len(), 1);
+        let card = std::fs::read_to_string(dir.path().join("straight/models/encoder.md")).unwrap();
+        assert!(
+            card.contains("4 steps") && card.contains("SHA-256"),
+            "{card}"
+        );
+        assert!(dir.path().join("straight/work/losses.png").exists());
+    }
+
     #[test]
     fn goals_are_half_future_half_random_and_stay_in_their_drive() {
         let lengths = [300, 50, 1000];
