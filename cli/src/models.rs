@@ -8,7 +8,8 @@ use fastrlap_onnx::nets::{ActorWeights, EncoderWeights, ModelInfo};
 
 #[derive(Subcommand)]
 pub enum ModelCommand {
-    /// The conv encoder with seeded random weights (a stand-in until one is pre-trained).
+    /// The conv encoder with seeded random weights: where pre-training starts, and the
+    /// baseline the pre-trained encoder is compared with.
     RandomEncoder(ModelArgs),
     /// An actor with seeded random weights (an untrained policy).
     RandomActor(ModelArgs),
