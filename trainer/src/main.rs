@@ -27,7 +27,8 @@ static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 #[command(
     name = "fastrlap-trainer",
     version,
-    about = "Trains the car's actor with RLPD (candle) and exports it as ONNX"
+    about = "Trains the car's actor with RLPD (candle) and exports it as ONNX; offline, makes \
+             the prior dataset and pre-trains the encoder on it"
 )]
 struct Cli {
     #[command(subcommand)]
@@ -50,17 +51,16 @@ enum Command {
     /// every few seconds, until SIGINT/SIGTERM. Every step is stored before it is
     /// acknowledged; a restarted trainer resumes from its data folder.
     Serve(ServeArgs),
-    /// Writes a new key pair for signing actors: the .key stays with the trainer, the .pub
-    /// goes to each car (its [uplink] public_key).
     /// Pre-trains the conv encoder with goal-conditioned IQL on a prior dataset and exports
     /// it as OUT/encoder.onnx with its model card OUT/encoder.md. Checkpoints every
     /// --checkpoint-every steps into --work (with state.json, holding the losses, and
-    /// losses.png); --resume
-    /// continues from there.
+    /// losses.png); --resume continues from there.
     Pretrain(PretrainArgs),
     /// The prior dataset the encoder is pre-trained on.
     #[command(subcommand)]
     Dataset(DatasetCommand),
+    /// Writes a new key pair for signing actors: the .key stays with the trainer, the .pub
+    /// goes to each car (its [uplink] public_key).
     Keygen {
         /// Configuration file [default: $FASTRLAP_CONFIG or config/fastrlap.toml].
         #[arg(long)]
@@ -77,8 +77,9 @@ struct PretrainArgs {
     /// Dataset folder (`fastrlap-trainer dataset generate` or `dataset import-recon`).
     #[arg(long)]
     data: PathBuf,
-    /// Gradient steps in all (a resumed run continues up to this many).
-    #[arg(long, default_value_t = 20_000)]
+    /// Gradient steps in all (a resumed run continues up to this many; the shipped encoder
+    /// took 6,000, about 50 minutes on two cores).
+    #[arg(long, default_value_t = 6_000)]
     steps: u64,
     /// Folder for encoder.onnx and encoder.md.
     #[arg(long, default_value = "models")]
