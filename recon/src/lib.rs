@@ -30,17 +30,26 @@ pub const SIZE: usize = 128;
 /// The vehicle's name in the converted files.
 pub const JACKAL: &str = "jackal";
 
-/// What to convert.
-#[derive(Debug, Clone)]
+/// What to convert (also the arguments of `fastrlap-trainer dataset import-recon`).
+#[derive(Debug, Clone, clap::Args)]
 pub struct ImportOptions {
-    /// An .hdf5 file or a folder searched for them (recursively).
+    /// An .hdf5 file, or a folder searched for them (e.g. recon_release/).
+    #[arg(long)]
     pub input: PathBuf,
+    /// Folder to create (it must not hold a dataset already).
+    #[arg(long)]
     pub out: PathBuf,
-    /// Steps per second of the files (RECON's rate).
+    /// Steps per second of the files (they hold no clock of their own).
+    #[arg(long, default_value_t = 5.0)]
     pub rate_hz: f64,
-    /// The Jackal's command limits, to scale actions to [-1, 1].
+    /// The Jackal's top speed, m/s (scales the commanded speed to an action in [-1, 1]).
+    #[arg(long, default_value_t = 2.0)]
     pub max_speed: f64,
+    /// The Jackal's top yaw rate, rad/s.
+    #[arg(long, default_value_t = 2.0)]
     pub max_yaw_rate: f64,
+    /// Camera height above the ground, m (recorded in dataset.json).
+    #[arg(long, default_value_t = 0.35)]
     pub camera_height: f64,
 }
 

@@ -191,15 +191,8 @@ impl Rover {
 
     /// Renders the current camera frame into `out` (`camera::FRAME_BYTES` bytes).
     pub fn render(&mut self, out: &mut [u8]) {
-        let s = self.state;
-        let noise = self.seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ self.steps;
-        self.scene.camera.render(
-            &self.scene.world,
-            [s.position.x, s.position.y, s.yaw],
-            noise,
-            &mut self.scratch,
-            out,
-        );
+        self.scene
+            .render(&self.state, self.seed, self.steps, &mut self.scratch, out);
     }
 
     /// The sensors' reading at the end of the last step (pose in the frame of the start).

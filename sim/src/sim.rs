@@ -55,6 +55,26 @@ impl Scene {
         let camera = Camera::new(&world, camera.clone());
         Scene { world, camera }
     }
+
+    /// The frame of a vehicle at `state` after `steps` control steps; the sensor noise is
+    /// fixed by the vehicle's `seed` and the step.
+    pub fn render(
+        &self,
+        state: &CarState,
+        seed: u64,
+        steps: u64,
+        scratch: &mut QueryScratch,
+        out: &mut [u8],
+    ) {
+        let noise = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ steps;
+        self.camera.render(
+            &self.world,
+            [state.position.x, state.position.y, state.yaw],
+            noise,
+            scratch,
+            out,
+        );
+    }
 }
 
 /// What happened during one control step.
@@ -166,12 +186,10 @@ impl Sim {
 
     /// Renders the current camera frame into `out` (`camera::FRAME_BYTES` bytes).
     pub fn render(&mut self, out: &mut [u8]) {
-        let s = self.car.state;
-        let noise = self.seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ self.steps;
-        self.scene.camera.render(
-            &self.scene.world,
-            [s.position.x, s.position.y, s.yaw],
-            noise,
+        self.scene.render(
+            &self.car.state,
+            self.seed,
+            self.steps,
             &mut self.scratch,
             out,
         );

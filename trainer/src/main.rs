@@ -127,26 +127,7 @@ enum DatasetCommand {
     /// jackal/position, jackal/yaw, jackal/linear_velocity, jackal/angular_velocity,
     /// commands/linear_velocity, commands/angular_velocity, optionally
     /// imu/linear_acceleration and collision/any) into a dataset folder like `generate`'s.
-    ImportRecon {
-        /// An .hdf5 file, or a folder searched for them (e.g. recon_release/).
-        #[arg(long)]
-        input: PathBuf,
-        /// Folder to create (it must not hold a dataset already).
-        #[arg(long)]
-        out: PathBuf,
-        /// Steps per second of the files (they hold no clock of their own).
-        #[arg(long, default_value_t = 5.0)]
-        rate_hz: f64,
-        /// The Jackal's top speed, m/s (scales the commanded speed to an action in [-1, 1]).
-        #[arg(long, default_value_t = 2.0)]
-        max_speed: f64,
-        /// The Jackal's top yaw rate, rad/s.
-        #[arg(long, default_value_t = 2.0)]
-        max_yaw_rate: f64,
-        /// Camera height above the ground, m (recorded in dataset.json).
-        #[arg(long, default_value_t = 0.35)]
-        camera_height: f64,
-    },
+    ImportRecon(fastrlap_recon::ImportOptions),
 }
 
 #[derive(Args)]
@@ -443,21 +424,7 @@ fn main() {
             seed,
             out,
         }) => generate_dataset(worlds, hours, seed, out),
-        Command::Dataset(DatasetCommand::ImportRecon {
-            input,
-            out,
-            rate_hz,
-            max_speed,
-            max_yaw_rate,
-            camera_height,
-        }) => import_recon(fastrlap_recon::ImportOptions {
-            input,
-            out,
-            rate_hz,
-            max_speed,
-            max_yaw_rate,
-            camera_height,
-        }),
+        Command::Dataset(DatasetCommand::ImportRecon(opts)) => import_recon(opts),
     };
     fastrlap_core::logging::exit_on_error("fastrlap-trainer", result);
 }
