@@ -206,16 +206,21 @@ impl Drive {
     }
 }
 
-/// Reads every drive of a dataset folder, checking that each step has its frame, state and
-/// command.
-pub fn load(dir: &Path) -> Result<(Manifest, Vec<Drive>)> {
-    let manifest = Manifest::read(dir).with_context(|| {
+/// Reads a dataset folder's manifest.
+pub fn manifest(dir: &Path) -> Result<Manifest> {
+    Manifest::read(dir).with_context(|| {
         format!(
             "{} is not a dataset folder (make one with `fastrlap-trainer dataset generate` \
              or `dataset import-recon`)",
             dir.display()
         )
-    })?;
+    })
+}
+
+/// Reads every drive of a dataset folder, checking that each step has its frame, state and
+/// command.
+pub fn load(dir: &Path) -> Result<(Manifest, Vec<Drive>)> {
+    let manifest = manifest(dir)?;
     let drives = manifest
         .drives
         .par_iter()

@@ -553,7 +553,7 @@ pub fn loss_chart(state: &RunState, path: &Path) -> Result<()> {
 /// `on_step` sees each logged loss point (the progress bar).
 pub fn run(opts: &PretrainOptions, mut on_step: impl FnMut(&RunState)) -> Result<RunState> {
     let device = Device::Cpu;
-    let (manifest, drives) = crate::dataset::load(&opts.data)?;
+    let manifest = crate::dataset::manifest(&opts.data)?;
     let mut state = if opts.resume {
         let path = opts.work.join(STATE);
         let text = std::fs::read_to_string(&path).with_context(|| {
@@ -590,6 +590,8 @@ pub fn run(opts: &PretrainOptions, mut on_step: impl FnMut(&RunState)) -> Result
             losses: Vec::new(),
         }
     };
+    // Checked what it can before reading gigabytes of frames.
+    let (manifest, drives) = crate::dataset::load(&opts.data)?;
     let mut learner = Learner::new(state.config.clone(), &device)?;
     if opts.resume {
         let path = opts.work.join(CHECKPOINT);
