@@ -91,6 +91,30 @@ fn max_diff(a: &[f32], b: &[f32]) -> f32 {
         .fold(0.0, f32::max)
 }
 
+/// Random frames of `seed` through `encoder` (ort) and through Python's onnxruntime:
+/// (frames, ort's features, Python's), checked to be features and not all zero.
+fn encoder_in_ort_and_python(
+    encoder: &mut fastrlap_inference::Encoder,
+    path: &Path,
+    seed: u64,
+) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    let frames = random(ENCODER_CHANNELS * IMAGE_SIZE * IMAGE_SIZE, seed);
+    encoder.input_mut().copy_from_slice(&frames);
+    let ours = encoder.run().expect("runs").to_vec();
+    let mut py = python(
+        path,
+        &[(
+            "frames",
+            &[1, ENCODER_CHANNELS, IMAGE_SIZE, IMAGE_SIZE],
+            &frames,
+        )],
+        &["features"],
+    );
+    assert_eq!(ours.len(), FEATURES);
+    assert!(ours.iter().any(|v| *v > 0.0), "features are not all zero");
+    (frames, ours, py.remove(0))
+}
+
 #[test]
 fn encoder_matches_in_ort_python_and_reference() {
     let rt = runtime();
@@ -103,22 +127,9 @@ fn encoder_matches_in_ort_python_and_reference() {
     assert_eq!(weights.parameters(), 2592 + 32 + 3 * (9216 + 32));
 
     for seed in [1, 2] {
-        let frames = random(ENCODER_CHANNELS * IMAGE_SIZE * IMAGE_SIZE, seed);
-        encoder.input_mut().copy_from_slice(&frames);
-        let ours = encoder.run().expect("runs").to_vec();
+        let (frames, ours, py) = encoder_in_ort_and_python(&mut encoder, &path, seed);
         let reference = weights.forward(&frames);
-        let py = python(
-            &path,
-            &[(
-                "frames",
-                &[1, ENCODER_CHANNELS, IMAGE_SIZE, IMAGE_SIZE],
-                &frames,
-            )],
-            &["features"],
-        );
-        assert_eq!(ours.len(), FEATURES);
-        assert!(ours.iter().any(|v| *v > 0.0), "features are not all zero");
-        let d_py = max_diff(&ours, &py[0]);
+        let d_py = max_diff(&ours, &py);
         let d_ref = max_diff(&ours, &reference);
         assert!(d_py <= 1e-5, "ort vs Python onnxruntime: {d_py}");
         assert!(d_ref <= 1e-4, "ort vs the reference forward pass: {d_ref}");
@@ -169,6 +180,29 @@ fn refused(result: Result<impl Sized, InferenceError>) -> String {
         Ok(_) => panic!("a bad model was accepted"),
         Err(e) => e.to_string(),
     }
+}
+
+/// The encoder the project ships (models/encoder.onnx, the default in config/fastrlap.toml)
+/// keeps the contract and computes the same in ort and in Python's onnxruntime.
+#[test]
+fn the_shipped_encoder_loads_in_ort_and_python() {
+    let rt = runtime();
+    let path = root().join("models/encoder.onnx");
+    let mut encoder = rt.encoder(&path).expect("the shipped encoder loads");
+    assert!(
+        encoder.info.description.contains("pre-training"),
+        "the shipped encoder is the pre-trained one: {}",
+        encoder.info.description
+    );
+    let card = std::fs::read_to_string(root().join("models/encoder.md")).unwrap();
+    assert!(
+        card.contains(&encoder.info.sha256),
+        "models/encoder.md names the file's SHA-256 {}",
+        encoder.info.sha256
+    );
+    let (_, ours, py) = encoder_in_ort_and_python(&mut encoder, &path, 4);
+    let d = max_diff(&ours, &py);
+    assert!(d <= 1e-4, "ort vs Python onnxruntime: {d}");
 }
 
 #[test]

@@ -728,24 +728,24 @@ fn model_card(
     let collisions: u32 = manifest.drives.iter().map(|d| d.collisions).sum();
     format!(
         "# models/encoder.onnx\n\n\
-The frozen conv encoder the car runs (`fastrlap-encoder`).\n\n\
-- **What it is**: 4 x (Conv 3x3, stride 2, 32 filters, VALID padding, ReLU), flattened:\n  \
-frames `[N, 9, 128, 128]` float32 (the last three RGB frames, oldest first, divided by 255)\n  \
--> features `[N, 1568]`. 30,464 weights. ONNX IR 8, opset 17; metadata\n  \
-`fastrlap.kind = encoder`, `fastrlap.version = {version}`.\n\
-- **How it was made**: `fastrlap-trainer pretrain --data {data} --steps {steps}` \
-(goal-conditioned IQL: expectile {expectile}, inverse temperature {temperature}, gamma {gamma}, \
-batch {batch}, Adam lr {lr}, 10 critic heads, target critic tau {tau}; goals {future:.0}% from \
-the drive's future (geometric, mean {mean} steps), the rest random states of the same drive; \
-the online reward; the encoder trained through the critic's loss, starting from the random \
-encoder of seed {encoder_seed}; seed {seed}).\n\
-- **Data**: {drives} drives, {data_steps} steps at {rate} Hz ({hours:.1} h), source \
-`{source}`{gen_seed}; vehicle `{vehicle}` (at most {max_speed} m/s, camera at {cam} m); \
-{collisions} collisions.\n\
-- **Training**: {steps} steps in {wall:.0} s of wall time. Losses (mean over {log_every} \
-steps) first -> last: critic {c0:.3} -> {c1:.3}, value {v0:.3} -> {v1:.3}, actor {a0:.3} -> \
-{a1:.3}; mean V {m0:.2} -> {m1:.2}.\n\
-- **SHA-256**: {hex}\n",
+    The frozen conv encoder the car runs (`fastrlap-encoder`).\n\n\
+    - **What it is**: 4 x (Conv 3x3, stride 2, 32 filters, VALID padding, ReLU), flattened:\n  \
+    frames `[N, 9, 128, 128]` float32 (the last three RGB frames, oldest first, divided by 255)\n  \
+    -> features `[N, 1568]`. 30,464 weights. ONNX IR 8, opset 17; metadata\n  \
+    `fastrlap.kind = encoder`, `fastrlap.version = {version}`.\n\
+    - **How it was made**: `fastrlap-trainer pretrain --data {data} --steps {steps}` \
+    (goal-conditioned IQL: expectile {expectile}, inverse temperature {temperature}, gamma {gamma}, \
+    batch {batch}, Adam lr {lr}, 10 critic heads, target critic tau {tau}; goals {future:.0}% from \
+    the drive's future (geometric, mean {mean} steps), the rest random states of the same drive; \
+    the online reward; the encoder trained through the critic's loss, starting from the random \
+    encoder of seed {encoder_seed}; seed {seed}).\n\
+    - **Data**: {drives} drives, {data_steps} steps at {rate} Hz ({hours:.1} h), source \
+    `{source}`{gen}; vehicle `{vehicle}` (at most {max_speed} m/s, camera at {cam} m); \
+    {collisions} collisions.\n\
+    - **Training**: {steps} steps in {wall:.0} s of wall time. Losses (mean over {log_every} \
+    steps) first -> last: critic {c0:.3} -> {c1:.3}, value {v0:.3} -> {v1:.3}, actor {a0:.3} -> \
+    {a1:.3}; mean V {m0:.2} -> {m1:.2}.\n\
+    - **SHA-256**: {hex}\n",
         version = opts.version,
         data = opts.data.display(),
         steps = state.step,
@@ -764,9 +764,13 @@ steps) first -> last: critic {c0:.3} -> {c1:.3}, value {v0:.3} -> {v1:.3}, actor
         rate = manifest.rate_hz,
         hours = manifest.steps() as f64 / manifest.rate_hz / 3600.0,
         source = manifest.source,
-        gen_seed = manifest
+        gen = manifest
             .seed
-            .map(|s| format!(" (generator seed {s})"))
+            .map(|s| format!(
+                " (`fastrlap-trainer dataset generate --worlds {} --hours {} --seed {s}`)",
+                manifest.drives.len(),
+                manifest.steps() as f64 / manifest.rate_hz / 3600.0
+            ))
             .unwrap_or_default(),
         vehicle = manifest.vehicle.name,
         max_speed = manifest.vehicle.max_speed,
