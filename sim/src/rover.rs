@@ -9,11 +9,9 @@ use crate::camera::CameraParams;
 use crate::car::CarState;
 use crate::geometry::{Vec2, closest_param, heading};
 use crate::sensors::{Reading, SensorParams, Sensors};
-use crate::sim::Scene;
+use crate::sim::{CollisionCounter, Scene};
 use crate::world::{QueryScratch, Shape, World};
 
-/// A contact that starts this long after the last one counts as a new collision, s.
-const COLLISION_GAP_S: f64 = 0.5;
 /// Gravity, m/s^2: the wheels' grip is friction times this.
 const GRAVITY: f64 = 9.81;
 
@@ -75,8 +73,7 @@ pub struct Rover {
     time: f64,
     steps: u64,
     seed: u64,
-    collisions: u32,
-    last_contact: Option<f64>,
+    collisions: CollisionCounter,
     scratch: QueryScratch,
 }
 
@@ -98,8 +95,7 @@ impl Rover {
             time: 0.0,
             steps: 0,
             seed,
-            collisions: 0,
-            last_contact: None,
+            collisions: CollisionCounter::default(),
             scratch: QueryScratch::default(),
         }
     }
@@ -148,15 +144,8 @@ impl Rover {
                 c * accel_world.x + s * accel_world.y,
                 -s * accel_world.x + c * accel_world.y,
             ));
-            if contact {
-                if self
-                    .last_contact
-                    .is_none_or(|t| self.time - t > COLLISION_GAP_S)
-                {
-                    self.collisions += 1;
-                    collided = true;
-                }
-                self.last_contact = Some(self.time);
+            if contact && self.collisions.contact(self.time) {
+                collided = true;
             }
         }
         self.steps += 1;
@@ -212,7 +201,7 @@ impl Rover {
 
     /// Collisions so far (contacts separated by at least half a second).
     pub fn collisions(&self) -> u32 {
-        self.collisions
+        self.collisions.count()
     }
 }
 

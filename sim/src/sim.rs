@@ -16,6 +16,32 @@ use crate::world::{QueryScratch, World};
 /// A contact that starts this long after the last one counts as a new collision, s.
 const COLLISION_GAP_S: f64 = 0.5;
 
+/// Counts collisions from contacts: touching again within `COLLISION_GAP_S` of the last
+/// contact is the same collision (sliding along a wall is one).
+#[derive(Debug, Clone, Copy, Default)]
+pub(crate) struct CollisionCounter {
+    count: u32,
+    last_contact: Option<f64>,
+}
+
+impl CollisionCounter {
+    /// Records a contact at time `t`; true if it starts a new collision.
+    pub(crate) fn contact(&mut self, t: f64) -> bool {
+        let new = self
+            .last_contact
+            .is_none_or(|last| t - last > COLLISION_GAP_S);
+        if new {
+            self.count += 1;
+        }
+        self.last_contact = Some(t);
+        new
+    }
+
+    pub(crate) fn count(&self) -> u32 {
+        self.count
+    }
+}
+
 /// Everything configurable about the simulator. Defaults: a 1/10 car, 10 Hz control,
 /// 200 Hz physics.
 #[derive(Debug, Clone, Deserialize, PartialEq)]
@@ -100,8 +126,7 @@ pub struct Sim {
     time: f64,
     steps: u64,
     seed: u64,
-    collisions: u32,
-    last_contact: Option<f64>,
+    collisions: CollisionCounter,
     distance: f64,
     scratch: QueryScratch,
 }
@@ -124,8 +149,7 @@ impl Sim {
             time: 0.0,
             steps: 0,
             seed,
-            collisions: 0,
-            last_contact: None,
+            collisions: CollisionCounter::default(),
             distance: 0.0,
             scratch: QueryScratch::default(),
         };
@@ -162,15 +186,8 @@ impl Sim {
             self.time = self.physics_steps as f64 * dt;
             self.distance += (self.car.state.position - before).norm();
             self.sensors.imu_sample(outcome.accel);
-            if outcome.contact {
-                if self
-                    .last_contact
-                    .is_none_or(|t| self.time - t > COLLISION_GAP_S)
-                {
-                    self.collisions += 1;
-                    events.collision = true;
-                }
-                self.last_contact = Some(self.time);
+            if outcome.contact && self.collisions.contact(self.time) {
+                events.collision = true;
             }
             if let Some(lap) = self
                 .laps
@@ -241,7 +258,7 @@ impl Sim {
 
     /// Collisions so far (contacts separated by at least half a second).
     pub fn collisions(&self) -> u32 {
-        self.collisions
+        self.collisions.count()
     }
 
     /// Distance driven, metres.
