@@ -169,14 +169,14 @@ fn bench_loop(args: LoopBenchArgs) -> Result<()> {
         time_scale: None,
         timeout_s: 600,
     };
-    let (mcap, _) = crate::demo::record(&lap, "demo", "demo")?;
+    let (mcap, _) = crate::demo::record(&lap, fastrlap_sim::DriverKind::Demo, "demo")?;
     let config = fastrlap_core::config::Config::load(args.config.as_deref())?;
     let rec = fastrlap_core::recording::Recording::read(&mcap, Some(&args.car), false)?;
     let path: Vec<[f32; 2]> = rec.states.iter().map(|s| [s.pose[0], s.pose[1]]).collect();
-    let checkpoints = fastrlap_controller::checkpoints::Checkpoints {
+    let checkpoints = fastrlap_practice::checkpoints::Checkpoints {
         format: 1,
         source: mcap.display().to_string(),
-        points: fastrlap_controller::checkpoints::extract(
+        points: fastrlap_practice::checkpoints::extract(
             &path,
             Some(10.0),
             config.controller.goal_radius_m,

@@ -9,7 +9,7 @@ use anyhow::{Context, Result, bail};
 use clap::{Args, ValueEnum};
 use fastrlap_core::bus::{Bus, GapCounter, Topic, Wake, wait};
 use fastrlap_core::clock::monotonic_ns;
-use fastrlap_core::messages::{CameraFrame, FRAME_BYTES, FRAME_SIZE, Stamp};
+use fastrlap_core::messages::{CameraFrame, FRAME_BYTES, FRAME_SIZE};
 use serde::Serialize;
 
 use crate::procs::Service;
@@ -96,15 +96,12 @@ pub fn peer(args: BusPeerArgs) -> Result<()> {
                 if let Some(d) = due.checked_duration_since(Instant::now()) {
                     std::thread::sleep(d);
                 }
-                publisher.publish(|f, seq| {
+                publisher.publish(|f, stamp| {
                     f.width = FRAME_SIZE as u32;
                     f.height = FRAME_SIZE as u32;
-                    f.rgb[0] = seq as u8;
-                    f.rgb[FRAME_BYTES - 1] = seq as u8;
-                    f.stamp = Stamp {
-                        seq,
-                        capture_ns: monotonic_ns(),
-                    };
+                    f.rgb[0] = stamp.seq as u8;
+                    f.rgb[FRAME_BYTES - 1] = stamp.seq as u8;
+                    f.stamp = stamp;
                 })?;
             }
         }
@@ -144,9 +141,9 @@ fn peer_process(transport: &str, target: &str, args: &BusBenchArgs) -> Result<Se
             "--target".into(),
             target.into(),
             "--frames".into(),
-            args.frames.to_string(),
+            args.frames.to_string().into(),
             "--rate".into(),
-            args.rate.to_string(),
+            args.rate.to_string().into(),
         ],
     )
 }
@@ -186,7 +183,7 @@ fn iceoryx2_latencies(args: &BusBenchArgs) -> Result<(Vec<u64>, u64)> {
             let f = s.payload();
             checksum += u64::from(f.rgb[0]) + u64::from(f.rgb[FRAME_BYTES - 1]);
             latencies.push(now.saturating_sub(f.stamp.capture_ns));
-            gaps.observe(&s, f.stamp.seq);
+            gaps.observe(&s);
             last_seq = Some(f.stamp.seq);
         }
         if last_seq == Some(args.frames - 1) || publisher_done {

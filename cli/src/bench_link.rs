@@ -9,9 +9,9 @@ use anyhow::Result;
 use clap::Args;
 use fastrlap_core::config::Config;
 use fastrlap_core::messages::PROPRIO_DIM;
-use fastrlap_encoder::FrameStack;
 use fastrlap_inference::Runtime;
 use fastrlap_link::wire::{self, Kind, StepBatch, WireStep};
+use fastrlap_practice::frames::FrameStack;
 use fastrlap_sim::{DriverKind, FRAME_BYTES, Scene, ScriptedDriver, Sim};
 use serde::Serialize;
 
@@ -72,7 +72,14 @@ pub fn run(args: LinkBenchArgs) -> Result<()> {
     let mut batch = Vec::with_capacity(batch_steps);
     for n in 0..args.steps {
         sim.render(&mut frame);
-        stack.push(&frame, n);
+        stack.push(
+            &frame,
+            fastrlap_core::messages::Stamp {
+                seq: n,
+                capture_ns: 0,
+                instance: 0,
+            },
+        );
         stack.write_input(encoder.input_mut());
         let features = encoder.run()?.to_vec();
         zeros += features.iter().filter(|&&v| v == 0.0).count();

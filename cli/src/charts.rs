@@ -8,7 +8,7 @@ pub use fastrlap_plot::{Chart, blue, green, red, text};
 
 use tiny_skia::Color;
 
-use crate::experiment::Metrics;
+use fastrlap_practice::metrics::Metrics;
 
 /// Lap time against practice time, with the best so far and the demo and expert laps.
 pub fn laps_chart(m: &Metrics, path: &Path) -> Result<()> {
@@ -60,7 +60,7 @@ pub fn laps_chart(m: &Metrics, path: &Path) -> Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::experiment::{Lap, Metrics};
+    use fastrlap_practice::metrics::{Lap, Metrics};
 
     fn lap(t_s: f64, lap_s: f64) -> Lap {
         Lap {

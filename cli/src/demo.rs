@@ -10,8 +10,11 @@ use fastrlap_core::messages::TelemetryKind;
 use fastrlap_core::recording::Recording;
 use serde::Serialize;
 
+use fastrlap_recorder::RecorderArgs;
+use fastrlap_sensors::SensorsArgs;
+use fastrlap_sim::DriverKind;
+
 use crate::procs::{Service, wait_for_file};
-use crate::stack::path_arg;
 
 #[derive(Args)]
 pub struct LapArgs {
@@ -77,7 +80,7 @@ pub fn summarise(recording: &Recording) -> Result<LapSummary> {
 
 /// Drives one lap with `driver` ("demo" or "expert"), records it as `DIR/<name>.mcap` and
 /// summarises it in `DIR/<name>.json`.
-pub fn record(args: &LapArgs, driver: &str, name: &str) -> Result<(PathBuf, LapSummary)> {
+pub fn record(args: &LapArgs, driver: DriverKind, name: &str) -> Result<(PathBuf, LapSummary)> {
     // Refuse bad input here, before any process starts.
     crate::load_track(&args.track)?;
     let config = fastrlap_core::config::Config::load(args.config.as_deref())?;
@@ -89,41 +92,28 @@ pub fn record(args: &LapArgs, driver: &str, name: &str) -> Result<(PathBuf, LapS
     let ready = args.out.join(format!(".{name}.recorder-ready"));
     let _ = std::fs::remove_file(&ready);
 
-    let mut recorder = Service::start(
-        "fastrlap-recorder",
-        &[
-            "--car".into(),
-            args.car.clone(),
-            "--out".into(),
-            path_arg(&mcap)?,
-            "--ready-file".into(),
-            path_arg(&ready)?,
-        ],
-    )?;
+    let mut recorder = Service::launch(&RecorderArgs {
+        car: args.car.clone(),
+        out: mcap.clone(),
+        ready_file: Some(ready.clone()),
+    })?;
     wait_for_file(&mut recorder, &ready, Duration::from_secs(30))?;
     let _ = std::fs::remove_file(&ready);
 
-    let mut sensors_args = vec![
-        "--car".into(),
-        args.car.clone(),
-        "--track".into(),
-        path_arg(&args.track)?,
-        "--seed".into(),
-        args.seed.to_string(),
-        "--driver".into(),
-        driver.into(),
-        "--laps".into(),
-        "1".into(),
-    ];
-    if let Some(p) = &args.config {
-        sensors_args.extend(["--config".into(), path_arg(p)?]);
-    }
-    match args.time_scale {
-        Some(k) => sensors_args.extend(["--time-scale".into(), k.to_string()]),
-        None => sensors_args.push("--lockstep".into()),
-    }
-    tracing::info!(track = %args.track.display(), driver, "driving one lap");
-    let mut sensors = Service::start("fastrlap-sensors", &sensors_args)?;
+    let sensors_args = SensorsArgs {
+        config: args.config.clone(),
+        car: args.car.clone(),
+        track: args.track.clone(),
+        seed: args.seed,
+        lockstep: args.time_scale.is_none(),
+        time_scale: args.time_scale.unwrap_or(1.0),
+        driver: Some(driver),
+        laps: Some(1),
+        duration: None,
+        wait_for_trainer: false,
+    };
+    tracing::info!(track = %args.track.display(), %driver, "driving one lap");
+    let mut sensors = Service::launch(&sensors_args)?;
     let status = sensors
         .wait_timeout(Duration::from_secs(args.timeout_s))?
         .with_context(|| format!("the {driver} lap took longer than {} s", args.timeout_s))?;
@@ -146,7 +136,7 @@ pub fn record(args: &LapArgs, driver: &str, name: &str) -> Result<(PathBuf, LapS
 }
 
 /// `fastrlap demo` / `fastrlap expert`.
-pub fn run(args: LapArgs, driver: &str, name: &str) -> Result<()> {
+pub fn run(args: LapArgs, driver: DriverKind, name: &str) -> Result<()> {
     let (mcap, summary) = record(&args, driver, name)?;
     println!(
         "{name} lap on {}: {:.2} s, {:.1} m, {} collision(s), {} frames ({} dropped) -> {}",

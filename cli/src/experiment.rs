@@ -9,20 +9,19 @@ use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
 use clap::Args;
-use fastrlap_controller::checkpoints::extract;
-use fastrlap_controller::practice::{self, Practice};
-use fastrlap_core::config::{CarConfig, Config};
-use fastrlap_core::messages::{FEATURE_DIM, Stamp, VehicleState, pose_features, step_flags};
-use fastrlap_encoder::FrameStack;
-use fastrlap_inference::{Encoder, Runtime};
-use fastrlap_sim::{
-    CarInput, Drive, DriverKind, FRAME_BYTES, Scene, ScriptedDriver, Sim, SimParams,
-};
+use fastrlap_core::config::Config;
+use fastrlap_core::messages::FEATURE_DIM;
+use fastrlap_inference::Runtime;
+use fastrlap_practice::checkpoints::extract;
+use fastrlap_practice::laps::LapCounter;
+use fastrlap_practice::machine::{self as practice, Practice};
+use fastrlap_practice::metrics::{Metrics, Run};
+use fastrlap_practice::simulated::{state_of, truth_of};
+use fastrlap_sim::{CarInput, Drive, DriverKind, Scene, ScriptedDriver, Sim, SimParams};
 use fastrlap_trainer::agent::{Agent, AgentConfig};
-use fastrlap_trainer::demo::{self, DemoTick};
+use fastrlap_trainer::demo::{self, DemoLap, Eyes};
 use fastrlap_trainer::replay::{Replay, Step, TransitionBuilder, sample_mixed};
 use rand::SeedableRng;
-use serde::{Deserialize, Serialize};
 
 #[derive(Args, Clone)]
 pub struct ExperimentArgs {
@@ -87,107 +86,6 @@ impl Ablations {
     }
 }
 
-/// One lap of practice.
-#[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct Lap {
-    /// Practice time when it ended, s.
-    pub t_s: f64,
-    pub lap_s: f64,
-    pub collisions: u32,
-}
-
-/// `metrics.json`: the paper's measures.
-#[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct Metrics {
-    pub track: String,
-    pub seed: u64,
-    pub minutes: f64,
-    pub demo_lap_s: f64,
-    pub expert_lap_s: f64,
-    /// Time to the first lap from the start of practice (null: no lap).
-    pub t2f_s: Option<f64>,
-    pub best_lap_s: Option<f64>,
-    pub median_last5_s: Option<f64>,
-    pub collisions_total: u32,
-    pub collisions_median_last5: Option<f64>,
-    pub laps: Vec<Lap>,
-    pub updates: u64,
-    pub wall_s: f64,
-    pub ablations: Vec<String>,
-    /// The encoder model the features came from (absent in older files).
-    #[serde(default)]
-    pub encoder: String,
-}
-
-fn median(mut v: Vec<f64>) -> Option<f64> {
-    if v.is_empty() {
-        return None;
-    }
-    v.sort_by(f64::total_cmp);
-    let n = v.len();
-    Some(if n % 2 == 1 {
-        v[n / 2]
-    } else {
-        0.5 * (v[n / 2 - 1] + v[n / 2])
-    })
-}
-
-impl Metrics {
-    pub fn summarise(&mut self) {
-        self.t2f_s = self.laps.first().map(|l| l.t_s);
-        self.best_lap_s = self.laps.iter().map(|l| l.lap_s).reduce(f64::min);
-        let last5: Vec<&Lap> = self.laps.iter().rev().take(5).collect();
-        self.median_last5_s = median(last5.iter().map(|l| l.lap_s).collect());
-        self.collisions_median_last5 =
-            median(last5.iter().map(|l| f64::from(l.collisions)).collect());
-    }
-}
-
-/// Sensor readings and features for one simulated tick.
-struct Eyes {
-    encoder: Encoder,
-    stack: FrameStack,
-    frame: Vec<u8>,
-    state_based: bool,
-}
-
-impl Eyes {
-    fn features(&mut self, sim: &mut Sim, seq: u64, out: &mut Vec<f32>) -> Result<()> {
-        out.clear();
-        if self.state_based {
-            out.resize(FEATURE_DIM, 0.0);
-            pose_features(sim.reading().pose.map(|x| x as f32), out);
-            return Ok(());
-        }
-        sim.render(&mut self.frame);
-        self.stack.push(&self.frame, seq);
-        self.stack.write_input(self.encoder.input_mut());
-        out.extend_from_slice(self.encoder.run()?);
-        Ok(())
-    }
-}
-
-fn state_of(sim: &Sim, seq: u64) -> VehicleState {
-    let t_ns = (sim.time() * 1e9).round() as u64;
-    fastrlap_sensors::vehicle_state(
-        sim.reading(),
-        Stamp {
-            seq,
-            capture_ns: t_ns,
-        },
-        t_ns,
-    )
-}
-
-/// Inverse of the action mapping, for the scripted driver's commands.
-fn action_of(input: &CarInput, car: &CarConfig) -> [f32; 2] {
-    let speed = match input.drive {
-        Drive::Speed(v) => v as f32,
-        Drive::Coast => 0.0,
-    };
-    demo::action_of(speed, input.steering as f32, car)
-}
-
 /// Best of three laps of the privileged expert.
 pub fn expert_lap(scene: &Arc<Scene>, params: &SimParams, max_speed: f64) -> Result<f64> {
     let mut sim = Sim::new(scene.clone(), params.clone(), 0);
@@ -206,44 +104,6 @@ pub fn expert_lap(scene: &Arc<Scene>, params: &SimParams, max_speed: f64) -> Res
         .fold(f64::INFINITY, f64::min))
 }
 
-/// The demo lap: its pose estimates (for checkpoints), ticks (for the demo buffer) and time.
-fn demo_lap(
-    scene: &Arc<Scene>,
-    params: &SimParams,
-    eyes: &mut Eyes,
-    car: &CarConfig,
-    seed: u64,
-) -> Result<(Vec<[f32; 2]>, Vec<DemoTick>, f64)> {
-    let mut sim = Sim::new(scene.clone(), params.clone(), seed);
-    let mut driver = ScriptedDriver::new(
-        DriverKind::Demo,
-        &scene.world,
-        &params.car,
-        f64::from(car.max_speed),
-    );
-    let mut poses = Vec::new();
-    let mut ticks = Vec::new();
-    let mut features = Vec::with_capacity(FEATURE_DIM);
-    let mut seq = 0;
-    while sim.lap_times().is_empty() {
-        if sim.time() > 900.0 {
-            bail!("the demo driver did not finish a lap");
-        }
-        eyes.features(&mut sim, seq, &mut features)?;
-        let state = state_of(&sim, seq);
-        poses.push([state.pose[0], state.pose[1]]);
-        let input = driver.command(&scene.world, sim.car(), sim.car_params());
-        ticks.push(DemoTick {
-            state,
-            features: features.clone(),
-            action: action_of(&input, car),
-        });
-        sim.step(input);
-        seq += 1;
-    }
-    Ok((poses, ticks, sim.lap_times()[0]))
-}
-
 fn step_record(
     n: u64,
     tick: &practice::Tick,
@@ -257,7 +117,7 @@ fn step_record(
         proprio: tick.proprio,
         action,
         reward: tick.reward,
-        flags: tick.flags | if policy { step_flags::POLICY_ACTION } else { 0 },
+        flags: tick.step_flags(policy),
     }
 }
 
@@ -267,7 +127,7 @@ pub fn run(args: ExperimentArgs) -> Result<Metrics> {
     let car = config.car(&args.car)?.clone();
     let track = crate::load_track(&args.track)?;
     let name = track.name.clone();
-    let params = crate::load_sim_params(None)?;
+    let params = fastrlap_practice::simulated::car_sim_params(&config, &car)?;
     let scene = Arc::new(Scene::new(track, &params.camera));
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("cannot create {}", args.out.display()))?;
@@ -276,16 +136,15 @@ pub fn run(args: ExperimentArgs) -> Result<Metrics> {
         .encoder
         .clone()
         .unwrap_or_else(|| config.resolve(&config.encoder.model));
-    let mut eyes = Eyes {
-        encoder: runtime.encoder(&encoder_model)?,
-        stack: FrameStack::default(),
-        frame: vec![0u8; FRAME_BYTES],
-        state_based: args.ablations.state_based,
-    };
+    let mut eyes = Eyes::new(runtime.encoder(&encoder_model)?, args.ablations.state_based);
     let expert = expert_lap(&scene, &params, f64::from(car.max_speed))?;
 
     // The demo lap: checkpoints from its pose estimates, transitions for the demo buffer.
-    let (poses, demo_ticks, demo_s) = demo_lap(&scene, &params, &mut eyes, &car, args.seed)?;
+    let DemoLap {
+        poses,
+        ticks: demo_ticks,
+        lap_s: demo_s,
+    } = demo::drive_demo_lap(&scene, &params, &mut eyes, &car, args.seed)?;
     let checkpoints = extract(&poses, None, config.controller.goal_radius_m)?;
     tracing::info!(
         demo_lap_s = demo_s,
@@ -314,7 +173,7 @@ pub fn run(args: ExperimentArgs) -> Result<Metrics> {
     };
     let per_update = agent_config.utd as f64;
     let mut agent = Agent::new(agent_config.clone(), args.seed, &device)?;
-    let mut online = Replay::new(50_000);
+    let mut online = Replay::new(config.trainer.replay_capacity);
     let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(args.seed ^ 0xBA7C);
     let mut sim = Sim::new(scene.clone(), params.clone(), args.seed.wrapping_add(1));
     let mut fsm = Practice::new(
@@ -328,24 +187,8 @@ pub fn run(args: ExperimentArgs) -> Result<Metrics> {
     let mut features = Vec::with_capacity(FEATURE_DIM);
     let steps = (args.minutes * 60.0 * params.control_hz).round() as u64;
     let mut credit = 0.0;
-    let mut metrics = Metrics {
-        track: name,
-        seed: args.seed,
-        minutes: args.minutes,
-        demo_lap_s: demo_s,
-        expert_lap_s: expert,
-        t2f_s: None,
-        best_lap_s: None,
-        median_last5_s: None,
-        collisions_total: 0,
-        collisions_median_last5: None,
-        laps: Vec::new(),
-        updates: 0,
-        wall_s: 0.0,
-        ablations: args.ablations.names(),
-        encoder: encoder_model.display().to_string(),
-    };
-    let mut lap_collisions_from = 0;
+    let mut laps = LapCounter::default();
+    laps.observe(truth_of(&sim));
     let mut last_report = Instant::now();
     for n in 0..steps {
         eyes.features(&mut sim, n, &mut features)?;
@@ -366,22 +209,17 @@ pub fn run(args: ExperimentArgs) -> Result<Metrics> {
         )) {
             online.push(&t);
         }
-        let events = sim.step(CarInput {
+        sim.step(CarInput {
             drive: Drive::Speed(f64::from(decision.actuation.speed)),
             steering: f64::from(decision.actuation.steering),
         });
-        if let Some(lap) = events.lap {
-            let collisions = sim.collisions() - lap_collisions_from;
-            lap_collisions_from = sim.collisions();
-            metrics.laps.push(Lap {
-                t_s: sim.time(),
-                lap_s: lap,
-                collisions,
-            });
+        if let Some(lap) = laps.observe(truth_of(&sim)).lap {
             tracing::info!(
-                "lap {} in {lap:.2} s ({collisions} collisions) at {:.0} s",
-                metrics.laps.len(),
-                sim.time()
+                "lap {} in {:.2} s ({} collisions) at {:.0} s",
+                laps.laps().len(),
+                lap.lap_s,
+                lap.collisions,
+                lap.t_s
             );
         }
         if n + 1 >= args.start_training && !online.is_empty() {
@@ -394,11 +232,11 @@ pub fn run(args: ExperimentArgs) -> Result<Metrics> {
             }
         }
         if last_report.elapsed().as_secs_f64() > 10.0 {
-            let best = metrics.laps.iter().map(|l| l.lap_s).reduce(f64::min);
+            let best = laps.laps().iter().map(|l| l.lap_s).reduce(f64::min);
             tracing::info!(
                 sim_s = sim.time() as u64,
                 of_s = (args.minutes * 60.0) as u64,
-                laps = metrics.laps.len(),
+                laps = laps.laps().len(),
                 best_lap_s = best.unwrap_or(f64::NAN),
                 collisions = sim.collisions(),
                 updates = agent.updates,
@@ -408,10 +246,20 @@ pub fn run(args: ExperimentArgs) -> Result<Metrics> {
             last_report = Instant::now();
         }
     }
-    metrics.collisions_total = sim.collisions();
-    metrics.updates = agent.updates;
-    metrics.wall_s = started.elapsed().as_secs_f64();
-    metrics.summarise();
+    let metrics = Metrics::new(
+        Run {
+            track: name,
+            seed: args.seed,
+            minutes: args.minutes,
+            demo_lap_s: demo_s,
+            expert_lap_s: expert,
+            updates: agent.updates,
+            wall_s: started.elapsed().as_secs_f64(),
+            ablations: args.ablations.names(),
+            encoder: encoder_model.display().to_string(),
+        },
+        &laps,
+    );
     std::fs::write(
         args.out.join("metrics.json"),
         serde_json::to_string_pretty(&metrics)? + "\n",

@@ -18,9 +18,9 @@ mod stack;
 
 use std::path::PathBuf;
 
-use anyhow::{Context, Result};
+use anyhow::Result;
 use clap::{Parser, Subcommand};
-use fastrlap_sim::{DriverKind, SimParams, Track};
+use fastrlap_sim::{DriverKind, Track};
 
 #[derive(Parser)]
 #[command(
@@ -91,14 +91,7 @@ pub fn load_track(path: &std::path::Path) -> Result<Track> {
 }
 
 /// Reads simulator parameters from a TOML file, or the defaults.
-pub fn load_sim_params(path: Option<&std::path::Path>) -> Result<SimParams> {
-    let Some(path) = path else {
-        return Ok(SimParams::default());
-    };
-    let text = std::fs::read_to_string(path)
-        .with_context(|| format!("cannot read simulator config {}", path.display()))?;
-    toml::from_str(&text).map_err(|e| anyhow::anyhow!("{}: {}", path.display(), e))
-}
+pub use fastrlap_practice::simulated::load_sim_params;
 
 /// Parses "demo" or "expert" for clap.
 pub fn parse_driver(s: &str) -> Result<DriverKind, String> {
@@ -125,8 +118,8 @@ fn main() {
         Command::Practice(args) => practice::run(args),
         Command::Report(args) => report::run(args),
         Command::Chart { dir } => experiment::chart(&dir),
-        Command::Demo(args) => demo::run(args, "demo", "demo"),
-        Command::Expert(args) => demo::run(args, "expert", "expert"),
+        Command::Demo(args) => demo::run(args, DriverKind::Demo, "demo"),
+        Command::Expert(args) => demo::run(args, DriverKind::Expert, "expert"),
         Command::CheckTrack { file } => check_track(&file),
         Command::Render(args) => picture::render(args),
         Command::Map(args) => picture::map(args),

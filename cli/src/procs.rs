@@ -1,10 +1,12 @@
 //! Starting and stopping the services as child processes.
 
+use std::ffi::OsString;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
+use fastrlap_core::launch::ServiceArgs;
 use nix::sys::signal::{Signal, kill};
 use nix::unistd::Pid;
 
@@ -30,7 +32,12 @@ pub struct Service {
 
 impl Service {
     /// Starts binary `name` with `args`; its output goes to this process's stderr.
-    pub fn start(name: &str, args: &[String]) -> Result<Service> {
+    /// Starts the service that `args` are for.
+    pub fn launch<A: ServiceArgs>(args: &A) -> Result<Service> {
+        Service::start(A::BINARY, &args.to_args())
+    }
+
+    pub fn start(name: &str, args: &[OsString]) -> Result<Service> {
         let path = sibling(name)?;
         tracing::debug!(%name, ?args, "starting");
         let child = Command::new(&path)
@@ -49,7 +56,7 @@ impl Service {
     /// Starts binary `name` with `args` under supervision: its output appended to `log`, in
     /// a process group of its own (a Ctrl-C reaches the supervisor, which stops the services
     /// in order), and sent SIGTERM if the supervisor dies.
-    pub fn start_supervised(name: &str, args: &[String], log: &Path) -> Result<Service> {
+    pub fn start_supervised(name: &str, args: &[OsString], log: &Path) -> Result<Service> {
         use std::os::unix::process::CommandExt;
         let path = sibling(name)?;
         let file = std::fs::OpenOptions::new()
@@ -70,6 +77,7 @@ impl Service {
             command.env("RUST_LOG", "info");
         }
         // SAFETY: between fork and exec only prctl(2), which is async-signal-safe, runs.
+        #[allow(unsafe_code)]
         unsafe {
             command.pre_exec(|| {
                 nix::sys::prctl::set_pdeathsig(Signal::SIGTERM).map_err(std::io::Error::from)

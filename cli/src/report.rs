@@ -8,7 +8,7 @@ use clap::Args;
 use tiny_skia::Color;
 
 use crate::charts::Chart;
-use crate::experiment::Metrics;
+use fastrlap_practice::metrics::Metrics;
 
 #[derive(Args)]
 pub struct ReportArgs {

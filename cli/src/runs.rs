@@ -4,9 +4,9 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
 use clap::Args;
-use fastrlap_controller::checkpoints::{Checkpoints, extract};
 use fastrlap_core::config::Config;
 use fastrlap_core::recording::Recording;
+use fastrlap_practice::checkpoints::{Checkpoints, extract};
 
 use crate::stack::{RunReport, StackOptions};
 

@@ -12,6 +12,10 @@ use fastrlap_core::messages::{
 };
 use serde::Serialize;
 
+use fastrlap_controller::ControllerArgs;
+use fastrlap_encoder::EncoderArgs;
+use fastrlap_sensors::SensorsArgs;
+
 use crate::procs::Service;
 
 /// How the stack is started.
@@ -35,35 +39,26 @@ pub fn path_arg(p: &Path) -> Result<String> {
         .with_context(|| format!("path {} is not UTF-8", p.display()))
 }
 
-fn common(o: &StackOptions) -> Result<Vec<String>> {
-    let mut args = vec!["--car".to_string(), o.car.clone()];
-    if let Some(c) = &o.config {
-        args.extend(["--config".into(), path_arg(c)?]);
-    }
-    Ok(args)
-}
-
 /// Starts the encoder and the controller and waits until they listen.
 pub fn start_consumers(o: &StackOptions, bus: &Bus) -> Result<(Service, Service)> {
-    let mut encoder_args = common(o)?;
-    let mut controller_args = common(o)?;
-    controller_args.extend([
-        "--actor".into(),
-        path_arg(&o.actor)?,
-        "--checkpoints".into(),
-        path_arg(&o.checkpoints)?,
-        "--seed".into(),
-        o.seed.to_string(),
-    ]);
-    if o.lockstep {
-        encoder_args.push("--lockstep".into());
-        controller_args.push("--lockstep".into());
-    }
-    if o.eval {
-        controller_args.push("--eval".into());
-    }
-    let mut encoder = Service::start("fastrlap-encoder", &encoder_args)?;
-    let mut controller = Service::start("fastrlap-controller", &controller_args)?;
+    let mut encoder = Service::launch(&EncoderArgs {
+        config: o.config.clone(),
+        car: o.car.clone(),
+        model: None,
+        lockstep: o.lockstep,
+        state_based: false,
+    })?;
+    let mut controller = Service::launch(&ControllerArgs {
+        config: o.config.clone(),
+        car: o.car.clone(),
+        actor: o.actor.clone(),
+        checkpoints: o.checkpoints.clone(),
+        eval: o.eval,
+        seed: o.seed,
+        lockstep: o.lockstep,
+        no_pseudo_resets: false,
+        first_step: 0,
+    })?;
     let start = Instant::now();
     while bus.subscriber_count::<CameraFrame>()? == 0 || bus.subscriber_count::<Features>()? == 0 {
         for s in [&mut encoder, &mut controller] {
@@ -81,19 +76,18 @@ pub fn start_consumers(o: &StackOptions, bus: &Bus) -> Result<(Service, Service)
 
 /// Starts the sensors service driving for the configured duration.
 pub fn start_sensors(o: &StackOptions) -> Result<Service> {
-    let mut args = common(o)?;
-    args.extend([
-        "--track".into(),
-        path_arg(&o.track)?,
-        "--seed".into(),
-        o.seed.to_string(),
-        "--duration".into(),
-        o.duration_s.to_string(),
-    ]);
-    if o.lockstep {
-        args.push("--lockstep".into());
-    }
-    Service::start("fastrlap-sensors", &args)
+    Service::launch(&SensorsArgs {
+        config: o.config.clone(),
+        car: o.car.clone(),
+        track: o.track.clone(),
+        seed: o.seed,
+        lockstep: o.lockstep,
+        time_scale: 1.0,
+        driver: None,
+        laps: None,
+        duration: Some(o.duration_s),
+        wait_for_trainer: false,
+    })
 }
 
 /// What the monitor saw.
@@ -214,7 +208,7 @@ impl Seen {
         loop {
             let n = subs.truth.take(BATCH, |s| {
                 let t = *s.payload();
-                self.gaps.observe(s, t.stamp.seq);
+                self.gaps.observe(s);
                 if let Some(prev) = self.last_truth
                     && t.laps > prev.laps
                 {

@@ -3,7 +3,10 @@
 //!
 //! Every topic of a car lives under `fastrlap/<car>/<topic>`; its settings (history, buffer
 //! depth, number of ports) are fixed here so that all processes open it identically.
+// Unsafe: messages are written in place in shared memory (loan_uninit, placement_default).
+#![allow(unsafe_code)]
 
+use std::cell::RefCell;
 use std::fmt::Debug;
 use std::time::Duration;
 
@@ -70,6 +73,20 @@ pub enum Delivery {
     Lossless,
 }
 
+/// Who published a sample and where it falls in that publisher's stream. The bus writes it
+/// into every sample's user header, so that each subscriber takes a sample once and never
+/// one older than the newest it has taken, whatever iceoryx2 hands it (see [`Taken`]).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
+#[type_name("fastrlap::Origin/1")]
+pub struct Origin {
+    /// The publisher instance: CLOCK_MONOTONIC when it was created, ns, so a restarted
+    /// publisher has a larger one than the process it replaces.
+    pub instance: u64,
+    /// Position in that instance's stream, from 0.
+    pub seq: u64,
+}
+
 /// Why the bus could not be used.
 #[derive(Debug, thiserror::Error)]
 pub enum BusError {
@@ -103,6 +120,10 @@ pub unsafe trait Topic: ZeroCopySend + PlacementDefault + Debug + 'static {
     const MAX_SUBSCRIBERS: usize = 8;
     /// Publishers at most (a restarted process overlaps its dead predecessor).
     const MAX_PUBLISHERS: usize = 2;
+    /// Whether one process at a time publishes it (the sensors' frames, say), so that a
+    /// newer publisher instance replaces the older: what an older one still delivers is
+    /// refused. Commands and telemetry have several live publishers.
+    const ONE_SOURCE: bool = true;
 }
 
 macro_rules! topic {
@@ -114,7 +135,7 @@ macro_rules! topic {
             const HISTORY: usize = $h;
             const MAX_BUFFER: usize = $m;
             const BUFFER: usize = $b;
-            $(const MAX_PUBLISHERS: usize = $p;)?
+            $(const MAX_PUBLISHERS: usize = $p; const ONE_SOURCE: bool = false;)?
         }
     };
 }
@@ -186,12 +207,15 @@ impl Bus {
 
     fn pubsub<T: Topic>(
         &self,
-    ) -> Result<iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, T, ()>, BusError>
-    {
+    ) -> Result<
+        iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, T, Origin>,
+        BusError,
+    > {
         let (name, text) = self.names::<T>()?;
         self.node
             .service_builder(&name)
             .publish_subscribe::<T>()
+            .user_header::<Origin>()
             .history_size(T::HISTORY)
             .subscriber_max_buffer_size(T::MAX_BUFFER)
             .subscriber_max_borrowed_samples(2)
@@ -253,6 +277,7 @@ impl Bus {
         Ok(BusPublisher {
             publisher,
             notifier,
+            instance: monotonic_ns(),
             seq: 0,
         })
     }
@@ -282,6 +307,7 @@ impl Bus {
         Ok(BusSubscriber {
             subscriber,
             listener,
+            taken: RefCell::new(Taken::default()),
         })
     }
 
@@ -314,36 +340,46 @@ impl Bus {
 
 /// Publishes `T`, writing each message in place in shared memory, and wakes subscribers.
 pub struct BusPublisher<T: Topic> {
-    publisher: Publisher<Ipc, T, ()>,
+    publisher: Publisher<Ipc, T, Origin>,
     notifier: Notifier<Ipc>,
+    instance: u64,
     seq: u64,
 }
 
 impl<T: Topic> BusPublisher<T> {
-    /// Sequence number the next message will get.
-    pub fn next_seq(&self) -> u64 {
-        self.seq
+    /// The stamp the next message gets if captured now.
+    pub fn next_stamp(&self) -> Stamp {
+        Stamp {
+            seq: self.seq,
+            capture_ns: monotonic_ns(),
+            instance: self.instance,
+        }
     }
 
-    /// Loans a sample, initialises it in place, lets `fill` write it (the sequence number is
-    /// passed in), sends it and notifies listeners. Returns the sequence number used.
-    pub fn publish(&mut self, fill: impl FnOnce(&mut T, u64)) -> Result<u64, BusError> {
+    /// Loans a sample, initialises it in place, lets `fill` write it (the stamp of this
+    /// message, captured now, is passed in), sends it and notifies listeners. Returns the
+    /// sequence number used.
+    pub fn publish(&mut self, fill: impl FnOnce(&mut T, Stamp)) -> Result<u64, BusError> {
         let mut sample = self
             .publisher
             .loan_uninit()
             .map_err(|e| fail("loan a sample", e))?;
+        let stamp = self.next_stamp();
+        *sample.user_header_mut() = Origin {
+            instance: self.instance,
+            seq: stamp.seq,
+        };
         // SAFETY: the pointer is the sample's own aligned, unused payload memory.
         unsafe { T::placement_default(sample.payload_mut().as_mut_ptr()) };
         // SAFETY: placement_default initialised the payload.
         let mut sample = unsafe { sample.assume_init() };
-        let seq = self.seq;
-        fill(sample.payload_mut(), seq);
+        fill(sample.payload_mut(), stamp);
         sample.send().map_err(|e| fail("send a sample", e))?;
         self.seq += 1;
         self.notifier
             .notify()
             .map_err(|e| fail("notify subscribers", e))?;
-        Ok(seq)
+        Ok(stamp.seq)
     }
 
     /// Connects subscribers that joined since the last send, hands them the history and
@@ -371,11 +407,8 @@ impl BusPublisher<TelemetryEvent> {
         value: f64,
         text: &str,
     ) -> Result<u64, BusError> {
-        self.publish(|e, seq| {
-            e.stamp = Stamp {
-                seq,
-                capture_ns: monotonic_ns(),
-            };
+        self.publish(|e, stamp| {
+            e.stamp = stamp;
             e.sensor_time_ns = sensor_time_ns;
             e.kind = kind as u32;
             e.index = index;
@@ -385,18 +418,99 @@ impl BusPublisher<TelemetryEvent> {
     }
 }
 
+/// A sample as a subscriber receives it.
+pub type BusSample<T> = Sample<Ipc, T, Origin>;
+
+/// Publisher instances a subscriber remembers (restarts and several live publishers).
+const INSTANCES_KEPT: usize = 16;
+
+/// What one subscriber has taken: the newest sequence number of each publisher instance.
+///
+/// iceoryx2 can hand a subscriber a sample again long after it took it: under load, the
+/// practice supervisor and the recorder saw ground truth from minutes before (see
+/// docs/ARCHITECTURE.md, "Each sample once"). Whatever the transport does, a consumer acts
+/// on each sample once and in order.
+#[derive(Debug, Default)]
+pub struct Taken {
+    newest: Vec<Origin>,
+    /// Samples refused as already taken, older, or from a replaced publisher.
+    pub refused: u64,
+}
+
+impl Taken {
+    /// Whether a sample from `origin` is new to this subscriber; notes it if so.
+    /// `one_source`: a newer instance replaces every older one (see [`Topic::ONE_SOURCE`]).
+    pub fn admit(&mut self, origin: Origin, one_source: bool) -> bool {
+        let newest_instance = self.newest.iter().map(|o| o.instance).max();
+        let fresh = if one_source && newest_instance.is_some_and(|i| origin.instance < i) {
+            false
+        } else if let Some(known) = self
+            .newest
+            .iter_mut()
+            .find(|o| o.instance == origin.instance)
+        {
+            let newer = origin.seq > known.seq;
+            if newer {
+                known.seq = origin.seq;
+            }
+            newer
+        } else {
+            if self.newest.len() == INSTANCES_KEPT
+                && let Some(oldest) =
+                    (0..self.newest.len()).min_by_key(|&i| self.newest[i].instance)
+            {
+                self.newest.swap_remove(oldest);
+            }
+            self.newest.push(origin);
+            true
+        };
+        if !fresh {
+            self.refused += 1;
+        }
+        fresh
+    }
+}
+
 /// Receives `T`; its listener wakes a WaitSet when data arrives.
 pub struct BusSubscriber<T: Topic> {
-    subscriber: Subscriber<Ipc, T, ()>,
+    subscriber: Subscriber<Ipc, T, Origin>,
     listener: Listener<Ipc>,
+    taken: RefCell<Taken>,
 }
 
 impl<T: Topic> BusSubscriber<T> {
-    /// The next sample in order, if any.
-    pub fn receive(&self) -> Result<Option<Sample<Ipc, T, ()>>, BusError> {
-        self.subscriber
-            .receive()
-            .map_err(|e| fail("receive a sample", e))
+    /// The next sample in order, if any. A sample this subscriber has taken before, one
+    /// older than the newest it has taken from its publisher, or one from a publisher that
+    /// a newer one replaced (see [`Topic::ONE_SOURCE`]) is dropped with a warning.
+    pub fn receive(&self) -> Result<Option<BusSample<T>>, BusError> {
+        loop {
+            let Some(sample) = self
+                .subscriber
+                .receive()
+                .map_err(|e| fail("receive a sample", e))?
+            else {
+                return Ok(None);
+            };
+            let origin = *sample.user_header();
+            let mut taken = self.taken.borrow_mut();
+            if taken.admit(origin, T::ONE_SOURCE) {
+                return Ok(Some(sample));
+            }
+            if taken.refused.is_power_of_two() {
+                tracing::warn!(
+                    topic = T::NAME,
+                    instance = origin.instance,
+                    seq = origin.seq,
+                    refused = taken.refused,
+                    "bus: refused a sample taken before, older than the newest taken, or from a replaced publisher"
+                );
+            }
+        }
+    }
+
+    /// Samples refused so far (see [`BusSubscriber::receive`]).
+    pub fn refused(&self) -> u64 {
+        self.taken.borrow().refused
     }
 
     /// Consumes pending wake-ups; call after each WaitSet wake so it can sleep again.
@@ -418,11 +532,7 @@ impl<T: Topic> BusSubscriber<T> {
     /// topic first: a subscriber must keep receiving, or iceoryx2 discards what a
     /// publisher sends it once its queue is full (and a subscriber that has not received
     /// since a publisher appeared loses that publisher's queued samples when it exits).
-    pub fn take(
-        &self,
-        max: usize,
-        mut f: impl FnMut(&Sample<Ipc, T, ()>),
-    ) -> Result<usize, BusError> {
+    pub fn take(&self, max: usize, mut f: impl FnMut(&BusSample<T>)) -> Result<usize, BusError> {
         let mut n = 0;
         while n < max
             && let Some(s) = self.receive()?
@@ -434,7 +544,7 @@ impl<T: Topic> BusSubscriber<T> {
     }
 
     /// The newest pending sample, dropping older ones (for consumers of the latest state).
-    pub fn latest(&self) -> Result<Option<Sample<Ipc, T, ()>>, BusError> {
+    pub fn latest(&self) -> Result<Option<BusSample<T>>, BusError> {
         let mut last = None;
         while let Some(s) = self.receive()? {
             last = Some(s);
@@ -443,11 +553,11 @@ impl<T: Topic> BusSubscriber<T> {
     }
 }
 
-/// Counts samples lost between publisher and subscriber, from gaps in each publisher's
-/// sequence numbers (a sequence that starts over is a restarted publisher, not a gap).
+/// Counts samples lost between publisher and subscriber, from gaps in each publisher
+/// instance's sequence numbers.
 #[derive(Debug, Default, Clone)]
 pub struct GapCounter {
-    last: std::collections::HashMap<iceoryx2::identifiers::UniquePublisherId, u64>,
+    last: std::collections::HashMap<u64, u64>,
     /// Samples missing from the streams seen so far.
     pub dropped: u64,
     /// Samples seen.
@@ -455,11 +565,11 @@ pub struct GapCounter {
 }
 
 impl GapCounter {
-    /// Notes a sample with sequence number `seq`.
-    pub fn observe<T: Topic>(&mut self, sample: &Sample<Ipc, T, ()>, seq: u64) {
+    /// Notes a sample (as [`BusSubscriber::receive`] hands them: once each, in order).
+    pub fn observe<T: Topic>(&mut self, sample: &BusSample<T>) {
         self.received += 1;
-        let publisher = sample.header().publisher_id();
-        if let Some(last) = self.last.insert(publisher, seq)
+        let Origin { instance, seq } = *sample.user_header();
+        if let Some(last) = self.last.insert(instance, seq)
             && seq > last
         {
             self.dropped += seq - last - 1;
@@ -496,4 +606,53 @@ pub fn nodes() -> Result<Vec<NodeInfo>, BusError> {
     })
     .map_err(|e| fail("list the bus's nodes", e))?;
     Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn at(instance: u64, seq: u64) -> Origin {
+        Origin { instance, seq }
+    }
+
+    #[test]
+    fn a_sample_is_taken_once_and_never_after_a_newer_one() {
+        let mut t = Taken::default();
+        assert!(t.admit(at(10, 0), true));
+        assert!(t.admit(at(10, 1), true));
+        // Delivered again, or an older one: refused.
+        assert!(!t.admit(at(10, 1), true));
+        assert!(!t.admit(at(10, 0), true));
+        // A gap is fine (dropped samples are the publisher's business).
+        assert!(t.admit(at(10, 5), true));
+        assert_eq!(t.refused, 2);
+    }
+
+    #[test]
+    fn a_restarted_publisher_starts_over_and_replaces_the_old_one() {
+        let mut t = Taken::default();
+        assert!(t.admit(at(10, 500), true));
+        assert!(t.admit(at(20, 0), true), "a new instance counts from 0");
+        assert!(t.admit(at(20, 1), true));
+        // What the replaced publisher still delivers is refused on a one-source topic...
+        assert!(!t.admit(at(10, 501), true));
+        // ...and taken where several publishers are live at once.
+        let mut many = Taken::default();
+        assert!(many.admit(at(10, 500), false));
+        assert!(many.admit(at(20, 0), false));
+        assert!(many.admit(at(10, 501), false));
+        assert!(!many.admit(at(10, 501), false));
+    }
+
+    #[test]
+    fn the_oldest_instance_is_forgotten_first() {
+        let mut t = Taken::default();
+        for i in 0..INSTANCES_KEPT as u64 + 4 {
+            assert!(t.admit(at(100 + i, 7), false));
+        }
+        assert_eq!(t.newest.len(), INSTANCES_KEPT);
+        let newest = 100 + INSTANCES_KEPT as u64 + 3;
+        assert!(!t.admit(at(newest, 7), false), "the newest are kept");
+    }
 }

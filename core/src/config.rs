@@ -183,6 +183,14 @@ pub struct ControllerConfig {
     pub reward: RewardConfig,
 }
 
+impl ControllerConfig {
+    /// The collision test: a horizontal acceleration peak above the threshold is a
+    /// collision, with that peak (online, in the demo buffer and in pre-training alike).
+    pub fn collision(&self, accel_peak_horizontal: f32) -> Option<f32> {
+        (accel_peak_horizontal > self.collision_accel).then_some(accel_peak_horizontal)
+    }
+}
+
 impl Default for ControllerConfig {
     fn default() -> Self {
         ControllerConfig {
@@ -299,6 +307,8 @@ pub struct TrainerConfig {
     pub publish_every_s: f64,
     /// Steps received before training starts.
     pub start_training: usize,
+    /// Online transitions kept (the oldest go first); `fastrlap experiment` keeps as many.
+    pub replay_capacity: usize,
 }
 
 impl Default for TrainerConfig {
@@ -315,6 +325,7 @@ impl Default for TrainerConfig {
             data_dir: PathBuf::from("../var/trainer"),
             publish_every_s: 2.0,
             start_training: 1024,
+            replay_capacity: 100_000,
         }
     }
 }

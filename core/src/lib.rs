@@ -7,6 +7,7 @@ pub mod clock;
 pub mod config;
 pub mod control;
 pub mod dataset;
+pub mod launch;
 pub mod logging;
 pub mod messages;
 pub mod recording;

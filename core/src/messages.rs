@@ -13,12 +13,6 @@ pub const FRAME_SIZE: usize = 128;
 pub const FRAME_BYTES: usize = FRAME_SIZE * FRAME_SIZE * 3;
 /// Encoder output per step: 7 x 7 x 32.
 pub const FEATURE_DIM: usize = 1568;
-/// The state-based ablation's features: the pose estimate (position in tens of metres,
-/// heading as cosine and sine) in place of the image features, zero beyond.
-pub fn pose_features(pose: [f32; 3], out: &mut [f32]) {
-    out.fill(0.0);
-    out[..4].copy_from_slice(&[pose[0] / 10.0, pose[1] / 10.0, pose[2].cos(), pose[2].sin()]);
-}
 
 /// Proprioception: acceleration 3, body velocity 3, angular velocity 3, goal 3, previous
 /// action 2.
@@ -29,18 +23,21 @@ pub const ACTION_DIM: usize = 2;
 /// When a message's data was captured and where it falls in its stream.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend, PlacementDefault)]
-#[type_name("fastrlap::Stamp/1")]
+#[type_name("fastrlap::Stamp/2")]
 pub struct Stamp {
     /// Position in the publisher's stream, from 0, no gaps unless data was dropped.
     pub seq: u64,
     /// CLOCK_MONOTONIC when the data was captured, ns (comparable across processes).
     pub capture_ns: u64,
+    /// The publisher instance that captured it (CLOCK_MONOTONIC at its start, ns; 0 in
+    /// process): a restarted publisher starts its sequence again under a new instance.
+    pub instance: u64,
 }
 
 /// One RGB camera frame, row-major, top row first.
 #[repr(C)]
 #[derive(ZeroCopySend, PlacementDefault)]
-#[type_name("fastrlap::CameraFrame/1")]
+#[type_name("fastrlap::CameraFrame/2")]
 pub struct CameraFrame {
     pub stamp: Stamp,
     /// The sensors' clock at capture (simulated time in the simulator), ns.
@@ -63,7 +60,7 @@ impl fmt::Debug for CameraFrame {
 /// What the vehicle's own sensors say, once per frame (same `seq` as the frame).
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, PlacementDefault)]
-#[type_name("fastrlap::VehicleState/1")]
+#[type_name("fastrlap::VehicleState/2")]
 pub struct VehicleState {
     pub stamp: Stamp,
     /// The sensors' clock at capture (simulated time in the simulator), ns.
@@ -122,7 +119,7 @@ impl DriveMode {
 /// What the car should do until the next command.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, PlacementDefault)]
-#[type_name("fastrlap::Command/1")]
+#[type_name("fastrlap::Command/2")]
 pub struct Command {
     pub stamp: Stamp,
     /// The frame this command answers: frame-to-command latency is measurable anywhere.
@@ -144,7 +141,7 @@ impl Command {
 /// Encoder output for one frame stack (same `stamp` as the newest frame).
 #[repr(C)]
 #[derive(ZeroCopySend, PlacementDefault)]
-#[type_name("fastrlap::Features/1")]
+#[type_name("fastrlap::Features/2")]
 pub struct Features {
     pub stamp: Stamp,
     pub sensor_time_ns: u64,
@@ -187,7 +184,7 @@ pub mod step_flags {
 /// One control tick as the learner sees it; consecutive records form transitions.
 #[repr(C)]
 #[derive(Clone, Copy, ZeroCopySend, PlacementDefault)]
-#[type_name("fastrlap::StepRecord/1")]
+#[type_name("fastrlap::StepRecord/2")]
 pub struct StepRecord {
     /// The frame this step observed.
     pub stamp: Stamp,
@@ -276,7 +273,7 @@ pub const TELEMETRY_TEXT: usize = 96;
 /// Something worth knowing happened: laps, collisions, mode changes.
 #[repr(C)]
 #[derive(Clone, Copy, ZeroCopySend, PlacementDefault)]
-#[type_name("fastrlap::TelemetryEvent/1")]
+#[type_name("fastrlap::TelemetryEvent/2")]
 pub struct TelemetryEvent {
     pub stamp: Stamp,
     pub sensor_time_ns: u64,
@@ -329,7 +326,7 @@ impl fmt::Debug for TelemetryEvent {
 /// never for the learner.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, PlacementDefault)]
-#[type_name("fastrlap::SimTruth/1")]
+#[type_name("fastrlap::SimTruth/2")]
 pub struct SimTruth {
     pub stamp: Stamp,
     pub sim_time_ns: u64,
@@ -350,7 +347,7 @@ pub struct SimTruth {
 /// lockstep simulation waits on to keep a fixed number of updates per control step.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, PlacementDefault)]
-#[type_name("fastrlap::TrainerProgress/1")]
+#[type_name("fastrlap::TrainerProgress/2")]
 pub struct TrainerProgress {
     pub stamp: Stamp,
     pub updates: u64,
@@ -369,7 +366,7 @@ pub const MODEL_PATH: usize = 256;
 /// A verified model file is ready to load.
 #[repr(C)]
 #[derive(Clone, Copy, ZeroCopySend, PlacementDefault)]
-#[type_name("fastrlap::ModelUpdate/1")]
+#[type_name("fastrlap::ModelUpdate/2")]
 pub struct ModelUpdate {
     pub stamp: Stamp,
     pub version: u64,

@@ -2,6 +2,14 @@
 //! that have no Foxglove schema of their own. The recorder writes these; metrics, demo
 //! extraction and tests read them back.
 
+use std::fs::File;
+use std::io::BufWriter;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use bytes::BufMut;
+use foxglove::messages::{PoseInFrame, Quaternion, RawImage, Timestamp, Vector3};
+use foxglove::{Channel, Context, Encode, Schema};
 use serde::{Deserialize, Serialize};
 
 use crate::messages::{Command, SimTruth, TelemetryEvent, VehicleState};
@@ -41,6 +49,9 @@ const NS: f64 = 1e-9;
 pub struct StateRecord {
     pub seq: u64,
     pub capture_ns: u64,
+    /// The sensors' publisher instance (see `Stamp::instance`): a new one is a restart.
+    #[serde(default)]
+    pub instance: u64,
     pub sensor_time_s: f64,
     pub accel: [f32; 3],
     pub accel_peak_horizontal: f32,
@@ -55,6 +66,7 @@ impl From<&VehicleState> for StateRecord {
         StateRecord {
             seq: s.stamp.seq,
             capture_ns: s.stamp.capture_ns,
+            instance: s.stamp.instance,
             sensor_time_s: s.sensor_time_ns as f64 * NS,
             accel: s.accel,
             accel_peak_horizontal: s.accel_peak_horizontal,
@@ -70,7 +82,7 @@ impl JsonRecord for StateRecord {
     const SCHEMA_NAME: &'static str = "fastrlap.VehicleState";
     const SCHEMA: &'static str = concat!(
         r#"{"type":"object","title":"fastrlap.VehicleState","properties":{"#,
-        r#""seq":{"type":"integer"},"capture_ns":{"type":"integer"},"#,
+        r#""seq":{"type":"integer"},"capture_ns":{"type":"integer"},"instance":{"type":"integer"},"#,
         r#""sensor_time_s":{"type":"number"},"#,
         r#""accel":{"type":"array","items":{"type":"number"},"minItems":3,"maxItems":3},"#,
         r#""accel_peak_horizontal":{"type":"number"},"#,
@@ -159,6 +171,9 @@ impl JsonRecord for TelemetryRecord {
 pub struct TruthRecord {
     pub seq: u64,
     pub capture_ns: u64,
+    /// The sensors' publisher instance (see `Stamp::instance`): a new one is a restart.
+    #[serde(default)]
+    pub instance: u64,
     pub sim_time_s: f64,
     pub pose: [f64; 3],
     pub velocity: [f64; 2],
@@ -174,6 +189,7 @@ impl From<&SimTruth> for TruthRecord {
         TruthRecord {
             seq: t.stamp.seq,
             capture_ns: t.stamp.capture_ns,
+            instance: t.stamp.instance,
             sim_time_s: t.sim_time_ns as f64 * NS,
             pose: t.pose,
             velocity: t.velocity,
@@ -190,7 +206,7 @@ impl JsonRecord for TruthRecord {
     const SCHEMA_NAME: &'static str = "fastrlap.SimTruth";
     const SCHEMA: &'static str = concat!(
         r#"{"type":"object","title":"fastrlap.SimTruth","properties":{"#,
-        r#""seq":{"type":"integer"},"capture_ns":{"type":"integer"},"#,
+        r#""seq":{"type":"integer"},"capture_ns":{"type":"integer"},"instance":{"type":"integer"},"#,
         r#""sim_time_s":{"type":"number"},"#,
         r#""pose":{"type":"array","items":{"type":"number"},"minItems":3,"maxItems":3},"#,
         r#""velocity":{"type":"array","items":{"type":"number"},"minItems":2,"maxItems":2},"#,
@@ -343,6 +359,155 @@ fn decode_raw_image(data: &[u8], capture_ns: u64) -> Result<RecordedFrame, Strin
         height: image.height,
         rgb: image.data.to_vec(),
     })
+}
+
+/// Why a recording could not be written.
+#[derive(Debug, thiserror::Error)]
+#[error("recording {}: {detail}", path.display())]
+pub struct WriteError {
+    pub path: PathBuf,
+    pub detail: String,
+}
+
+/// A record encoded as JSON under its JSON Schema.
+struct Json<T>(T);
+
+impl<T: JsonRecord> Encode for Json<T> {
+    type Error = serde_json::Error;
+
+    fn get_schema() -> Option<Schema> {
+        Some(Schema::new(
+            T::SCHEMA_NAME,
+            "jsonschema",
+            T::SCHEMA.as_bytes(),
+        ))
+    }
+
+    fn get_message_encoding() -> String {
+        "json".to_string()
+    }
+
+    fn encode(&self, buf: &mut impl BufMut) -> Result<(), Self::Error> {
+        serde_json::to_writer(buf.writer(), &self.0)
+    }
+}
+
+fn timestamp(ns: u64) -> Timestamp {
+    Timestamp::new((ns / 1_000_000_000) as u32, (ns % 1_000_000_000) as u32)
+}
+
+fn pose(capture_ns: u64, frame: &str, x: f64, y: f64, yaw: f64) -> PoseInFrame {
+    PoseInFrame {
+        timestamp: Some(timestamp(capture_ns)),
+        frame_id: frame.to_string(),
+        pose: Some(foxglove::messages::Pose {
+            position: Some(Vector3 { x, y, z: 0.0 }),
+            orientation: Some(Quaternion {
+                x: 0.0,
+                y: 0.0,
+                z: (yaw / 2.0).sin(),
+                w: (yaw / 2.0).cos(),
+            }),
+        }),
+    }
+}
+
+/// An MCAP file in the recording layout (this module's channels and records): one car's channels
+/// with Foxglove schemas, each record logged at its capture time. The recorder writes the
+/// bus through it; the prior dataset generator writes its drives the same way.
+pub struct McapLog {
+    /// Owns the channels: they close when it goes.
+    _context: Arc<Context>,
+    writer: foxglove::McapWriterHandle<BufWriter<File>>,
+    camera: Channel<RawImage>,
+    pose: Channel<PoseInFrame>,
+    state: Channel<Json<StateRecord>>,
+    command: Channel<Json<CommandRecord>>,
+    telemetry: Channel<Json<TelemetryRecord>>,
+    truth: Channel<Json<TruthRecord>>,
+    truth_pose: Channel<PoseInFrame>,
+    path: std::path::PathBuf,
+}
+
+impl McapLog {
+    pub fn create(path: &Path, car: &str) -> Result<McapLog, WriteError> {
+        let fail = |detail: String| WriteError {
+            path: path.to_path_buf(),
+            detail,
+        };
+        let file = File::create(path).map_err(|e| fail(format!("cannot create it: {e}")))?;
+        let ctx: Arc<Context> = Context::new();
+        let writer = ctx
+            .mcap_writer()
+            .create(BufWriter::with_capacity(1 << 20, file))
+            .map_err(|e| fail(format!("cannot start an MCAP file: {e}")))?;
+        let topic = |name: &str| channel(car, name);
+        Ok(McapLog {
+            _context: ctx.clone(),
+            writer,
+            camera: ctx.channel_builder(topic(channels::CAMERA)).build(),
+            pose: ctx.channel_builder(topic(channels::POSE)).build(),
+            state: ctx.channel_builder(topic(channels::STATE)).build(),
+            command: ctx.channel_builder(topic(channels::COMMAND)).build(),
+            telemetry: ctx.channel_builder(topic(channels::TELEMETRY)).build(),
+            truth: ctx.channel_builder(topic(channels::TRUTH)).build(),
+            truth_pose: ctx.channel_builder(topic(channels::TRUTH_POSE)).build(),
+            path: path.to_path_buf(),
+        })
+    }
+
+    /// An rgb8 frame.
+    pub fn camera(&self, capture_ns: u64, width: u32, height: u32, rgb: &[u8]) {
+        self.camera.log_with_time(
+            &RawImage {
+                timestamp: Some(timestamp(capture_ns)),
+                frame_id: "camera".to_string(),
+                width,
+                height,
+                encoding: "rgb8".to_string(),
+                step: width * 3,
+                data: bytes::Bytes::copy_from_slice(rgb),
+            },
+            capture_ns,
+        );
+    }
+
+    /// The state, and its pose estimate as a pose in frame `odom`.
+    pub fn state(&self, state: StateRecord) {
+        let t = state.capture_ns;
+        let [x, y, yaw] = state.pose.map(f64::from);
+        self.state.log_with_time(&Json(state), t);
+        self.pose.log_with_time(&pose(t, "odom", x, y, yaw), t);
+    }
+
+    pub fn command(&self, command: CommandRecord) {
+        let t = command.capture_ns;
+        self.command.log_with_time(&Json(command), t);
+    }
+
+    pub fn telemetry(&self, event: TelemetryRecord) {
+        let t = event.capture_ns;
+        self.telemetry.log_with_time(&Json(event), t);
+    }
+
+    /// The ground truth, and its pose in frame `world`.
+    pub fn truth(&self, truth: TruthRecord) {
+        let t = truth.capture_ns;
+        let [x, y, yaw] = truth.pose;
+        self.truth.log_with_time(&Json(truth), t);
+        self.truth_pose
+            .log_with_time(&pose(t, "world", x, y, yaw), t);
+    }
+
+    /// Writes the summary and footer: without them readers that need the index refuse
+    /// the file.
+    pub fn close(self) -> Result<(), WriteError> {
+        self.writer.close().map_err(|e| WriteError {
+            path: self.path.clone(),
+            detail: format!("cannot finish it: {e}"),
+        })?;
+        Ok(())
+    }
 }
 
 #[cfg(test)]

@@ -20,8 +20,8 @@ use anyhow::{Context, Result, bail};
 use fastrlap_core::dataset::{
     DriveInfo, FORMAT, MODE_EXPLORE, MODE_RECOVER, Manifest, VehicleInfo,
 };
+use fastrlap_core::recording::McapLog;
 use fastrlap_core::recording::{CommandRecord, StateRecord};
-use fastrlap_recorder::McapLog;
 use hdf5::types::{TypeDescriptor, VarLenArray};
 use hdf5_metno as hdf5;
 
@@ -30,7 +30,7 @@ pub const SIZE: usize = 128;
 /// The vehicle's name in the converted files.
 pub const JACKAL: &str = "jackal";
 
-/// What to convert (also the arguments of `fastrlap-trainer dataset import-recon`).
+/// What to convert (the arguments of `fastrlap-import-recon`).
 #[derive(Debug, Clone, clap::Args)]
 pub struct ImportOptions {
     /// An .hdf5 file, or a folder searched for them (e.g. recon_release/).
@@ -123,6 +123,8 @@ fn byte_strings(file: &hdf5::File, path: &Path, name: &str) -> Result<Vec<Vec<u8
             let dtype = ds.dtype().with_context(what)?;
             // The file's own string type as the memory type: HDF5 copies the bytes as they
             // are (no conversion for a fixed length of unknown size at compile time).
+            // SAFETY: `buf` holds count x n bytes, what H5Dread writes for this memory type.
+            #[allow(unsafe_code)]
             let status = hdf5::sync::sync(|| unsafe {
                 hdf5_metno_sys::h5d::H5Dread(
                     ds.id(),
@@ -300,6 +302,7 @@ fn write_drive(traj: &Trajectory, path: &Path, rate_hz: f64) -> Result<u32> {
         log.state(StateRecord {
             seq: i as u64,
             capture_ns: t,
+            instance: 0,
             sensor_time_s: i as f64 / rate_hz,
             accel,
             accel_peak_horizontal: accel[0].hypot(accel[1]),

@@ -45,7 +45,12 @@ fn write_recon(path: &Path, fixed_strings: bool) {
         // this is how numpy's `S` arrays arrive through h5py.
         let data: Vec<FixedAscii<8192>> = jpegs
             .iter()
-            .map(|j| unsafe { FixedAscii::<8192>::from_ascii_unchecked(j) })
+            .map(|j| {
+                #[allow(unsafe_code)]
+                unsafe {
+                    FixedAscii::<8192>::from_ascii_unchecked(j)
+                }
+            })
             .collect();
         images
             .new_dataset_builder()

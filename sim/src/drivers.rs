@@ -26,6 +26,15 @@ pub enum DriverKind {
     Expert,
 }
 
+impl std::fmt::Display for DriverKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            DriverKind::Demo => "demo",
+            DriverKind::Expert => "expert",
+        })
+    }
+}
+
 impl std::str::FromStr for DriverKind {
     type Err = String;
 

@@ -6,8 +6,14 @@ use std::process::{Child, Command, Stdio};
 use std::sync::atomic::{AtomicU32, Ordering};
 use std::time::{Duration, Instant};
 
+use fastrlap_controller::ControllerArgs;
 use fastrlap_core::bus::{Bus, BusSubscriber, Topic, wait};
+use fastrlap_core::launch::ServiceArgs;
+use fastrlap_encoder::EncoderArgs;
 use fastrlap_onnx::nets::{ActorWeights, ModelInfo};
+use fastrlap_sensors::SensorsArgs;
+use fastrlap_trainer::serve::ServeArgs;
+use fastrlap_uplink::UplinkArgs;
 
 static NEXT: AtomicU32 = AtomicU32::new(0);
 
@@ -96,15 +102,54 @@ impl TestCar {
         Bus::open(&self.name, node).expect("bus")
     }
 
-    /// Starts a service binary with the car's arguments and `extra`.
-    pub fn spawn(&self, name: &str, extra: &[&str]) -> Child {
-        Command::new(bin(name))
-            .args(self.args())
-            .args(extra)
+    /// The sensors of this car on `track`, on the clock.
+    pub fn sensors(&self, track: &str) -> SensorsArgs {
+        SensorsArgs {
+            config: Some(self.config.clone()),
+            car: self.name.clone(),
+            track: PathBuf::from(track),
+            seed: 0,
+            lockstep: false,
+            time_scale: 1.0,
+            driver: None,
+            laps: None,
+            duration: None,
+            wait_for_trainer: false,
+        }
+    }
+
+    pub fn encoder(&self) -> EncoderArgs {
+        EncoderArgs {
+            config: Some(self.config.clone()),
+            car: self.name.clone(),
+            model: None,
+            lockstep: false,
+            state_based: false,
+        }
+    }
+
+    pub fn controller(&self, actor: &Path, checkpoints: &Path) -> ControllerArgs {
+        ControllerArgs {
+            config: Some(self.config.clone()),
+            car: self.name.clone(),
+            actor: actor.to_path_buf(),
+            checkpoints: checkpoints.to_path_buf(),
+            eval: false,
+            seed: 0,
+            lockstep: false,
+            no_pseudo_resets: false,
+            first_step: 0,
+        }
+    }
+
+    /// Starts the service that `args` are for.
+    pub fn spawn<A: ServiceArgs>(&self, args: &A) -> Child {
+        Command::new(bin(A::BINARY))
+            .args(args.to_args())
             .env("RUST_LOG", "warn")
             .stdin(Stdio::null())
             .spawn()
-            .unwrap_or_else(|e| panic!("start {name}: {e}"))
+            .unwrap_or_else(|e| panic!("start {}: {e}", A::BINARY))
     }
 
     /// Runs the `fastrlap` CLI with the car's arguments and `extra`; returns stdout.
@@ -142,7 +187,7 @@ impl TestCar {
     /// Writes a checkpoints file.
     pub fn checkpoints(&self, points: &[[f32; 2]]) -> PathBuf {
         let path = self.path("checkpoints.toml");
-        fastrlap_controller::checkpoints::Checkpoints {
+        fastrlap_practice::checkpoints::Checkpoints {
             format: 1,
             source: "test".into(),
             points: points.to_vec(),
@@ -252,17 +297,17 @@ impl LinkedCar {
         LinkedCar { car, endpoint }
     }
 
-    /// Starts a service with its log (at info) in `<name>.log` of the car's folder.
-    pub fn spawn_logged(&self, name: &str, sub: &[&str], extra: &[&str]) -> Child {
+    /// Starts the service that `args` are for, with its log (at info) in `<binary>.log` of
+    /// the car's folder.
+    pub fn spawn_logged<A: ServiceArgs>(&self, args: &A) -> Child {
+        let name = A::BINARY;
         let log = std::fs::OpenOptions::new()
             .create(true)
             .append(true)
             .open(self.log_path(name))
             .expect("log file");
         Command::new(bin(name))
-            .args(sub)
-            .args(self.car.args())
-            .args(extra)
+            .args(args.to_args())
             .env("RUST_LOG", "info")
             .env("NO_COLOR", "1")
             .stdin(Stdio::null())
@@ -280,12 +325,37 @@ impl LinkedCar {
         std::fs::read_to_string(self.log_path(name)).unwrap_or_default()
     }
 
-    pub fn trainer(&self, extra: &[&str]) -> Child {
-        self.spawn_logged("fastrlap-trainer", &["serve"], extra)
+    /// The trainer of this car, from the car's config.
+    pub fn trainer_args(&self) -> ServeArgs {
+        ServeArgs {
+            config: Some(self.car.config.clone()),
+            cars: vec![self.car.name.clone()],
+            demo: None,
+            checkpoints: None,
+            listen: Vec::new(),
+            data: None,
+            signing_key: None,
+            updates_per_step: None,
+            replay_capacity: None,
+            seed: 0,
+            no_pseudo_resets: false,
+            state_based: false,
+        }
+    }
+
+    pub fn trainer(&self, args: &ServeArgs) -> Child {
+        self.spawn_logged(args)
     }
 
     pub fn uplink(&self) -> Child {
-        self.spawn_logged("fastrlap-uplink", &[], &[])
+        self.spawn_logged(&UplinkArgs {
+            config: Some(self.car.config.clone()),
+            car: self.car.name.clone(),
+            connect: Vec::new(),
+            spool: None,
+            models: None,
+            public_key: None,
+        })
     }
 
     /// A zenoh session of the test's own, connected to the trainer's port.

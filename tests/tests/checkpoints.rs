@@ -1,8 +1,8 @@
 //! Checkpoints picked from a recorded demo lap on each shipped track.
 
-use fastrlap_controller::checkpoints::Checkpoints;
 use fastrlap_core::recording::Recording;
 use fastrlap_e2e::{TestCar, root};
+use fastrlap_practice::checkpoints::Checkpoints;
 
 #[test]
 fn checkpoints_from_the_demo_lap_of_every_shipped_track() {

@@ -1,15 +1,19 @@
 //! The 10 Hz loop with real processes: sensors (simulator), encoder and controller.
 
+use std::path::Path;
 use std::time::{Duration, Instant};
 
+use fastrlap_controller::ControllerArgs;
 use fastrlap_core::clock::monotonic_ns;
 use fastrlap_core::messages::{
-    Command, DriveMode, MODEL_PATH, ModelUpdate, Stamp, StepRecord, TelemetryEvent, TelemetryKind,
+    Command, DriveMode, MODEL_PATH, ModelUpdate, StepRecord, TelemetryEvent, TelemetryKind,
     step_flags,
 };
 use fastrlap_e2e::{
     OUTDOOR_D_CHECKPOINTS, TestCar, box_track, collect_until, root, stop, track, wait_for_consumers,
 };
+use fastrlap_encoder::EncoderArgs;
+use fastrlap_sensors::SensorsArgs;
 
 fn json(text: &str) -> serde_json::Value {
     serde_json::from_str(text.trim()).expect("one JSON object")
@@ -113,23 +117,21 @@ fn lockstep(
     let bus = car.bus("test-watch");
     let telemetry = bus.subscriber_with_buffer::<TelemetryEvent>(256).unwrap();
     let steps = bus.subscriber_with_buffer::<StepRecord>(256).unwrap();
-    let encoder = car.spawn("fastrlap-encoder", &["--lockstep"]);
-    let controller = car.spawn(
-        "fastrlap-controller",
-        &["--lockstep", "--actor", actor, "--checkpoints", cp],
-    );
+    let encoder = car.spawn(&EncoderArgs {
+        lockstep: true,
+        ..car.encoder()
+    });
+    let controller = car.spawn(&ControllerArgs {
+        lockstep: true,
+        ..car.controller(Path::new(actor), Path::new(cp))
+    });
     let start = Instant::now();
     wait_for_consumers(&bus, Duration::from_secs(30));
-    let mut sensors = car.spawn(
-        "fastrlap-sensors",
-        &[
-            "--lockstep",
-            "--track",
-            track_file,
-            "--duration",
-            &seconds.to_string(),
-        ],
-    );
+    let mut sensors = car.spawn(&SensorsArgs {
+        lockstep: true,
+        duration: Some(seconds),
+        ..car.sensors(track_file)
+    });
     let (mut events, mut records) = (Vec::new(), Vec::new());
     let waitset = bus.waitset().unwrap();
     let _g = (
@@ -256,17 +258,9 @@ fn killing_the_encoder_stops_the_car_and_a_restart_resumes() {
     let cp = car.checkpoints(&OUTDOOR_D_CHECKPOINTS[..5]);
     let bus = car.bus("test-watch");
     let commands = bus.subscriber_with_buffer::<Command>(256).unwrap();
-    let mut encoder = car.spawn("fastrlap-encoder", &[]);
-    let controller = car.spawn(
-        "fastrlap-controller",
-        &[
-            "--actor",
-            actor.to_str().unwrap(),
-            "--checkpoints",
-            cp.to_str().unwrap(),
-        ],
-    );
-    let sensors = car.spawn("fastrlap-sensors", &["--track", &track("outdoor-d")]);
+    let mut encoder = car.spawn(&car.encoder());
+    let controller = car.spawn(&car.controller(&actor, &cp));
+    let sensors = car.spawn(&car.sensors(&track("outdoor-d")));
     let mut seen = Vec::new();
     collect_until(
         &bus,
@@ -321,7 +315,7 @@ fn killing_the_encoder_stops_the_car_and_a_restart_resumes() {
         "stop came {after_kill:.0} ms after the kill"
     );
 
-    let encoder = car.spawn("fastrlap-encoder", &[]);
+    let encoder = car.spawn(&car.encoder());
     let resumed_from = seen.len();
     collect_until(
         &bus,
@@ -353,27 +347,16 @@ fn the_controller_refuses_a_bad_actor_and_keeps_driving() {
     let bus = car.bus("test-swap");
     let telemetry = bus.subscriber_with_buffer::<TelemetryEvent>(256).unwrap();
     let mut models = bus.publisher::<ModelUpdate>().unwrap();
-    let encoder = car.spawn("fastrlap-encoder", &[]);
-    let controller = car.spawn(
-        "fastrlap-controller",
-        &[
-            "--actor",
-            actor.to_str().unwrap(),
-            "--checkpoints",
-            cp.to_str().unwrap(),
-        ],
-    );
-    let sensors = car.spawn(
-        "fastrlap-sensors",
-        &["--track", &track("outdoor-d"), "--time-scale", "3"],
-    );
+    let encoder = car.spawn(&car.encoder());
+    let controller = car.spawn(&car.controller(&actor, &cp));
+    let sensors = car.spawn(&SensorsArgs {
+        time_scale: 3.0,
+        ..car.sensors(&track("outdoor-d"))
+    });
     let mut announce = |path: &std::path::Path, sha: [u8; 32], version: u64| {
         models
-            .publish(|m, seq| {
-                m.stamp = Stamp {
-                    seq,
-                    capture_ns: monotonic_ns(),
-                };
+            .publish(|m, stamp| {
+                m.stamp = stamp;
                 m.version = version;
                 m.sha256 = sha;
                 let p = path.to_str().unwrap().as_bytes();

@@ -1,6 +1,9 @@
 //! `fastrlap practice` as a user runs it: every service a process of its own under the
 //! supervisor, the trainer learning from the demo lap, laps driven and measured. Two
-//! services are killed with SIGKILL on the way; they must come back and lose no step.
+//! services are killed with SIGKILL on the way; they must come back and lose no step. A
+//! second run practises beside it on the same machine, so both run under load, and each
+//! one's recorded ground truth must hold every sample once, in order, and agree with its
+//! metrics.
 
 use std::path::Path;
 use std::process::{Command, Stdio};
@@ -8,6 +11,7 @@ use std::time::{Duration, Instant};
 
 use fastrlap_core::recording::Recording;
 use fastrlap_e2e::{TestCar, bin, stored_steps, track};
+use fastrlap_practice::laps::{LapCounter, TruthPoint};
 use nix::sys::signal::{Signal, kill};
 use nix::unistd::Pid;
 use serde_json::Value;
@@ -37,19 +41,76 @@ fn processes_of(car: &str) -> Vec<String> {
     found
 }
 
-#[test]
-fn practice_learns_to_lap_and_survives_killed_services() {
-    let car = TestCar::new("practice");
-    let out = car.path("run");
-    let mut practice = Command::new(bin("fastrlap"))
-        .args(["practice", "--track", &track("indoor-c"), "--minutes", "6"])
-        .args(["--start-training", "256", "--out", out.to_str().unwrap()])
+fn start_practice(car: &TestCar, out: &Path, minutes: &str, utd: &str) -> std::process::Child {
+    Command::new(bin("fastrlap"))
+        .args([
+            "practice",
+            "--track",
+            &track("indoor-c"),
+            "--minutes",
+            minutes,
+        ])
+        .args(["--utd", utd, "--start-training", "256"])
+        .args(["--out", out.to_str().unwrap()])
         .args(car.args())
         .env("RUST_LOG", "warn")
         .stdin(Stdio::null())
         .stdout(Stdio::null())
         .spawn()
-        .expect("start fastrlap practice");
+        .expect("start fastrlap practice")
+}
+
+/// The recording's ground truth holds each sample once and in order, and the laps and
+/// collisions counted from it are those of metrics.json.
+fn check_truth_against_metrics(out: &Path, car: &str) -> Value {
+    let rec = Recording::read(&out.join("practice.mcap"), Some(car), false).expect("practice.mcap");
+    assert!(
+        rec.truth.len() > 100,
+        "{} ground-truth samples",
+        rec.truth.len()
+    );
+    for w in rec.truth.windows(2) {
+        if w[0].instance == w[1].instance {
+            assert!(
+                w[1].seq > w[0].seq && w[1].sim_time_s > w[0].sim_time_s,
+                "{out:?}: ground truth repeats or goes back: {:?} then {:?}",
+                (w[0].seq, w[0].sim_time_s),
+                (w[1].seq, w[1].sim_time_s)
+            );
+        }
+    }
+    let mut counted = LapCounter::default();
+    for t in &rec.truth {
+        counted.observe(TruthPoint::from(t));
+    }
+    let m = read_json(&out.join("metrics.json")).expect("metrics.json");
+    let laps = m["laps"].as_array().unwrap();
+    let metric_laps: Vec<(f64, f64)> = laps
+        .iter()
+        .map(|l| (l["t_s"].as_f64().unwrap(), l["lap_s"].as_f64().unwrap()))
+        .collect();
+    let truth_laps: Vec<(f64, f64)> = counted.laps().iter().map(|l| (l.t_s, l.lap_s)).collect();
+    assert_eq!(
+        truth_laps, metric_laps,
+        "{out:?}: metrics.json against practice.mcap"
+    );
+    assert_eq!(
+        m["collisions_total"].as_u64().unwrap(),
+        u64::from(counted.collisions_total()),
+        "{out:?}: collisions"
+    );
+    m
+}
+
+#[test]
+fn practice_learns_to_lap_and_survives_killed_services() {
+    let car = TestCar::new("practice");
+    let out = car.path("run");
+    let mut practice = start_practice(&car, &out, "6", "8");
+    // A second run on the same machine, under its own name: load for both.
+    let beside = TestCar::new("beside");
+    let beside_out = beside.path("run");
+    let mut practice_beside = start_practice(&beside, &beside_out, "3", "2");
 
     // Once the car drives, kill the encoder, then the uplink, each once.
     let start = Instant::now();
@@ -87,10 +148,17 @@ fn practice_learns_to_lap_and_survives_killed_services() {
         std::thread::sleep(Duration::from_millis(500));
     };
     assert!(status.success(), "fastrlap practice failed ({status})");
+    let status_beside = practice_beside.wait().unwrap();
+    assert!(
+        status_beside.success(),
+        "the run beside failed ({status_beside})"
+    );
 
-    // Every service ended with the run.
-    let leftover = processes_of(&car.name);
-    assert!(leftover.is_empty(), "still running: {leftover:?}");
+    // Every service ended with the runs.
+    for c in [&car, &beside] {
+        let leftover = processes_of(&c.name);
+        assert!(leftover.is_empty(), "still running: {leftover:?}");
+    }
 
     // The killed services came back, and the trainer has every step once, in order.
     let state = read_json(&out.join("services.json")).expect("services.json");
@@ -106,8 +174,9 @@ fn practice_learns_to_lap_and_survives_killed_services() {
         "the trainer's steps are not 0..{published} in order"
     );
 
-    // The metrics are complete and agree with the recording's ground truth.
-    let m = read_json(&out.join("metrics.json")).expect("metrics.json");
+    // The metrics are complete and agree with the recordings' ground truth.
+    check_truth_against_metrics(&beside_out, &beside.name);
+    let m = check_truth_against_metrics(&out, &car.name);
     for key in [
         "demo_lap_s",
         "expert_lap_s",
@@ -122,24 +191,7 @@ fn practice_learns_to_lap_and_survives_killed_services() {
     }
     let laps = m["laps"].as_array().unwrap();
     assert!(!laps.is_empty(), "no lap in 6 minutes of practice: {m}");
-    let rec =
-        Recording::read(&out.join("practice.mcap"), Some(&car.name), false).expect("practice.mcap");
-    let truth_laps: Vec<f64> = rec
-        .truth
-        .windows(2)
-        .filter(|w| w[1].laps > w[0].laps)
-        .map(|w| w[1].last_lap_s)
-        .collect();
     let metric_laps: Vec<f64> = laps.iter().map(|l| l["lap_s"].as_f64().unwrap()).collect();
-    assert_eq!(
-        truth_laps, metric_laps,
-        "metrics.json against practice.mcap"
-    );
-    let last = rec.truth.last().expect("ground truth recorded");
-    assert_eq!(
-        m["collisions_total"].as_u64().unwrap(),
-        u64::from(last.collisions)
-    );
     let best = metric_laps.iter().copied().fold(f64::INFINITY, f64::min);
     assert_eq!(m["best_lap_s"].as_f64().unwrap(), best);
     assert_eq!(

@@ -4,14 +4,18 @@
 use std::process::Child;
 use std::time::{Duration, Instant};
 
+use fastrlap_controller::ControllerArgs;
 use fastrlap_core::bus::{Bus, BusSubscriber};
 use fastrlap_core::messages::{StepRecord, TelemetryEvent, TelemetryKind};
 use fastrlap_e2e::{
     LinkedCar, OUTDOOR_D_CHECKPOINTS, StatusWatch, stop, track, wait_for_consumers,
 };
+use fastrlap_encoder::EncoderArgs;
 use fastrlap_link::keys;
 use fastrlap_link::signing::{ActorSigner, generate};
 use fastrlap_link::wire::{self, Kind, StepBatch, WireStep};
+use fastrlap_sensors::SensorsArgs;
+use fastrlap_trainer::serve::ServeArgs;
 use zenoh::Wait;
 
 /// What the test sees on the car's bus.
@@ -84,17 +88,8 @@ fn alive(child: &mut Child, name: &str) {
 fn start_car(l: &LinkedCar) -> (Child, Child, Child) {
     let actor = l.car.goal_seeking_actor(-0.35, 3.0, 0);
     let cp = l.car.checkpoints(&OUTDOOR_D_CHECKPOINTS);
-    let encoder = l.spawn_logged("fastrlap-encoder", &[], &[]);
-    let controller = l.spawn_logged(
-        "fastrlap-controller",
-        &[],
-        &[
-            "--actor",
-            actor.to_str().unwrap(),
-            "--checkpoints",
-            cp.to_str().unwrap(),
-        ],
-    );
+    let encoder = l.spawn_logged(&l.car.encoder());
+    let controller = l.spawn_logged(&l.car.controller(&actor, &cp));
     let uplink = l.uplink();
     (encoder, controller, uplink)
 }
@@ -137,15 +132,14 @@ fn the_trainer_gets_every_step_and_the_car_drives_its_signed_actors() {
         ],
     );
     let cp = l.car.checkpoints(&OUTDOOR_D_CHECKPOINTS);
-    let mut trainer = l.trainer(&[
-        "--demo",
-        demo.join("demo.mcap").to_str().unwrap(),
-        "--checkpoints",
-        cp.to_str().unwrap(),
-    ]);
+    let mut trainer = l.trainer(&ServeArgs {
+        demo: Some(demo.join("demo.mcap")),
+        checkpoints: Some(cp.clone()),
+        ..l.trainer_args()
+    });
     let mut w = Watch::new(&l);
     let (mut encoder, mut controller, mut uplink) = start_car(&l);
-    let mut sensors = l.spawn_logged("fastrlap-sensors", &[], &["--track", &track("outdoor-d")]);
+    let mut sensors = l.spawn_logged(&l.car.sensors(&track("outdoor-d")));
     let session = l.session();
     let mut status = StatusWatch::new(&session);
 
@@ -267,10 +261,13 @@ fn the_trainer_gets_every_step_and_the_car_drives_its_signed_actors() {
 #[test]
 fn a_dropped_link_and_a_crashed_uplink_lose_nothing() {
     let l = LinkedCar::new("drop");
-    let mut trainer = l.trainer(&["--updates-per-step", "0.2"]);
+    let mut trainer = l.trainer(&ServeArgs {
+        updates_per_step: Some(0.2),
+        ..l.trainer_args()
+    });
     let mut w = Watch::new(&l);
     let (encoder, controller, mut uplink) = start_car(&l);
-    let sensors = l.spawn_logged("fastrlap-sensors", &[], &["--track", &track("outdoor-d")]);
+    let sensors = l.spawn_logged(&l.car.sensors(&track("outdoor-d")));
     let session = l.session();
     let mut status = StatusWatch::new(&session);
     status.wait_for(Duration::from_secs(90), "steps at the trainer", |s| {
@@ -298,7 +295,10 @@ fn a_dropped_link_and_a_crashed_uplink_lose_nothing() {
     }
     let during = w.step_count;
     alive(&mut uplink, "uplink");
-    let trainer = l.trainer(&["--updates-per-step", "0.2"]);
+    let trainer = l.trainer(&ServeArgs {
+        updates_per_step: Some(0.2),
+        ..l.trainer_args()
+    });
     w.drain();
     let after_restart = w.last_step.unwrap();
     assert!(
@@ -328,21 +328,20 @@ fn a_dropped_link_and_a_crashed_uplink_lose_nothing() {
 fn a_lockstep_run_waits_for_the_trainer_and_keeps_its_updates_per_step() {
     let l = LinkedCar::new("pace");
     let ratio = 0.25;
-    let trainer = l.trainer(&["--updates-per-step", &ratio.to_string()]);
+    let trainer = l.trainer(&ServeArgs {
+        updates_per_step: Some(ratio),
+        ..l.trainer_args()
+    });
     let actor = l.car.goal_seeking_actor(-0.35, 3.0, 0);
     let cp = l.car.checkpoints(&OUTDOOR_D_CHECKPOINTS);
-    let encoder = l.spawn_logged("fastrlap-encoder", &[], &["--lockstep"]);
-    let controller = l.spawn_logged(
-        "fastrlap-controller",
-        &[],
-        &[
-            "--lockstep",
-            "--actor",
-            actor.to_str().unwrap(),
-            "--checkpoints",
-            cp.to_str().unwrap(),
-        ],
-    );
+    let encoder = l.spawn_logged(&EncoderArgs {
+        lockstep: true,
+        ..l.car.encoder()
+    });
+    let controller = l.spawn_logged(&ControllerArgs {
+        lockstep: true,
+        ..l.car.controller(&actor, &cp)
+    });
     let uplink = l.uplink();
     let bus = l.car.bus("test-watch");
     wait_for_consumers(&bus, Duration::from_secs(60));
@@ -357,18 +356,12 @@ fn a_lockstep_run_waits_for_the_trainer_and_keeps_its_updates_per_step() {
     let session = l.session();
     let mut status = StatusWatch::new(&session);
     status.wait_for(Duration::from_secs(60), "the trainer", |_| true);
-    let mut sensors = l.spawn_logged(
-        "fastrlap-sensors",
-        &[],
-        &[
-            "--track",
-            &track("outdoor-d"),
-            "--lockstep",
-            "--wait-for-trainer",
-            "--duration",
-            "30",
-        ],
-    );
+    let mut sensors = l.spawn_logged(&SensorsArgs {
+        lockstep: true,
+        wait_for_trainer: true,
+        duration: Some(30.0),
+        ..l.car.sensors(&track("outdoor-d"))
+    });
     // Lockstep alone runs these 300 steps in a second or two; waiting for the trainer,
     // the run goes at the trainer's pace.
     let mut at_end = None;

@@ -7,8 +7,8 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
 
 use anyhow::{Context, Result, bail};
+use fastrlap_core::recording::McapLog;
 use fastrlap_core::recording::{CommandRecord, Recording, StateRecord, TruthRecord};
-use fastrlap_recorder::McapLog;
 use fastrlap_sim::explorer::Explorer;
 use fastrlap_sim::rover::{Rover, RoverParams};
 use fastrlap_sim::world::QueryScratch;
@@ -67,6 +67,7 @@ fn drive(seed: u64, index: usize, steps: u64, path: &Path, done: &AtomicU64) -> 
         log.state(StateRecord {
             seq: k,
             capture_ns: t,
+            instance: 0,
             sensor_time_s: rover.time(),
             accel: f(r.accel),
             accel_peak_horizontal: r.accel_peak_horizontal as f32,
@@ -81,6 +82,7 @@ fn drive(seed: u64, index: usize, steps: u64, path: &Path, done: &AtomicU64) -> 
         log.truth(TruthRecord {
             seq: k,
             capture_ns: t,
+            instance: 0,
             sim_time_s: rover.time(),
             pose: [s.position.x, s.position.y, s.yaw],
             velocity: [s.velocity.x, s.velocity.y],
@@ -211,7 +213,7 @@ pub fn manifest(dir: &Path) -> Result<Manifest> {
     Manifest::read(dir).with_context(|| {
         format!(
             "{} is not a dataset folder (make one with `fastrlap-trainer dataset generate` \
-             or `dataset import-recon`)",
+             or `fastrlap-import-recon`)",
             dir.display()
         )
     })

@@ -1,6 +1,8 @@
 //! Fused CPU kernels for the hot spots of an update: LayerNorm forward and backward in one
 //! pass each (composed from tensor ops it is a dozen allocations and broadcast reductions,
 //! and most of the backward time), and the Polyak blend of the target critics in place.
+// Unsafe: the gemm crate takes raw pointers and strides; each call checks its lengths first.
+#![allow(unsafe_code)]
 
 use candle_core::{CpuStorage, CustomOp3, InplaceOp2, Layout, Result, Shape, Tensor, bail};
 
@@ -297,8 +299,19 @@ impl CustomOp3 for DenseOp {
         let work = |e: usize, ye: &mut [f32]| {
             let xe = &x[e * rows * inputs..(e + 1) * rows * inputs];
             let we = &w[e * inputs * outputs..(e + 1) * inputs * outputs];
-            // SAFETY: the slices hold exactly rows x inputs, inputs x outputs and
-            // rows x outputs row-major values, as the strides say.
+            assert!(
+                xe.len() == rows * inputs && we.len() == inputs * outputs,
+                "dense: operands of {} and {} values for {rows} x {inputs} x {outputs}",
+                xe.len(),
+                we.len()
+            );
+            assert_eq!(
+                ye.len(),
+                rows * outputs,
+                "dense: the output is {rows} x {outputs}"
+            );
+            // SAFETY: the checks above: the slices hold exactly rows x inputs, inputs x
+            // outputs and rows x outputs row-major values, as the strides say.
             unsafe {
                 gemm::gemm(
                     rows,
@@ -362,6 +375,19 @@ impl CustomOp3 for DenseOp {
 /// cores.
 struct DenseGrad;
 
+/// One past the largest index a `rows` x `cols` matrix with these strides reaches (0 when
+/// empty). Negative strides, which reach below the slice's start, are refused.
+fn reach(rows: usize, cols: usize, row_stride: isize, col_stride: isize) -> usize {
+    assert!(
+        row_stride >= 0 && col_stride >= 0,
+        "matmul: negative strides ({row_stride}, {col_stride})"
+    );
+    if rows == 0 || cols == 0 {
+        return 0;
+    }
+    (rows - 1) * row_stride as usize + (cols - 1) * col_stride as usize + 1
+}
+
 /// C = A B for row-major slices with explicit strides (as the gemm crate takes them):
 /// `lhs`/`rhs` strides are (row, column) of the matrices as multiplied.
 #[allow(clippy::too_many_arguments)]
@@ -377,8 +403,19 @@ pub(crate) fn matmul(
     rhs_rs: isize,
     rhs_cs: isize,
 ) {
-    debug_assert_eq!(dst.len(), m * n);
-    // SAFETY: the callers pass slices that hold every element the strides reach.
+    assert_eq!(dst.len(), m * n, "matmul: the product is {m} x {n}");
+    assert!(
+        lhs.len() >= reach(m, k, lhs_rs, lhs_cs),
+        "matmul: {} values for a {m} x {k} left operand with strides ({lhs_rs}, {lhs_cs})",
+        lhs.len()
+    );
+    assert!(
+        rhs.len() >= reach(k, n, rhs_rs, rhs_cs),
+        "matmul: {} values for a {k} x {n} right operand with strides ({rhs_rs}, {rhs_cs})",
+        rhs.len()
+    );
+    // SAFETY: the checks above: `dst` holds the m x n product, and each operand holds
+    // every element its non-negative strides reach.
     unsafe {
         gemm::gemm(
             m,

@@ -44,6 +44,7 @@ pub fn export_actor(
 /// Its spinning thread pool costs more than it saves on these small tensors; the ensemble's
 /// matmuls and layer norms run head by head on all cores instead. Call at the start of
 /// `main`, before any thread exists.
+#[allow(unsafe_code)] // set_var: safe only while the process has one thread.
 pub fn single_threaded_elementwise() {
     if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
         // SAFETY: called first thing in main, while the process has one thread.

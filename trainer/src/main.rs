@@ -6,12 +6,12 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result};
 use candle_core::Device;
 use clap::{Args, Parser, Subcommand};
-use fastrlap_controller::checkpoints::Checkpoints;
-use fastrlap_controller::practice::Options;
 use fastrlap_core::config::Config;
 use fastrlap_core::messages::{FEATURE_DIM, PROPRIO_DIM};
 use fastrlap_core::recording::Recording;
 use fastrlap_inference::Runtime;
+use fastrlap_practice::checkpoints::Checkpoints;
+use fastrlap_practice::machine::Options;
 use fastrlap_trainer::agent::{Agent, AgentConfig, Batch};
 use fastrlap_trainer::serve::{self, ServeOptions};
 use fastrlap_trainer::{dataset, demo};
@@ -50,7 +50,7 @@ enum Command {
     /// Trains on the step records that cars send over zenoh and sends them signed actors
     /// every few seconds, until SIGINT/SIGTERM. Every step is stored before it is
     /// acknowledged; a restarted trainer resumes from its data folder.
-    Serve(ServeArgs),
+    Serve(fastrlap_trainer::serve::ServeArgs),
     /// Pre-trains the conv encoder with goal-conditioned IQL on a prior dataset and exports
     /// it as OUT/encoder.onnx with its model card OUT/encoder.md. Checkpoints every
     /// --checkpoint-every steps into --work (with state.json, holding the losses, and
@@ -74,7 +74,11 @@ enum Command {
 
 #[derive(Args)]
 struct PretrainArgs {
-    /// Dataset folder (`fastrlap-trainer dataset generate` or `dataset import-recon`).
+    /// Configuration file: its [controller] reward and collision threshold are the ones
+    /// the encoder learns under [default: $FASTRLAP_CONFIG or config/fastrlap.toml].
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Dataset folder (`fastrlap-trainer dataset generate` or `fastrlap-import-recon`).
     #[arg(long)]
     data: PathBuf,
     /// Gradient steps in all (a resumed run continues up to this many; the shipped encoder
@@ -123,55 +127,6 @@ enum DatasetCommand {
         #[arg(long)]
         out: PathBuf,
     },
-    /// Converts RECON (HDF5 files of a Clearpath Jackal: images/rgb_left JPEGs,
-    /// jackal/position, jackal/yaw, jackal/linear_velocity, jackal/angular_velocity,
-    /// commands/linear_velocity, commands/angular_velocity, optionally
-    /// imu/linear_acceleration and collision/any) into a dataset folder like `generate`'s.
-    ImportRecon(fastrlap_recon::ImportOptions),
-}
-
-#[derive(Args)]
-struct ServeArgs {
-    /// Configuration file [default: $FASTRLAP_CONFIG or config/fastrlap.toml].
-    #[arg(long)]
-    config: Option<PathBuf>,
-    /// A car to train for (repeatable): its keys fastrlap/NAME/...
-    #[arg(long = "car", required = true)]
-    cars: Vec<String>,
-    /// The demo lap (`fastrlap demo`): half of every batch comes from it. Its
-    /// checkpoints are read from checkpoints.toml beside it unless --checkpoints says.
-    #[arg(long)]
-    demo: Option<PathBuf>,
-    /// Checkpoints of the demo lap (`fastrlap checkpoints`).
-    #[arg(long)]
-    checkpoints: Option<PathBuf>,
-    /// Zenoh endpoint to listen on (repeatable) [default: the config's [trainer.zenoh]].
-    #[arg(long)]
-    listen: Vec<String>,
-    /// Data folder: received steps, checkpoint, actor version [default: the config's
-    /// [trainer] data_dir].
-    #[arg(long)]
-    data: Option<PathBuf>,
-    /// Signing key [default: the config's [trainer] signing_key].
-    #[arg(long)]
-    signing_key: Option<PathBuf>,
-    /// At most this many updates per transition received; default: as fast as it can
-    /// (the paper's asynchronous trainer).
-    #[arg(long)]
-    updates_per_step: Option<f64>,
-    /// Online transitions kept.
-    #[arg(long, default_value_t = 100_000)]
-    replay_capacity: usize,
-    #[arg(long, default_value_t = 0)]
-    seed: u64,
-    /// Ablation: the demo's transitions without pseudo-resets (as the car practises with
-    /// `fastrlap-controller --no-pseudo-resets`).
-    #[arg(long)]
-    no_pseudo_resets: bool,
-    /// Ablation: the demo's features are its pose estimates (as the car's with
-    /// `fastrlap-encoder --state-based`).
-    #[arg(long)]
-    state_based: bool,
 }
 
 fn pretrain(args: PretrainArgs) -> Result<()> {
@@ -179,7 +134,9 @@ fn pretrain(args: PretrainArgs) -> Result<()> {
     if args.steps == 0 || args.batch == 0 || args.checkpoint_every == 0 {
         anyhow::bail!("--steps, --batch and --checkpoint-every must be positive");
     }
+    let config = Config::load(args.config.as_deref())?;
     let opts = PretrainOptions {
+        controller: config.controller.clone(),
         data: args.data,
         steps: args.steps,
         out: args.out,
@@ -214,23 +171,6 @@ fn pretrain(args: PretrainArgs) -> Result<()> {
         wall_s = format!("{:.0}", state.wall_s),
         out = %opts.out.join("encoder.onnx").display(),
         "pre-training done"
-    );
-    Ok(())
-}
-
-fn import_recon(opts: fastrlap_recon::ImportOptions) -> Result<()> {
-    let mut bar: Option<fastrlap_trainer::progress::Progress> = None;
-    let m = fastrlap_recon::import(&opts, |done, total| {
-        bar.get_or_insert_with(|| {
-            fastrlap_trainer::progress::Progress::new("importing", total as u64)
-        })
-        .set(done as u64, "files");
-    })?;
-    tracing::info!(
-        out = %opts.out.display(),
-        drives = m.drives.len(),
-        steps = m.steps(),
-        "RECON converted"
     );
     Ok(())
 }
@@ -272,7 +212,7 @@ fn keygen(config: Option<PathBuf>, out: Option<PathBuf>) -> Result<()> {
     Ok(())
 }
 
-fn serve(args: ServeArgs) -> Result<()> {
+fn serve(args: fastrlap_trainer::serve::ServeArgs) -> Result<()> {
     let config = Config::load(args.config.as_deref())?;
     let mut cars = Vec::new();
     for name in &args.cars {
@@ -328,7 +268,7 @@ fn serve(args: ServeArgs) -> Result<()> {
         publish_every: Duration::from_secs_f64(t.publish_every_s),
         start_training: t.start_training,
         updates_per_step: args.updates_per_step,
-        replay_capacity: args.replay_capacity,
+        replay_capacity: args.replay_capacity.unwrap_or(t.replay_capacity),
         demo,
         agent: AgentConfig {
             action_range: config.controller.action_range,
@@ -424,7 +364,6 @@ fn main() {
             seed,
             out,
         }) => generate_dataset(worlds, hours, seed, out),
-        Command::Dataset(DatasetCommand::ImportRecon(opts)) => import_recon(opts),
     };
     fastrlap_core::logging::exit_on_error("fastrlap-trainer", result);
 }

@@ -3,6 +3,8 @@
 //! asynchronous set-up: the cars never wait for it), and every few seconds signs the
 //! current actor and sends it to each car.
 
+use fastrlap_core::launch::{CommandLine, ServiceArgs};
+use std::ffi::OsString;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
@@ -42,6 +44,73 @@ pub struct ServeOptions {
 }
 
 const STATUS_EVERY: Duration = Duration::from_secs(1);
+/// The command line of `fastrlap-trainer serve`.
+#[derive(clap::Args, Debug, Clone, PartialEq)]
+pub struct ServeArgs {
+    /// Configuration file [default: $FASTRLAP_CONFIG or config/fastrlap.toml].
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// A car to train for (repeatable): its keys fastrlap/NAME/...
+    #[arg(long = "car", required = true)]
+    pub cars: Vec<String>,
+    /// The demo lap (`fastrlap demo`): half of every batch comes from it. Its
+    /// checkpoints are read from checkpoints.toml beside it unless --checkpoints says.
+    #[arg(long)]
+    pub demo: Option<PathBuf>,
+    /// Checkpoints of the demo lap (`fastrlap checkpoints`).
+    #[arg(long)]
+    pub checkpoints: Option<PathBuf>,
+    /// Zenoh endpoint to listen on (repeatable) [default: the config's [trainer.zenoh]].
+    #[arg(long)]
+    pub listen: Vec<String>,
+    /// Data folder: received steps, checkpoint, actor version [default: the config's
+    /// [trainer] data_dir].
+    #[arg(long)]
+    pub data: Option<PathBuf>,
+    /// Signing key [default: the config's [trainer] signing_key].
+    #[arg(long)]
+    pub signing_key: Option<PathBuf>,
+    /// At most this many updates per transition received; default: as fast as it can
+    /// (the paper's asynchronous trainer).
+    #[arg(long)]
+    pub updates_per_step: Option<f64>,
+    /// Online transitions kept [default: the config's [trainer] replay_capacity].
+    #[arg(long)]
+    pub replay_capacity: Option<usize>,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Ablation: the demo's transitions without pseudo-resets (as the car practises with
+    /// `fastrlap-controller --no-pseudo-resets`).
+    #[arg(long)]
+    pub no_pseudo_resets: bool,
+    /// Ablation: the demo's features are its pose estimates (as the car's with
+    /// `fastrlap-encoder --state-based`).
+    #[arg(long)]
+    pub state_based: bool,
+}
+
+impl ServiceArgs for ServeArgs {
+    const BINARY: &'static str = "fastrlap-trainer";
+
+    fn to_args(&self) -> Vec<OsString> {
+        CommandLine::new()
+            .word("serve")
+            .path_opt("config", self.config.as_deref())
+            .values("car", &self.cars)
+            .path_opt("demo", self.demo.as_deref())
+            .path_opt("checkpoints", self.checkpoints.as_deref())
+            .values("listen", &self.listen)
+            .path_opt("data", self.data.as_deref())
+            .path_opt("signing-key", self.signing_key.as_deref())
+            .value_opt("updates-per-step", self.updates_per_step)
+            .value_opt("replay-capacity", self.replay_capacity)
+            .value("seed", self.seed)
+            .flag("no-pseudo-resets", self.no_pseudo_resets)
+            .flag("state-based", self.state_based)
+            .build()
+    }
+}
+
 /// With a fixed ratio a lockstep simulator waits on the status: send it promptly.
 const PACED_STATUS_EVERY: Duration = Duration::from_millis(20);
 const CHECKPOINT_EVERY: Duration = Duration::from_secs(60);
@@ -351,6 +420,54 @@ pub fn serve(options: ServeOptions) -> Result<()> {
         if last_checkpoint.elapsed() >= CHECKPOINT_EVERY && agent.updates > 0 {
             crate::checkpoint::save(&agent, &checkpoint_dir)?;
             last_checkpoint = Instant::now();
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The command line a launcher renders parses back into the same arguments.
+    #[test]
+    fn the_rendered_command_line_parses_back() {
+        use clap::Parser;
+        #[derive(Parser, Debug)]
+        enum Trainer {
+            Serve(ServeArgs),
+        }
+        let all = ServeArgs {
+            config: Some(PathBuf::from("a.toml")),
+            cars: vec!["car-1".into(), "car-2".into()],
+            demo: Some(PathBuf::from("demo/demo.mcap")),
+            checkpoints: Some(PathBuf::from("demo/checkpoints.toml")),
+            listen: vec!["tcp/0.0.0.0:7447".into()],
+            data: Some(PathBuf::from("var/trainer")),
+            signing_key: Some(PathBuf::from("actor.key")),
+            updates_per_step: Some(0.5),
+            replay_capacity: Some(5000),
+            seed: 9,
+            no_pseudo_resets: true,
+            state_based: true,
+        };
+        let few = ServeArgs {
+            config: None,
+            cars: vec!["car-1".into()],
+            demo: None,
+            checkpoints: None,
+            listen: Vec::new(),
+            data: None,
+            signing_key: None,
+            updates_per_step: None,
+            replay_capacity: None,
+            no_pseudo_resets: false,
+            state_based: false,
+            ..all.clone()
+        };
+        for args in [all, few] {
+            let line = std::iter::once(OsString::from(ServeArgs::BINARY)).chain(args.to_args());
+            let Trainer::Serve(parsed) = Trainer::try_parse_from(line).unwrap();
+            assert_eq!(parsed, args);
         }
     }
 }

@@ -1,7 +1,106 @@
 //! fastrlap-controller: the 10 Hz loop on the car. The practising state machine, the reward
-//! and the checkpoints are plain library code (`practice`, `checkpoints`) that in-process
-//! experiments share; `service` wires them to the bus and the actor.
+//! and the checkpoints are library code (`fastrlap-practice`); this wires them to the bus
+//! and the actor.
 
-pub mod checkpoints;
-pub mod practice;
+use std::ffi::OsString;
+use std::path::PathBuf;
+
+use clap::Parser;
+use fastrlap_core::launch::{CommandLine, ServiceArgs};
+
+/// The command line of `fastrlap-controller`.
+#[derive(Parser, Debug, Clone, PartialEq)]
+#[command(
+    name = "fastrlap-controller",
+    version,
+    about = "The 10 Hz loop: practising state machine, reward and actor (ONNX)",
+    long_about = "Each tick on new features: drives towards the current checkpoint with the \
+        actor (sampled, or its mean with --eval), squashed around the previous action; detects \
+        collisions and getting stuck and recovers with a scripted reverse; stops the car when \
+        features or state go stale. Publishes commands, step records and telemetry; swaps in a \
+        new actor when the model topic announces a checked file. Stops on SIGINT/SIGTERM."
+)]
+pub struct ControllerArgs {
+    /// Configuration file [default: $FASTRLAP_CONFIG or config/fastrlap.toml].
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Car name: its [cars.NAME] table, and its topics fastrlap/NAME/...
+    #[arg(long, default_value = "sim")]
+    pub car: String,
+    /// The actor model (ONNX) to start with.
+    #[arg(long)]
+    pub actor: PathBuf,
+    /// Checkpoints file (from `fastrlap checkpoints`).
+    #[arg(long)]
+    pub checkpoints: PathBuf,
+    /// Act with the policy's mean (no exploration noise).
+    #[arg(long)]
+    pub eval: bool,
+    /// Seed of the exploration noise and the recovery steering.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Lockstep simulation: never drop commands, steps or telemetry, and no wall-clock
+    /// watchdog (the car waits for each command).
+    #[arg(long)]
+    pub lockstep: bool,
+    /// Ablation: no scripted pseudo-resets after collisions or getting stuck.
+    #[arg(long)]
+    pub no_pseudo_resets: bool,
+    /// Number of the first step record: a restarted controller continues where the last
+    /// one stopped, since the uplink and trainer count each step number once.
+    #[arg(long, default_value_t = 0)]
+    pub first_step: u64,
+}
+
+impl ServiceArgs for ControllerArgs {
+    const BINARY: &'static str = "fastrlap-controller";
+
+    fn to_args(&self) -> Vec<OsString> {
+        CommandLine::new()
+            .path_opt("config", self.config.as_deref())
+            .value("car", &self.car)
+            .path("actor", &self.actor)
+            .path("checkpoints", &self.checkpoints)
+            .flag("eval", self.eval)
+            .value("seed", self.seed)
+            .flag("lockstep", self.lockstep)
+            .flag("no-pseudo-resets", self.no_pseudo_resets)
+            .value("first-step", self.first_step)
+            .build()
+    }
+}
+
 pub mod service;
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The command line a launcher renders parses back into the same arguments.
+    #[test]
+    fn the_rendered_command_line_parses_back() {
+        let all = ControllerArgs {
+            config: Some(PathBuf::from("a.toml")),
+            car: "car-1".into(),
+            actor: PathBuf::from("actor.onnx"),
+            checkpoints: PathBuf::from("checkpoints.toml"),
+            eval: true,
+            seed: 3,
+            lockstep: true,
+            no_pseudo_resets: true,
+            first_step: 1234,
+        };
+        let few = ControllerArgs {
+            config: None,
+            eval: false,
+            lockstep: false,
+            no_pseudo_resets: false,
+            ..all.clone()
+        };
+        for args in [all, few] {
+            let line =
+                std::iter::once(OsString::from(ControllerArgs::BINARY)).chain(args.to_args());
+            assert_eq!(ControllerArgs::try_parse_from(line).unwrap(), args);
+        }
+    }
+}

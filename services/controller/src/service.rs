@@ -19,7 +19,7 @@ use rand::SeedableRng;
 use rand_distr::{Distribution, StandardNormal};
 use rand_xoshiro::Xoshiro256PlusPlus;
 
-use crate::practice::{Decision, Event, Options as PracticeOptions, Practice};
+use fastrlap_practice::machine::{Decision, Event, Options as PracticeOptions, Practice};
 
 /// What this run of the controller does.
 #[derive(Debug, Clone)]
@@ -57,12 +57,9 @@ impl Ports {
         steering: f32,
         mode: DriveMode,
     ) -> Result<()> {
-        self.commands.publish(|c, seq| {
+        self.commands.publish(|c, stamp| {
             *c = Command {
-                stamp: Stamp {
-                    seq,
-                    capture_ns: monotonic_ns(),
-                },
+                stamp,
                 answers,
                 speed,
                 steering,
@@ -106,7 +103,7 @@ fn load_actor(runtime: &Runtime, update: &ModelUpdate) -> Result<Actor> {
 pub fn run(bus: &Bus, config: &Config, car: &CarConfig, options: &Options) -> Result<()> {
     let runtime = Runtime::init(config)?;
     let mut actor = runtime.actor(&options.actor)?;
-    let checkpoints = crate::checkpoints::Checkpoints::load(&options.checkpoints)?;
+    let checkpoints = fastrlap_practice::checkpoints::Checkpoints::load(&options.checkpoints)?;
     let mut practice = Practice::new(
         config.controller.clone(),
         car.clone(),
@@ -320,12 +317,7 @@ pub fn run(bus: &Bus, config: &Config, car: &CarConfig, options: &Options) -> Re
         if tick.flags & step_flags::EPISODE_START != 0 {
             episode += 1;
         }
-        let flags = tick.flags
-            | if policy_action.is_some() {
-                step_flags::POLICY_ACTION
-            } else {
-                0
-            };
+        let flags = tick.step_flags(policy_action.is_some());
         ports.steps.publish(|r, _| {
             r.stamp = f.stamp;
             r.step = step;

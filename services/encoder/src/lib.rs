@@ -2,80 +2,63 @@
 //! runs the frozen conv encoder (ONNX through ONNX Runtime) on them, and publishes the
 //! features with the newest frame's stamp. Images never leave this service.
 
+use std::ffi::OsString;
+
+use clap::Parser;
+use fastrlap_core::launch::{CommandLine, ServiceArgs};
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
 use fastrlap_core::bus::{Bus, BusPublisher, Delivery, Ipc, WaitSet, Wake, wait};
 use fastrlap_core::config::Config;
-use fastrlap_core::messages::{
-    CameraFrame, FEATURE_DIM, FRAME_BYTES, FRAME_SIZE, Features, VehicleState, pose_features,
-};
+use fastrlap_core::messages::{CameraFrame, FEATURE_DIM, Features, VehicleState};
 use fastrlap_inference::{Encoder, Runtime};
+use fastrlap_practice::features::pose_features;
+use fastrlap_practice::frames::FrameStack;
 
 /// This often the newest features are offered to late subscribers.
 const OFFER_HISTORY_EVERY: Duration = Duration::from_millis(500);
-/// Frames per observation.
-pub const STACK: usize = 3;
-const PLANE: usize = FRAME_SIZE * FRAME_SIZE;
-const FRAME_FLOATS: usize = 3 * PLANE;
 
-/// The last three frames as CHW floats in [0, 1], in a ring.
-#[derive(Debug, Clone)]
-pub struct FrameStack {
-    slots: Vec<f32>,
-    /// Frames held (at most `STACK`).
-    held: usize,
-    /// Slot the next frame goes into.
-    next: usize,
-    last_seq: Option<u64>,
+/// The command line of `fastrlap-encoder`.
+#[derive(Parser, Debug, Clone, PartialEq)]
+#[command(
+    name = "fastrlap-encoder",
+    version,
+    about = "Turns camera frames into features with the frozen conv encoder (ONNX)",
+    long_about = "Subscribes the car's camera frames, keeps the last three, runs the frozen \
+        conv encoder through ONNX Runtime and publishes 1568 features per frame with the \
+        frame's stamp. Stops on SIGINT/SIGTERM."
+)]
+pub struct EncoderArgs {
+    /// Configuration file [default: $FASTRLAP_CONFIG or config/fastrlap.toml].
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Car name: its topics fastrlap/NAME/...
+    #[arg(long, default_value = "sim")]
+    pub car: String,
+    /// Encoder model [default: the config's [encoder] model].
+    #[arg(long)]
+    pub model: Option<PathBuf>,
+    /// Never drop features when a consumer falls behind (lockstep simulation).
+    #[arg(long)]
+    pub lockstep: bool,
+    /// Ablation: publish the pose estimate as the features instead of encoding frames.
+    #[arg(long)]
+    pub state_based: bool,
 }
 
-impl Default for FrameStack {
-    fn default() -> Self {
-        FrameStack {
-            slots: vec![0.0; STACK * FRAME_FLOATS],
-            held: 0,
-            next: 0,
-            last_seq: None,
-        }
-    }
-}
+impl ServiceArgs for EncoderArgs {
+    const BINARY: &'static str = "fastrlap-encoder";
 
-impl FrameStack {
-    /// Adds a frame (RGB, row-major). A sequence number that does not follow the last one
-    /// (a restarted camera, dropped frames) starts the stack afresh, so a stack never
-    /// mixes frames from before and after a gap.
-    pub fn push(&mut self, rgb: &[u8], seq: u64) {
-        assert_eq!(rgb.len(), FRAME_BYTES);
-        if self.last_seq.is_none_or(|last| seq != last + 1) {
-            self.held = 0;
-        }
-        self.last_seq = Some(seq);
-        let slot = &mut self.slots[self.next * FRAME_FLOATS..(self.next + 1) * FRAME_FLOATS];
-        let (r, rest) = slot.split_at_mut(PLANE);
-        let (g, b) = rest.split_at_mut(PLANE);
-        for (i, px) in rgb.chunks_exact(3).enumerate() {
-            r[i] = f32::from(px[0]) / 255.0;
-            g[i] = f32::from(px[1]) / 255.0;
-            b[i] = f32::from(px[2]) / 255.0;
-        }
-        self.next = (self.next + 1) % STACK;
-        self.held = (self.held + 1).min(STACK);
-    }
-
-    /// Writes the encoder input [9, 128, 128], oldest frame first; until three frames
-    /// have arrived the oldest one stands in for the missing ones.
-    pub fn write_input(&self, out: &mut [f32]) {
-        assert_eq!(out.len(), STACK * FRAME_FLOATS);
-        assert!(self.held > 0, "no frame yet");
-        let newest = (self.next + STACK - 1) % STACK;
-        for (k, dest) in out.chunks_exact_mut(FRAME_FLOATS).enumerate() {
-            // k = 0 is the oldest of the three.
-            let back = (STACK - 1 - k).min(self.held - 1);
-            let slot = (newest + STACK - back) % STACK;
-            dest.copy_from_slice(&self.slots[slot * FRAME_FLOATS..(slot + 1) * FRAME_FLOATS]);
-        }
+    fn to_args(&self) -> Vec<OsString> {
+        CommandLine::new()
+            .path_opt("config", self.config.as_deref())
+            .value("car", &self.car)
+            .path_opt("model", self.model.as_deref())
+            .flag("lockstep", self.lockstep)
+            .flag("state-based", self.state_based)
+            .build()
     }
 }
 
@@ -134,7 +117,7 @@ pub fn run(bus: &Bus, mut encoder: Encoder, options: &Options) -> Result<()> {
         while let Some(sample) = frames.receive()? {
             let started = Instant::now();
             let frame = sample.payload();
-            stack.push(&frame.rgb, frame.stamp.seq);
+            stack.push(&frame.rgb, frame.stamp);
             stack.write_input(encoder.input_mut());
             let values = encoder.run().context("encoder inference")?;
             features.publish(|f, _| {
@@ -213,49 +196,26 @@ fn run_state_based(bus: &Bus, features: &mut BusPublisher<Features>) -> Result<(
 mod tests {
     use super::*;
 
-    fn frame(v: u8) -> Vec<u8> {
-        vec![v; FRAME_BYTES]
-    }
-
-    fn first_of_each(stack: &FrameStack) -> [f32; 3] {
-        let mut input = vec![0.0; STACK * FRAME_FLOATS];
-        stack.write_input(&mut input);
-        [0, 1, 2].map(|k| input[k * FRAME_FLOATS])
-    }
-
+    /// The command line a launcher renders parses back into the same arguments.
     #[test]
-    fn stack_is_oldest_first_and_pads_with_the_oldest() {
-        let mut s = FrameStack::default();
-        s.push(&frame(10), 0);
-        assert_eq!(first_of_each(&s), [10.0 / 255.0; 3]);
-        s.push(&frame(20), 1);
-        assert_eq!(
-            first_of_each(&s),
-            [10.0 / 255.0, 10.0 / 255.0, 20.0 / 255.0]
-        );
-        s.push(&frame(30), 2);
-        s.push(&frame(40), 3);
-        assert_eq!(
-            first_of_each(&s),
-            [20.0 / 255.0, 30.0 / 255.0, 40.0 / 255.0]
-        );
-        // A gap starts afresh.
-        s.push(&frame(90), 9);
-        assert_eq!(first_of_each(&s), [90.0 / 255.0; 3]);
-    }
-
-    #[test]
-    fn pixels_become_chw_planes() {
-        let mut rgb = vec![0u8; FRAME_BYTES];
-        rgb[0] = 255; // pixel 0 red
-        rgb[3 * 5 + 1] = 51; // pixel 5 green
-        let mut s = FrameStack::default();
-        s.push(&rgb, 0);
-        let mut input = vec![0.0; STACK * FRAME_FLOATS];
-        s.write_input(&mut input);
-        let newest = &input[2 * FRAME_FLOATS..];
-        assert_eq!(newest[0], 1.0);
-        assert_eq!(newest[PLANE + 5], 0.2);
-        assert_eq!(newest[2 * PLANE], 0.0);
+    fn the_rendered_command_line_parses_back() {
+        let all = EncoderArgs {
+            config: Some(PathBuf::from("a.toml")),
+            car: "car-1".into(),
+            model: Some(PathBuf::from("models/encoder.onnx")),
+            lockstep: true,
+            state_based: true,
+        };
+        let few = EncoderArgs {
+            config: None,
+            model: None,
+            lockstep: false,
+            state_based: false,
+            ..all.clone()
+        };
+        for args in [all, few] {
+            let line = std::iter::once(OsString::from(EncoderArgs::BINARY)).chain(args.to_args());
+            assert_eq!(EncoderArgs::try_parse_from(line).unwrap(), args);
+        }
     }
 }

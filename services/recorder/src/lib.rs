@@ -3,42 +3,51 @@
 //! so that any run opens in Foxglove and can be read back by the metrics and the trainer.
 //! Each record's log time is its capture timestamp.
 
-use std::fs::File;
-use std::io::BufWriter;
-use std::path::Path;
-use std::sync::Arc;
+use std::ffi::OsString;
+
+use clap::Parser;
+use fastrlap_core::launch::{CommandLine, ServiceArgs};
+use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
-use anyhow::{Context as _, Result};
-use bytes::BufMut;
+use anyhow::Result;
 use fastrlap_core::bus::{Bus, BusSubscriber, GapCounter, Topic, Wake, wait};
 use fastrlap_core::messages::{CameraFrame, Command, SimTruth, TelemetryEvent, VehicleState};
-use fastrlap_core::recording::{
-    CommandRecord, JsonRecord, StateRecord, TelemetryRecord, TruthRecord, channel, channels,
-};
-use foxglove::messages::{PoseInFrame, Quaternion, RawImage, Timestamp, Vector3};
-use foxglove::{Channel, Context, Encode, Schema};
+use fastrlap_core::recording::{CommandRecord, McapLog, StateRecord, TelemetryRecord, TruthRecord};
 
-/// A record encoded as JSON under its JSON Schema.
-struct Json<T>(T);
+/// The command line of `fastrlap-recorder`.
+#[derive(Parser, Debug, Clone, PartialEq)]
+#[command(
+    name = "fastrlap-recorder",
+    version,
+    about = "Records every topic of a car's bus to an MCAP file (opens in Foxglove)",
+    long_about = "Records camera frames, pose and state, commands, telemetry and simulator \
+        ground truth of one car to an MCAP file with Foxglove schemas, each message at its \
+        capture time. Runs until SIGINT/SIGTERM, then writes what is still queued and closes \
+        the file."
+)]
+pub struct RecorderArgs {
+    /// Car whose topics fastrlap/NAME/... to record.
+    #[arg(long, default_value = "sim")]
+    pub car: String,
+    /// MCAP file to write (replaced if it exists).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Create this file once subscribed to every topic (lets a supervisor start the
+    /// publishers only after the recorder is listening).
+    #[arg(long)]
+    pub ready_file: Option<PathBuf>,
+}
 
-impl<T: JsonRecord> Encode for Json<T> {
-    type Error = serde_json::Error;
+impl ServiceArgs for RecorderArgs {
+    const BINARY: &'static str = "fastrlap-recorder";
 
-    fn get_schema() -> Option<Schema> {
-        Some(Schema::new(
-            T::SCHEMA_NAME,
-            "jsonschema",
-            T::SCHEMA.as_bytes(),
-        ))
-    }
-
-    fn get_message_encoding() -> String {
-        "json".to_string()
-    }
-
-    fn encode(&self, buf: &mut impl BufMut) -> Result<(), Self::Error> {
-        serde_json::to_writer(buf.writer(), &self.0)
+    fn to_args(&self) -> Vec<OsString> {
+        CommandLine::new()
+            .value("car", &self.car)
+            .path("out", &self.out)
+            .path_opt("ready-file", self.ready_file.as_deref())
+            .build()
     }
 }
 
@@ -64,120 +73,6 @@ impl Stats {
         .iter()
         .map(|g| g.dropped)
         .sum()
-    }
-}
-
-fn timestamp(ns: u64) -> Timestamp {
-    Timestamp::new((ns / 1_000_000_000) as u32, (ns % 1_000_000_000) as u32)
-}
-
-fn pose(capture_ns: u64, frame: &str, x: f64, y: f64, yaw: f64) -> PoseInFrame {
-    PoseInFrame {
-        timestamp: Some(timestamp(capture_ns)),
-        frame_id: frame.to_string(),
-        pose: Some(foxglove::messages::Pose {
-            position: Some(Vector3 { x, y, z: 0.0 }),
-            orientation: Some(Quaternion {
-                x: 0.0,
-                y: 0.0,
-                z: (yaw / 2.0).sin(),
-                w: (yaw / 2.0).cos(),
-            }),
-        }),
-    }
-}
-
-/// An MCAP file in the recording layout (`fastrlap_core::recording`): one car's channels
-/// with Foxglove schemas, each record logged at its capture time. The recorder writes the
-/// bus through it; the prior dataset generator writes its drives the same way.
-pub struct McapLog {
-    /// Owns the channels: they close when it goes.
-    _context: Arc<Context>,
-    writer: foxglove::McapWriterHandle<BufWriter<File>>,
-    camera: Channel<RawImage>,
-    pose: Channel<PoseInFrame>,
-    state: Channel<Json<StateRecord>>,
-    command: Channel<Json<CommandRecord>>,
-    telemetry: Channel<Json<TelemetryRecord>>,
-    truth: Channel<Json<TruthRecord>>,
-    truth_pose: Channel<PoseInFrame>,
-    path: std::path::PathBuf,
-}
-
-impl McapLog {
-    pub fn create(path: &Path, car: &str) -> Result<McapLog> {
-        let file =
-            File::create(path).with_context(|| format!("cannot create {}", path.display()))?;
-        let ctx: Arc<Context> = Context::new();
-        let writer = ctx
-            .mcap_writer()
-            .create(BufWriter::with_capacity(1 << 20, file))
-            .with_context(|| format!("cannot start an MCAP file at {}", path.display()))?;
-        let topic = |name: &str| channel(car, name);
-        Ok(McapLog {
-            _context: ctx.clone(),
-            writer,
-            camera: ctx.channel_builder(topic(channels::CAMERA)).build(),
-            pose: ctx.channel_builder(topic(channels::POSE)).build(),
-            state: ctx.channel_builder(topic(channels::STATE)).build(),
-            command: ctx.channel_builder(topic(channels::COMMAND)).build(),
-            telemetry: ctx.channel_builder(topic(channels::TELEMETRY)).build(),
-            truth: ctx.channel_builder(topic(channels::TRUTH)).build(),
-            truth_pose: ctx.channel_builder(topic(channels::TRUTH_POSE)).build(),
-            path: path.to_path_buf(),
-        })
-    }
-
-    /// An rgb8 frame.
-    pub fn camera(&self, capture_ns: u64, width: u32, height: u32, rgb: &[u8]) {
-        self.camera.log_with_time(
-            &RawImage {
-                timestamp: Some(timestamp(capture_ns)),
-                frame_id: "camera".to_string(),
-                width,
-                height,
-                encoding: "rgb8".to_string(),
-                step: width * 3,
-                data: bytes::Bytes::copy_from_slice(rgb),
-            },
-            capture_ns,
-        );
-    }
-
-    /// The state, and its pose estimate as a pose in frame `odom`.
-    pub fn state(&self, state: StateRecord) {
-        let t = state.capture_ns;
-        let [x, y, yaw] = state.pose.map(f64::from);
-        self.state.log_with_time(&Json(state), t);
-        self.pose.log_with_time(&pose(t, "odom", x, y, yaw), t);
-    }
-
-    pub fn command(&self, command: CommandRecord) {
-        let t = command.capture_ns;
-        self.command.log_with_time(&Json(command), t);
-    }
-
-    pub fn telemetry(&self, event: TelemetryRecord) {
-        let t = event.capture_ns;
-        self.telemetry.log_with_time(&Json(event), t);
-    }
-
-    /// The ground truth, and its pose in frame `world`.
-    pub fn truth(&self, truth: TruthRecord) {
-        let t = truth.capture_ns;
-        let [x, y, yaw] = truth.pose;
-        self.truth.log_with_time(&Json(truth), t);
-        self.truth_pose
-            .log_with_time(&pose(t, "world", x, y, yaw), t);
-    }
-
-    /// Writes the summary and footer: without them readers that need the index refuse
-    /// the file.
-    pub fn close(self) -> Result<()> {
-        self.writer
-            .close()
-            .with_context(|| format!("cannot finish {}", self.path.display()))?;
-        Ok(())
     }
 }
 
@@ -215,23 +110,23 @@ impl Subscribers {
         loop {
             let n = self.camera.take(BATCH, |s| {
                 let f = s.payload();
-                stats.camera.observe(s, f.stamp.seq);
+                stats.camera.observe(s);
                 log.camera(f.stamp.capture_ns, f.width, f.height, &f.rgb);
             })? + self.state.take(BATCH, |s| {
                 let v = s.payload();
-                stats.state.observe(s, v.stamp.seq);
+                stats.state.observe(s);
                 log.state(StateRecord::from(v));
             })? + self.command.take(BATCH, |s| {
                 let c = s.payload();
-                stats.command.observe(s, c.stamp.seq);
+                stats.command.observe(s);
                 log.command(CommandRecord::from(c));
             })? + self.telemetry.take(BATCH, |s| {
                 let e = s.payload();
-                stats.telemetry.observe(s, e.stamp.seq);
+                stats.telemetry.observe(s);
                 log.telemetry(TelemetryRecord::from(e));
             })? + self.truth.take(BATCH, |s| {
                 let g = s.payload();
-                stats.truth.observe(s, g.stamp.seq);
+                stats.truth.observe(s);
                 log.truth(TruthRecord::from(g));
             })?;
             if n == 0 {
@@ -303,4 +198,27 @@ pub fn record(bus: &Bus, out: &Path, ready: impl FnOnce() -> Result<()>) -> Resu
         "recording closed"
     );
     Ok(stats)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The command line a launcher renders parses back into the same arguments.
+    #[test]
+    fn the_rendered_command_line_parses_back() {
+        let all = RecorderArgs {
+            car: "car-1".into(),
+            out: PathBuf::from("run/practice.mcap"),
+            ready_file: Some(PathBuf::from("run/.ready")),
+        };
+        let few = RecorderArgs {
+            ready_file: None,
+            ..all.clone()
+        };
+        for args in [all, few] {
+            let line = std::iter::once(OsString::from(RecorderArgs::BINARY)).chain(args.to_args());
+            assert_eq!(RecorderArgs::try_parse_from(line).unwrap(), args);
+        }
+    }
 }

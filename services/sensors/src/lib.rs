@@ -4,18 +4,97 @@
 
 use std::collections::VecDeque;
 use std::path::PathBuf;
-use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use anyhow::{Context, Result, bail};
+use anyhow::Result;
+use clap::Parser;
 use fastrlap_core::bus::{Bus, BusPublisher, BusSubscriber, Delivery, Ipc, WaitSet, Wake, wait};
-use fastrlap_core::clock::monotonic_ns;
 use fastrlap_core::config::{Backend, CarConfig, Config, SensorsConfig};
+use fastrlap_core::launch::{CommandLine, ServiceArgs};
 use fastrlap_core::messages::{
     CameraFrame, Command, DriveMode, FRAME_SIZE, SimTruth, Stamp, TelemetryEvent, TelemetryKind,
     TrainerProgress, VehicleState,
 };
-use fastrlap_sim::{CarInput, Drive, DriverKind, Scene, ScriptedDriver, Sim, SimParams, Track};
+use fastrlap_sim::DriverKind;
+use std::ffi::OsString;
+
+pub mod sim_vehicle;
+pub mod vehicle;
+
+pub use sim_vehicle::SimVehicle;
+use vehicle::{Input, Vehicle};
+
+/// The command line of `fastrlap-sensors`.
+#[derive(Parser, Debug, Clone, PartialEq)]
+#[command(
+    name = "fastrlap-sensors",
+    version,
+    about = "Owns the vehicle: publishes camera frames and state, applies commands",
+    long_about = "Owns the vehicle: publishes camera frames, vehicle state and (in the simulator) \
+        ground truth on the car's iceoryx2 bus at the configured rate, and applies the newest \
+        command each step. With no command for command_timeout_ms it brakes to a stop. \
+        Stops on SIGINT/SIGTERM, or after --laps / --duration."
+)]
+pub struct SensorsArgs {
+    /// Configuration file [default: $FASTRLAP_CONFIG or config/fastrlap.toml].
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Car name: its [cars.NAME] table in the config, and its topics fastrlap/NAME/...
+    #[arg(long, default_value = "sim")]
+    pub car: String,
+    /// Track file for the simulator backend.
+    #[arg(long)]
+    pub track: PathBuf,
+    /// Seed of the simulator's sensor noise.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Advance one step only when the command answering the last frame has arrived
+    /// (deterministic, as fast as the consumers allow) instead of on the clock.
+    #[arg(long, conflicts_with = "time_scale")]
+    pub lockstep: bool,
+    /// On the clock, this many times faster than real time (simulator only).
+    #[arg(long, default_value_t = 1.0)]
+    pub time_scale: f64,
+    /// Drive with a scripted driver (demo or expert) through the command topic.
+    #[arg(long, value_parser = parse_driver)]
+    pub driver: Option<DriverKind>,
+    /// Stop after this many ground-truth laps.
+    #[arg(long)]
+    pub laps: Option<usize>,
+    /// Stop after this many simulated seconds.
+    #[arg(long)]
+    pub duration: Option<f64>,
+    /// With --lockstep: step only as fast as the trainer keeps up with its fixed updates
+    /// per step (`fastrlap-trainer serve --updates-per-step`), through the uplink.
+    #[arg(long, requires = "lockstep")]
+    pub wait_for_trainer: bool,
+}
+
+pub fn parse_driver(s: &str) -> Result<DriverKind, String> {
+    s.parse()
+}
+
+impl ServiceArgs for SensorsArgs {
+    const BINARY: &'static str = "fastrlap-sensors";
+
+    fn to_args(&self) -> Vec<OsString> {
+        CommandLine::new()
+            .path_opt("config", self.config.as_deref())
+            .value("car", &self.car)
+            .path("track", &self.track)
+            .value("seed", self.seed)
+            .flag("lockstep", self.lockstep)
+            .value_opt(
+                "time-scale",
+                (self.time_scale != 1.0).then_some(self.time_scale),
+            )
+            .value_opt("driver", self.driver)
+            .value_opt("laps", self.laps)
+            .value_opt("duration", self.duration)
+            .flag("wait-for-trainer", self.wait_for_trainer)
+            .build()
+    }
+}
 
 /// How the service paces its steps.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -68,56 +147,17 @@ fn ns(seconds: f64) -> u64 {
     (seconds * 1e9).round() as u64
 }
 
-/// The bus message for a simulated sensor reading.
-pub fn vehicle_state(r: &fastrlap_sim::Reading, stamp: Stamp, sensor_time_ns: u64) -> VehicleState {
-    let to32 = |v: [f64; 3]| v.map(|x| x as f32);
-    VehicleState {
-        stamp,
-        sensor_time_ns,
-        accel: to32(r.accel),
-        accel_peak_horizontal: r.accel_peak_horizontal as f32,
-        gyro: to32(r.gyro),
-        velocity: to32(r.velocity),
-        pose: to32(r.pose),
-        wheel_speed: r.wheel_speed as f32,
-    }
-}
-
-/// The simulated vehicle behind the bus.
-struct SimVehicle {
-    sim: Sim,
-    driver: Option<ScriptedDriver>,
-}
-
-impl SimVehicle {
-    fn new(config: &Config, car: &CarConfig, options: &Options) -> Result<SimVehicle> {
-        let params = match &car.sim_config {
-            Some(p) => {
-                let path = config.resolve(p);
-                let text = std::fs::read_to_string(&path)
-                    .with_context(|| format!("cannot read simulator config {}", path.display()))?;
-                toml::from_str::<SimParams>(&text)
-                    .map_err(|e| anyhow::anyhow!("simulator config {}: {e}", path.display()))?
-            }
-            None => SimParams::default(),
-        };
-        if (params.control_hz - config.sensors.rate_hz).abs() > 1e-9 {
-            bail!(
-                "the simulator's control_hz ({}) differs from [sensors] rate_hz ({}): set them equal",
-                params.control_hz,
-                config.sensors.rate_hz
-            );
-        }
-        let track = Track::load(&options.track)?;
-        let scene = Arc::new(Scene::new(track, &params.camera));
-        let driver = options.driver.map(|kind| {
-            ScriptedDriver::new(kind, &scene.world, &params.car, f64::from(car.max_speed))
-        });
-        Ok(SimVehicle {
-            sim: Sim::new(scene, params, options.seed),
-            driver,
-        })
-    }
+/// The vehicle of `car`'s backend: the one place that knows which it is.
+fn vehicle(config: &Config, car: &CarConfig, options: &Options) -> Result<Box<dyn Vehicle>> {
+    Ok(match car.backend {
+        Backend::Sim => Box::new(SimVehicle::new(
+            config,
+            car,
+            &options.track,
+            options.seed,
+            options.driver,
+        )?),
+    })
 }
 
 /// The publishers and subscriber of the service.
@@ -141,7 +181,7 @@ struct Service<'a> {
     bus: &'a Bus,
     settings: SensorsConfig,
     options: Options,
-    vehicle: SimVehicle,
+    vehicle: Box<dyn Vehicle>,
     ports: Ports,
     recent: VecDeque<Stamp>,
     applied: Option<Applied>,
@@ -152,44 +192,27 @@ struct Service<'a> {
 
 impl Service<'_> {
     fn sensor_time_ns(&self) -> u64 {
-        ns(self.vehicle.sim.time())
+        ns(self.vehicle.time_s())
     }
 
     /// Publishes state, truth and frame for the vehicle as it is now; returns the stamp.
     /// The frame goes last, so that anything computed from it (features) can always find
     /// its state.
     fn publish_observation(&mut self) -> Result<Stamp> {
-        let sim = &mut self.vehicle.sim;
-        let t_ns = ns(sim.time());
-        let stamp = Stamp {
-            seq: self.ports.frames.next_seq(),
-            capture_ns: monotonic_ns(),
-        };
-        let state = vehicle_state(sim.reading(), stamp, t_ns);
+        let vehicle = &mut self.vehicle;
+        let t_ns = ns(vehicle.time_s());
+        let stamp = self.ports.frames.next_stamp();
+        let state = vehicle.state(stamp);
         self.ports.states.publish(|s, _| *s = state)?;
-        let car = *sim.car();
-        let (laps, collisions) = (sim.lap_times().len() as u32, sim.collisions());
-        let last_lap_s = sim.lap_times().last().copied().unwrap_or(0.0);
-        let (progress_m, distance_m) = (sim.progress(), sim.distance());
-        self.ports.truth.publish(|t, _| {
-            *t = SimTruth {
-                stamp,
-                sim_time_ns: t_ns,
-                pose: [car.position.x, car.position.y, car.yaw],
-                velocity: [car.velocity.x, car.velocity.y],
-                progress_m,
-                distance_m,
-                last_lap_s,
-                laps,
-                collisions,
-            }
-        })?;
-        self.ports.frames.publish(|f, seq| {
-            debug_assert_eq!(seq, stamp.seq);
+        if let Some(truth) = vehicle.truth(stamp) {
+            self.ports.truth.publish(|t, _| *t = truth)?;
+        }
+        self.ports.frames.publish(|f, own| {
+            debug_assert_eq!(own.seq, stamp.seq);
             f.width = FRAME_SIZE as u32;
             f.height = FRAME_SIZE as u32;
             f.sensor_time_ns = t_ns;
-            sim.render(&mut f.rgb);
+            vehicle.capture(&mut f.rgb);
             f.stamp = stamp;
         })?;
         if self.recent.len() == ANSWERABLE_FRAMES {
@@ -198,24 +221,15 @@ impl Service<'_> {
         self.recent.push_back(stamp);
         self.summary.frames += 1;
 
-        if let (Some(driver), Some(publisher)) = (
-            self.vehicle.driver.as_mut(),
-            self.ports.driver_commands.as_mut(),
-        ) {
-            let input = driver.command(&sim.scene().world, sim.car(), sim.car_params());
-            let speed = match input.drive {
-                Drive::Speed(v) => v as f32,
-                Drive::Coast => 0.0,
-            };
-            publisher.publish(|c, seq| {
+        if let (Some((speed, steering)), Some(publisher)) =
+            (self.vehicle.scripted(), self.ports.driver_commands.as_mut())
+        {
+            publisher.publish(|c, own| {
                 *c = Command {
-                    stamp: Stamp {
-                        seq,
-                        capture_ns: monotonic_ns(),
-                    },
+                    stamp: own,
                     answers: stamp,
-                    speed,
-                    steering: input.steering as f32,
+                    speed: speed as f32,
+                    steering: steering as f32,
                     mode: DriveMode::Scripted as u32,
                 }
             })?;
@@ -250,7 +264,7 @@ impl Service<'_> {
             if newer {
                 self.applied = Some(Applied {
                     command: c,
-                    received_s: self.vehicle.sim.time(),
+                    received_s: self.vehicle.time_s(),
                 });
                 self.summary.commands += 1;
             }
@@ -260,9 +274,9 @@ impl Service<'_> {
     }
 
     /// The input for the next step: the applied command, or the brakes if it is stale.
-    fn input(&mut self) -> CarInput {
+    fn input(&mut self) -> Input {
         let timeout = self.settings.command_timeout_ms as f64 / 1000.0;
-        let now = self.vehicle.sim.time();
+        let now = self.vehicle.time_s();
         let fresh = self
             .applied
             .filter(|a| now - a.received_s <= timeout + 1e-9);
@@ -289,11 +303,11 @@ impl Service<'_> {
         }
         self.braking = brake;
         match fresh {
-            Some(a) if !brake => CarInput {
-                drive: Drive::Speed(f64::from(a.command.speed)),
+            Some(a) if !brake => Input::Drive {
+                speed: f64::from(a.command.speed),
                 steering: f64::from(a.command.steering),
             },
-            _ => CarInput::STOP,
+            _ => Input::Brake,
         }
     }
 
@@ -378,10 +392,7 @@ fn wait_for_trainer(
 /// Runs the service until its laps or duration are done, or SIGINT/SIGTERM.
 pub fn run(bus: &Bus, config: &Config, options: Options) -> Result<Summary> {
     let car = config.car(&options.car)?;
-    match car.backend {
-        Backend::Sim => {}
-    }
-    let vehicle = SimVehicle::new(config, car, &options)?;
+    let vehicle = vehicle(config, car, &options)?;
     // In lockstep a slow consumer (a recorder, say) slows the simulation instead of losing
     // data; on the clock nothing may stall the car.
     let delivery = match options.pacing {
@@ -429,7 +440,8 @@ pub fn run(bus: &Bus, config: &Config, options: Options) -> Result<Summary> {
         pacing = ?options.pacing,
         driver = ?options.driver,
         seed = options.seed,
-        "sensors: simulator backend"
+        backend = vehicle.backend(),
+        "sensors started"
     );
     let mut service = Service {
         bus,
@@ -468,34 +480,33 @@ pub fn run(bus: &Bus, config: &Config, options: Options) -> Result<Summary> {
             break;
         }
         let input = service.input();
-        let events = service.vehicle.sim.step(input);
-        if let Some(lap) = events.lap {
-            let n = service.vehicle.sim.lap_times().len();
+        let happened = service.vehicle.step(input);
+        if let Some(lap) = happened.lap_s {
+            let n = service.vehicle.laps().len();
             tracing::info!("lap {n} completed in {lap:.2} s (ground truth)");
             service.telemetry(TelemetryKind::LapCompleted, n as i64, lap, "ground truth")?;
         }
-        if events.collision {
-            let n = service.vehicle.sim.collisions();
-            let peak = service.vehicle.sim.reading().accel_peak_horizontal;
+        if let Some(peak) = happened.collision {
+            let n = service.vehicle.collisions();
             tracing::info!("collision {n} (ground truth), peak {peak:.0} m/s^2");
             service.telemetry(TelemetryKind::Collision, n as i64, peak, "ground truth")?;
         }
         stamp = service.publish_observation()?;
 
-        let sim = &service.vehicle.sim;
+        let vehicle = &service.vehicle;
         let laps_done = service
             .options
             .laps
-            .is_some_and(|n| sim.lap_times().len() >= n);
+            .is_some_and(|n| vehicle.laps().len() >= n);
         let time_done = service
             .options
             .duration_s
-            .is_some_and(|d| sim.time() >= d - 1e-9);
+            .is_some_and(|d| vehicle.time_s() >= d - 1e-9);
         if last_report.0.elapsed() >= REPORT_EVERY {
             let frames = service.summary.frames - last_report.1;
             tracing::info!(
                 frames_per_s = frames as f64 / last_report.0.elapsed().as_secs_f64(),
-                sim_time_s = sim.time(),
+                sim_time_s = vehicle.time_s(),
                 commands = service.summary.commands,
                 braking = service.braking,
                 "sensors running"
@@ -503,7 +514,7 @@ pub fn run(bus: &Bus, config: &Config, options: Options) -> Result<Summary> {
             last_report = (Instant::now(), service.summary.frames);
         }
         if laps_done || time_done {
-            tracing::info!(sim_time_s = sim.time(), "run complete");
+            tracing::info!(sim_time_s = vehicle.time_s(), "run complete");
             break;
         }
     }
@@ -511,12 +522,48 @@ pub fn run(bus: &Bus, config: &Config, options: Options) -> Result<Summary> {
     service.telemetry(
         TelemetryKind::RunEnded,
         last,
-        service.vehicle.sim.time(),
+        service.vehicle.time_s(),
         "sensors stopped",
     )?;
-    let sim = &service.vehicle.sim;
-    service.summary.lap_times_s = sim.lap_times().to_vec();
-    service.summary.collisions = sim.collisions();
-    service.summary.sim_time_s = sim.time();
+    let vehicle = &service.vehicle;
+    service.summary.lap_times_s = vehicle.laps().to_vec();
+    service.summary.collisions = vehicle.collisions();
+    service.summary.sim_time_s = vehicle.time_s();
     Ok(service.summary)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The command line a launcher renders parses back into the same arguments.
+    #[test]
+    fn the_rendered_command_line_parses_back() {
+        let all = SensorsArgs {
+            config: Some(PathBuf::from("/etc/fastrlap/fastrlap.toml")),
+            car: "car-1".into(),
+            track: PathBuf::from("tracks/indoor c.toml"),
+            seed: 7,
+            lockstep: false,
+            time_scale: 2.5,
+            driver: Some(DriverKind::Expert),
+            laps: Some(3),
+            duration: Some(12.5),
+            wait_for_trainer: false,
+        };
+        let few = SensorsArgs {
+            config: None,
+            lockstep: true,
+            time_scale: 1.0,
+            driver: None,
+            laps: None,
+            duration: None,
+            wait_for_trainer: true,
+            ..all.clone()
+        };
+        for args in [all, few] {
+            let line = std::iter::once(OsString::from(SensorsArgs::BINARY)).chain(args.to_args());
+            assert_eq!(SensorsArgs::try_parse_from(line).unwrap(), args);
+        }
+    }
 }

@@ -6,7 +6,6 @@ use std::sync::atomic::{AtomicU32, Ordering};
 use std::time::{Duration, Instant};
 
 use fastrlap_core::bus::{Bus, BusSubscriber, Topic, nodes, wait};
-use fastrlap_core::clock::monotonic_ns;
 use fastrlap_core::messages::{CameraFrame, Command, DriveMode, SimTruth, Stamp, VehicleState};
 
 static NEXT: AtomicU32 = AtomicU32::new(0);
@@ -128,12 +127,9 @@ fn frames_at_ten_hertz_commands_drive_and_silence_brakes() {
             && t < drive_until
         {
             commands
-                .publish(|c, seq| {
+                .publish(|c, stamp| {
                     *c = Command {
-                        stamp: Stamp {
-                            seq,
-                            capture_ns: monotonic_ns(),
-                        },
+                        stamp,
                         answers: *last,
                         speed: 1.2,
                         steering: 0.0,
@@ -225,12 +221,9 @@ fn lockstep_waits_for_the_answer_to_each_frame() {
     for k in 0..30 {
         let last = *seen.last().unwrap();
         commands
-            .publish(|c, seq| {
+            .publish(|c, stamp| {
                 *c = Command {
-                    stamp: Stamp {
-                        seq,
-                        capture_ns: monotonic_ns(),
-                    },
+                    stamp,
                     answers: last,
                     speed: 2.0,
                     steering: 0.1,

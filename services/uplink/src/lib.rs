@@ -9,14 +9,17 @@
 pub mod actors;
 pub mod spool;
 
+use std::ffi::OsString;
+
+use clap::Parser;
+use fastrlap_core::launch::{CommandLine, ServiceArgs};
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use anyhow::Result;
 use fastrlap_core::bus::{Bus, BusPublisher, BusSubscriber, Wake, wait};
-use fastrlap_core::clock::monotonic_ns;
 use fastrlap_core::config::{UplinkConfig, ZenohConfig};
-use fastrlap_core::messages::{ModelUpdate, Stamp, StepRecord, TelemetryEvent, TrainerProgress};
+use fastrlap_core::messages::{ModelUpdate, StepRecord, TelemetryEvent, TrainerProgress};
 use fastrlap_link::wire::{
     self, Ack, Kind, Refusals, StepBatch, TelemetryBatch, TrainerStatus, WireStep, WireTelemetry,
 };
@@ -25,6 +28,55 @@ use zenoh::Wait;
 
 use crate::actors::ActorInbox;
 use crate::spool::{Spool, SpoolError};
+
+/// The command line of `fastrlap-uplink`.
+#[derive(Parser, Debug, Clone, PartialEq)]
+#[command(
+    name = "fastrlap-uplink",
+    version,
+    about = "Ships step records to the trainer over zenoh and brings back signed actors",
+    long_about = "Subscribes the controller's step records and telemetry, batches them, \
+        keeps every batch in a disk spool until the trainer acknowledges it (so a dropped \
+        link or a crash loses nothing) and publishes them on fastrlap/CAR/steps and \
+        fastrlap/CAR/telemetry. Actors on fastrlap/CAR/actor are loaded only if the \
+        trainer's key signed them. Stops on SIGINT/SIGTERM; the spool stays."
+)]
+pub struct UplinkArgs {
+    /// Configuration file [default: $FASTRLAP_CONFIG or config/fastrlap.toml].
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Car name: its topics fastrlap/NAME/...
+    #[arg(long, default_value = "sim")]
+    pub car: String,
+    /// Zenoh endpoint of the trainer, e.g. tcp/192.168.1.10:7447 (repeatable)
+    /// [default: the config's [uplink.zenoh] connect].
+    #[arg(long)]
+    pub connect: Vec<String>,
+    /// Spool folder [default: the config's [uplink] spool_dir, then CAR].
+    #[arg(long)]
+    pub spool: Option<PathBuf>,
+    /// Folder for verified actors [default: the config's [uplink] models_dir, then CAR].
+    #[arg(long)]
+    pub models: Option<PathBuf>,
+    /// The trainer's public key [default: the config's [uplink] public_key].
+    #[arg(long)]
+    pub public_key: Option<PathBuf>,
+}
+
+impl ServiceArgs for UplinkArgs {
+    const BINARY: &'static str = "fastrlap-uplink";
+
+    fn to_args(&self) -> Vec<OsString> {
+        CommandLine::new()
+            .path_opt("config", self.config.as_deref())
+            .value("car", &self.car)
+            .values("connect", &self.connect)
+            .path_opt("spool", self.spool.as_deref())
+            .path_opt("models", self.models.as_deref())
+            .path_opt("public-key", self.public_key.as_deref())
+            .build()
+    }
+}
 
 /// What the binary resolved from config and command line.
 #[derive(Debug, Clone)]
@@ -255,11 +307,8 @@ pub fn run(bus: &Bus, options: &Options) -> Result<()> {
             match wire::decode::<TrainerStatus>(Kind::Status, &sample.payload().to_bytes()) {
                 Ok(status) => {
                     if let Some(c) = status.cars.iter().find(|c| c.car == *car) {
-                        progress.publish(|p, seq| {
-                            p.stamp = Stamp {
-                                seq,
-                                capture_ns: monotonic_ns(),
-                            };
+                        progress.publish(|p, stamp| {
+                            p.stamp = stamp;
                             p.updates = status.updates;
                             p.actor_version = status.actor_version;
                             p.steps_through = c.through.map_or(0, |t| t + 1);
@@ -297,12 +346,8 @@ pub fn run(bus: &Bus, options: &Options) -> Result<()> {
             let payload = sample.payload().to_bytes();
             match inbox.accept(&payload) {
                 Ok(accepted) => {
-                    let stamp = Stamp {
-                        seq: models.next_seq(),
-                        capture_ns: monotonic_ns(),
-                    };
                     let path = accepted.path.display().to_string();
-                    models.publish(|m, _| {
+                    models.publish(|m, stamp| {
                         m.stamp = stamp;
                         m.version = accepted.version;
                         m.sha256 = accepted.sha256;
@@ -364,4 +409,34 @@ pub fn key_hint(path: &std::path::Path) -> String {
          on the trainer's machine and copy its .pub file here (or pass --public-key)",
         path.display()
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The command line a launcher renders parses back into the same arguments.
+    #[test]
+    fn the_rendered_command_line_parses_back() {
+        let all = UplinkArgs {
+            config: Some(PathBuf::from("a.toml")),
+            car: "car-1".into(),
+            connect: vec!["tcp/127.0.0.1:7447".into(), "tcp/[::1]:7447".into()],
+            spool: Some(PathBuf::from("spool")),
+            models: Some(PathBuf::from("models")),
+            public_key: Some(PathBuf::from("actor.pub")),
+        };
+        let few = UplinkArgs {
+            config: None,
+            connect: Vec::new(),
+            spool: None,
+            models: None,
+            public_key: None,
+            ..all.clone()
+        };
+        for args in [all, few] {
+            let line = std::iter::once(OsString::from(UplinkArgs::BINARY)).chain(args.to_args());
+            assert_eq!(UplinkArgs::try_parse_from(line).unwrap(), args);
+        }
+    }
 }

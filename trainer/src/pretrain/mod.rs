@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
 use candle_core::{D, DType, Device, Tensor};
-use fastrlap_core::config::{Config, RewardConfig};
+use fastrlap_core::config::ControllerConfig;
 use fastrlap_core::control::{goal_in_car_frame, proprio, reward};
 use fastrlap_core::messages::VehicleState;
 use fastrlap_onnx::nets::{
@@ -20,10 +20,19 @@ use rand_xoshiro::Xoshiro256PlusPlus;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
+use fastrlap_practice::START_ACTION;
+
 use crate::adam::{Adam, AdamConfig};
 use crate::conv::TrainableEncoder;
 use crate::dataset::{Drive, MODE_RECOVER, Manifest};
 use crate::nets::{Actor, Critic, ENSEMBLE, Init, Value};
+
+mod inputs;
+mod learner;
+mod relabel;
+use inputs::*;
+use learner::*;
+use relabel::*;
 
 /// Hyper-parameters of a pre-training run.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -63,401 +72,6 @@ impl Default for PretrainConfig {
     }
 }
 
-/// IQL's asymmetric squared loss: |tau - 1(u < 0)| u^2, averaged.
-pub fn expectile_loss(u: &Tensor, tau: f64) -> candle_core::Result<Tensor> {
-    let below = u.lt(0.0)?.to_dtype(DType::F32)?;
-    // weight = tau + (1 - 2 tau) * below
-    let weight = ((below * (1.0 - 2.0 * tau))? + tau)?;
-    (weight * u.sqr()?)?.mean_all()
-}
-
-/// Where a relabelled goal came from.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum GoalSource {
-    Future,
-    Random,
-}
-
-/// One sampled transition: drive `drive`, step `i` -> `i + 1`, goal the pose of step `goal`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct Sample {
-    pub drive: usize,
-    pub i: usize,
-    pub goal: usize,
-    pub source: GoalSource,
-}
-
-/// Draws transitions uniformly over all drives' steps and relabels each with a goal.
-#[derive(Debug, Clone)]
-pub struct Relabeller {
-    /// Cumulative transitions before each drive.
-    starts: Vec<usize>,
-    lengths: Vec<usize>,
-    future_goals: f64,
-    future: Geometric,
-}
-
-impl Relabeller {
-    pub fn new(lengths: &[usize], future_goals: f64, future_mean_steps: f64) -> Result<Self> {
-        let mut starts = Vec::with_capacity(lengths.len());
-        let mut total = 0;
-        for &n in lengths {
-            starts.push(total);
-            total += n.saturating_sub(1);
-        }
-        if total == 0 {
-            bail!("the dataset holds no transitions");
-        }
-        let future = Geometric::new(1.0 / future_mean_steps.max(1.0))
-            .map_err(|e| anyhow::anyhow!("future_mean_steps: {e}"))?;
-        Ok(Relabeller {
-            starts,
-            lengths: lengths.to_vec(),
-            future_goals,
-            future,
-        })
-    }
-
-    pub fn transitions(&self) -> usize {
-        self.starts.last().copied().unwrap_or(0)
-            + self.lengths.last().copied().unwrap_or(0).saturating_sub(1)
-    }
-
-    pub fn sample(&self, rng: &mut impl Rng) -> Sample {
-        let k = rng.random_range(0..self.transitions());
-        let drive = self.starts.partition_point(|&s| s <= k) - 1;
-        let i = k - self.starts[drive];
-        let len = self.lengths[drive];
-        if rng.random_bool(self.future_goals) {
-            let ahead = 1 + self.future.sample(rng) as usize;
-            Sample {
-                drive,
-                i,
-                goal: (i + ahead).min(len - 1),
-                source: GoalSource::Future,
-            }
-        } else {
-            Sample {
-                drive,
-                i,
-                goal: rng.random_range(0..len),
-                source: GoalSource::Random,
-            }
-        }
-    }
-}
-
-/// Turns dataset steps into the networks' inputs, as the car's controller would.
-struct Inputs<'a> {
-    drives: &'a [Drive],
-    max_speed: f32,
-    max_yaw_rate: f32,
-    collision_accel: f32,
-    reward: RewardConfig,
-}
-
-impl Inputs<'_> {
-    fn action(&self, d: &Drive, i: usize) -> [f32; ACTIONS] {
-        let c = &d.commands[i];
-        [
-            (c.speed / self.max_speed).clamp(-1.0, 1.0),
-            (c.steering / self.max_yaw_rate).clamp(-1.0, 1.0),
-        ]
-    }
-
-    fn proprio(&self, d: &Drive, i: usize, goal: [f32; 2]) -> [f32; PROPRIO] {
-        let s = &d.states[i];
-        let state = VehicleState {
-            accel: s.accel,
-            gyro: s.gyro,
-            velocity: s.velocity,
-            pose: s.pose,
-            ..VehicleState::default()
-        };
-        let prev = if i > 0 {
-            self.action(d, i - 1)
-        } else {
-            [0.0; ACTIONS]
-        };
-        proprio(&state, &goal_in_car_frame(s.pose, goal), prev)
-    }
-
-    /// The reward of step i -> i + 1 toward `goal`.
-    fn reward(&self, d: &Drive, i: usize, goal: [f32; 2]) -> f32 {
-        let next = &d.states[i + 1];
-        let recovering = d.commands[i].mode == MODE_RECOVER;
-        let peak = next.accel_peak_horizontal;
-        reward(
-            next.velocity,
-            &goal_in_car_frame(next.pose, goal),
-            recovering,
-            (peak >= self.collision_accel).then_some(peak),
-            &self.reward,
-        )
-    }
-
-    /// Frames i-2, i-1, i (the first repeated at a drive's start) as NHWC /255.
-    fn stack(&self, d: &Drive, i: usize, out: &mut [f32]) {
-        let frames = [i.saturating_sub(2), i.saturating_sub(1), i].map(|k| d.frame(k));
-        for (p, px) in out.chunks_exact_mut(ENCODER_CHANNELS).enumerate() {
-            for (f, frame) in frames.iter().enumerate() {
-                for k in 0..3 {
-                    px[f * 3 + k] = f32::from(frame[p * 3 + k]) / 255.0;
-                }
-            }
-        }
-    }
-}
-
-/// A training batch as tensors.
-struct Batch {
-    frames: Tensor,
-    next_frames: Tensor,
-    proprio: Tensor,
-    next_proprio: Tensor,
-    actions: Tensor,
-    /// atanh of the actions (clipped inside (-1, 1)): the policy's Gaussian lives there.
-    unsquashed: Tensor,
-    rewards: Tensor,
-}
-
-fn build_batch(inputs: &Inputs, samples: &[Sample], device: &Device) -> Result<Batch> {
-    let n = samples.len();
-    let px = IMAGE_SIZE * IMAGE_SIZE * ENCODER_CHANNELS;
-    let mut frames = vec![0.0f32; n * px];
-    let mut next_frames = vec![0.0f32; n * px];
-    frames
-        .par_chunks_mut(px)
-        .zip(next_frames.par_chunks_mut(px))
-        .zip(samples)
-        .for_each(|((f, nf), s)| {
-            let d = &inputs.drives[s.drive];
-            inputs.stack(d, s.i, f);
-            inputs.stack(d, s.i + 1, nf);
-        });
-    let mut proprio = Vec::with_capacity(n * PROPRIO);
-    let mut next_proprio = Vec::with_capacity(n * PROPRIO);
-    let mut actions = Vec::with_capacity(n * ACTIONS);
-    let mut rewards = Vec::with_capacity(n);
-    for s in samples {
-        let d = &inputs.drives[s.drive];
-        let g = d.states[s.goal].pose;
-        let goal = [g[0], g[1]];
-        proprio.extend_from_slice(&inputs.proprio(d, s.i, goal));
-        next_proprio.extend_from_slice(&inputs.proprio(d, s.i + 1, goal));
-        actions.extend_from_slice(&inputs.action(d, s.i));
-        rewards.push(inputs.reward(d, s.i, goal));
-    }
-    let shape = (n, IMAGE_SIZE, IMAGE_SIZE, ENCODER_CHANNELS);
-    Ok(Batch {
-        frames: Tensor::from_vec(frames, shape, device)?,
-        next_frames: Tensor::from_vec(next_frames, shape, device)?,
-        proprio: Tensor::from_vec(proprio, (n, PROPRIO), device)?,
-        next_proprio: Tensor::from_vec(next_proprio, (n, PROPRIO), device)?,
-        unsquashed: Tensor::from_vec(
-            actions
-                .iter()
-                .map(|a| a.clamp(-0.999, 0.999).atanh())
-                .collect(),
-            (n, ACTIONS),
-            device,
-        )?,
-        actions: Tensor::from_vec(actions, (n, ACTIONS), device)?,
-        rewards: Tensor::from_vec(rewards, n, device)?,
-    })
-}
-
-/// Losses of one step.
-#[derive(Debug, Clone, Copy, Default, Serialize, Deserialize, PartialEq)]
-pub struct Losses {
-    pub step: u64,
-    pub critic: f32,
-    pub value: f32,
-    pub actor: f32,
-    pub mean_v: f32,
-}
-
-/// The networks and their optimisers.
-pub struct Learner {
-    pub config: PretrainConfig,
-    pub encoder: TrainableEncoder,
-    pub critic: Critic,
-    pub target: Critic,
-    pub value: Value,
-    pub actor: Actor,
-    encoder_opt: Adam,
-    critic_opt: Adam,
-    value_opt: Adam,
-    actor_opt: Adam,
-    pub step: u64,
-}
-
-fn gaussian_log_prob(u: &Tensor, mean: &Tensor, log_std: &Tensor) -> candle_core::Result<Tensor> {
-    let z = ((u - mean)? / log_std.exp()?)?;
-    let per = ((z.sqr()? * -0.5)? - log_std)? - 0.5 * (2.0 * std::f64::consts::PI).ln();
-    per?.sum(D::Minus1)
-}
-
-impl Learner {
-    pub fn new(config: PretrainConfig, device: &Device) -> Result<Learner> {
-        let encoder =
-            TrainableEncoder::from_weights(&EncoderWeights::random(config.encoder_seed), device)?;
-        let mut init = Init::new(config.seed, device);
-        let critic = Critic::new(&mut init)?;
-        let target = critic.duplicate()?;
-        let value = Value::new(&mut init)?;
-        let actor = Actor::new(&mut init)?;
-        let adam = AdamConfig {
-            lr: config.lr,
-            ..AdamConfig::default()
-        };
-        Ok(Learner {
-            encoder_opt: Adam::new(&encoder.params, adam)?,
-            critic_opt: Adam::new(&critic.params, adam)?,
-            value_opt: Adam::new(&value.params, adam)?,
-            actor_opt: Adam::new(&actor.params, adam)?,
-            config,
-            encoder,
-            critic,
-            target,
-            value,
-            actor,
-            step: 0,
-        })
-    }
-
-    fn update(&mut self, b: &Batch, rng: &mut impl Rng) -> Result<Losses> {
-        let c = &self.config;
-        let features = self.encoder.forward(&b.frames)?;
-        let next_features = self.encoder.forward(&b.next_frames)?.detach();
-        let frozen = features.detach();
-
-        // Q(s, a, g) -> r + gamma V(s', g); the encoder learns from this loss alone.
-        let next_v = self
-            .value
-            .forward(&next_features, &b.next_proprio)?
-            .detach();
-        let y = (&b.rewards + (next_v * c.gamma)?)?;
-        let q = self.critic.forward(&features, &b.proprio, &b.actions)?;
-        let critic_loss = q.broadcast_sub(&y.unsqueeze(0)?)?.sqr()?.mean_all()?;
-
-        // V(s, g) -> expectile of the target critic (the lower of two random heads).
-        let qt = self
-            .target
-            .forward(&frozen, &b.proprio, &b.actions)?
-            .detach();
-        let i = rng.random_range(0..ENSEMBLE);
-        let j = (i + 1 + rng.random_range(0..ENSEMBLE - 1)) % ENSEMBLE;
-        let qt = qt.get(i)?.minimum(&qt.get(j)?)?;
-        let v = self.value.forward(&frozen, &b.proprio)?;
-        let value_loss = expectile_loss(&(&qt - &v)?, c.expectile)?;
-
-        // Advantage-weighted regression onto the dataset's actions (before the squashing).
-        let weights = ((&qt - v.detach())? * c.temperature)?
-            .exp()?
-            .clamp(0.0, 100.0)?;
-        let (mean, log_std) = self.actor.forward(&frozen, &b.proprio)?;
-        let log_prob = gaussian_log_prob(&b.unsquashed, &mean, &log_std)?;
-        let actor_loss = (weights * log_prob)?.mean_all()?.neg()?;
-
-        // The three graphs share no parameters: one backward pass serves all optimisers.
-        let total = ((&critic_loss + &value_loss)? + &actor_loss)?;
-        let grads = total.backward()?;
-        self.encoder_opt.step(&grads)?;
-        self.critic_opt.step(&grads)?;
-        self.value_opt.step(&grads)?;
-        self.actor_opt.step(&grads)?;
-        for ((_, t), (_, s)) in self.target.params.0.iter().zip(&self.critic.params.0) {
-            crate::fused::polyak(t.as_tensor(), s.as_tensor(), self.config.tau)?;
-        }
-        self.step += 1;
-        Ok(Losses {
-            step: self.step,
-            critic: critic_loss.to_scalar()?,
-            value: value_loss.to_scalar()?,
-            actor: actor_loss.to_scalar()?,
-            mean_v: v.mean_all()?.to_scalar()?,
-        })
-    }
-
-    fn named_tensors(&self) -> std::collections::HashMap<String, Tensor> {
-        let mut map = std::collections::HashMap::new();
-        let nets = [
-            &self.encoder.params,
-            &self.critic.params,
-            &self.value.params,
-            &self.actor.params,
-        ];
-        for p in nets {
-            for (name, v) in &p.0 {
-                map.insert(name.clone(), v.as_tensor().clone());
-            }
-        }
-        for (name, v) in &self.target.params.0 {
-            map.insert(format!("target.{name}"), v.as_tensor().clone());
-        }
-        for (prefix, opt) in [
-            ("encoder_opt", &self.encoder_opt),
-            ("critic_opt", &self.critic_opt),
-            ("value_opt", &self.value_opt),
-            ("actor_opt", &self.actor_opt),
-        ] {
-            for (name, t) in opt.state() {
-                map.insert(format!("{prefix}.{name}"), t);
-            }
-        }
-        map
-    }
-
-    fn restore(
-        &mut self,
-        saved: &std::collections::HashMap<String, Tensor>,
-        step: u64,
-    ) -> Result<()> {
-        let get = |name: &str| -> candle_core::Result<Tensor> {
-            saved
-                .get(name)
-                .cloned()
-                .ok_or_else(|| candle_core::Error::Msg(format!("the checkpoint lacks {name}")))
-        };
-        let restore = |name: &str, v: &candle_core::Var| -> Result<()> {
-            let t = get(name)?;
-            if t.dims() != v.dims() {
-                bail!(
-                    "checkpoint: {name} has shape {:?}, expected {:?}",
-                    t.dims(),
-                    v.dims()
-                );
-            }
-            v.set(&t)?;
-            Ok(())
-        };
-        for p in [
-            &self.encoder.params,
-            &self.critic.params,
-            &self.value.params,
-            &self.actor.params,
-        ] {
-            for (name, v) in &p.0 {
-                restore(name, v)?;
-            }
-        }
-        for (name, v) in &self.target.params.0 {
-            restore(&format!("target.{name}"), v)?;
-        }
-        for (prefix, opt) in [
-            ("encoder_opt", &mut self.encoder_opt),
-            ("critic_opt", &mut self.critic_opt),
-            ("value_opt", &mut self.value_opt),
-            ("actor_opt", &mut self.actor_opt),
-        ] {
-            opt.restore(&|n| get(&format!("{prefix}.{n}")), step)?;
-        }
-        self.step = step;
-        Ok(())
-    }
-}
-
 /// What a run writes beside its checkpoint: enough to resume and to describe the model.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct RunState {
@@ -486,6 +100,9 @@ pub struct PretrainOptions {
     pub resume: bool,
     pub version: u64,
     pub config: PretrainConfig,
+    /// The controller settings of the user's config (reward, collision threshold), as
+    /// the car will practise with them.
+    pub controller: ControllerConfig,
 }
 
 const CHECKPOINT: &str = "checkpoint.safetensors";
@@ -600,8 +217,7 @@ pub fn run(opts: &PretrainOptions, mut on_step: impl FnMut(&RunState)) -> Result
         learner.restore(&saved, state.step)?;
         tracing::info!(step = state.step, "resumed");
     }
-    let defaults = Config::default();
-    let inputs = inputs_for(&manifest, &drives, &defaults);
+    let inputs = inputs_for(&manifest, &drives, &opts.controller);
     let lengths: Vec<usize> = drives.iter().map(Drive::len).collect();
     let relabeller = Relabeller::new(
         &lengths,
@@ -663,16 +279,6 @@ pub fn run(opts: &PretrainOptions, mut on_step: impl FnMut(&RunState)) -> Result
     loss_chart(&state, &opts.work.join("losses.png"))?;
     export(opts, &learner, &state, &manifest)?;
     Ok(state)
-}
-
-fn inputs_for<'a>(manifest: &Manifest, drives: &'a [Drive], config: &Config) -> Inputs<'a> {
-    Inputs {
-        drives,
-        max_speed: manifest.vehicle.max_speed as f32,
-        max_yaw_rate: manifest.vehicle.max_yaw_rate as f32,
-        collision_accel: config.controller.collision_accel,
-        reward: config.controller.reward.clone(),
-    }
 }
 
 /// Writes OUT/encoder.onnx and OUT/encoder.md (the model card).
@@ -829,6 +435,7 @@ mod tests {
                 batch: 4,
                 ..PretrainConfig::default()
             },
+            controller: fastrlap_core::config::ControllerConfig::default(),
         };
         let straight = run(&opts("straight", 4, false), |_| {}).unwrap();
         run(&opts("resumed", 2, false), |_| {}).unwrap();

@@ -62,6 +62,19 @@ pub struct Tick {
     pub events: Vec<Event>,
 }
 
+impl Tick {
+    /// The step record's flags: this tick's, and whether the policy chose its action
+    /// (`policy_acted`; false where a scripted driver did, or the actor failed).
+    pub fn step_flags(&self, policy_acted: bool) -> u32 {
+        self.flags
+            | if policy_acted {
+                step_flags::POLICY_ACTION
+            } else {
+                0
+            }
+    }
+}
+
 /// What the car does this tick.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Decision {
@@ -193,7 +206,7 @@ impl Practice {
 
         let practising = self.mode == Mode::Practice;
         let accel = state.accel_peak_horizontal;
-        let collision = practising && accel > self.cfg.collision_accel;
+        let collision = practising && self.cfg.collision(accel).is_some();
         if practising {
             self.history.push_back((t, position));
         }

@@ -1,0 +1,429 @@
+//! `fastrlap practice`: the whole system as it runs on a car and a workstation. Every
+//! service is a process of its own (sensors on the simulator, encoder, controller, uplink,
+//! recorder, trainer), supervised like systemd would: restarted when one dies, stopped in
+//! order at the end or on Ctrl-C. It records the slow demo lap, picks checkpoints from it,
+//! hands the demo to the trainer and practises; the lap times, collisions and pictures it
+//! leaves are the paper's measures.
+
+use std::collections::BTreeMap;
+use std::ffi::OsString;
+use std::io::{IsTerminal, Write};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result, bail};
+use clap::Args;
+use fastrlap_controller::ControllerArgs;
+use fastrlap_core::bus::{Bus, BusSubscriber, Topic, Wake, wait};
+use fastrlap_core::config::Config;
+use fastrlap_core::launch::ServiceArgs;
+use fastrlap_core::messages::{
+    CameraFrame, DriveMode, Features, SimTruth, StepRecord, TelemetryEvent, TelemetryKind,
+    TrainerProgress,
+};
+use fastrlap_encoder::EncoderArgs;
+use fastrlap_recorder::RecorderArgs;
+use fastrlap_sensors::SensorsArgs;
+use fastrlap_sim::Scene;
+use fastrlap_sim::geometry::Vec2;
+use fastrlap_sim::world::World;
+use fastrlap_trainer::agent::{Agent, AgentConfig};
+use fastrlap_trainer::serve::ServeArgs;
+use fastrlap_uplink::UplinkArgs;
+use serde::Serialize;
+
+use crate::experiment::Ablations;
+use crate::procs::{Service, wait_for_file};
+use crate::stack::path_arg;
+use fastrlap_practice::laps::{LapCounter, TruthPoint};
+use fastrlap_practice::metrics::{Lap, Metrics, Run};
+
+mod live;
+mod paths;
+mod plan;
+mod supervisor;
+mod watch;
+use live::*;
+use paths::*;
+use plan::*;
+use supervisor::*;
+use watch::*;
+
+#[derive(Args, Clone)]
+pub struct PracticeArgs {
+    /// Track file (format 1).
+    #[arg(long)]
+    pub track: PathBuf,
+    /// Simulated minutes of practice (after the demo lap).
+    #[arg(long, default_value_t = 20.0)]
+    pub minutes: f64,
+    /// Folder for the run: recordings, logs, metrics.json, laps.png, paths.png. Must not
+    /// hold an earlier run.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Drive on the clock as a car does; the trainer trains as fast as it can beside it, so
+    /// results depend on the machine's speed.
+    #[arg(long, conflicts_with = "lockstep")]
+    pub realtime: bool,
+    /// Step the simulation only when the trainer has done its updates for the steps so far
+    /// (the default): results hold on a slow machine.
+    #[arg(long)]
+    pub lockstep: bool,
+    /// In lockstep, critic updates per control step (RLPD's update-to-data ratio); each full
+    /// update is 8 critic minibatches and one actor step.
+    #[arg(long, default_value_t = 8)]
+    pub utd: u32,
+    /// Steps the trainer receives before its first update [default: the config's
+    /// [trainer] start_training].
+    #[arg(long)]
+    pub start_training: Option<u64>,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    #[command(flatten)]
+    pub ablations: Ablations,
+    /// Configuration file [default: $FASTRLAP_CONFIG or config/fastrlap.toml].
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// The car of the config to practise with.
+    #[arg(long, default_value = "sim")]
+    pub car: String,
+    /// This run's name on the bus (fastrlap/NAME/...) [default: the car's name]; runs side
+    /// by side on one machine need different names.
+    #[arg(long)]
+    pub name: Option<String>,
+}
+
+/// Refuses bad arguments before anything starts.
+fn check(args: &PracticeArgs) -> Result<()> {
+    if !(args.minutes.is_finite() && args.minutes > 0.0) {
+        bail!("--minutes must be a positive number, got {}", args.minutes);
+    }
+    if args.realtime && args.utd != 8 {
+        bail!("--utd sets the pace of lockstep practice; --realtime trains as fast as it can");
+    }
+    if args.utd == 0 {
+        bail!("--utd must be at least 1");
+    }
+    if args.out.join("practice.mcap").exists() || args.out.join("trainer").exists() {
+        bail!(
+            "{} holds an earlier practice run: give another --out",
+            args.out.display()
+        );
+    }
+    Ok(())
+}
+
+/// Waits until the encoder and the controller listen, so that the first frame is answered.
+fn wait_for_consumers(bus: &Bus, supervisor: &mut Supervisor, seen: &Seen) -> Result<()> {
+    let start = Instant::now();
+    while bus.subscriber_count::<CameraFrame>()? == 0 || bus.subscriber_count::<Features>()? == 0 {
+        if supervisor.check(seen)? {
+            bail!("the run ended before it started");
+        }
+        if start.elapsed() > Duration::from_secs(120) {
+            bail!("the encoder and the controller were not listening within 120 s");
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    Ok(())
+}
+
+pub fn run(args: PracticeArgs) -> Result<()> {
+    let started = Instant::now();
+    check(&args)?;
+    let base = Config::load(args.config.as_deref())?;
+    let car = base.car(&args.car)?.clone();
+    let track = crate::load_track(&args.track)?;
+    let name = args.name.clone().unwrap_or_else(|| args.car.clone());
+    std::fs::create_dir_all(args.out.join("logs"))
+        .with_context(|| format!("cannot create {}", args.out.display()))?;
+    let out = args
+        .out
+        .canonicalize()
+        .with_context(|| format!("{}", args.out.display()))?;
+    let probe = Bus::open(&name, "fastrlap-practice")?;
+    if probe.subscriber_count::<CameraFrame>()? > 0 {
+        bail!("a car named {name:?} is on this bus already: give this run another --name");
+    }
+    drop(probe);
+    let config_path = write_run_config(&base, &args, &name, &out)?;
+    let config = Config::load(Some(&config_path))?;
+    // What the encoder and the trainer will load, checked here rather than in a restart loop.
+    fastrlap_inference::Runtime::init(&config)?.encoder(&config.resolve(&config.encoder.model))?;
+    fastrlap_link::signing::generate(&out.join("keys"), "actor")?;
+
+    // The references: the privileged expert (in-process) and the slow demo lap (through
+    // the services, recorded as the car would record it).
+    let params = fastrlap_practice::simulated::car_sim_params(&base, &car)?;
+    let scene = Arc::new(Scene::new(track, &params.camera));
+    let expert_s = crate::experiment::expert_lap(&scene, &params, f64::from(car.max_speed))?;
+    println!("expert lap (privileged, for reference): {expert_s:.2} s");
+    let lap_args = crate::demo::LapArgs {
+        track: args.track.clone(),
+        out: out.clone(),
+        car: name.clone(),
+        config: Some(config_path.clone()),
+        seed: args.seed,
+        time_scale: None,
+        timeout_s: 900,
+    };
+    let (demo, summary) = crate::demo::record(&lap_args, fastrlap_sim::DriverKind::Demo, "demo")?;
+    println!(
+        "demo lap: {:.2} s, {} collision(s) -> {}",
+        summary.lap_time_s,
+        summary.collisions,
+        demo.display()
+    );
+    let checkpoints = out.join("checkpoints.toml");
+    let c = crate::runs::checkpoints_from_demo(&demo, Some(&name), None, &config)?;
+    c.save(&checkpoints)?;
+    println!(
+        "{} checkpoints from the demo lap -> {}",
+        c.points.len(),
+        checkpoints.display()
+    );
+    // The trainer's first actor, the same weights its agent starts from.
+    let agent_config = AgentConfig {
+        action_range: config.controller.action_range,
+        ..AgentConfig::default()
+    };
+    let agent = Agent::new(agent_config, args.seed, &candle_core::Device::Cpu)?;
+    let actor = out.join("actor-initial.onnx");
+    std::fs::write(
+        &actor,
+        fastrlap_trainer::export_actor(&agent, 0, "untrained actor")?,
+    )?;
+    drop(agent);
+
+    let plan = Plan {
+        duration_s: args.minutes * 60.0,
+        args: args.clone(),
+        name: name.clone(),
+        out: out.clone(),
+        config: config_path,
+        checkpoints,
+        actor,
+        demo,
+    };
+    let bus = Bus::open(&name, "fastrlap-practice")?;
+    let watch = Watch::new(&bus)?;
+    let mut seen = Seen::default();
+    let mut supervisor = Supervisor {
+        plan,
+        logs: out.join("logs"),
+        running: BTreeMap::new(),
+        restarts: BTreeMap::new(),
+    };
+    println!(
+        "practising {:.0} simulated minutes ({}); services' logs in {}",
+        args.minutes,
+        if args.realtime {
+            "real time".to_string()
+        } else {
+            format!("lockstep, {} critic updates per step", args.utd)
+        },
+        out.join("logs").display()
+    );
+    let result = practise(&bus, &watch, &mut seen, &mut supervisor, args.minutes);
+    supervisor.stop_all(&seen);
+    let completed = result?;
+
+    let metrics = Metrics::new(
+        Run {
+            track: scene.world.track.name.clone(),
+            seed: args.seed,
+            minutes: if completed {
+                args.minutes
+            } else {
+                seen.elapsed_s() / 60.0
+            },
+            demo_lap_s: summary.lap_time_s,
+            expert_lap_s: expert_s,
+            updates: seen.progress.map_or(0, |p| p.updates),
+            wall_s: started.elapsed().as_secs_f64(),
+            ablations: args.ablations.names(),
+            encoder: config.resolve(&config.encoder.model).display().to_string(),
+        },
+        &seen.laps,
+    );
+    std::fs::write(
+        out.join("metrics.json"),
+        serde_json::to_string_pretty(&metrics)? + "\n",
+    )?;
+    crate::charts::laps_chart(&metrics, &out.join("laps.png"))?;
+    paths_picture(
+        &scene.world,
+        &metrics,
+        &seen.lap_paths,
+        &seen.path,
+        &out.join("paths.png"),
+    )?;
+    crate::experiment::print(&metrics, &out);
+    if !completed {
+        bail!(
+            "interrupted after {:.1} simulated minutes: the services were stopped; the metrics \
+             are of what was driven (steps not yet with the trainer stay in the car's spool)",
+            metrics.minutes
+        );
+    }
+    Ok(())
+}
+
+/// Starts the services and follows the run until the sensors finish it (true) or Ctrl-C
+/// (false).
+fn practise(
+    bus: &Bus,
+    watch: &Watch,
+    seen: &mut Seen,
+    supervisor: &mut Supervisor,
+    minutes: f64,
+) -> Result<bool> {
+    for role in [
+        Role::Recorder,
+        Role::Trainer,
+        Role::Uplink,
+        Role::Encoder,
+        Role::Controller,
+    ] {
+        supervisor.start(role, seen)?;
+    }
+    wait_for_consumers(bus, supervisor, seen)?;
+    supervisor.start(Role::Sensors, seen)?;
+    let waitset = bus.waitset()?;
+    let attach = |l| {
+        waitset
+            .attach_notification(l)
+            .map_err(|e| anyhow::anyhow!("cannot wait on a topic: {e:?}"))
+    };
+    let _g = [
+        attach(watch.truth.listener())?,
+        attach(watch.telemetry.listener())?,
+        attach(watch.steps.listener())?,
+        attach(watch.progress.listener())?,
+    ];
+    let mut view = View::new(minutes);
+    let mut state_written = Instant::now();
+    loop {
+        if wait(&waitset, Duration::from_millis(200))? == Wake::Terminate
+            || bus.termination_requested()
+        {
+            view.finish();
+            return Ok(false);
+        }
+        watch.drain(seen)?;
+        view.draw(seen);
+        if state_written.elapsed() >= Duration::from_secs(1) {
+            supervisor.write_state(seen)?;
+            state_written = Instant::now();
+        }
+        if supervisor.check(seen)? {
+            view.finish();
+            settle(&waitset, watch, seen, supervisor)?;
+            return Ok(true);
+        }
+    }
+}
+
+/// After the drive: waits until the trainer has stored every step the controller published
+/// (the last batches are still on their way), so that the run's data is complete.
+fn settle(
+    waitset: &fastrlap_core::bus::WaitSet<fastrlap_core::bus::Ipc>,
+    watch: &Watch,
+    seen: &mut Seen,
+    supervisor: &mut Supervisor,
+) -> Result<()> {
+    let start = Instant::now();
+    loop {
+        watch.drain(seen)?;
+        let stored = seen.progress.map_or(0, |p| p.steps_through);
+        if stored >= seen.next_step {
+            supervisor.write_state(seen)?;
+            return Ok(());
+        }
+        if start.elapsed() > SETTLE_WITHIN {
+            tracing::warn!(
+                published = seen.next_step,
+                stored,
+                "the trainer has not stored every step within {SETTLE_WITHIN:?}: the rest stays in the car's spool"
+            );
+            return Ok(());
+        }
+        supervisor.check(seen)?;
+        wait(waitset, Duration::from_millis(100))?;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use fastrlap_core::messages::Stamp;
+
+    fn truth(instance: u64, t_s: f64, laps: u32, last_lap_s: f64, collisions: u32) -> SimTruth {
+        SimTruth {
+            stamp: Stamp {
+                instance,
+                ..Stamp::default()
+            },
+            sim_time_ns: (t_s * 1e9) as u64,
+            laps,
+            last_lap_s,
+            collisions,
+            ..SimTruth::default()
+        }
+    }
+
+    /// A restarted simulator counts from zero again; the run's laps, times and collisions
+    /// go on from where they were.
+    #[test]
+    fn laps_and_collisions_carry_over_a_simulator_restart() {
+        let mut seen = Seen::default();
+        seen.truth(truth(1, 10.0, 0, 0.0, 1));
+        seen.truth(truth(1, 30.0, 1, 30.0, 3));
+        seen.truth(truth(1, 40.0, 1, 30.0, 4));
+        // Restart: a new instance, whose time, laps and collisions start again.
+        seen.truth(truth(2, 0.1, 0, 0.0, 0));
+        seen.truth(truth(2, 25.0, 1, 25.0, 2));
+        let near = |a: f64, b: f64| (a - b).abs() < 1e-9;
+        let laps = seen.laps.laps();
+        assert_eq!(laps.len(), 2);
+        assert!(near(laps[0].t_s, 30.0) && laps[0].collisions == 3);
+        assert!(near(laps[1].t_s, 65.0) && near(laps[1].lap_s, 25.0));
+        assert_eq!(laps[1].collisions, 2);
+        assert_eq!(seen.collisions_total(), 6);
+        assert!(near(seen.elapsed_s(), 65.0));
+        assert_eq!(seen.lap_paths.len(), 2);
+    }
+
+    /// The run's configuration keeps the run's state in its folder and links the car and
+    /// the trainer on one port of their own.
+    #[test]
+    fn the_run_config_keeps_everything_in_the_run_folder() {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+        let base = Config::load(Some(&root.join("config/fastrlap.toml"))).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let args = PracticeArgs {
+            track: root.join("tracks/indoor-c.toml"),
+            minutes: 1.0,
+            out: dir.path().to_path_buf(),
+            realtime: false,
+            lockstep: false,
+            utd: 8,
+            start_training: Some(100),
+            seed: 0,
+            ablations: Ablations::default(),
+            config: None,
+            car: "sim".into(),
+            name: Some("run-a".into()),
+        };
+        let path = write_run_config(&base, &args, "run-a", dir.path()).unwrap();
+        let c = Config::load(Some(&path)).unwrap();
+        assert!(c.car("run-a").is_ok() && c.car("sim").is_err());
+        assert_eq!(c.resolve(&c.uplink.spool_dir), dir.path().join("spool"));
+        assert_eq!(c.resolve(&c.trainer.data_dir), dir.path().join("trainer"));
+        assert_eq!(c.trainer.start_training, 100);
+        assert_eq!(c.uplink.zenoh.connect, c.trainer.zenoh.listen);
+        assert_ne!(c.trainer.zenoh.listen, base.trainer.zenoh.listen);
+        assert!(c.resolve(&c.encoder.model).is_file());
+    }
+}

@@ -1,0 +1,249 @@
+//! What a practice run is made of: its services, their command lines, and the run's own
+//! configuration (folders, keys and a loopback port of its own).
+
+use super::*;
+
+/// The services, in the order they start (the reverse of the order they stop).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+pub(super) enum Role {
+    Recorder,
+    Trainer,
+    Uplink,
+    Encoder,
+    Controller,
+    Sensors,
+}
+
+impl Role {
+    pub(super) const ALL: [Role; 6] = [
+        Role::Recorder,
+        Role::Trainer,
+        Role::Uplink,
+        Role::Encoder,
+        Role::Controller,
+        Role::Sensors,
+    ];
+
+    pub(super) fn binary(self) -> &'static str {
+        match self {
+            Role::Recorder => RecorderArgs::BINARY,
+            Role::Trainer => ServeArgs::BINARY,
+            Role::Uplink => UplinkArgs::BINARY,
+            Role::Encoder => EncoderArgs::BINARY,
+            Role::Controller => ControllerArgs::BINARY,
+            Role::Sensors => SensorsArgs::BINARY,
+        }
+    }
+}
+
+/// A service gives up after this many restarts: something is wrong beyond a crash.
+pub(super) const MAX_RESTARTS: u32 = 10;
+/// How long the last steps may take to reach the trainer after the drive.
+pub(super) const SETTLE_WITHIN: Duration = Duration::from_secs(60);
+/// Wait before a restart, as systemd's RestartSec.
+pub(super) const RESTART_AFTER: Duration = Duration::from_millis(500);
+
+/// What a practice run is made of: the files and arguments its services start with.
+pub(super) struct Plan {
+    pub(super) args: PracticeArgs,
+    pub(super) name: String,
+    pub(super) out: PathBuf,
+    pub(super) config: PathBuf,
+    pub(super) checkpoints: PathBuf,
+    pub(super) actor: PathBuf,
+    pub(super) demo: PathBuf,
+    pub(super) duration_s: f64,
+}
+
+impl Plan {
+    /// The command line of `role`'s next start, given what the run has done so far.
+    pub(super) fn args(&self, role: Role, seen: &Seen, recorder_starts: u32) -> Vec<OsString> {
+        let lockstep = !self.args.realtime;
+        let ablations = &self.args.ablations;
+        let config = Some(self.config.clone());
+        let car = self.name.clone();
+        let seed = self.args.seed;
+        match role {
+            Role::Recorder => {
+                let file = match recorder_starts {
+                    0 => "practice.mcap".to_string(),
+                    n => format!("practice.{n}.mcap"),
+                };
+                RecorderArgs {
+                    car,
+                    out: self.out.join(file),
+                    ready_file: Some(self.out.join(".recorder-ready")),
+                }
+                .to_args()
+            }
+            Role::Trainer => {
+                let demo = !ablations.no_demo_data;
+                ServeArgs {
+                    config,
+                    cars: vec![car],
+                    demo: demo.then(|| self.demo.clone()),
+                    checkpoints: demo.then(|| self.checkpoints.clone()),
+                    listen: Vec::new(),
+                    data: None,
+                    signing_key: None,
+                    updates_per_step: lockstep
+                        .then(|| f64::from(self.args.utd) / AgentConfig::default().utd as f64),
+                    replay_capacity: None,
+                    seed,
+                    no_pseudo_resets: ablations.no_pseudo_resets,
+                    state_based: ablations.state_based,
+                }
+                .to_args()
+            }
+            Role::Uplink => UplinkArgs {
+                config,
+                car,
+                connect: Vec::new(),
+                spool: None,
+                models: None,
+                public_key: None,
+            }
+            .to_args(),
+            Role::Encoder => EncoderArgs {
+                config,
+                car,
+                model: None,
+                lockstep,
+                state_based: ablations.state_based,
+            }
+            .to_args(),
+            Role::Controller => ControllerArgs {
+                config,
+                car,
+                actor: self.actor.clone(),
+                checkpoints: self.checkpoints.clone(),
+                eval: false,
+                seed,
+                lockstep,
+                no_pseudo_resets: ablations.no_pseudo_resets,
+                // A restarted controller continues the step numbering.
+                first_step: seen.next_step,
+            }
+            .to_args(),
+            Role::Sensors => SensorsArgs {
+                config,
+                car,
+                track: self.args.track.clone(),
+                seed,
+                lockstep,
+                time_scale: 1.0,
+                driver: None,
+                laps: None,
+                duration: Some(round_up_tenth(
+                    (self.duration_s - seen.elapsed_s()).max(0.1),
+                )),
+                wait_for_trainer: lockstep,
+            }
+            .to_args(),
+        }
+    }
+}
+
+/// Rounds up to a tenth of a second, so that a restarted simulator drives to the end.
+pub(super) fn round_up_tenth(s: f64) -> f64 {
+    (s * 10.0).ceil() / 10.0
+}
+
+/// A free TCP port on loopback for this run's link between car and trainer.
+pub(super) fn free_port() -> Result<u16> {
+    Ok(std::net::TcpListener::bind("127.0.0.1:0")
+        .and_then(|l| l.local_addr())
+        .context("cannot find a free port for the trainer")?
+        .port())
+}
+
+/// Writes `DIR/fastrlap.toml`: the given configuration with this run's car name, its own
+/// folders and keys under DIR, and a loopback port of its own, so runs never share state.
+pub(super) fn write_run_config(
+    base: &Config,
+    args: &PracticeArgs,
+    name: &str,
+    out: &Path,
+) -> Result<PathBuf> {
+    let car = args.car.as_str();
+    let mut table: toml::Table = if base.path.is_file() {
+        let text = std::fs::read_to_string(&base.path)
+            .with_context(|| format!("cannot read {}", base.path.display()))?;
+        toml::from_str(&text).with_context(|| format!("{}", base.path.display()))?
+    } else {
+        toml::Table::new()
+    };
+    let abs = |p: &Path| -> Result<toml::Value> {
+        let p = base.resolve(p);
+        let p = p
+            .canonicalize()
+            .or_else(|_| std::path::absolute(&p))
+            .with_context(|| format!("{}", p.display()))?;
+        Ok(toml::Value::String(path_arg(&p)?))
+    };
+    let section = |table: &mut toml::Table, key: &str| -> Result<toml::Table> {
+        match table.remove(key) {
+            None => Ok(toml::Table::new()),
+            Some(toml::Value::Table(t)) => Ok(t),
+            Some(_) => bail!("{}: [{key}] is not a table", base.path.display()),
+        }
+    };
+    // The car, under this run's name, with its simulator file found from here.
+    let mut cars = section(&mut table, "cars")?;
+    let mut car_table = match cars.remove(car) {
+        Some(toml::Value::Table(t)) => t,
+        _ => toml::Table::from_iter([("backend".to_string(), "sim".into())]),
+    };
+    if let Some(sim) = &base.car(car)?.sim_config {
+        car_table.insert("sim_config".into(), abs(sim)?);
+    }
+    table.insert(
+        "cars".into(),
+        toml::Value::Table(toml::Table::from_iter([(
+            name.to_string(),
+            toml::Value::Table(car_table),
+        )])),
+    );
+    let mut ort = section(&mut table, "onnxruntime")?;
+    if let Some(lib) = &base.onnxruntime.library {
+        ort.insert("library".into(), abs(lib)?);
+    }
+    table.insert("onnxruntime".into(), toml::Value::Table(ort));
+    let mut encoder = section(&mut table, "encoder")?;
+    encoder.insert("model".into(), abs(&base.encoder.model)?);
+    table.insert("encoder".into(), toml::Value::Table(encoder));
+
+    let here = |p: &str| -> Result<toml::Value> { Ok(path_arg(&out.join(p))?.into()) };
+    let endpoint = toml::Value::Array(vec![format!("tcp/127.0.0.1:{}", free_port()?).into()]);
+    let mut uplink = section(&mut table, "uplink")?;
+    let mut uplink_zenoh = section(&mut uplink, "zenoh")?;
+    uplink.insert("spool_dir".into(), here("spool")?);
+    uplink.insert("models_dir".into(), here("models")?);
+    uplink.insert("public_key".into(), here("keys/actor.pub")?);
+    uplink_zenoh.insert("connect".into(), endpoint.clone());
+    uplink_zenoh.insert("listen".into(), toml::Value::Array(vec![]));
+    uplink_zenoh.insert("multicast_scouting".into(), false.into());
+    uplink.insert("zenoh".into(), toml::Value::Table(uplink_zenoh));
+    table.insert("uplink".into(), toml::Value::Table(uplink));
+    let mut trainer = section(&mut table, "trainer")?;
+    let mut trainer_zenoh = section(&mut trainer, "zenoh")?;
+    trainer.insert("signing_key".into(), here("keys/actor.key")?);
+    trainer.insert("data_dir".into(), here("trainer")?);
+    if let Some(n) = args.start_training {
+        trainer.insert("start_training".into(), toml::Value::Integer(n as i64));
+    }
+    trainer_zenoh.insert("listen".into(), endpoint);
+    trainer_zenoh.insert("connect".into(), toml::Value::Array(vec![]));
+    trainer_zenoh.insert("multicast_scouting".into(), false.into());
+    trainer.insert("zenoh".into(), toml::Value::Table(trainer_zenoh));
+    table.insert("trainer".into(), toml::Value::Table(trainer));
+
+    let path = out.join("fastrlap.toml");
+    let text = format!(
+        "# The configuration of this practice run (written by fastrlap practice from {}).\n\n{}",
+        base.path.display(),
+        toml::to_string(&table).context("cannot write the run's configuration")?
+    );
+    std::fs::write(&path, text).with_context(|| format!("cannot write {}", path.display()))?;
+    Ok(path)
+}
