@@ -103,7 +103,7 @@ pub fn record(args: &LapArgs, driver: DriverKind, name: &str) -> Result<(PathBuf
     let sensors_args = SensorsArgs {
         config: args.config.clone(),
         car: args.car.clone(),
-        track: args.track.clone(),
+        track: Some(args.track.clone()),
         seed: args.seed,
         lockstep: args.time_scale.is_none(),
         time_scale: args.time_scale.unwrap_or(1.0),

@@ -4,6 +4,7 @@
 mod bench;
 mod bench_bus;
 mod bench_link;
+mod car;
 mod charts;
 mod demo;
 mod drive;
@@ -83,6 +84,9 @@ enum Command {
     /// Benchmarks that print figures (and JSON with --json).
     #[command(subcommand)]
     Bench(bench::BenchCommand),
+    /// Bring up a real car: probe its devices, drive its wheels (off the ground).
+    #[command(subcommand)]
+    Car(car::CarCommand),
 }
 
 /// Loads a track file with its error message as the whole story.
@@ -124,6 +128,7 @@ fn main() {
         Command::Render(args) => picture::render(args),
         Command::Map(args) => picture::map(args),
         Command::Bench(cmd) => bench::run(cmd),
+        Command::Car(cmd) => car::run(cmd),
     };
     fastrlap_core::logging::exit_on_error("fastrlap", result);
 }

@@ -79,7 +79,7 @@ pub fn start_sensors(o: &StackOptions) -> Result<Service> {
     Service::launch(&SensorsArgs {
         config: o.config.clone(),
         car: o.car.clone(),
-        track: o.track.clone(),
+        track: Some(o.track.clone()),
         seed: o.seed,
         lockstep: o.lockstep,
         time_scale: 1.0,

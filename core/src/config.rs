@@ -41,6 +41,8 @@ pub enum ConfigError {
 pub enum Backend {
     /// The embedded simulator.
     Sim,
+    /// A real car: its devices in `[cars.NAME.vesc]`, `[cars.NAME.imu]`, ...
+    Car,
 }
 
 /// One car: how actions map to its motor and steering, and what drives it.
@@ -60,6 +62,210 @@ pub struct CarConfig {
     /// Steering angle at steering action +-1, rad.
     #[serde(default = "default_max_steering")]
     pub max_steering: f32,
+    /// The motor controller (backend "car").
+    #[serde(default)]
+    pub vesc: Option<VescConfig>,
+    /// The IMU (backend "car"); the VESC's own if absent.
+    #[serde(default)]
+    pub imu: Option<ImuConfig>,
+    /// The camera (backend "car").
+    #[serde(default)]
+    pub camera: Option<CameraConfig>,
+    /// Where the pose estimate comes from (backend "car").
+    #[serde(default)]
+    pub pose: Option<PoseConfig>,
+}
+
+/// How the camera encodes its buffers.
+#[derive(Debug, Clone, Copy, Default, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "lowercase")]
+pub enum CameraFormat {
+    #[default]
+    Mjpeg,
+    Yuyv,
+}
+
+/// The car's camera: captured at its own size, cropped and scaled to the 128x128 frame.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct CameraConfig {
+    /// A V4L2 device (/dev/video0), or a file of recorded buffers in `format` to replay as
+    /// the camera (JPEGs back to back, or raw YUYV buffers back to back).
+    pub device: PathBuf,
+    #[serde(default = "default_camera_width", deserialize_with = "pixels")]
+    pub width: u32,
+    #[serde(default = "default_camera_height", deserialize_with = "pixels")]
+    pub height: u32,
+    #[serde(default = "default_camera_fps", deserialize_with = "fps")]
+    pub fps: f64,
+    #[serde(default)]
+    pub format: CameraFormat,
+    /// The part of the image that becomes the frame: [x, y, width, height] in camera
+    /// pixels; the largest centred square if absent.
+    #[serde(default)]
+    pub crop: Option<[u32; 4]>,
+}
+
+fn default_camera_width() -> u32 {
+    640
+}
+fn default_camera_height() -> u32 {
+    480
+}
+fn default_camera_fps() -> f64 {
+    30.0
+}
+fn pixels<'de, D: serde::Deserializer<'de>>(d: D) -> Result<u32, D::Error> {
+    checked(
+        d,
+        |v: &u32| (2..=8192).contains(v),
+        "must be within 2..8192 pixels",
+    )
+}
+fn fps<'de, D: serde::Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+    checked(
+        d,
+        |v: &f64| *v > 0.0 && *v <= 240.0,
+        "must be within (0, 240] frames per second",
+    )
+}
+
+/// Where the car's pose estimate comes from.
+#[derive(Debug, Clone, Copy, Default, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "kebab-case")]
+pub enum PoseSource {
+    /// Wheel speed along the gyro's heading (indoors without VIO or GPS).
+    #[default]
+    Odometry,
+}
+
+/// The car's pose estimate.
+#[derive(Debug, Clone, Default, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct PoseConfig {
+    #[serde(default)]
+    pub source: PoseSource,
+}
+
+/// A VESC on a serial port: speed by electrical RPM, steering by its servo output.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct VescConfig {
+    /// Its serial device, e.g. /dev/ttyACM0 (a /dev/serial/by-id/... path survives
+    /// replugging).
+    pub port: PathBuf,
+    /// Line rate (a USB VESC ignores it).
+    #[serde(default = "default_baud", deserialize_with = "baud")]
+    pub baud: u32,
+    /// Electrical RPM per m/s of wheel speed (motor poles x gearing / wheel circumference).
+    #[serde(default = "default_erpm_per_mps", deserialize_with = "nonzero")]
+    pub erpm_per_mps: f64,
+    /// Servo position straight ahead, 0..1.
+    #[serde(default = "default_servo_center", deserialize_with = "unit_interval")]
+    pub servo_center: f64,
+    /// Servo position per radian of steering (negative if the servo turns the other way):
+    /// position = servo_center + servo_per_rad x angle, clamped to 0..1.
+    #[serde(default = "default_servo_per_rad", deserialize_with = "nonzero")]
+    pub servo_per_rad: f64,
+    /// Brake current, A.
+    #[serde(default = "default_brake_current", deserialize_with = "brake_current")]
+    pub brake_current: f64,
+    /// The driver brakes when it has had no new command for this long, ms.
+    #[serde(default = "default_vesc_timeout_ms", deserialize_with = "timeout_ms")]
+    pub timeout_ms: u64,
+    /// Polls per second: setpoint, values (wheel speed) and, from the VESC's IMU, IMU data.
+    #[serde(default = "default_poll_hz", deserialize_with = "poll_hz")]
+    pub poll_hz: f64,
+}
+
+fn default_baud() -> u32 {
+    115_200
+}
+/// The authors' car: ERPM = 4200 x speed.
+fn default_erpm_per_mps() -> f64 {
+    4200.0
+}
+/// The authors' car: servo = 0.42 - 0.8 x steering.
+fn default_servo_center() -> f64 {
+    0.42
+}
+fn default_servo_per_rad() -> f64 {
+    -0.8
+}
+fn default_brake_current() -> f64 {
+    20.0
+}
+fn default_vesc_timeout_ms() -> u64 {
+    250
+}
+fn default_poll_hz() -> f64 {
+    100.0
+}
+
+/// A value the deserializer refuses with its key and line when `ok` is false.
+fn checked<'de, D, T>(d: D, ok: impl Fn(&T) -> bool, what: &str) -> Result<T, D::Error>
+where
+    D: serde::Deserializer<'de>,
+    T: Deserialize<'de> + std::fmt::Display,
+{
+    let v = T::deserialize(d)?;
+    if ok(&v) {
+        Ok(v)
+    } else {
+        Err(serde::de::Error::custom(format!("{v}: {what}")))
+    }
+}
+
+fn baud<'de, D: serde::Deserializer<'de>>(d: D) -> Result<u32, D::Error> {
+    checked(
+        d,
+        |b| fastrlap_serial::supported_baud(*b),
+        "not a baud rate Linux supports (9600, 19200, ..., 115200, ..., 4000000)",
+    )
+}
+fn nonzero<'de, D: serde::Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+    checked(d, |v: &f64| v.is_finite() && *v != 0.0, "must be non-zero")
+}
+fn unit_interval<'de, D: serde::Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+    checked(d, |v: &f64| (0.0..=1.0).contains(v), "must be within 0..1")
+}
+fn brake_current<'de, D: serde::Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+    checked(
+        d,
+        |v: &f64| (0.0..=200.0).contains(v),
+        "must be within 0..200 A",
+    )
+}
+fn timeout_ms<'de, D: serde::Deserializer<'de>>(d: D) -> Result<u64, D::Error> {
+    checked(
+        d,
+        |v: &u64| (1..=10_000).contains(v),
+        "must be within 1..10000 ms",
+    )
+}
+fn poll_hz<'de, D: serde::Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+    checked(
+        d,
+        |v: &f64| *v > 0.0 && *v <= 1000.0,
+        "must be within (0, 1000] Hz",
+    )
+}
+
+/// Where the car's accelerometer and gyro come from.
+#[derive(Debug, Clone, Copy, Default, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "lowercase")]
+pub enum ImuSource {
+    /// The VESC's own IMU (COMM_GET_IMU_DATA), polled with its values.
+    #[default]
+    Vesc,
+}
+
+/// The car's IMU.
+#[derive(Debug, Clone, Default, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct ImuConfig {
+    #[serde(default)]
+    pub source: ImuSource,
 }
 
 fn default_min_speed() -> f32 {
@@ -364,6 +570,10 @@ impl Default for Config {
             min_speed: default_min_speed(),
             max_speed: default_max_speed(),
             max_steering: default_max_steering(),
+            vesc: None,
+            imu: None,
+            camera: None,
+            pose: None,
         };
         Config {
             cars: BTreeMap::from([("sim".to_string(), sim)]),
@@ -423,6 +633,30 @@ impl Config {
                 return Err(invalid(format!(
                     "[cars.{name}]: min_speed ({}) must be below max_speed ({})",
                     car.min_speed, car.max_speed
+                )));
+            }
+            if let Some(c) = &car.camera {
+                let crop = c.crop.unwrap_or([0, 0, c.width.min(c.height), 1]);
+                let fits = crop[2] > 0
+                    && crop[3] > 0
+                    && crop[0] + crop[2] <= c.width
+                    && crop[1] + crop[3] <= c.height;
+                if !fits {
+                    return Err(invalid(format!(
+                        "[cars.{name}.camera] crop {crop:?} does not fit the {}x{} image",
+                        c.width, c.height
+                    )));
+                }
+                if c.format == CameraFormat::Yuyv && !c.width.is_multiple_of(2) {
+                    return Err(invalid(format!(
+                        "[cars.{name}.camera] format \"yuyv\" needs an even width, got {}",
+                        c.width
+                    )));
+                }
+            }
+            if car.backend == Backend::Car && car.vesc.is_none() {
+                return Err(invalid(format!(
+                    "[cars.{name}]: backend \"car\" needs a [cars.{name}.vesc] table (at least port = \"/dev/ttyACM0\")"
                 )));
             }
             if !(car.max_steering > 0.0 && car.max_steering.is_finite()) {
@@ -546,6 +780,29 @@ mod tests {
         );
     }
 
+    /// The commented car example in the shipped file, uncommented, is what the defaults say.
+    #[test]
+    fn the_shipped_car_example_spells_out_the_car_defaults() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../config/fastrlap.toml");
+        let text = std::fs::read_to_string(&path).unwrap();
+        let example: String = text
+            .lines()
+            .skip_while(|l| *l != "# [cars.car]")
+            .take_while(|l| !l.starts_with("# (end of the car example)"))
+            .map(|l| format!("{}\n", l.trim_start_matches("# ")))
+            .collect();
+        assert!(example.contains("[cars.car.vesc]"), "{example}");
+        let c = Config::parse(&example, &path).expect("the car example parses");
+        let car = c.car("car").unwrap();
+        let defaults = Config::parse(
+            "[cars.car]\nbackend = \"car\"\n[cars.car.vesc]\nport = \"/dev/ttyACM0\"\n[cars.car.imu]\n\
+             [cars.car.camera]\ndevice = \"/dev/video0\"\ncrop = [80, 0, 480, 480]\n[cars.car.pose]\n",
+            &path,
+        )
+        .unwrap();
+        assert_eq!(car, defaults.car("car").unwrap());
+    }
+
     #[test]
     fn unknown_cars_and_bad_values_are_named() {
         let c = Config::default();
@@ -569,5 +826,54 @@ mod tests {
             .expect_err("bad backend")
             .to_string();
         assert!(e.contains("line 2") && e.contains("boat"), "{e}");
+    }
+
+    #[test]
+    fn a_car_table_takes_the_authors_defaults_and_refuses_bad_values_by_line() {
+        let c = Config::parse(
+            "[cars.rc]\nbackend = \"car\"\n[cars.rc.vesc]\nport = \"/dev/ttyACM0\"\n",
+            Path::new("car.toml"),
+        )
+        .unwrap();
+        let car = c.car("rc").unwrap();
+        assert_eq!(car.backend, Backend::Car);
+        let v = car.vesc.as_ref().unwrap();
+        assert_eq!(v.port, Path::new("/dev/ttyACM0"));
+        assert_eq!(
+            (v.baud, v.erpm_per_mps, v.timeout_ms),
+            (115_200, 4200.0, 250)
+        );
+        assert_eq!((v.servo_center, v.servo_per_rad), (0.42, -0.8));
+        for (line, what) in [
+            ("erpm_per_mps = 0.0", "non-zero"),
+            ("servo_center = 1.5", "0..1"),
+            ("baud = 12345", "baud"),
+            ("brake_current = -3.0", "0..200"),
+            ("timeout_ms = 0", "1..10000"),
+            ("poll_hz = 0.0", "1000"),
+            ("volts = 3", "unknown field"),
+        ] {
+            let text = format!(
+                "[cars.rc]\nbackend = \"car\"\n[cars.rc.vesc]\nport = \"/dev/ttyACM0\"\n{line}\n"
+            );
+            let e = Config::parse(&text, Path::new("car.toml"))
+                .expect_err(line)
+                .to_string();
+            assert!(
+                e.contains("car.toml") && e.contains("line 5") && e.contains(what),
+                "{line}: {e}"
+            );
+        }
+        let e = Config::parse(
+            "[cars.rc]\nbackend = \"car\"\n[cars.rc.vesc]\nbaud = 9600\n",
+            Path::new("car.toml"),
+        )
+        .expect_err("no port")
+        .to_string();
+        assert!(e.contains("port"), "{e}");
+        let e = Config::parse("[cars.rc]\nbackend = \"car\"\n", Path::new("car.toml"))
+            .expect_err("no vesc")
+            .to_string();
+        assert!(e.contains("[cars.rc.vesc]"), "{e}");
     }
 }

@@ -236,6 +236,11 @@ pub enum TelemetryKind {
     ModelLoaded = 6,
     /// A model was refused; `text` says why.
     ModelRefused = 7,
+    /// A device of the car failed: the car is braked until it is back. `index`: faults so
+    /// far; `text`: which device and why.
+    DeviceFault = 8,
+    /// The car's devices are all back after a fault; `index`: faults so far.
+    DeviceRecovered = 9,
 }
 
 impl TelemetryKind {
@@ -249,6 +254,8 @@ impl TelemetryKind {
             RunEnded,
             ModelLoaded,
             ModelRefused,
+            DeviceFault,
+            DeviceRecovered,
         ]
         .into_iter()
         .find(|k| *k as u32 == v)
@@ -263,6 +270,8 @@ impl TelemetryKind {
             TelemetryKind::RunEnded => "run_ended",
             TelemetryKind::ModelLoaded => "model_loaded",
             TelemetryKind::ModelRefused => "model_refused",
+            TelemetryKind::DeviceFault => "device_fault",
+            TelemetryKind::DeviceRecovered => "device_recovered",
         }
     }
 }

@@ -26,7 +26,7 @@ use hdf5::types::{TypeDescriptor, VarLenArray};
 use hdf5_metno as hdf5;
 
 /// Side of the frames written (the encoder's input).
-pub const SIZE: usize = 128;
+pub const SIZE: usize = fastrlap_camera::SIZE;
 /// The vehicle's name in the converted files.
 pub const JACKAL: &str = "jackal";
 
@@ -154,51 +154,13 @@ fn byte_strings(file: &hdf5::File, path: &Path, name: &str) -> Result<Vec<Vec<u8
     }
 }
 
-/// Decodes a JPEG and scales it to SIZE x SIZE RGB (area-averaged, or bilinear when
-/// enlarging).
+/// Decodes a JPEG and scales the whole image to SIZE x SIZE RGB (area-averaged), as the
+/// car's camera frames are.
 pub fn decode_frame(jpeg: &[u8]) -> Result<Vec<u8>> {
-    use zune_jpeg::JpegDecoder;
-    use zune_jpeg::zune_core::colorspace::ColorSpace;
-    use zune_jpeg::zune_core::options::DecoderOptions;
-    let options = DecoderOptions::default().jpeg_set_out_colorspace(ColorSpace::RGB);
-    let mut decoder = JpegDecoder::new_with_options(jpeg, options);
-    let pixels = decoder
-        .decode()
-        .map_err(|e| anyhow::anyhow!("not a readable JPEG: {e:?}"))?;
-    let (w, h) = decoder.dimensions().context("the JPEG has no dimensions")?;
-    if pixels.len() != w * h * 3 {
-        bail!("the JPEG decoded to {} bytes for {w}x{h} RGB", pixels.len());
-    }
-    Ok(resize(&pixels, w, h))
-}
-
-fn resize(rgb: &[u8], w: usize, h: usize) -> Vec<u8> {
+    let (rgb, w, h) = fastrlap_camera::decode_jpeg(jpeg)?;
     let mut out = vec![0u8; SIZE * SIZE * 3];
-    for y in 0..SIZE {
-        let (y0, y1) = (
-            y * h / SIZE,
-            ((y + 1) * h / SIZE).max(y * h / SIZE + 1).min(h),
-        );
-        for x in 0..SIZE {
-            let (x0, x1) = (
-                x * w / SIZE,
-                ((x + 1) * w / SIZE).max(x * w / SIZE + 1).min(w),
-            );
-            let mut sum = [0u32; 3];
-            for sy in y0..y1 {
-                for sx in x0..x1 {
-                    for (k, s) in sum.iter_mut().enumerate() {
-                        *s += u32::from(rgb[(sy * w + sx) * 3 + k]);
-                    }
-                }
-            }
-            let n = ((y1 - y0) * (x1 - x0)) as u32;
-            for k in 0..3 {
-                out[(y * SIZE + x) * 3 + k] = (sum[k] / n) as u8;
-            }
-        }
-    }
-    out
+    fastrlap_camera::scale(&rgb, w, fastrlap_camera::Crop::whole(w, h), &mut out);
+    Ok(out)
 }
 
 /// Reads one RECON file.

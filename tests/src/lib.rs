@@ -107,7 +107,7 @@ impl TestCar {
         SensorsArgs {
             config: Some(self.config.clone()),
             car: self.name.clone(),
-            track: PathBuf::from(track),
+            track: Some(PathBuf::from(track)),
             seed: 0,
             lockstep: false,
             time_scale: 1.0,

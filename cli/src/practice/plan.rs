@@ -128,7 +128,7 @@ impl Plan {
             Role::Sensors => SensorsArgs {
                 config,
                 car,
-                track: self.args.track.clone(),
+                track: Some(self.args.track.clone()),
                 seed,
                 lockstep,
                 time_scale: 1.0,

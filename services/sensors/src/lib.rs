@@ -6,7 +6,7 @@ use std::collections::VecDeque;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
-use anyhow::Result;
+use anyhow::{Context, Result, bail};
 use clap::Parser;
 use fastrlap_core::bus::{Bus, BusPublisher, BusSubscriber, Delivery, Ipc, WaitSet, Wake, wait};
 use fastrlap_core::config::{Backend, CarConfig, Config, SensorsConfig};
@@ -18,9 +18,11 @@ use fastrlap_core::messages::{
 use fastrlap_sim::DriverKind;
 use std::ffi::OsString;
 
+pub mod car;
 pub mod sim_vehicle;
 pub mod vehicle;
 
+pub use car::CarVehicle;
 pub use sim_vehicle::SimVehicle;
 use vehicle::{Input, Vehicle};
 
@@ -42,9 +44,9 @@ pub struct SensorsArgs {
     /// Car name: its [cars.NAME] table in the config, and its topics fastrlap/NAME/...
     #[arg(long, default_value = "sim")]
     pub car: String,
-    /// Track file for the simulator backend.
+    /// Track file (the simulator backend; a real car drives where it is).
     #[arg(long)]
-    pub track: PathBuf,
+    pub track: Option<PathBuf>,
     /// Seed of the simulator's sensor noise.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -81,7 +83,7 @@ impl ServiceArgs for SensorsArgs {
         CommandLine::new()
             .path_opt("config", self.config.as_deref())
             .value("car", &self.car)
-            .path("track", &self.track)
+            .path_opt("track", self.track.as_deref())
             .value("seed", self.seed)
             .flag("lockstep", self.lockstep)
             .value_opt(
@@ -110,7 +112,8 @@ pub enum Pacing {
 #[derive(Debug, Clone)]
 pub struct Options {
     pub car: String,
-    pub track: PathBuf,
+    /// The simulator's track.
+    pub track: Option<PathBuf>,
     pub seed: u64,
     pub pacing: Pacing,
     /// Drive with a scripted driver through the command topic.
@@ -150,13 +153,31 @@ fn ns(seconds: f64) -> u64 {
 /// The vehicle of `car`'s backend: the one place that knows which it is.
 fn vehicle(config: &Config, car: &CarConfig, options: &Options) -> Result<Box<dyn Vehicle>> {
     Ok(match car.backend {
-        Backend::Sim => Box::new(SimVehicle::new(
-            config,
-            car,
-            &options.track,
-            options.seed,
-            options.driver,
-        )?),
+        Backend::Sim => {
+            let track = options
+                .track
+                .as_deref()
+                .with_context(|| format!("car {:?} is simulated: give its --track", options.car))?;
+            Box::new(SimVehicle::new(
+                config,
+                car,
+                track,
+                options.seed,
+                options.driver,
+            )?)
+        }
+        Backend::Car => {
+            let realtime =
+                matches!(options.pacing, Pacing::Realtime { time_scale } if time_scale == 1.0);
+            if !realtime || options.driver.is_some() || options.laps.is_some() {
+                bail!(
+                    "car {:?} is a real car: it runs on the clock at real time, with no scripted \
+                     driver and no --laps (those are the simulator's)",
+                    options.car
+                );
+            }
+            Box::new(CarVehicle::new(&options.car, car)?)
+        }
     })
 }
 
@@ -187,6 +208,8 @@ struct Service<'a> {
     applied: Option<Applied>,
     braking: bool,
     unknown_mode_warned: bool,
+    /// The device fault being reported, if any.
+    fault: Option<String>,
     summary: Summary,
 }
 
@@ -200,7 +223,6 @@ impl Service<'_> {
     /// its state.
     fn publish_observation(&mut self) -> Result<Stamp> {
         let vehicle = &mut self.vehicle;
-        let t_ns = ns(vehicle.time_s());
         let stamp = self.ports.frames.next_stamp();
         let state = vehicle.state(stamp);
         self.ports.states.publish(|s, _| *s = state)?;
@@ -211,8 +233,7 @@ impl Service<'_> {
             debug_assert_eq!(own.seq, stamp.seq);
             f.width = FRAME_SIZE as u32;
             f.height = FRAME_SIZE as u32;
-            f.sensor_time_ns = t_ns;
-            vehicle.capture(&mut f.rgb);
+            f.sensor_time_ns = vehicle.capture(&mut f.rgb);
             f.stamp = stamp;
         })?;
         if self.recent.len() == ANSWERABLE_FRAMES {
@@ -271,6 +292,28 @@ impl Service<'_> {
             answered |= c.answers.seq == waiting_for;
         }
         Ok(answered)
+    }
+
+    /// Whether a device is failing now; reports each fault and each recovery once. A
+    /// command from before a fault is not resumed after it.
+    fn device_fault(&mut self) -> Result<bool> {
+        let fault = self.vehicle.fault();
+        if fault != self.fault {
+            let n = self.vehicle.faults() as i64;
+            match &fault {
+                Some(what) => {
+                    tracing::warn!("device fault: {what}: braking until it is back");
+                    self.telemetry(TelemetryKind::DeviceFault, n, 0.0, what)?;
+                    self.applied = None;
+                }
+                None => {
+                    tracing::info!("devices back: driving on fresh commands");
+                    self.telemetry(TelemetryKind::DeviceRecovered, n, 0.0, "devices back")?;
+                }
+            }
+            self.fault = fault;
+        }
+        Ok(self.fault.is_some())
     }
 
     /// The input for the next step: the applied command, or the brakes if it is stale.
@@ -434,7 +477,7 @@ pub fn run(bus: &Bus, config: &Config, options: Options) -> Result<Summary> {
         .map_err(|e| anyhow::anyhow!("cannot wait on commands: {e:?}"))?;
     tracing::info!(
         car = %options.car,
-        track = %options.track.display(),
+        track = ?options.track,
         rate_hz = config.sensors.rate_hz,
         command_timeout_ms = config.sensors.command_timeout_ms,
         pacing = ?options.pacing,
@@ -453,6 +496,7 @@ pub fn run(bus: &Bus, config: &Config, options: Options) -> Result<Summary> {
         applied: None,
         braking: true,
         unknown_mode_warned: false,
+        fault: None,
         summary: Summary::default(),
     };
 
@@ -462,6 +506,8 @@ pub fn run(bus: &Bus, config: &Config, options: Options) -> Result<Summary> {
         Pacing::Lockstep => None,
     };
     let start = Instant::now();
+    // --duration counts from here: a car's clock does not start at zero.
+    let started_s = service.vehicle.time_s();
     let mut last_report = (Instant::now(), 0u64);
     let mut stamp = service.publish_observation()?;
     loop {
@@ -479,7 +525,11 @@ pub fn run(bus: &Bus, config: &Config, options: Options) -> Result<Summary> {
             tracing::info!("termination requested");
             break;
         }
-        let input = service.input();
+        let input = if service.device_fault()? {
+            Input::Brake
+        } else {
+            service.input()
+        };
         let happened = service.vehicle.step(input);
         if let Some(lap) = happened.lap_s {
             let n = service.vehicle.laps().len();
@@ -501,12 +551,12 @@ pub fn run(bus: &Bus, config: &Config, options: Options) -> Result<Summary> {
         let time_done = service
             .options
             .duration_s
-            .is_some_and(|d| vehicle.time_s() >= d - 1e-9);
+            .is_some_and(|d| vehicle.time_s() - started_s >= d - 1e-9);
         if last_report.0.elapsed() >= REPORT_EVERY {
             let frames = service.summary.frames - last_report.1;
             tracing::info!(
                 frames_per_s = frames as f64 / last_report.0.elapsed().as_secs_f64(),
-                sim_time_s = vehicle.time_s(),
+                vehicle_time_s = vehicle.time_s(),
                 commands = service.summary.commands,
                 braking = service.braking,
                 "sensors running"
@@ -514,7 +564,7 @@ pub fn run(bus: &Bus, config: &Config, options: Options) -> Result<Summary> {
             last_report = (Instant::now(), service.summary.frames);
         }
         if laps_done || time_done {
-            tracing::info!(sim_time_s = vehicle.time_s(), "run complete");
+            tracing::info!(vehicle_time_s = vehicle.time_s(), "run complete");
             break;
         }
     }
@@ -542,7 +592,7 @@ mod tests {
         let all = SensorsArgs {
             config: Some(PathBuf::from("/etc/fastrlap/fastrlap.toml")),
             car: "car-1".into(),
-            track: PathBuf::from("tracks/indoor c.toml"),
+            track: Some(PathBuf::from("tracks/indoor c.toml")),
             seed: 7,
             lockstep: false,
             time_scale: 2.5,
@@ -553,6 +603,7 @@ mod tests {
         };
         let few = SensorsArgs {
             config: None,
+            track: None,
             lockstep: true,
             time_scale: 1.0,
             driver: None,

@@ -80,8 +80,9 @@ impl Vehicle for SimVehicle {
         })
     }
 
-    fn capture(&mut self, rgb: &mut [u8]) {
+    fn capture(&mut self, rgb: &mut [u8]) -> u64 {
         self.sim.render(rgb);
+        ns(self.sim.time())
     }
 
     fn scripted(&mut self) -> Option<(f64, f64)> {

@@ -32,8 +32,9 @@ pub trait Vehicle {
     fn state(&self, stamp: Stamp) -> VehicleState;
     /// Ground truth now, under `stamp`, where there is any (the simulator).
     fn truth(&self, stamp: Stamp) -> Option<SimTruth>;
-    /// Captures the camera frame now: 128x128 RGB, row-major.
-    fn capture(&mut self, rgb: &mut [u8]);
+    /// Writes the newest camera frame (128x128 RGB, row-major); returns when it was
+    /// captured on the vehicle's clock, ns.
+    fn capture(&mut self, rgb: &mut [u8]) -> u64;
     /// What a scripted driver on board would do now (speed m/s, steering rad), if one
     /// drives: its commands go out on the command topic like anyone else's.
     fn scripted(&mut self) -> Option<(f64, f64)>;
@@ -43,4 +44,12 @@ pub trait Vehicle {
     fn laps(&self) -> &[f64];
     /// Collisions so far (ground truth; 0 where unknown).
     fn collisions(&self) -> u32;
+    /// What is failing now, if anything: the service brakes while it lasts.
+    fn fault(&self) -> Option<String> {
+        None
+    }
+    /// Device faults so far.
+    fn faults(&self) -> u64 {
+        0
+    }
 }

@@ -1,0 +1,314 @@
+//! Bringing up a real car: `fastrlap car probe` opens each configured device and says what
+//! answered; `fastrlap car drive` spins the wheels (off the ground) through the same driver
+//! the car backend uses, to check and calibrate the speed and steering mapping.
+
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result, bail};
+use clap::{Args, Subcommand};
+use fastrlap_core::config::{Config, ImuSource};
+use fastrlap_sensors::car::vesc_settings;
+use fastrlap_vesc::{Setpoint, Vesc};
+use nix::sys::signal::{SigSet, Signal};
+use nix::sys::signalfd::{SfdFlags, SignalFd};
+use serde::Serialize;
+
+/// How long a device has to answer before it counts as missing.
+const ANSWER_WITHIN: Duration = Duration::from_secs(3);
+/// How long rates are measured over.
+const MEASURE_FOR: Duration = Duration::from_secs(1);
+
+#[derive(Subcommand)]
+pub enum CarCommand {
+    /// Open each configured device and report what it found: firmware, rates, errors per
+    /// device. The VESC is held braked meanwhile. Exit 1 if a device did not answer.
+    Probe(ProbeArgs),
+    /// The wheels-off-the-ground test: command a speed and steering angle through the VESC
+    /// driver at the control rate, print the wheel speed read back each second, then brake.
+    Drive(DriveArgs),
+}
+
+#[derive(Args)]
+pub struct CarArgs {
+    /// Configuration file [default: $FASTRLAP_CONFIG or config/fastrlap.toml].
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// The car: its [cars.NAME] table.
+    #[arg(long, default_value = "car")]
+    car: String,
+}
+
+#[derive(Args)]
+pub struct ProbeArgs {
+    #[command(flatten)]
+    car: CarArgs,
+    /// Print JSON (keys vesc.fw_version, vesc.hw_name, vesc.values_hz, imu.rate_hz, ...).
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Args)]
+pub struct DriveArgs {
+    #[command(flatten)]
+    car: CarArgs,
+    /// Wheel speed, m/s (negative reverses); at most the car's max_speed.
+    #[arg(long, allow_negative_numbers = true)]
+    speed: f64,
+    /// Steering angle, rad (positive left); at most the car's max_steering.
+    #[arg(long, allow_negative_numbers = true, default_value_t = 0.0)]
+    steer: f64,
+    /// How long to drive, s (at most 60).
+    #[arg(long)]
+    seconds: f64,
+}
+
+pub fn run(command: CarCommand) -> Result<()> {
+    match command {
+        CarCommand::Probe(args) => probe(args),
+        CarCommand::Drive(args) => drive(args),
+    }
+}
+
+#[derive(Serialize)]
+struct VescReport {
+    port: PathBuf,
+    ok: bool,
+    fw_version: Option<String>,
+    hw_name: Option<String>,
+    values_hz: Option<f64>,
+    battery_v: Option<f64>,
+    error: Option<String>,
+}
+
+#[derive(Serialize)]
+struct ImuReport {
+    source: &'static str,
+    ok: bool,
+    rate_hz: Option<f64>,
+    error: Option<String>,
+}
+
+#[derive(Serialize)]
+struct ProbeReport {
+    car: String,
+    vesc: VescReport,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    imu: Option<ImuReport>,
+}
+
+fn load(args: &CarArgs) -> Result<(Config, fastrlap_core::config::CarConfig)> {
+    let config = Config::load(args.config.as_deref())?;
+    let car = config.car(&args.car)?.clone();
+    Ok((config, car))
+}
+
+fn probe(args: ProbeArgs) -> Result<()> {
+    let (_, car) = load(&args.car)?;
+    let settings = vesc_settings(&args.car.car, &car)?;
+    let imu_source = car.imu.clone().unwrap_or_default().source;
+    let vesc = Vesc::start(settings.clone())?;
+    let mut report = ProbeReport {
+        car: args.car.car.clone(),
+        vesc: VescReport {
+            port: settings.port.clone(),
+            ok: false,
+            fw_version: None,
+            hw_name: None,
+            values_hz: None,
+            battery_v: None,
+            error: None,
+        },
+        imu: None,
+    };
+    if vesc.wait_connected(ANSWER_WITHIN) {
+        let before = vesc.status();
+        let started = Instant::now();
+        std::thread::sleep(MEASURE_FOR);
+        let after = vesc.status();
+        let seconds = started.elapsed().as_secs_f64();
+        let rate = |a: u64, b: u64| (b - a) as f64 / seconds;
+        let fw = after.fw.clone();
+        report.vesc.ok = after.connected;
+        report.vesc.fw_version = fw.as_ref().map(|f| f.to_string());
+        report.vesc.hw_name = fw.map(|f| f.hw_name);
+        report.vesc.values_hz = Some(rate(before.values_received, after.values_received));
+        report.vesc.battery_v = after.values.map(|(v, _)| v.v_in);
+        if !after.connected {
+            report.vesc.error = after.last_fault.clone();
+        }
+        if imu_source == ImuSource::Vesc {
+            let hz = rate(before.imu_received, after.imu_received);
+            let error = if !after.connected {
+                Some("the VESC went away while measuring".to_string())
+            } else if hz == 0.0 {
+                Some("the VESC answered no COMM_GET_IMU_DATA (no IMU fitted?)".to_string())
+            } else {
+                None
+            };
+            report.imu = Some(ImuReport {
+                source: "vesc",
+                ok: error.is_none(),
+                rate_hz: Some(hz),
+                error,
+            });
+        }
+    } else {
+        let status = vesc.status();
+        report.vesc.error = Some(
+            status
+                .last_fault
+                .unwrap_or_else(|| format!("no answer within {ANSWER_WITHIN:?}")),
+        );
+        if imu_source == ImuSource::Vesc {
+            report.imu = Some(ImuReport {
+                source: "vesc",
+                ok: false,
+                rate_hz: None,
+                error: Some("the VESC did not answer".into()),
+            });
+        }
+    }
+    drop(vesc);
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        print_probe(&report);
+    }
+    let all_ok = report.vesc.ok && report.imu.as_ref().is_none_or(|i| i.ok);
+    if !all_ok {
+        bail!("car {:?}: a device did not answer (see above)", report.car);
+    }
+    Ok(())
+}
+
+fn print_probe(r: &ProbeReport) {
+    println!("car {:?}", r.car);
+    let v = &r.vesc;
+    match &v.error {
+        None => println!(
+            "  vesc  {}: firmware {}, hardware {:?}, values at {:.1} Hz, battery {:.1} V",
+            v.port.display(),
+            v.fw_version.as_deref().unwrap_or("?"),
+            v.hw_name.as_deref().unwrap_or("?"),
+            v.values_hz.unwrap_or(0.0),
+            v.battery_v.unwrap_or(0.0)
+        ),
+        Some(e) => println!("  vesc  {}: FAILED: {e}", v.port.display()),
+    }
+    if let Some(i) = &r.imu {
+        match &i.error {
+            None => println!("  imu   {}: {:.1} Hz", i.source, i.rate_hz.unwrap_or(0.0)),
+            Some(e) => println!("  imu   {}: FAILED: {e}", i.source),
+        }
+    }
+}
+
+/// SIGINT and SIGTERM as a readable file, so Ctrl-C brakes the car instead of killing the
+/// process mid-command. Must be made before any thread starts (they inherit the mask).
+fn termination_signals() -> Result<SignalFd> {
+    let mut set = SigSet::empty();
+    set.add(Signal::SIGINT);
+    set.add(Signal::SIGTERM);
+    set.thread_block().context("cannot block SIGINT/SIGTERM")?;
+    Ok(SignalFd::with_flags(&set, SfdFlags::SFD_NONBLOCK)?)
+}
+
+fn drive(args: DriveArgs) -> Result<()> {
+    let (config, car) = load(&args.car)?;
+    let name = &args.car.car;
+    if !(args.seconds > 0.0 && args.seconds <= 60.0) {
+        bail!("--seconds must be in (0, 60], got {}", args.seconds);
+    }
+    let max_speed = f64::from(car.max_speed);
+    if !args.speed.is_finite() || args.speed.abs() > max_speed {
+        bail!(
+            "--speed {} is beyond the car's max_speed ({max_speed} m/s in [cars.{name}])",
+            args.speed
+        );
+    }
+    let max_steering = f64::from(car.max_steering);
+    if !args.steer.is_finite() || args.steer.abs() > max_steering {
+        bail!(
+            "--steer {} is beyond the car's max_steering ({max_steering} rad in [cars.{name}])",
+            args.steer
+        );
+    }
+    let signals = termination_signals()?;
+    let settings = vesc_settings(name, &car)?;
+    let vesc = Vesc::start(settings.clone())?;
+    if !vesc.wait_connected(ANSWER_WITHIN) {
+        let fault = vesc.status().last_fault;
+        bail!(
+            "the VESC on {} did not answer within {ANSWER_WITHIN:?}{}",
+            settings.port.display(),
+            fault.map(|f| format!(": {f}")).unwrap_or_default()
+        );
+    }
+    let fw = vesc.status().fw.map(|f| f.to_string()).unwrap_or_default();
+    println!(
+        "VESC on {} (firmware {fw}): {:.2} m/s = {} ERPM, steering {:.3} rad = servo {:.3}, for {:.1} s; Ctrl-C brakes",
+        settings.port.display(),
+        args.speed,
+        settings.erpm(args.speed),
+        args.steer,
+        settings.servo(args.steer),
+        args.seconds
+    );
+    let period = Duration::from_secs_f64(1.0 / config.sensors.rate_hz);
+    let setpoint = Setpoint::Drive {
+        speed: args.speed,
+        steering: args.steer,
+    };
+    let start = Instant::now();
+    let mut next_print = 1.0;
+    let mut stopped_by_signal = false;
+    let mut lost = false;
+    while start.elapsed().as_secs_f64() < args.seconds {
+        if signals.read_signal()?.is_some() {
+            stopped_by_signal = true;
+            break;
+        }
+        vesc.set(setpoint);
+        std::thread::sleep(period);
+        let t = start.elapsed().as_secs_f64();
+        let status = vesc.status();
+        if !status.connected && !lost {
+            println!(
+                "{t:.1} s: VESC lost ({}); the driver reconnects and brakes until commanded again",
+                status.last_fault.as_deref().unwrap_or("no answer")
+            );
+        }
+        lost = !status.connected;
+        if t >= next_print {
+            print_wheel(t, &vesc, &settings);
+            next_print += 1.0;
+        }
+    }
+    vesc.set(Setpoint::Brake);
+    let braking = Instant::now();
+    while braking.elapsed() < Duration::from_millis(500) {
+        vesc.set(Setpoint::Brake);
+        std::thread::sleep(period);
+    }
+    print_wheel(start.elapsed().as_secs_f64(), &vesc, &settings);
+    drop(vesc);
+    if stopped_by_signal {
+        println!("stopped by a signal: braked");
+    } else {
+        println!("done: braked");
+    }
+    Ok(())
+}
+
+fn print_wheel(t: f64, vesc: &Vesc, settings: &fastrlap_vesc::VescSettings) {
+    match vesc.status().values {
+        Some((v, at)) if at.elapsed() < Duration::from_millis(500) => println!(
+            "{t:.1} s: wheel {:+.2} m/s ({:+.0} ERPM), battery {:.1} V",
+            settings.speed(v.erpm),
+            v.erpm,
+            v.v_in
+        ),
+        _ => println!("{t:.1} s: no wheel speed from the VESC"),
+    }
+}

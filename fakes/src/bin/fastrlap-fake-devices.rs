@@ -1,0 +1,119 @@
+//! Plays a car's devices on pseudo-terminals, to rehearse `fastrlap car probe` and `fastrlap
+//! car drive` (or the sensors service) without hardware.
+
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+use anyhow::Result;
+use clap::{Parser, Subcommand};
+use fastrlap_fakes::{FakeVesc, Trouble};
+use fastrlap_vesc::FwVersion;
+
+#[derive(Parser)]
+#[command(
+    name = "fastrlap-fake-devices",
+    version,
+    about = "Fake car devices on pseudo-terminals, speaking each device's real protocol",
+    long_about = "Fake car devices on pseudo-terminals, speaking each device's real protocol. \
+        Each fake appears at a path (a symlink to its pseudo-terminal) that a config's port \
+        names, logs what it receives once a second, and runs until Ctrl-C."
+)]
+struct Cli {
+    #[command(subcommand)]
+    device: Device,
+}
+
+#[derive(Subcommand)]
+enum Device {
+    /// A VESC (firmware 6.02, hardware "60"): SET_RPM, SET_SERVO_POS, SET_CURRENT_BRAKE,
+    /// ALIVE, GET_VALUES_SELECTIVE, GET_IMU_DATA, FW_VERSION.
+    Vesc {
+        /// Where the device appears.
+        #[arg(long, default_value = "/tmp/fastrlap-fake-vesc")]
+        link: PathBuf,
+        /// Electrical RPM per m/s of the modelled car (for its accelerometer).
+        #[arg(long, default_value_t = 4200.0)]
+        erpm_per_mps: f64,
+        /// After this many seconds, answer only garbage ...
+        #[arg(long, requires = "garbage_for")]
+        garbage_at: Option<f64>,
+        /// ... for this many seconds.
+        #[arg(long, requires = "garbage_at")]
+        garbage_for: Option<f64>,
+        /// After this many seconds, vanish (as if unplugged) ...
+        #[arg(long, requires = "vanish_for")]
+        vanish_at: Option<f64>,
+        /// ... for this many seconds.
+        #[arg(long, requires = "vanish_at")]
+        vanish_for: Option<f64>,
+    },
+}
+
+fn main() -> Result<()> {
+    tracing_subscriber::fmt()
+        .with_writer(std::io::stderr)
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+        )
+        .init();
+    let Device::Vesc {
+        link,
+        erpm_per_mps,
+        garbage_at,
+        garbage_for,
+        vanish_at,
+        vanish_for,
+    } = Cli::parse().device;
+    let fw = FwVersion {
+        major: 6,
+        minor: 2,
+        hw_name: "60".into(),
+    };
+    let fake = FakeVesc::start(&link, fw, erpm_per_mps)?;
+    let target = std::fs::read_link(&link)?;
+    println!(
+        "fake VESC on {} (-> {}); Ctrl-C to stop",
+        link.display(),
+        target.display()
+    );
+    let mut troubles: Vec<(f64, Trouble)> = Vec::new();
+    if let (Some(at), Some(d)) = (garbage_at, garbage_for) {
+        troubles.push((at, Trouble::Garbage(Duration::from_secs_f64(d))));
+    }
+    if let (Some(at), Some(d)) = (vanish_at, vanish_for) {
+        troubles.push((at, Trouble::Vanish(Duration::from_secs_f64(d))));
+    }
+    let start = Instant::now();
+    let mut last = fake.log();
+    let mut next_report = 1.0;
+    loop {
+        std::thread::sleep(Duration::from_millis(20));
+        let t = start.elapsed().as_secs_f64();
+        troubles.retain(|&(at, trouble)| {
+            if t >= at {
+                println!("{t:.1} s: {trouble:?}");
+                fake.make(trouble);
+                false
+            } else {
+                true
+            }
+        });
+        if t < next_report {
+            continue;
+        }
+        next_report += 1.0;
+        let log = fake.log();
+        println!(
+            "{t:.0} s: {} SET_RPM (last {:?}), {} SET_SERVO_POS (last {:?}), {} brake, {} GET_VALUES, {} GET_IMU_DATA in the last second; erpm {:.0}",
+            log.set_rpm - last.set_rpm,
+            log.last_rpm,
+            log.set_servo - last.set_servo,
+            log.last_servo,
+            log.set_brake - last.set_brake,
+            log.get_values - last.get_values,
+            log.get_imu - last.get_imu,
+            log.erpm
+        );
+        last = log;
+    }
+}

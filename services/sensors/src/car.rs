@@ -1,0 +1,242 @@
+//! The real car behind the vehicle interface: the VESC (motor, servo, wheel speed, IMU),
+//! the camera, and the pose estimate, as `[cars.NAME]` describes them. The bring-up tools
+//! (`fastrlap car probe`, `fastrlap car drive`) open the same drivers through this module.
+
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result, bail};
+use fastrlap_camera::{Converter, Crop, Format, Replay};
+use fastrlap_core::clock::monotonic_ns;
+use fastrlap_core::config::{CameraConfig, CameraFormat, CarConfig, ImuSource, PoseSource};
+use fastrlap_core::messages::{SimTruth, Stamp, VehicleState};
+use fastrlap_pose::Odometry;
+use fastrlap_vesc::{Setpoint, Vesc, VescSettings};
+
+use crate::vehicle::{Happened, Input, Vehicle};
+
+/// Wheel speeds older than this are not trusted.
+const WHEEL_SPEED_MAX_AGE: Duration = Duration::from_millis(250);
+/// How often a failing camera is logged.
+const CAMERA_REPORT_EVERY: Duration = Duration::from_secs(5);
+
+/// The VESC driver settings of car `name`, from its `[cars.NAME.vesc]` and `[cars.NAME.imu]`.
+pub fn vesc_settings(name: &str, car: &CarConfig) -> Result<VescSettings> {
+    let Some(v) = &car.vesc else {
+        bail!(
+            "car {name:?} has no [cars.{name}.vesc] table: add one with at least port = \"/dev/ttyACM0\""
+        );
+    };
+    let imu = car.imu.clone().unwrap_or_default();
+    Ok(VescSettings {
+        port: v.port.clone(),
+        baud: v.baud,
+        erpm_per_mps: v.erpm_per_mps,
+        servo_center: v.servo_center,
+        servo_per_rad: v.servo_per_rad,
+        brake_current_a: v.brake_current,
+        timeout: Duration::from_millis(v.timeout_ms),
+        poll_hz: v.poll_hz,
+        imu: imu.source == ImuSource::Vesc,
+    })
+}
+
+/// Where frames come from.
+enum Camera {
+    /// Recorded buffers played at the camera's rate.
+    Replay(Replay),
+}
+
+fn open_camera(name: &str, c: &CameraConfig) -> Result<(Camera, Converter)> {
+    let (w, h) = (c.width as usize, c.height as usize);
+    let format = match c.format {
+        CameraFormat::Mjpeg => Format::Mjpeg,
+        CameraFormat::Yuyv => Format::Yuyv,
+    };
+    let crop = match c.crop {
+        Some([x, y, cw, ch]) => Crop {
+            x: x as usize,
+            y: y as usize,
+            width: cw as usize,
+            height: ch as usize,
+        },
+        None => Crop::centered_square(w, h),
+    };
+    let converter =
+        Converter::new(format, w, h, crop).with_context(|| format!("[cars.{name}.camera]"))?;
+    let kind = std::fs::metadata(&c.device)
+        .with_context(|| format!("[cars.{name}.camera] device {}", c.device.display()))?;
+    let camera = if kind.is_file() {
+        let replay = Replay::open(&c.device, format, w, h, c.fps)?;
+        tracing::info!(
+            device = %c.device.display(),
+            buffers = replay.len(),
+            "camera: replaying recorded buffers"
+        );
+        Camera::Replay(replay)
+    } else {
+        bail!(
+            "[cars.{name}.camera] device {}: V4L2 capture is not in this version; \
+             give a file of recorded {:?} buffers to replay instead",
+            c.device.display(),
+            c.format
+        );
+    };
+    Ok((camera, converter))
+}
+
+/// What the car senses, as of the last step.
+#[derive(Debug, Clone, Copy, Default)]
+struct Sensed {
+    accel: [f64; 3],
+    accel_peak_horizontal: f64,
+    gyro: [f64; 3],
+    wheel_speed: f64,
+}
+
+/// The real car.
+pub struct CarVehicle {
+    vesc: Vesc,
+    camera: Camera,
+    converter: Converter,
+    odometry: Odometry,
+    sensed: Sensed,
+    last_step: Instant,
+    camera_failing: Option<(Instant, u64)>,
+}
+
+impl CarVehicle {
+    /// Opens the devices of car `name`; refuses a car without a camera or a pose source.
+    pub fn new(name: &str, car: &CarConfig) -> Result<CarVehicle> {
+        let (Some(camera), Some(pose)) = (&car.camera, &car.pose) else {
+            let missing: Vec<String> = [
+                (car.camera.is_none(), "camera"),
+                (car.pose.is_none(), "pose"),
+            ]
+            .into_iter()
+            .filter(|(absent, _)| *absent)
+            .map(|(_, table)| format!("[cars.{name}.{table}]"))
+            .collect();
+            bail!(
+                "car {name:?} cannot drive without {}: see the car example in config/fastrlap.toml",
+                missing.join(" and ")
+            );
+        };
+        match pose.source {
+            PoseSource::Odometry => {}
+        }
+        let settings = vesc_settings(name, car)?;
+        if !settings.imu {
+            bail!("car {name:?}: the pose needs an IMU: set [cars.{name}.imu] source = \"vesc\"");
+        }
+        let (camera, converter) = open_camera(name, camera)?;
+        let vesc = Vesc::start(settings)?;
+        Ok(CarVehicle {
+            vesc,
+            camera,
+            converter,
+            odometry: Odometry::new(),
+            sensed: Sensed::default(),
+            last_step: Instant::now(),
+            camera_failing: None,
+        })
+    }
+}
+
+impl Vehicle for CarVehicle {
+    fn backend(&self) -> &'static str {
+        "car"
+    }
+
+    fn time_s(&self) -> f64 {
+        monotonic_ns() as f64 * 1e-9
+    }
+
+    fn state(&self, stamp: Stamp) -> VehicleState {
+        let s = &self.sensed;
+        let f = |v: [f64; 3]| v.map(|x| x as f32);
+        let [x, y, yaw] = self.odometry.pose();
+        VehicleState {
+            stamp,
+            sensor_time_ns: monotonic_ns(),
+            accel: f(s.accel),
+            accel_peak_horizontal: s.accel_peak_horizontal as f32,
+            gyro: f(s.gyro),
+            velocity: [s.wheel_speed as f32, 0.0, 0.0],
+            pose: [x as f32, y as f32, yaw as f32],
+            wheel_speed: s.wheel_speed as f32,
+        }
+    }
+
+    fn truth(&self, _stamp: Stamp) -> Option<SimTruth> {
+        None
+    }
+
+    fn capture(&mut self, rgb: &mut [u8]) -> u64 {
+        let Camera::Replay(replay) = &self.camera;
+        let (buffer, at) = replay.newest();
+        let captured_ns = monotonic_ns().saturating_sub(at.elapsed().as_nanos() as u64);
+        match self.converter.frame(buffer, rgb) {
+            Ok(()) => {
+                if let Some((_, n)) = self.camera_failing.take() {
+                    tracing::info!("camera frames readable again after {n} bad ones");
+                }
+            }
+            Err(e) => {
+                rgb.fill(0);
+                let (since, n) = self.camera_failing.get_or_insert((Instant::now(), 0));
+                *n += 1;
+                if *n == 1 || since.elapsed() >= CAMERA_REPORT_EVERY {
+                    tracing::warn!("camera: {e} ({n} bad frames so far, sent black)");
+                    *since = Instant::now();
+                }
+            }
+        }
+        captured_ns
+    }
+
+    fn scripted(&mut self) -> Option<(f64, f64)> {
+        None
+    }
+
+    fn step(&mut self, input: Input) -> Happened {
+        self.vesc.set(match input {
+            Input::Drive { speed, steering } => Setpoint::Drive { speed, steering },
+            Input::Brake => Setpoint::Brake,
+        });
+        let dt = self.last_step.elapsed().as_secs_f64();
+        self.last_step = Instant::now();
+        let imu = self.vesc.take_imu();
+        let wheel_speed = self.vesc.wheel_speed(WHEEL_SPEED_MAX_AGE).unwrap_or(0.0);
+        self.sensed = Sensed {
+            accel: imu.accel,
+            accel_peak_horizontal: imu.peak_horizontal,
+            gyro: imu.gyro,
+            wheel_speed,
+        };
+        self.odometry.step(wheel_speed, imu.gyro[2], dt);
+        Happened::default()
+    }
+
+    fn laps(&self) -> &[f64] {
+        &[]
+    }
+
+    fn collisions(&self) -> u32 {
+        0
+    }
+
+    fn fault(&self) -> Option<String> {
+        let status = self.vesc.status();
+        (!status.connected).then(|| {
+            format!(
+                "VESC on {}: {}",
+                self.vesc.settings().port.display(),
+                status.last_fault.as_deref().unwrap_or("connecting")
+            )
+        })
+    }
+
+    fn faults(&self) -> u64 {
+        self.vesc.status().faults
+    }
+}

@@ -1,0 +1,353 @@
+//! The sensors service on backend "car", as a process: the fake VESC on a pseudo-terminal
+//! speaks the VESC protocol, the camera replays MJPEG buffers made from the simulator's
+//! renders. Frames and state go onto the bus at the control rate, commands reach the VESC
+//! with the configured mapping, silence brakes, and a failing VESC stops the car until it
+//! is back.
+
+use std::path::Path;
+use std::process::{Child, Command as Process, Stdio};
+use std::time::{Duration, Instant};
+
+use fastrlap_core::bus::{Bus, BusPublisher, BusSubscriber, wait};
+use fastrlap_core::launch::ServiceArgs;
+use fastrlap_core::messages::{
+    CameraFrame, Command, DriveMode, Stamp, StepRecord, TelemetryEvent, TelemetryKind, VehicleState,
+};
+use fastrlap_e2e::{TestCar, bin, root, stop, wait_for_consumers};
+use fastrlap_fakes::{FakeVesc, FakeVescLog, Trouble};
+use fastrlap_sensors::SensorsArgs;
+use fastrlap_sim::camera::Camera;
+use fastrlap_sim::world::{QueryScratch, World};
+use fastrlap_sim::{CameraParams, FRAME_BYTES, FRAME_SIZE, Track};
+use fastrlap_vesc::FwVersion;
+
+const PATIENCE: Duration = Duration::from_secs(30);
+/// The recorded camera's size: the simulator's renders, doubled.
+const CAMERA: usize = 2 * FRAME_SIZE;
+
+/// Ten MJPEG buffers of the simulator's camera driving out of the start of outdoor-d.
+fn record_camera(path: &Path) {
+    let track = Track::load(root().join("tracks/outdoor-d.toml")).unwrap();
+    let start = track.start;
+    let world = World::new(track);
+    let camera = Camera::new(&world, CameraParams::default());
+    let mut bytes = Vec::new();
+    let mut frame = vec![0u8; FRAME_BYTES];
+    for k in 0..10 {
+        let d = 0.2 * k as f64;
+        let pose = [
+            start[0] + d * start[2].cos(),
+            start[1] + d * start[2].sin(),
+            start[2],
+        ];
+        camera.render(&world, pose, k, &mut QueryScratch::default(), &mut frame);
+        let mut big = vec![0u8; CAMERA * CAMERA * 3];
+        for y in 0..CAMERA {
+            for x in 0..CAMERA {
+                let src = ((y / 2) * FRAME_SIZE + x / 2) * 3;
+                big[(y * CAMERA + x) * 3..][..3].copy_from_slice(&frame[src..src + 3]);
+            }
+        }
+        jpeg_encoder::Encoder::new(&mut bytes, 90)
+            .encode(
+                &big,
+                CAMERA as u16,
+                CAMERA as u16,
+                jpeg_encoder::ColorType::Rgb,
+            )
+            .unwrap();
+    }
+    std::fs::write(path, bytes).unwrap();
+}
+
+/// A real car's config on the fakes, for a [`TestCar`] (which gives it a name of its own).
+struct RealCar {
+    car: TestCar,
+    fake: FakeVesc,
+}
+
+impl RealCar {
+    fn new(tag: &str) -> RealCar {
+        let car = TestCar::new(tag);
+        let name = &car.name;
+        let fw = FwVersion {
+            major: 6,
+            minor: 2,
+            hw_name: "60".into(),
+        };
+        let fake = FakeVesc::start(&car.path("ttyVESC"), fw, 4200.0).unwrap();
+        let frames = car.path("camera.mjpeg");
+        record_camera(&frames);
+        let r = root();
+        std::fs::write(
+            &car.config,
+            format!(
+                "[cars.{name}]\nbackend = \"car\"\n\
+                 [cars.{name}.vesc]\nport = {:?}\n\
+                 [cars.{name}.imu]\nsource = \"vesc\"\n\
+                 [cars.{name}.camera]\ndevice = {:?}\nwidth = {CAMERA}\nheight = {CAMERA}\nfps = 30.0\n\
+                 [cars.{name}.pose]\nsource = \"odometry\"\n\
+                 [sensors]\ncommand_timeout_ms = 300\n\
+                 [onnxruntime]\nlibrary = {:?}\n\
+                 [encoder]\nmodel = {:?}\n",
+                fake.path(),
+                frames,
+                r.join(".ort/libonnxruntime.so.1.31.1"),
+                r.join("models/encoder.onnx"),
+            ),
+        )
+        .unwrap();
+        RealCar { car, fake }
+    }
+
+    fn sensors(&self) -> Child {
+        let args = SensorsArgs {
+            track: None,
+            ..self.car.sensors("")
+        };
+        Process::new(bin(SensorsArgs::BINARY))
+            .args(args.to_args())
+            .env("RUST_LOG", "info")
+            .stdin(Stdio::null())
+            .spawn()
+            .unwrap()
+    }
+}
+
+/// A driver on the bus: answers every new frame with a command, or stays silent.
+struct Driver {
+    bus: Bus,
+    frames: BusSubscriber<CameraFrame>,
+    states: BusSubscriber<VehicleState>,
+    telemetry: BusSubscriber<TelemetryEvent>,
+    commands: BusPublisher<Command>,
+    seen_frames: Vec<(Stamp, u64)>,
+    seen_states: Vec<VehicleState>,
+    events: Vec<TelemetryEvent>,
+}
+
+impl Driver {
+    fn new(name: &str) -> Driver {
+        let bus = Bus::open(name, "test-driver").unwrap();
+        Driver {
+            frames: bus.subscriber().unwrap(),
+            states: bus.subscriber().unwrap(),
+            telemetry: bus.subscriber_with_buffer(256).unwrap(),
+            commands: bus.publisher().unwrap(),
+            bus,
+            seen_frames: Vec::new(),
+            seen_states: Vec::new(),
+            events: Vec::new(),
+        }
+    }
+
+    /// For up to PATIENCE: takes what arrives, commands (speed, steering) for each new frame
+    /// if `command` is given, until `done` holds. Whether it did.
+    fn run(&mut self, command: Option<(f32, f32)>, mut done: impl FnMut(&Driver) -> bool) -> bool {
+        let waitset = self.bus.waitset().unwrap();
+        let _g = waitset.attach_notification(self.frames.listener()).unwrap();
+        let start = Instant::now();
+        while start.elapsed() < PATIENCE {
+            self.frames.clear_events().unwrap();
+            while let Some(sample) = self.frames.receive().unwrap() {
+                let f = sample.payload();
+                let lit = f.rgb.iter().filter(|&&b| b > 0).count() as u64;
+                self.seen_frames.push((f.stamp, lit));
+                if let Some((speed, steering)) = command {
+                    self.commands
+                        .publish(|c, stamp| {
+                            *c = Command {
+                                stamp,
+                                answers: f.stamp,
+                                speed,
+                                steering,
+                                mode: DriveMode::Practice as u32,
+                            }
+                        })
+                        .unwrap();
+                }
+            }
+            while let Some(s) = self.states.receive().unwrap() {
+                self.seen_states.push(*s.payload());
+            }
+            while let Some(e) = self.telemetry.receive().unwrap() {
+                self.events.push(*e.payload());
+            }
+            if done(self) {
+                return true;
+            }
+            wait(&waitset, Duration::from_millis(50)).unwrap();
+        }
+        false
+    }
+
+    fn saw(&self, kind: TelemetryKind) -> usize {
+        self.events
+            .iter()
+            .filter(|e| e.telemetry_kind() == Some(kind))
+            .count()
+    }
+}
+
+fn driving(l: &FakeVescLog, erpm: i32) -> bool {
+    l.last_rpm == Some(erpm) && !l.braking
+}
+
+#[test]
+fn frames_and_state_at_the_control_rate_and_commands_reach_the_vesc() {
+    let car = RealCar::new("rate");
+    let mut d = Driver::new(&car.car.name);
+    let sensors = car.sensors();
+    // 1 m/s and 0.1 rad: 4200 ERPM, servo 0.42 - 0.8 x 0.1.
+    let fake = &car.fake;
+    assert!(
+        d.run(Some((1.0, 0.1)), |d| d.seen_frames.len() >= 30
+            && driving(&fake.log(), 4200)
+            && d.seen_states.iter().any(|s| s.wheel_speed > 0.5)),
+        "frames {}, fake {:?}",
+        d.seen_frames.len(),
+        fake.log()
+    );
+    let log = fake.log();
+    assert!(
+        log.last_servo.is_some_and(|s| (s - 0.34).abs() < 1e-3),
+        "{log:?}"
+    );
+    // Frames carry the replayed camera: not black.
+    assert!(d.seen_frames.iter().all(|&(_, lit)| lit > 1000));
+    // The control rate: states 0.1 s apart on the sensors' clock (on average: this
+    // machine may be busy).
+    let t: Vec<f64> = d
+        .seen_states
+        .iter()
+        .map(|s| s.sensor_time_ns as f64 * 1e-9)
+        .collect();
+    assert!(t.windows(2).all(|w| w[1] > w[0]), "state times go forward");
+    let mean = (t[t.len() - 1] - t[0]) / (t.len() - 1) as f64;
+    assert!((0.07..0.2).contains(&mean), "mean state period {mean:.3} s");
+    // The odometry moves forward with the wheels.
+    assert!(d.seen_states.last().unwrap().pose[0] > 0.05);
+
+    // Silence on the command topic: the car brakes (after command_timeout_ms).
+    let silent_from = Instant::now();
+    assert!(d.run(None, |_| fake.log().braking), "{:?}", fake.log());
+    eprintln!(
+        "braked {:.0} ms after the commands stopped (command_timeout_ms 300)",
+        silent_from.elapsed().as_secs_f64() * 1e3
+    );
+    stop(sensors, "fastrlap-sensors");
+}
+
+#[test]
+fn a_failing_vesc_stops_the_car_until_it_is_back() {
+    let car = RealCar::new("faults");
+    let mut d = Driver::new(&car.car.name);
+    let sensors = car.sensors();
+    let fake = &car.fake;
+    assert!(d.run(Some((0.5, 0.0)), |_| driving(&fake.log(), 2100)));
+    for (trouble, round) in [
+        (Trouble::Garbage(Duration::from_secs(2)), 1),
+        (Trouble::Vanish(Duration::from_secs(5)), 2),
+    ] {
+        fake.make(trouble);
+        assert!(
+            d.run(Some((0.5, 0.0)), |d| d.saw(TelemetryKind::DeviceFault)
+                >= round),
+            "{trouble:?}: no fault reported"
+        );
+        // Back: the fault clears, the car was braked on the reconnect, and it drives on
+        // fresh commands.
+        assert!(
+            d.run(Some((0.5, 0.0)), |d| d.saw(TelemetryKind::DeviceRecovered)
+                >= round),
+            "{trouble:?}: never recovered; fake {:?}",
+            fake.log()
+        );
+        assert!(d.run(Some((0.5, 0.0)), |_| driving(&fake.log(), 2100)));
+    }
+    let fault = d
+        .events
+        .iter()
+        .find(|e| e.telemetry_kind() == Some(TelemetryKind::DeviceFault))
+        .unwrap();
+    assert!(fault.text().contains("VESC"), "{}", fault.text());
+    // The unplug is seen as one (the device hung up), not as a silence.
+    assert!(
+        d.events
+            .iter()
+            .any(|e| e.telemetry_kind() == Some(TelemetryKind::DeviceFault)
+                && e.text().contains("hung up")),
+        "{:?}",
+        d.events
+            .iter()
+            .map(|e| e.text().to_string())
+            .collect::<Vec<_>>()
+    );
+    assert!(fake.log().connections >= 2);
+    stop(sensors, "fastrlap-sensors");
+}
+
+#[test]
+fn a_car_without_camera_or_pose_is_refused_by_name() {
+    let real = RealCar::new("missing");
+    let car = &real.car;
+    let text = std::fs::read_to_string(&car.config).unwrap();
+    let cut = text.find(&format!("[cars.{}.camera]", car.name)).unwrap();
+    let end = text.find("[sensors]").unwrap();
+    std::fs::write(&car.config, format!("{}{}", &text[..cut], &text[end..])).unwrap();
+    let out = Process::new(bin(SensorsArgs::BINARY))
+        .args(car.args())
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains(&format!("[cars.{}.camera]", car.name))
+            && err.contains(&format!("[cars.{}.pose]", car.name)),
+        "{err}"
+    );
+}
+
+/// The onboard loop on the fakes: the encoder and the controller with an actor drive the
+/// "car": commands reach the fake VESC, and step records go out to the uplink's topic.
+#[test]
+fn the_encoder_and_controller_drive_the_car_on_the_fakes() {
+    let real = RealCar::new("loop");
+    let car = &real.car;
+    // Checkpoints ahead of the odometry's origin: the goal-seeking actor drives forward.
+    let cp = car.checkpoints(&[[0.0, 0.0], [15.0, 0.0], [15.0, 15.0]]);
+    let actor = car.goal_seeking_actor(0.0, 2.0, 1);
+    let bus = car.bus("test-loop");
+    let steps = bus.subscriber_with_buffer::<StepRecord>(256).unwrap();
+    let encoder = car.spawn(&car.encoder());
+    let controller = car.spawn(&car.controller(&actor, &cp));
+    wait_for_consumers(&bus, PATIENCE);
+    let sensors = real.sensors();
+    let fake = &real.fake;
+    let start = Instant::now();
+    let mut records = Vec::new();
+    while start.elapsed() < PATIENCE {
+        while let Some(s) = steps.receive().unwrap() {
+            records.push(*s.payload());
+        }
+        let log = fake.log();
+        if records.len() >= 20 && log.last_rpm.is_some_and(|r| r > 0) && !log.braking {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let log = fake.log();
+    assert!(
+        log.last_rpm.is_some_and(|r| r > 0) && !log.braking,
+        "the actor never drove the VESC: {log:?}"
+    );
+    assert!(records.len() >= 20, "{} step records", records.len());
+    // The records carry the car's own state: its wheel speed, from the VESC.
+    assert!(
+        records.iter().any(|r| r.proprio.iter().any(|&p| p != 0.0)),
+        "proprioception all zero"
+    );
+    stop(sensors, "fastrlap-sensors");
+    stop(controller, "fastrlap-controller");
+    stop(encoder, "fastrlap-encoder");
+}

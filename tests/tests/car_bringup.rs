@@ -1,0 +1,155 @@
+//! `fastrlap car probe` and `fastrlap car drive` as a user runs them, against the fake VESC
+//! on a pseudo-terminal: the real CLI, the real driver, the device's real protocol.
+
+use std::path::Path;
+use std::process::Command;
+
+use fastrlap_e2e::bin;
+use fastrlap_fakes::FakeVesc;
+use fastrlap_vesc::FwVersion;
+
+fn car_config(dir: &Path, port: &Path) -> std::path::PathBuf {
+    let config = dir.join("fastrlap.toml");
+    std::fs::write(
+        &config,
+        format!(
+            "[cars.rc]\nbackend = \"car\"\n[cars.rc.vesc]\nport = \"{}\"\nerpm_per_mps = 5000.0\n",
+            port.display()
+        ),
+    )
+    .unwrap();
+    config
+}
+
+fn fake(dir: &Path) -> FakeVesc {
+    let fw = FwVersion {
+        major: 6,
+        minor: 2,
+        hw_name: "60".into(),
+    };
+    FakeVesc::start(&dir.join("ttyVESC"), fw, 5000.0).unwrap()
+}
+
+#[test]
+fn probe_reports_the_vesc_and_its_imu_as_json() {
+    let dir = tempfile::tempdir().unwrap();
+    let fake = fake(dir.path());
+    let config = car_config(dir.path(), fake.path());
+    let out = Command::new(bin("fastrlap"))
+        .args(["car", "probe", "--car", "rc", "--json", "--config"])
+        .arg(&config)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let report: serde_json::Value = serde_json::from_str(&stdout).unwrap();
+    assert_eq!(report["vesc"]["fw_version"], "6.02");
+    assert_eq!(report["vesc"]["hw_name"], "60");
+    assert!(
+        report["vesc"]["values_hz"].as_f64().unwrap() > 0.0,
+        "{report}"
+    );
+    assert!(report["imu"]["rate_hz"].as_f64().unwrap() > 0.0, "{report}");
+    // Probing never moves the car.
+    let log = fake.log();
+    assert!(log.set_brake > 0 && log.set_rpm == 0, "{log:?}");
+}
+
+#[test]
+fn probe_without_a_device_names_the_port_and_fails() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = car_config(dir.path(), &dir.path().join("ttyNONE"));
+    let out = Command::new(bin("fastrlap"))
+        .args(["car", "probe", "--car", "rc", "--config"])
+        .arg(&config)
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let text = format!(
+        "{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(
+        text.contains("ttyNONE") && text.contains("FAILED"),
+        "{text}"
+    );
+}
+
+#[test]
+fn drive_spins_the_wheels_with_the_configured_mapping_then_brakes() {
+    let dir = tempfile::tempdir().unwrap();
+    let fake = fake(dir.path());
+    let config = car_config(dir.path(), fake.path());
+    let out = Command::new(bin("fastrlap"))
+        .args([
+            "car",
+            "drive",
+            "--car",
+            "rc",
+            "--speed",
+            "0.8",
+            "--steer",
+            "-0.1",
+            "--seconds",
+            "2",
+            "--config",
+        ])
+        .arg(&config)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let log = fake.log();
+    // 0.8 m/s x 5000 ERPM per m/s; the servo at 0.42 - 0.8 x (-0.1).
+    assert!(log.set_rpm > 0, "{log:?}");
+    assert_eq!(log.last_rpm, Some(4000));
+    assert!(log.braking, "left driving: {log:?}");
+    assert!(
+        log.last_servo.is_some_and(|s| (s - 0.42).abs() < 1e-3),
+        "{log:?}"
+    );
+    assert!(
+        stdout.contains("wheel") && stdout.contains("braked"),
+        "{stdout}"
+    );
+    // It printed a wheel speed read back near the command at least once.
+    assert!(
+        stdout
+            .lines()
+            .any(|l| l.contains("+0.7") || l.contains("+0.8")),
+        "{stdout}"
+    );
+}
+
+#[test]
+fn drive_refuses_more_than_the_car_may_do() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = car_config(dir.path(), &dir.path().join("ttyNONE"));
+    let out = Command::new(bin("fastrlap"))
+        .args([
+            "car",
+            "drive",
+            "--car",
+            "rc",
+            "--speed",
+            "9",
+            "--seconds",
+            "1",
+            "--config",
+        ])
+        .arg(&config)
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("max_speed"), "{err}");
+}
