@@ -8,7 +8,8 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result, bail};
 use clap::{Args, Subcommand};
 use fastrlap_core::config::{Config, ImuSource};
-use fastrlap_sensors::car::vesc_settings;
+use fastrlap_gps::Gps;
+use fastrlap_sensors::car::{check_camera, gps_settings, vesc_settings};
 use fastrlap_vesc::{Setpoint, Vesc};
 use nix::sys::signal::{SigSet, Signal};
 use nix::sys::signalfd::{SfdFlags, SignalFd};
@@ -90,11 +91,35 @@ struct ImuReport {
 }
 
 #[derive(Serialize)]
+struct GpsReport {
+    port: PathBuf,
+    ok: bool,
+    /// A valid position solution was seen.
+    fix: bool,
+    satellites: Option<u8>,
+    rate_hz: Option<f64>,
+    error: Option<String>,
+}
+
+#[derive(Serialize)]
+struct CameraReport {
+    device: PathBuf,
+    ok: bool,
+    format: Option<&'static str>,
+    fps: Option<f64>,
+    error: Option<String>,
+}
+
+#[derive(Serialize)]
 struct ProbeReport {
     car: String,
     vesc: VescReport,
     #[serde(skip_serializing_if = "Option::is_none")]
     imu: Option<ImuReport>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    gps: Option<GpsReport>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    camera: Option<CameraReport>,
 }
 
 fn load(args: &CarArgs) -> Result<(Config, fastrlap_core::config::CarConfig)> {
@@ -108,6 +133,17 @@ fn probe(args: ProbeArgs) -> Result<()> {
     let settings = vesc_settings(&args.car.car, &car)?;
     let imu_source = car.imu.clone().unwrap_or_default().source;
     let vesc = Vesc::start(settings.clone())?;
+    let gps = match &car.gps {
+        Some(_) => Some((
+            gps_settings(&args.car.car, &car)?,
+            Gps::start(gps_settings(&args.car.car, &car)?)?,
+        )),
+        None => None,
+    };
+    let gps_before = gps.as_ref().map(|(_, g)| {
+        g.wait_for_fix(ANSWER_WITHIN);
+        (g.status().fixes, Instant::now())
+    });
     let mut report = ProbeReport {
         car: args.car.car.clone(),
         vesc: VescReport {
@@ -120,6 +156,26 @@ fn probe(args: ProbeArgs) -> Result<()> {
             error: None,
         },
         imu: None,
+        gps: None,
+        camera: car
+            .camera
+            .as_ref()
+            .map(|c| match check_camera(&args.car.car, &car) {
+                Ok((format, fps)) => CameraReport {
+                    device: c.device.clone(),
+                    ok: true,
+                    format: Some(format),
+                    fps: Some(fps),
+                    error: None,
+                },
+                Err(e) => CameraReport {
+                    device: c.device.clone(),
+                    ok: false,
+                    format: None,
+                    fps: None,
+                    error: Some(format!("{e:#}")),
+                },
+            }),
     };
     if vesc.wait_connected(ANSWER_WITHIN) {
         let before = vesc.status();
@@ -170,12 +226,44 @@ fn probe(args: ProbeArgs) -> Result<()> {
         }
     }
     drop(vesc);
+    if let (Some((settings, g)), Some((before, since))) = (&gps, gps_before) {
+        let elapsed = since.elapsed();
+        if elapsed < MEASURE_FOR {
+            std::thread::sleep(MEASURE_FOR - elapsed);
+        }
+        let status = g.status();
+        let hz = (status.fixes - before) as f64 / since.elapsed().as_secs_f64();
+        let fix = status.fix.map(|(f, _)| f);
+        let error = if !status.connected {
+            Some(
+                status
+                    .last_fault
+                    .unwrap_or_else(|| format!("nothing readable within {ANSWER_WITHIN:?}")),
+            )
+        } else if hz == 0.0 {
+            Some("no position solutions (GGA or NAV-PVT) arrive".into())
+        } else {
+            None
+        };
+        report.gps = Some(GpsReport {
+            port: settings.port.clone(),
+            ok: error.is_none(),
+            fix: fix.is_some_and(|f| f.valid),
+            satellites: fix.map(|f| f.satellites),
+            rate_hz: Some(hz),
+            error,
+        });
+    }
+    drop(gps);
     if args.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {
         print_probe(&report);
     }
-    let all_ok = report.vesc.ok && report.imu.as_ref().is_none_or(|i| i.ok);
+    let all_ok = report.vesc.ok
+        && report.imu.as_ref().is_none_or(|i| i.ok)
+        && report.gps.as_ref().is_none_or(|g| g.ok)
+        && report.camera.as_ref().is_none_or(|c| c.ok);
     if !all_ok {
         bail!("car {:?}: a device did not answer (see above)", report.car);
     }
@@ -200,6 +288,29 @@ fn print_probe(r: &ProbeReport) {
         match &i.error {
             None => println!("  imu   {}: {:.1} Hz", i.source, i.rate_hz.unwrap_or(0.0)),
             Some(e) => println!("  imu   {}: FAILED: {e}", i.source),
+        }
+    }
+    if let Some(g) = &r.gps {
+        match &g.error {
+            None => println!(
+                "  gps   {}: {} ({} satellites), solutions at {:.1} Hz",
+                g.port.display(),
+                if g.fix { "fix" } else { "NO FIX" },
+                g.satellites.unwrap_or(0),
+                g.rate_hz.unwrap_or(0.0)
+            ),
+            Some(e) => println!("  gps   {}: FAILED: {e}", g.port.display()),
+        }
+    }
+    if let Some(c) = &r.camera {
+        match &c.error {
+            None => println!(
+                "  camera {}: {} at {} frames/s",
+                c.device.display(),
+                c.format.unwrap_or("?"),
+                c.fps.unwrap_or(0.0)
+            ),
+            Some(e) => println!("  camera {}: FAILED: {e}", c.device.display()),
         }
     }
 }

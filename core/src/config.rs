@@ -74,6 +74,36 @@ pub struct CarConfig {
     /// Where the pose estimate comes from (backend "car").
     #[serde(default)]
     pub pose: Option<PoseConfig>,
+    /// The GPS receiver (backend "car", pose source "gps-ekf").
+    #[serde(default)]
+    pub gps: Option<GpsConfig>,
+}
+
+/// What a GPS receiver speaks.
+#[derive(Debug, Clone, Copy, Default, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "lowercase")]
+pub enum GpsProtocol {
+    /// NMEA 0183: GGA for the position, RMC or VTG for the velocity.
+    #[default]
+    Nmea,
+    /// u-blox UBX NAV-PVT.
+    Ubx,
+}
+
+/// A GPS receiver on a serial port (a u-blox ZED-F9P on the paper's car).
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct GpsConfig {
+    pub port: PathBuf,
+    /// Line rate (u-blox's UART default is 38400; USB ignores it).
+    #[serde(default = "default_gps_baud", deserialize_with = "baud")]
+    pub baud: u32,
+    #[serde(default)]
+    pub protocol: GpsProtocol,
+}
+
+fn default_gps_baud() -> u32 {
+    38_400
 }
 
 /// How the camera encodes its buffers.
@@ -137,6 +167,9 @@ pub enum PoseSource {
     /// Wheel speed along the gyro's heading (indoors without VIO or GPS).
     #[default]
     Odometry,
+    /// The paper's heading EKF: odometry corrected by GPS positions and the direction of
+    /// the GPS velocity (needs [cars.NAME.gps]).
+    GpsEkf,
 }
 
 /// The car's pose estimate.
@@ -574,6 +607,7 @@ impl Default for Config {
             imu: None,
             camera: None,
             pose: None,
+            gps: None,
         };
         Config {
             cars: BTreeMap::from([("sim".to_string(), sim)]),
@@ -653,6 +687,15 @@ impl Config {
                         c.width
                     )));
                 }
+            }
+            let gps_pose = car
+                .pose
+                .as_ref()
+                .is_some_and(|p| p.source == PoseSource::GpsEkf);
+            if gps_pose && car.gps.is_none() {
+                return Err(invalid(format!(
+                    "[cars.{name}.pose] source = \"gps-ekf\" needs a [cars.{name}.gps] table (at least port = \"/dev/ttyACM1\")"
+                )));
             }
             if car.backend == Backend::Car && car.vesc.is_none() {
                 return Err(invalid(format!(
@@ -796,7 +839,8 @@ mod tests {
         let car = c.car("car").unwrap();
         let defaults = Config::parse(
             "[cars.car]\nbackend = \"car\"\n[cars.car.vesc]\nport = \"/dev/ttyACM0\"\n[cars.car.imu]\n\
-             [cars.car.camera]\ndevice = \"/dev/video0\"\ncrop = [80, 0, 480, 480]\n[cars.car.pose]\n",
+             [cars.car.camera]\ndevice = \"/dev/video0\"\ncrop = [80, 0, 480, 480]\n[cars.car.pose]\n\
+             [cars.car.gps]\nport = \"/dev/ttyACM1\"\n",
             &path,
         )
         .unwrap();
@@ -875,5 +919,12 @@ mod tests {
             .expect_err("no vesc")
             .to_string();
         assert!(e.contains("[cars.rc.vesc]"), "{e}");
+        let e = Config::parse(
+            "[cars.rc]\nbackend = \"car\"\n[cars.rc.vesc]\nport = \"/dev/ttyACM0\"\n[cars.rc.pose]\nsource = \"gps-ekf\"\n",
+            Path::new("car.toml"),
+        )
+        .expect_err("no gps")
+        .to_string();
+        assert!(e.contains("[cars.rc.gps]"), "{e}");
     }
 }

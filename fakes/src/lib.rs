@@ -3,6 +3,8 @@
 //! that run on the car. A fake sits behind a stable path (a symlink, as udev's
 //! `/dev/serial/by-id/...`), so it can vanish and come back like an unplugged device.
 
+pub mod gps;
 pub mod vesc;
 
+pub use gps::FakeGps;
 pub use vesc::{FakeVesc, FakeVescLog, Trouble};

@@ -5,10 +5,9 @@
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
-use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
-use fastrlap_serial::Pty;
+use fastrlap_serial::{Pty, Worker};
 use fastrlap_vesc::packet::{Decoder, frame};
 use fastrlap_vesc::protocol::{FwVersion, ImuData, Request, Values, firmware};
 
@@ -59,7 +58,6 @@ enum Motor {
 struct Shared {
     log: Mutex<FakeVescLog>,
     trouble: Mutex<Option<(Trouble, Instant)>>,
-    stop: AtomicBool,
 }
 
 fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
@@ -70,7 +68,7 @@ fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
 pub struct FakeVesc {
     shared: Arc<Shared>,
     path: PathBuf,
-    thread: Option<JoinHandle<()>>,
+    worker: Option<Worker>,
 }
 
 impl FakeVesc {
@@ -79,22 +77,21 @@ impl FakeVesc {
         let shared = Arc::new(Shared {
             log: Mutex::new(FakeVescLog::default()),
             trouble: Mutex::new(None),
-            stop: AtomicBool::new(false),
         });
         let pty = Pty::open()?;
         link(pty.path(), path)?;
         lock(&shared.log).connections = 1;
-        let thread = {
+        let worker = {
             let shared = shared.clone();
             let path = path.to_path_buf();
-            std::thread::Builder::new()
-                .name("fake-vesc".into())
-                .spawn(move || serve(pty, &path, &fw, erpm_per_mps, &shared))?
+            Worker::spawn("fake-vesc", move |stop| {
+                serve(pty, &path, &fw, erpm_per_mps, &shared, stop)
+            })?
         };
         Ok(FakeVesc {
             shared,
             path: path.to_path_buf(),
-            thread: Some(thread),
+            worker: Some(worker),
         })
     }
 
@@ -129,16 +126,14 @@ impl FakeVesc {
 
 impl Drop for FakeVesc {
     fn drop(&mut self) {
-        self.shared.stop.store(true, Ordering::Relaxed);
-        if let Some(t) = self.thread.take() {
-            let _ = t.join();
-        }
+        // The device first, then its path.
+        drop(self.worker.take());
         let _ = std::fs::remove_file(&self.path);
     }
 }
 
 /// Points `path` at `target`, replacing what was there in one step.
-fn link(target: &Path, path: &Path) -> std::io::Result<()> {
+pub(crate) fn link(target: &Path, path: &Path) -> std::io::Result<()> {
     let tmp = path.with_extension("new-link");
     let _ = std::fs::remove_file(&tmp);
     std::os::unix::fs::symlink(target, &tmp)?;
@@ -157,7 +152,14 @@ fn current_trouble(shared: &Shared) -> Option<Trouble> {
     }
 }
 
-fn serve(mut pty: Pty, path: &Path, fw: &FwVersion, erpm_per_mps: f64, shared: &Shared) {
+fn serve(
+    mut pty: Pty,
+    path: &Path,
+    fw: &FwVersion,
+    erpm_per_mps: f64,
+    shared: &Shared,
+    stop: &AtomicBool,
+) {
     let mut decoder = Decoder::new();
     let mut buf = [0u8; 1024];
     let mut motor = Motor::Brake;
@@ -166,12 +168,12 @@ fn serve(mut pty: Pty, path: &Path, fw: &FwVersion, erpm_per_mps: f64, shared: &
     let mut tachometer = 0i32;
     let mut last_step = Instant::now();
     let mut noise: u32 = 0x9E37_79B9;
-    while !shared.stop.load(Ordering::Relaxed) {
+    while !stop.load(Ordering::Relaxed) {
         match current_trouble(shared) {
             Some(Trouble::Vanish(_)) => {
                 drop(pty);
                 let _ = std::fs::remove_file(path);
-                while current_trouble(shared).is_some() && !shared.stop.load(Ordering::Relaxed) {
+                while current_trouble(shared).is_some() && !stop.load(Ordering::Relaxed) {
                     std::thread::sleep(Duration::from_millis(10));
                 }
                 pty = match Pty::open().and_then(|p| link(p.path(), path).map(|()| p)) {

@@ -4,6 +4,12 @@
 //! [`Odometry`] integrates the wheel speed along the gyro's heading: what indoors without
 //! VIO or GPS has. It drifts with the gyro's bias and wheel slip; the checkpoints of a
 //! practice run come from the same estimate, so a slow drift moves them together.
+//! [`HeadingEkf`] is the paper's outdoor estimate: the same prediction, corrected by GPS
+//! positions and by the direction of the GPS velocity while the car moves.
+
+mod ekf;
+
+pub use ekf::{EkfSettings, HeadingEkf};
 
 /// Dead reckoning from wheel speed and yaw rate.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]

@@ -10,6 +10,8 @@ use std::io::{self, Read, Write};
 use std::os::fd::{AsFd, OwnedFd};
 use std::os::unix::fs::OpenOptionsExt;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use nix::fcntl::OFlag;
@@ -192,6 +194,79 @@ fn write_all_within(file: &mut File, mut bytes: &[u8], timeout: Duration) -> io:
         }
     }
     Ok(())
+}
+
+/// A device's thread: it gets a stop flag, and dropping the worker sets it and joins.
+pub struct Worker {
+    stop: Arc<AtomicBool>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+impl Worker {
+    /// Runs `work` on a thread named `name` until it returns; it should return soon after
+    /// its stop flag is set.
+    pub fn spawn(
+        name: &str,
+        work: impl FnOnce(&AtomicBool) + Send + 'static,
+    ) -> io::Result<Worker> {
+        let stop = Arc::new(AtomicBool::new(false));
+        let flag = stop.clone();
+        let thread = std::thread::Builder::new()
+            .name(name.into())
+            .spawn(move || work(&flag))?;
+        Ok(Worker {
+            stop,
+            thread: Some(thread),
+        })
+    }
+}
+
+impl Drop for Worker {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+const BACKOFF_MIN: Duration = Duration::from_millis(100);
+const BACKOFF_MAX: Duration = Duration::from_secs(2);
+
+/// Keeps a device link up: runs `session` until it ends cleanly (`Ok`, asked to stop) or
+/// `stop` is set. Each error is a fault: reported through `on_fault` and logged, once per
+/// kind while it keeps failing the same way, then retried after a backoff (100 ms doubling
+/// to 2 s, and 100 ms again after a session that came up: it sets its flag).
+pub fn keep_connected<E: std::fmt::Display>(
+    device: &str,
+    port: &Path,
+    stop: &AtomicBool,
+    mut session: impl FnMut(&mut bool) -> Result<(), E>,
+    mut on_fault: impl FnMut(String),
+) {
+    let mut backoff = BACKOFF_MIN;
+    let mut failing: Option<String> = None;
+    while !stop.load(Ordering::Relaxed) {
+        let mut came_up = false;
+        let fault = match session(&mut came_up) {
+            Ok(()) => return,
+            Err(e) => e.to_string(),
+        };
+        if came_up {
+            backoff = BACKOFF_MIN;
+            failing = None;
+        }
+        if failing.as_deref() != Some(fault.as_str()) {
+            tracing::warn!(port = %port.display(), "{device}: {fault}; reconnecting");
+            on_fault(fault.clone());
+            failing = Some(fault);
+        }
+        let until = Instant::now() + backoff;
+        while Instant::now() < until && !stop.load(Ordering::Relaxed) {
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        backoff = (backoff * 2).min(BACKOFF_MAX);
+    }
 }
 
 /// A pseudo-terminal pair: a driver opens [`Pty::path`] as it would `/dev/ttyACM0`, and a

@@ -14,7 +14,8 @@ use fastrlap_core::messages::{
     CameraFrame, Command, DriveMode, Stamp, StepRecord, TelemetryEvent, TelemetryKind, VehicleState,
 };
 use fastrlap_e2e::{TestCar, bin, root, stop, wait_for_consumers};
-use fastrlap_fakes::{FakeVesc, FakeVescLog, Trouble};
+use fastrlap_fakes::{FakeGps, FakeVesc, FakeVescLog, Trouble};
+use fastrlap_gps::Protocol;
 use fastrlap_sensors::SensorsArgs;
 use fastrlap_sim::camera::Camera;
 use fastrlap_sim::world::{QueryScratch, World};
@@ -98,6 +99,28 @@ impl RealCar {
         )
         .unwrap();
         RealCar { car, fake }
+    }
+
+    /// Drives the pose from a fake GPS (NMEA) moving east at `speed` instead of odometry.
+    fn with_gps(&self, speed: f64) -> FakeGps {
+        let gps = FakeGps::start(
+            &self.car.path("ttyGPS"),
+            Protocol::Nmea,
+            37.87,
+            -122.27,
+            speed,
+        )
+        .unwrap();
+        let name = &self.car.name;
+        let text = std::fs::read_to_string(&self.car.config)
+            .unwrap()
+            .replace("source = \"odometry\"", "source = \"gps-ekf\"");
+        std::fs::write(
+            &self.car.config,
+            format!("{text}[cars.{name}.gps]\nport = {:?}\n", gps.path()),
+        )
+        .unwrap();
+        gps
     }
 
     fn sensors(&self) -> Child {
@@ -350,4 +373,27 @@ fn the_encoder_and_controller_drive_the_car_on_the_fakes() {
     stop(sensors, "fastrlap-sensors");
     stop(controller, "fastrlap-controller");
     stop(encoder, "fastrlap-encoder");
+}
+
+/// The paper's outdoor pose: the heading EKF on the GPS. The fake receiver drives east at
+/// 1 m/s while the car is commanded 1 m/s: the pose moves east and the heading, learnt from
+/// the GPS velocity, points east.
+#[test]
+fn the_gps_ekf_pose_follows_the_receiver() {
+    let real = RealCar::new("gps");
+    let _gps = real.with_gps(1.0);
+    let mut d = Driver::new(&real.car.name);
+    let sensors = real.sensors();
+    assert!(
+        d.run(Some((1.0, 0.0)), |d| d
+            .seen_states
+            .last()
+            .is_some_and(|s| s.pose[0] > 3.0 && s.wheel_speed > 0.5)),
+        "last state {:?}",
+        d.seen_states.last().map(|s| (s.pose, s.wheel_speed))
+    );
+    let s = d.seen_states.last().unwrap();
+    assert!(s.pose[1].abs() < 0.5, "north {}", s.pose[1]);
+    assert!(s.pose[2].abs() < 0.2, "yaw {}", s.pose[2]);
+    stop(sensors, "fastrlap-sensors");
 }

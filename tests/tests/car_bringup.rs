@@ -5,7 +5,8 @@ use std::path::Path;
 use std::process::Command;
 
 use fastrlap_e2e::bin;
-use fastrlap_fakes::FakeVesc;
+use fastrlap_fakes::{FakeGps, FakeVesc};
+use fastrlap_gps::Protocol;
 use fastrlap_vesc::FwVersion;
 
 fn car_config(dir: &Path, port: &Path) -> std::path::PathBuf {
@@ -57,6 +58,53 @@ fn probe_reports_the_vesc_and_its_imu_as_json() {
     // Probing never moves the car.
     let log = fake.log();
     assert!(log.set_brake > 0 && log.set_rpm == 0, "{log:?}");
+}
+
+#[test]
+fn probe_reports_the_gps_and_the_camera_too() {
+    let dir = tempfile::tempdir().unwrap();
+    let fake = fake(dir.path());
+    let gps = FakeGps::start(
+        &dir.path().join("ttyGPS"),
+        Protocol::Nmea,
+        37.87,
+        -122.27,
+        0.0,
+    )
+    .unwrap();
+    let frames = dir.path().join("camera.mjpeg");
+    let picture = vec![90u8; 64 * 48 * 3];
+    let mut jpeg = Vec::new();
+    jpeg_encoder::Encoder::new(&mut jpeg, 90)
+        .encode(&picture, 64, 48, jpeg_encoder::ColorType::Rgb)
+        .unwrap();
+    std::fs::write(&frames, &jpeg).unwrap();
+    let config = car_config(dir.path(), fake.path());
+    let mut text = std::fs::read_to_string(&config).unwrap();
+    text.push_str(&format!(
+        "[cars.rc.gps]\nport = {:?}\n[cars.rc.camera]\ndevice = {:?}\nwidth = 64\nheight = 48\n",
+        gps.path(),
+        frames
+    ));
+    std::fs::write(&config, text).unwrap();
+    let out = Command::new(bin("fastrlap"))
+        .args(["car", "probe", "--car", "rc", "--json", "--config"])
+        .arg(&config)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let report: serde_json::Value = serde_json::from_str(&stdout).unwrap();
+    assert_eq!(report["gps"]["fix"], true, "{report}");
+    assert_eq!(report["gps"]["satellites"], 14);
+    assert!(report["gps"]["rate_hz"].as_f64().unwrap() > 0.0, "{report}");
+    assert_eq!(report["camera"]["format"], "mjpeg");
+    assert_eq!(report["camera"]["fps"], 30.0);
+    assert_eq!(report["vesc"]["fw_version"], "6.02");
 }
 
 #[test]

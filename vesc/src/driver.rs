@@ -9,10 +9,9 @@
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
-use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
-use fastrlap_serial::{SerialError, SerialPort};
+use fastrlap_serial::{SerialError, SerialPort, Worker};
 
 use crate::packet::{DecodeStats, Decoder, frame};
 use crate::protocol::{FwVersion, IMU_MASK, ImuData, Reply, Request, VALUES_MASK, Values};
@@ -23,8 +22,6 @@ const G: f64 = 9.80665;
 const SILENT_AFTER: Duration = Duration::from_millis(500);
 /// How long a new link has to answer COMM_FW_VERSION.
 const HELLO_WITHIN: Duration = Duration::from_secs(1);
-const BACKOFF_MIN: Duration = Duration::from_millis(100);
-const BACKOFF_MAX: Duration = Duration::from_secs(2);
 /// How often growing decode errors are logged.
 const NOISE_REPORT_EVERY: Duration = Duration::from_secs(5);
 
@@ -167,7 +164,6 @@ struct Shared {
     setpoint: Mutex<(Setpoint, Instant)>,
     status: Mutex<Status>,
     imu: Mutex<ImuSum>,
-    stop: AtomicBool,
 }
 
 fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
@@ -184,7 +180,8 @@ pub struct SettingsError(String);
 pub struct Vesc {
     shared: Arc<Shared>,
     settings: VescSettings,
-    thread: Option<JoinHandle<()>>,
+    /// Dropped last: the driver brakes the car on its way out.
+    _worker: Worker,
 }
 
 impl Vesc {
@@ -212,20 +209,17 @@ impl Vesc {
             setpoint: Mutex::new((Setpoint::Brake, Instant::now())),
             status: Mutex::new(Status::default()),
             imu: Mutex::new(ImuSum::default()),
-            stop: AtomicBool::new(false),
         });
-        let thread = {
+        let worker = {
             let shared = shared.clone();
             let settings = settings.clone();
-            std::thread::Builder::new()
-                .name("vesc".into())
-                .spawn(move || run(&settings, &shared))
+            Worker::spawn("vesc", move |stop| run(&settings, &shared, stop))
                 .map_err(|e| SettingsError(format!("cannot start the driver thread: {e}")))?
         };
         Ok(Vesc {
             shared,
             settings,
-            thread: Some(thread),
+            _worker: worker,
         })
     }
 
@@ -269,15 +263,6 @@ impl Vesc {
     }
 }
 
-impl Drop for Vesc {
-    fn drop(&mut self) {
-        self.shared.stop.store(true, Ordering::Relaxed);
-        if let Some(t) = self.thread.take() {
-            let _ = t.join();
-        }
-    }
-}
-
 /// Why a link went down.
 #[derive(Debug, thiserror::Error)]
 enum Fault {
@@ -289,39 +274,31 @@ enum Fault {
     Silent(Duration),
 }
 
-fn run(settings: &VescSettings, shared: &Shared) {
-    let mut backoff = BACKOFF_MIN;
-    let mut failing: Option<String> = None;
-    while !shared.stop.load(Ordering::Relaxed) {
-        let mut was_up = false;
-        let result = session(settings, shared, &mut was_up);
-        lock(&shared.status).connected = false;
-        let fault = match result {
-            Ok(()) => return,
-            Err(f) => f.to_string(),
-        };
-        if was_up {
-            backoff = BACKOFF_MIN;
-            failing = None;
-        }
-        // One line per fault: a retry failing the same way stays quiet.
-        if failing.as_deref() != Some(fault.as_str()) {
-            tracing::warn!(port = %settings.port.display(), "VESC: {fault}; the car is braked (when reachable) and the driver reconnects");
+fn run(settings: &VescSettings, shared: &Shared, stop: &AtomicBool) {
+    fastrlap_serial::keep_connected(
+        "VESC (the car is braked when reachable)",
+        &settings.port,
+        stop,
+        |came_up| {
+            let result = session(settings, shared, stop, came_up);
+            lock(&shared.status).connected = false;
+            result
+        },
+        |fault| {
             let mut status = lock(&shared.status);
             status.faults += 1;
-            status.last_fault = Some(fault.clone());
-            failing = Some(fault);
-        }
-        let until = Instant::now() + backoff;
-        while Instant::now() < until && !shared.stop.load(Ordering::Relaxed) {
-            std::thread::sleep(Duration::from_millis(10));
-        }
-        backoff = (backoff * 2).min(BACKOFF_MAX);
-    }
+            status.last_fault = Some(fault);
+        },
+    );
 }
 
 /// One connection: hello, then polls until stopped (Ok) or a fault.
-fn session(settings: &VescSettings, shared: &Shared, was_up: &mut bool) -> Result<(), Fault> {
+fn session(
+    settings: &VescSettings,
+    shared: &Shared,
+    stop: &AtomicBool,
+    was_up: &mut bool,
+) -> Result<(), Fault> {
     let mut port = SerialPort::open(&settings.port, settings.baud)?;
     let mut decoder = Decoder::new();
     let mut buf = [0u8; 1024];
@@ -331,7 +308,7 @@ fn session(settings: &VescSettings, shared: &Shared, was_up: &mut bool) -> Resul
     let asked = Instant::now();
     let mut last_ask = Instant::now() - HELLO_WITHIN;
     let fw = loop {
-        if shared.stop.load(Ordering::Relaxed) {
+        if stop.load(Ordering::Relaxed) {
             return Ok(());
         }
         if asked.elapsed() > HELLO_WITHIN {
@@ -367,7 +344,7 @@ fn session(settings: &VescSettings, shared: &Shared, was_up: &mut bool) -> Resul
     let mut last_values = Instant::now();
     let mut noise = (Instant::now(), decoder.stats().rejected());
     loop {
-        if shared.stop.load(Ordering::Relaxed) {
+        if stop.load(Ordering::Relaxed) {
             // Leave the car braked.
             let _ = port.write_all(&settings.poll_packets(Setpoint::Brake), write_within);
             return Ok(());

@@ -6,7 +6,8 @@ use std::time::{Duration, Instant};
 
 use anyhow::Result;
 use clap::{Parser, Subcommand};
-use fastrlap_fakes::{FakeVesc, Trouble};
+use fastrlap_fakes::{FakeGps, FakeVesc, Trouble};
+use fastrlap_gps::Protocol;
 use fastrlap_vesc::FwVersion;
 
 #[derive(Parser)]
@@ -47,6 +48,23 @@ enum Device {
         #[arg(long, requires = "vanish_at")]
         vanish_for: Option<f64>,
     },
+    /// A GPS receiver with 14 satellites, 10 solutions a second, driving east.
+    Gps {
+        /// Where the device appears.
+        #[arg(long, default_value = "/tmp/fastrlap-fake-gps")]
+        link: PathBuf,
+        /// What it speaks.
+        #[arg(long, value_parser = ["nmea", "ubx"], default_value = "nmea")]
+        protocol: String,
+        /// Where it starts, degrees.
+        #[arg(long, default_value_t = 37.8716, allow_negative_numbers = true)]
+        lat: f64,
+        #[arg(long, default_value_t = -122.2727, allow_negative_numbers = true)]
+        lon: f64,
+        /// Speed east, m/s.
+        #[arg(long, default_value_t = 0.0)]
+        speed: f64,
+    },
 }
 
 fn main() -> Result<()> {
@@ -56,14 +74,46 @@ fn main() -> Result<()> {
             tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
         )
         .init();
-    let Device::Vesc {
-        link,
-        erpm_per_mps,
-        garbage_at,
-        garbage_for,
-        vanish_at,
-        vanish_for,
-    } = Cli::parse().device;
+    let (link, erpm_per_mps, garbage_at, garbage_for, vanish_at, vanish_for) =
+        match Cli::parse().device {
+            Device::Vesc {
+                link,
+                erpm_per_mps,
+                garbage_at,
+                garbage_for,
+                vanish_at,
+                vanish_for,
+            } => (
+                link,
+                erpm_per_mps,
+                garbage_at,
+                garbage_for,
+                vanish_at,
+                vanish_for,
+            ),
+            Device::Gps {
+                link,
+                protocol,
+                lat,
+                lon,
+                speed,
+            } => {
+                let protocol = if protocol == "ubx" {
+                    Protocol::Ubx
+                } else {
+                    Protocol::Nmea
+                };
+                let _fake = FakeGps::start(&link, protocol, lat, lon, speed)?;
+                println!(
+                    "fake GPS ({protocol:?}) on {} (-> {}); Ctrl-C to stop",
+                    link.display(),
+                    std::fs::read_link(&link)?.display()
+                );
+                loop {
+                    std::thread::sleep(Duration::from_secs(3600));
+                }
+            }
+        };
     let fw = FwVersion {
         major: 6,
         minor: 2,

@@ -7,9 +7,12 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result, bail};
 use fastrlap_camera::{Converter, Crop, Format, Replay};
 use fastrlap_core::clock::monotonic_ns;
-use fastrlap_core::config::{CameraConfig, CameraFormat, CarConfig, ImuSource, PoseSource};
+use fastrlap_core::config::{
+    CameraConfig, CameraFormat, CarConfig, GpsProtocol, ImuSource, PoseSource,
+};
 use fastrlap_core::messages::{SimTruth, Stamp, VehicleState};
-use fastrlap_pose::Odometry;
+use fastrlap_gps::{Anchor, Gps, GpsSettings, Protocol};
+use fastrlap_pose::{EkfSettings, HeadingEkf, Odometry};
 use fastrlap_vesc::{Setpoint, Vesc, VescSettings};
 
 use crate::vehicle::{Happened, Input, Vehicle};
@@ -38,6 +41,92 @@ pub fn vesc_settings(name: &str, car: &CarConfig) -> Result<VescSettings> {
         poll_hz: v.poll_hz,
         imu: imu.source == ImuSource::Vesc,
     })
+}
+
+/// The GPS driver settings of car `name`, from its `[cars.NAME.gps]`.
+pub fn gps_settings(name: &str, car: &CarConfig) -> Result<GpsSettings> {
+    let Some(g) = &car.gps else {
+        bail!("car {name:?} has no [cars.{name}.gps] table");
+    };
+    Ok(GpsSettings {
+        port: g.port.clone(),
+        baud: g.baud,
+        protocol: match g.protocol {
+            GpsProtocol::Nmea => Protocol::Nmea,
+            GpsProtocol::Ubx => Protocol::Ubx,
+        },
+    })
+}
+
+/// The pose estimate.
+enum Pose {
+    Odometry(Odometry),
+    /// GPS positions in a local frame anchored at the first valid fix.
+    GpsEkf {
+        gps: Gps,
+        ekf: Box<HeadingEkf>,
+        anchor: Option<Anchor>,
+    },
+}
+
+impl Pose {
+    fn step(&mut self, speed: f64, yaw_rate: f64, dt: f64) {
+        match self {
+            Pose::Odometry(o) => o.step(speed, yaw_rate, dt),
+            Pose::GpsEkf { gps, ekf, anchor } => {
+                ekf.predict(speed, yaw_rate, dt);
+                for fix in gps.take_fixes().into_iter().filter(|f| f.valid) {
+                    let a = *anchor.get_or_insert_with(|| {
+                        tracing::info!(
+                            lat = fix.lat,
+                            lon = fix.lon,
+                            "GPS: local frame anchored here"
+                        );
+                        Anchor::new(fix.lat, fix.lon)
+                    });
+                    let [east, north] = a.to_local(fix.lat, fix.lon);
+                    ekf.gps_position(east, north, fix.h_acc);
+                    if let Some([vn, ve]) = fix.vel_ne {
+                        ekf.gps_velocity(vn, ve);
+                    }
+                }
+            }
+        }
+    }
+
+    fn pose(&self) -> [f64; 3] {
+        match self {
+            Pose::Odometry(o) => o.pose(),
+            Pose::GpsEkf { ekf, .. } => ekf.pose(),
+        }
+    }
+
+    /// What keeps the estimate from being usable, if anything.
+    fn fault(&self) -> Option<String> {
+        match self {
+            Pose::Odometry(_) => None,
+            Pose::GpsEkf { gps, anchor, .. } => {
+                let status = gps.status();
+                if !status.connected {
+                    Some(format!(
+                        "GPS: {}",
+                        status.last_fault.as_deref().unwrap_or("connecting")
+                    ))
+                } else if anchor.is_none() {
+                    Some("GPS: no valid fix yet".into())
+                } else {
+                    None
+                }
+            }
+        }
+    }
+
+    fn faults(&self) -> u64 {
+        match self {
+            Pose::Odometry(_) => 0,
+            Pose::GpsEkf { gps, .. } => gps.status().faults,
+        }
+    }
 }
 
 /// Where frames come from.
@@ -84,6 +173,23 @@ fn open_camera(name: &str, c: &CameraConfig) -> Result<(Camera, Converter)> {
     Ok((camera, converter))
 }
 
+/// Opens car `name`'s camera and turns its newest buffer into a frame, for `car probe`:
+/// what it delivers (format name, frames per second).
+pub fn check_camera(name: &str, car: &CarConfig) -> Result<(&'static str, f64)> {
+    let Some(c) = &car.camera else {
+        bail!("car {name:?} has no [cars.{name}.camera] table");
+    };
+    let (camera, mut converter) = open_camera(name, c)?;
+    let Camera::Replay(replay) = &camera;
+    let mut frame = vec![0u8; fastrlap_camera::SIZE * fastrlap_camera::SIZE * 3];
+    converter.frame(replay.newest().0, &mut frame)?;
+    let format = match c.format {
+        CameraFormat::Mjpeg => "mjpeg",
+        CameraFormat::Yuyv => "yuyv",
+    };
+    Ok((format, c.fps))
+}
+
 /// What the car senses, as of the last step.
 #[derive(Debug, Clone, Copy, Default)]
 struct Sensed {
@@ -98,7 +204,7 @@ pub struct CarVehicle {
     vesc: Vesc,
     camera: Camera,
     converter: Converter,
-    odometry: Odometry,
+    pose: Pose,
     sensed: Sensed,
     last_step: Instant,
     camera_failing: Option<(Instant, u64)>,
@@ -121,9 +227,14 @@ impl CarVehicle {
                 missing.join(" and ")
             );
         };
-        match pose.source {
-            PoseSource::Odometry => {}
-        }
+        let pose = match pose.source {
+            PoseSource::Odometry => Pose::Odometry(Odometry::new()),
+            PoseSource::GpsEkf => Pose::GpsEkf {
+                gps: Gps::start(gps_settings(name, car)?)?,
+                ekf: Box::new(HeadingEkf::new(EkfSettings::default())),
+                anchor: None,
+            },
+        };
         let settings = vesc_settings(name, car)?;
         if !settings.imu {
             bail!("car {name:?}: the pose needs an IMU: set [cars.{name}.imu] source = \"vesc\"");
@@ -134,7 +245,7 @@ impl CarVehicle {
             vesc,
             camera,
             converter,
-            odometry: Odometry::new(),
+            pose,
             sensed: Sensed::default(),
             last_step: Instant::now(),
             camera_failing: None,
@@ -154,7 +265,7 @@ impl Vehicle for CarVehicle {
     fn state(&self, stamp: Stamp) -> VehicleState {
         let s = &self.sensed;
         let f = |v: [f64; 3]| v.map(|x| x as f32);
-        let [x, y, yaw] = self.odometry.pose();
+        let [x, y, yaw] = self.pose.pose();
         VehicleState {
             stamp,
             sensor_time_ns: monotonic_ns(),
@@ -213,7 +324,7 @@ impl Vehicle for CarVehicle {
             gyro: imu.gyro,
             wheel_speed,
         };
-        self.odometry.step(wheel_speed, imu.gyro[2], dt);
+        self.pose.step(wheel_speed, imu.gyro[2], dt);
         Happened::default()
     }
 
@@ -227,16 +338,17 @@ impl Vehicle for CarVehicle {
 
     fn fault(&self) -> Option<String> {
         let status = self.vesc.status();
-        (!status.connected).then(|| {
-            format!(
+        if !status.connected {
+            return Some(format!(
                 "VESC on {}: {}",
                 self.vesc.settings().port.display(),
                 status.last_fault.as_deref().unwrap_or("connecting")
-            )
-        })
+            ));
+        }
+        self.pose.fault()
     }
 
     fn faults(&self) -> u64 {
-        self.vesc.status().faults
+        self.vesc.status().faults + self.pose.faults()
     }
 }
