@@ -9,7 +9,8 @@ use anyhow::{Context, Result, bail};
 use clap::{Args, Subcommand};
 use fastrlap_core::config::{Config, ImuSource};
 use fastrlap_gps::Gps;
-use fastrlap_sensors::car::{check_camera, gps_settings, vesc_settings};
+use fastrlap_imu::um7::Um7;
+use fastrlap_sensors::car::{check_camera, gps_settings, um7_settings, vesc_settings};
 use fastrlap_vesc::{Setpoint, Vesc};
 use nix::sys::signal::{SigSet, Signal};
 use nix::sys::signalfd::{SfdFlags, SignalFd};
@@ -140,6 +141,10 @@ fn probe(args: ProbeArgs) -> Result<()> {
         )),
         None => None,
     };
+    let um7 = match um7_settings(&args.car.car, &car)? {
+        Some(s) => Some(Um7::start(s)?),
+        None => None,
+    };
     let gps_before = gps.as_ref().map(|(_, g)| {
         g.wait_for_fix(ANSWER_WITHIN);
         (g.status().fixes, Instant::now())
@@ -185,17 +190,17 @@ fn probe(args: ProbeArgs) -> Result<()> {
         let seconds = started.elapsed().as_secs_f64();
         let rate = |a: u64, b: u64| (b - a) as f64 / seconds;
         let fw = after.fw.clone();
-        report.vesc.ok = after.connected;
+        report.vesc.ok = after.link.connected;
         report.vesc.fw_version = fw.as_ref().map(|f| f.to_string());
         report.vesc.hw_name = fw.map(|f| f.hw_name);
         report.vesc.values_hz = Some(rate(before.values_received, after.values_received));
         report.vesc.battery_v = after.values.map(|(v, _)| v.v_in);
-        if !after.connected {
-            report.vesc.error = after.last_fault.clone();
+        if !after.link.connected {
+            report.vesc.error = after.link.last_fault.clone();
         }
         if imu_source == ImuSource::Vesc {
             let hz = rate(before.imu_received, after.imu_received);
-            let error = if !after.connected {
+            let error = if !after.link.connected {
                 Some("the VESC went away while measuring".to_string())
             } else if hz == 0.0 {
                 Some("the VESC answered no COMM_GET_IMU_DATA (no IMU fitted?)".to_string())
@@ -213,6 +218,7 @@ fn probe(args: ProbeArgs) -> Result<()> {
         let status = vesc.status();
         report.vesc.error = Some(
             status
+                .link
                 .last_fault
                 .unwrap_or_else(|| format!("no answer within {ANSWER_WITHIN:?}")),
         );
@@ -226,6 +232,30 @@ fn probe(args: ProbeArgs) -> Result<()> {
         }
     }
     drop(vesc);
+    if let Some(um7) = &um7 {
+        let before = um7.status().samples;
+        let started = Instant::now();
+        std::thread::sleep(MEASURE_FOR);
+        let status = um7.status();
+        let hz = (status.samples - before) as f64 / started.elapsed().as_secs_f64();
+        let error = if !status.link.connected {
+            Some(
+                status
+                    .link
+                    .last_fault
+                    .unwrap_or_else(|| "no gyro and acceleration broadcasts".into()),
+            )
+        } else {
+            None
+        };
+        report.imu = Some(ImuReport {
+            source: "um7",
+            ok: error.is_none(),
+            rate_hz: Some(hz),
+            error,
+        });
+    }
+    drop(um7);
     if let (Some((settings, g)), Some((before, since))) = (&gps, gps_before) {
         let elapsed = since.elapsed();
         if elapsed < MEASURE_FOR {
@@ -234,9 +264,10 @@ fn probe(args: ProbeArgs) -> Result<()> {
         let status = g.status();
         let hz = (status.fixes - before) as f64 / since.elapsed().as_secs_f64();
         let fix = status.fix.map(|(f, _)| f);
-        let error = if !status.connected {
+        let error = if !status.link.connected {
             Some(
                 status
+                    .link
                     .last_fault
                     .unwrap_or_else(|| format!("nothing readable within {ANSWER_WITHIN:?}")),
             )
@@ -349,7 +380,7 @@ fn drive(args: DriveArgs) -> Result<()> {
     let settings = vesc_settings(name, &car)?;
     let vesc = Vesc::start(settings.clone())?;
     if !vesc.wait_connected(ANSWER_WITHIN) {
-        let fault = vesc.status().last_fault;
+        let fault = vesc.status().link.last_fault;
         bail!(
             "the VESC on {} did not answer within {ANSWER_WITHIN:?}{}",
             settings.port.display(),
@@ -384,13 +415,13 @@ fn drive(args: DriveArgs) -> Result<()> {
         std::thread::sleep(period);
         let t = start.elapsed().as_secs_f64();
         let status = vesc.status();
-        if !status.connected && !lost {
+        if !status.link.connected && !lost {
             println!(
                 "{t:.1} s: VESC lost ({}); the driver reconnects and brakes until commanded again",
-                status.last_fault.as_deref().unwrap_or("no answer")
+                status.link.last_fault.as_deref().unwrap_or("no answer")
             );
         }
-        lost = !status.connected;
+        lost = !status.link.connected;
         if t >= next_print {
             print_wheel(t, &vesc, &settings);
             next_print += 1.0;

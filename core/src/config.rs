@@ -291,14 +291,32 @@ pub enum ImuSource {
     /// The VESC's own IMU (COMM_GET_IMU_DATA), polled with its values.
     #[default]
     Vesc,
+    /// A UM7 on its own serial port, broadcasting processed gyro and acceleration.
+    Um7,
 }
 
 /// The car's IMU.
-#[derive(Debug, Clone, Default, Deserialize, PartialEq)]
+#[derive(Debug, Clone, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct ImuConfig {
     #[serde(default)]
     pub source: ImuSource,
+    /// The UM7's serial device (source "um7").
+    #[serde(default)]
+    pub port: Option<PathBuf>,
+    /// The UM7's line rate (its default is 115200).
+    #[serde(default = "default_baud", deserialize_with = "baud")]
+    pub baud: u32,
+}
+
+impl Default for ImuConfig {
+    fn default() -> Self {
+        ImuConfig {
+            source: ImuSource::Vesc,
+            port: None,
+            baud: default_baud(),
+        }
+    }
 }
 
 fn default_min_speed() -> f32 {
@@ -688,6 +706,14 @@ impl Config {
                     )));
                 }
             }
+            if let Some(imu) = &car.imu
+                && imu.source == ImuSource::Um7
+                && imu.port.is_none()
+            {
+                return Err(invalid(format!(
+                    "[cars.{name}.imu] source = \"um7\" needs its port (e.g. port = \"/dev/ttyUSB0\")"
+                )));
+            }
             let gps_pose = car
                 .pose
                 .as_ref()
@@ -926,5 +952,12 @@ mod tests {
         .expect_err("no gps")
         .to_string();
         assert!(e.contains("[cars.rc.gps]"), "{e}");
+        let e = Config::parse(
+            "[cars.rc]\nbackend = \"car\"\n[cars.rc.vesc]\nport = \"/dev/ttyACM0\"\n[cars.rc.imu]\nsource = \"um7\"\n",
+            Path::new("car.toml"),
+        )
+        .expect_err("no um7 port")
+        .to_string();
+        assert!(e.contains("port"), "{e}");
     }
 }

@@ -26,7 +26,10 @@ fn fixes_arrive_in_both_protocols_and_move_east_at_the_fakes_speed() {
         }
         assert!(fixes.len() >= 20, "{protocol:?}: {} fixes", fixes.len());
         let status = gps.status();
-        assert!(status.connected && status.faults == 0, "{status:?}");
+        assert!(
+            status.link.connected && status.link.faults == 0,
+            "{status:?}"
+        );
         assert_eq!(status.rejected, 0, "{protocol:?}");
         assert!(fixes.iter().all(|f| f.valid && f.satellites == 14));
         // 10 solutions a second at 2 m/s east: 0.2 m apart, north unchanged; velocity east.
@@ -63,9 +66,9 @@ fn a_missing_receiver_is_a_fault_named_by_its_path() {
     })
     .unwrap();
     let start = Instant::now();
-    while gps.status().last_fault.is_none() && start.elapsed() < Duration::from_secs(15) {
+    while gps.status().link.last_fault.is_none() && start.elapsed() < Duration::from_secs(15) {
         std::thread::sleep(Duration::from_millis(10));
     }
-    let fault = gps.status().last_fault.unwrap_or_default();
+    let fault = gps.status().link.last_fault.unwrap_or_default();
     assert!(fault.contains("ttyGPS9"), "{fault}");
 }

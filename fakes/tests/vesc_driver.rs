@@ -129,13 +129,13 @@ fn garbage_is_a_fault_and_the_driver_recovers() {
     assert!(drive_until(&vesc, &fake, drive, |l| !l.braking));
     fake.make(Trouble::Garbage(Duration::from_secs(2)));
     let until = std::time::Instant::now() + PATIENCE;
-    while vesc.status().connected && std::time::Instant::now() < until {
+    while vesc.status().link.connected && std::time::Instant::now() < until {
         std::thread::sleep(Duration::from_millis(10));
     }
     let status = vesc.status();
-    assert!(!status.connected, "garbage went unnoticed");
+    assert!(!status.link.connected, "garbage went unnoticed");
     assert!(
-        status.faults >= 1 && status.last_fault.is_some(),
+        status.link.faults >= 1 && status.link.last_fault.is_some(),
         "{status:?}"
     );
     assert!(status.decode.rejected() > 0, "{:?}", status.decode);
@@ -156,16 +156,16 @@ fn an_unplugged_vesc_for_five_seconds_is_one_fault_then_back_to_normal() {
     assert!(drive_until(&vesc, &fake, drive, |l| !l.braking));
     fake.make(Trouble::Vanish(Duration::from_secs(5)));
     let until = std::time::Instant::now() + PATIENCE;
-    while vesc.status().connected && std::time::Instant::now() < until {
+    while vesc.status().link.connected && std::time::Instant::now() < until {
         vesc.set(drive);
         std::thread::sleep(Duration::from_millis(10));
     }
-    assert!(!vesc.status().connected, "the unplug went unnoticed");
-    let fault = vesc.status().last_fault.unwrap_or_default();
+    assert!(!vesc.status().link.connected, "the unplug went unnoticed");
+    let fault = vesc.status().link.last_fault.unwrap_or_default();
     assert!(fault.contains("hung up"), "{fault}");
     // The loss, then the retries that cannot open the path: each kind counted once.
     std::thread::sleep(Duration::from_secs(2));
-    let faults = vesc.status().faults;
+    let faults = vesc.status().link.faults;
     assert!((1..=2).contains(&faults), "{:?}", vesc.status());
     assert!(vesc.wait_connected(PATIENCE), "{:?}", vesc.status());
     assert_eq!(fake.log().connections, 2);
@@ -194,10 +194,10 @@ fn no_device_at_the_path_is_a_fault_named_by_its_path() {
     let path = dir.path().join("ttyACM7");
     let vesc = Vesc::start(settings(path)).unwrap();
     let until = std::time::Instant::now() + PATIENCE;
-    while vesc.status().last_fault.is_none() && std::time::Instant::now() < until {
+    while vesc.status().link.last_fault.is_none() && std::time::Instant::now() < until {
         std::thread::sleep(Duration::from_millis(10));
     }
-    let fault = vesc.status().last_fault.unwrap_or_default();
+    let fault = vesc.status().link.last_fault.unwrap_or_default();
     assert!(fault.contains("ttyACM7"), "{fault}");
-    assert!(!vesc.status().connected);
+    assert!(!vesc.status().link.connected);
 }

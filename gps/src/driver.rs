@@ -7,7 +7,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
-use fastrlap_serial::{SerialError, SerialPort, Worker};
+use fastrlap_serial::{HasLink, LinkHealth, SerialError, SerialPort, Worker};
 
 use crate::nmea::{self, Lines, Sentence};
 use crate::{Fix, ubx};
@@ -36,14 +36,12 @@ pub struct GpsSettings {
 /// What the driver knows of the receiver now.
 #[derive(Debug, Clone, Default)]
 pub struct GpsStatus {
-    pub connected: bool,
+    pub link: LinkHealth,
     /// The newest solution and when it arrived.
     pub fix: Option<(Fix, Instant)>,
     pub fixes: u64,
     /// Sentences or frames refused (bad checksum, malformed, garbage).
     pub rejected: u64,
-    pub faults: u64,
-    pub last_fault: Option<String>,
 }
 
 struct Shared {
@@ -108,21 +106,15 @@ enum Fault {
 }
 
 fn run(settings: &GpsSettings, shared: &Shared, stop: &AtomicBool) {
-    fastrlap_serial::keep_connected(
-        "GPS",
-        &settings.port,
-        stop,
-        |came_up| {
-            let result = session(settings, shared, stop, came_up);
-            lock(&shared.status).connected = false;
-            result
-        },
-        |fault| {
-            let mut status = lock(&shared.status);
-            status.faults += 1;
-            status.last_fault = Some(fault);
-        },
-    );
+    fastrlap_serial::keep_connected("GPS", &settings.port, stop, &shared.status, || {
+        session(settings, shared, stop)
+    });
+}
+
+impl HasLink for GpsStatus {
+    fn link(&mut self) -> &mut LinkHealth {
+        &mut self.link
+    }
 }
 
 /// Turns NMEA sentences into fixes: GGA gives the position, a recent RMC or VTG the velocity.
@@ -171,12 +163,7 @@ impl NmeaFixes {
     }
 }
 
-fn session(
-    settings: &GpsSettings,
-    shared: &Shared,
-    stop: &AtomicBool,
-    came_up: &mut bool,
-) -> Result<(), Fault> {
+fn session(settings: &GpsSettings, shared: &Shared, stop: &AtomicBool) -> Result<(), Fault> {
     let mut port = SerialPort::open(&settings.port, settings.baud)?;
     let mut lines = Lines::default();
     let mut frames = ubx::Decoder::default();
@@ -227,12 +214,11 @@ fn session(
             if !announced {
                 tracing::info!(port = %settings.port.display(), protocol = ?settings.protocol, "GPS connected");
                 announced = true;
-                *came_up = true;
             }
         }
         {
             let mut status = lock(&shared.status);
-            status.connected = announced;
+            status.link.connected = announced;
             status.rejected += rejected;
             for fix in &got {
                 status.fix = Some((*fix, Instant::now()));

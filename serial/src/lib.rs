@@ -10,8 +10,8 @@ use std::io::{self, Read, Write};
 use std::os::fd::{AsFd, OwnedFd};
 use std::os::unix::fs::OpenOptionsExt;
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
 use nix::fcntl::OFlag;
@@ -233,22 +233,46 @@ impl Drop for Worker {
 const BACKOFF_MIN: Duration = Duration::from_millis(100);
 const BACKOFF_MAX: Duration = Duration::from_secs(2);
 
+/// How a device link is doing, as every driver's status reports it.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct LinkHealth {
+    /// The device answers now.
+    pub connected: bool,
+    /// Faults so far (each kind counted once while it keeps failing the same way).
+    pub faults: u64,
+    pub last_fault: Option<String>,
+}
+
+/// A driver's status, which holds its link's health.
+pub trait HasLink {
+    fn link(&mut self) -> &mut LinkHealth;
+}
+
+fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
+    // Plain values: a panic elsewhere cannot leave them half-written.
+    m.lock().unwrap_or_else(|e| e.into_inner())
+}
+
 /// Keeps a device link up: runs `session` until it ends cleanly (`Ok`, asked to stop) or
-/// `stop` is set. Each error is a fault: reported through `on_fault` and logged, once per
-/// kind while it keeps failing the same way, then retried after a backoff (100 ms doubling
-/// to 2 s, and 100 ms again after a session that came up: it sets its flag).
-pub fn keep_connected<E: std::fmt::Display>(
+/// `stop` is set. A session marks `connected` in `status` once the device answers. Each
+/// error is a fault: counted and logged once per kind while it keeps failing the same way,
+/// then retried after a backoff (100 ms doubling to 2 s; 100 ms again after a session that
+/// came up).
+pub fn keep_connected<S: HasLink, E: std::fmt::Display>(
     device: &str,
     port: &Path,
     stop: &AtomicBool,
-    mut session: impl FnMut(&mut bool) -> Result<(), E>,
-    mut on_fault: impl FnMut(String),
+    status: &Mutex<S>,
+    mut session: impl FnMut() -> Result<(), E>,
 ) {
     let mut backoff = BACKOFF_MIN;
     let mut failing: Option<String> = None;
     while !stop.load(Ordering::Relaxed) {
-        let mut came_up = false;
-        let fault = match session(&mut came_up) {
+        let result = session();
+        let mut s = lock(status);
+        let link = s.link();
+        let came_up = std::mem::take(&mut link.connected);
+        let fault = match result {
             Ok(()) => return,
             Err(e) => e.to_string(),
         };
@@ -258,9 +282,11 @@ pub fn keep_connected<E: std::fmt::Display>(
         }
         if failing.as_deref() != Some(fault.as_str()) {
             tracing::warn!(port = %port.display(), "{device}: {fault}; reconnecting");
-            on_fault(fault.clone());
+            link.faults += 1;
+            link.last_fault = Some(fault.clone());
             failing = Some(fault);
         }
+        drop(s);
         let until = Instant::now() + backoff;
         while Instant::now() < until && !stop.load(Ordering::Relaxed) {
             std::thread::sleep(Duration::from_millis(10));

@@ -14,7 +14,7 @@ use fastrlap_core::messages::{
     CameraFrame, Command, DriveMode, Stamp, StepRecord, TelemetryEvent, TelemetryKind, VehicleState,
 };
 use fastrlap_e2e::{TestCar, bin, root, stop, wait_for_consumers};
-use fastrlap_fakes::{FakeGps, FakeVesc, FakeVescLog, Trouble};
+use fastrlap_fakes::{FakeGps, FakeUm7, FakeVesc, FakeVescLog, Trouble};
 use fastrlap_gps::Protocol;
 use fastrlap_sensors::SensorsArgs;
 use fastrlap_sim::camera::Camera;
@@ -121,6 +121,21 @@ impl RealCar {
         )
         .unwrap();
         gps
+    }
+
+    /// Takes the IMU from a fake UM7 turning at `yaw_rate` instead of the VESC.
+    fn with_um7(&self, yaw_rate: f64) -> FakeUm7 {
+        let um7 = FakeUm7::start(&self.car.path("ttyUM7"), yaw_rate).unwrap();
+        let name = &self.car.name;
+        let text = std::fs::read_to_string(&self.car.config).unwrap().replace(
+            &format!("[cars.{name}.imu]\nsource = \"vesc\"\n"),
+            &format!(
+                "[cars.{name}.imu]\nsource = \"um7\"\nport = {:?}\n",
+                um7.path()
+            ),
+        );
+        std::fs::write(&self.car.config, text).unwrap();
+        um7
     }
 
     fn sensors(&self) -> Child {
@@ -395,5 +410,33 @@ fn the_gps_ekf_pose_follows_the_receiver() {
     let s = d.seen_states.last().unwrap();
     assert!(s.pose[1].abs() < 0.5, "north {}", s.pose[1]);
     assert!(s.pose[2].abs() < 0.2, "yaw {}", s.pose[2]);
+    stop(sensors, "fastrlap-sensors");
+}
+
+/// A UM7 as the IMU: the state carries its gyro, and the odometry turns with it.
+#[test]
+fn a_um7_is_the_imu_when_configured() {
+    let real = RealCar::new("um7");
+    let _um7 = real.with_um7(0.3);
+    let mut d = Driver::new(&real.car.name);
+    let sensors = real.sensors();
+    assert!(
+        d.run(Some((1.0, 0.0)), |d| d
+            .seen_states
+            .last()
+            .is_some_and(|s| s.pose[2] > 0.3 && s.wheel_speed > 0.5)),
+        "last state {:?}",
+        d.seen_states
+            .last()
+            .map(|s| (s.pose, s.gyro, s.wheel_speed))
+    );
+    let s = d.seen_states.last().unwrap();
+    assert!((s.gyro[2] - 0.3).abs() < 1e-3, "gyro {:?}", s.gyro);
+    assert!((s.accel[2] - 9.80665).abs() < 1e-3, "accel {:?}", s.accel);
+    assert_eq!(
+        real.fake.log().get_imu,
+        0,
+        "the VESC was asked for IMU data"
+    );
     stop(sensors, "fastrlap-sensors");
 }

@@ -5,7 +5,7 @@ use std::path::Path;
 use std::process::Command;
 
 use fastrlap_e2e::bin;
-use fastrlap_fakes::{FakeGps, FakeVesc};
+use fastrlap_fakes::{FakeGps, FakeUm7, FakeVesc};
 use fastrlap_gps::Protocol;
 use fastrlap_vesc::FwVersion;
 
@@ -31,14 +31,11 @@ fn fake(dir: &Path) -> FakeVesc {
     FakeVesc::start(&dir.join("ttyVESC"), fw, 5000.0).unwrap()
 }
 
-#[test]
-fn probe_reports_the_vesc_and_its_imu_as_json() {
-    let dir = tempfile::tempdir().unwrap();
-    let fake = fake(dir.path());
-    let config = car_config(dir.path(), fake.path());
+/// `fastrlap car probe --json` on car "rc" of `config`, which must succeed.
+fn probe_json(config: &Path) -> serde_json::Value {
     let out = Command::new(bin("fastrlap"))
         .args(["car", "probe", "--car", "rc", "--json", "--config"])
-        .arg(&config)
+        .arg(config)
         .output()
         .unwrap();
     let stdout = String::from_utf8_lossy(&out.stdout);
@@ -47,7 +44,15 @@ fn probe_reports_the_vesc_and_its_imu_as_json() {
         "{stdout}\n{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    let report: serde_json::Value = serde_json::from_str(&stdout).unwrap();
+    serde_json::from_str(&stdout).unwrap()
+}
+
+#[test]
+fn probe_reports_the_vesc_and_its_imu_as_json() {
+    let dir = tempfile::tempdir().unwrap();
+    let fake = fake(dir.path());
+    let config = car_config(dir.path(), fake.path());
+    let report = probe_json(&config);
     assert_eq!(report["vesc"]["fw_version"], "6.02");
     assert_eq!(report["vesc"]["hw_name"], "60");
     assert!(
@@ -87,24 +92,32 @@ fn probe_reports_the_gps_and_the_camera_too() {
         frames
     ));
     std::fs::write(&config, text).unwrap();
-    let out = Command::new(bin("fastrlap"))
-        .args(["car", "probe", "--car", "rc", "--json", "--config"])
-        .arg(&config)
-        .output()
-        .unwrap();
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(
-        out.status.success(),
-        "{stdout}\n{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let report: serde_json::Value = serde_json::from_str(&stdout).unwrap();
+    let report = probe_json(&config);
     assert_eq!(report["gps"]["fix"], true, "{report}");
     assert_eq!(report["gps"]["satellites"], 14);
     assert!(report["gps"]["rate_hz"].as_f64().unwrap() > 0.0, "{report}");
     assert_eq!(report["camera"]["format"], "mjpeg");
     assert_eq!(report["camera"]["fps"], 30.0);
     assert_eq!(report["vesc"]["fw_version"], "6.02");
+}
+
+#[test]
+fn probe_reports_a_um7_as_the_imu() {
+    let dir = tempfile::tempdir().unwrap();
+    let fake = fake(dir.path());
+    let um7 = FakeUm7::start(&dir.path().join("ttyUM7"), 0.0).unwrap();
+    let config = car_config(dir.path(), fake.path());
+    let mut text = std::fs::read_to_string(&config).unwrap();
+    text.push_str(&format!(
+        "[cars.rc.imu]\nsource = \"um7\"\nport = {:?}\n",
+        um7.path()
+    ));
+    std::fs::write(&config, text).unwrap();
+    let report = probe_json(&config);
+    assert_eq!(report["imu"]["source"], "um7", "{report}");
+    assert!(report["imu"]["rate_hz"].as_f64().unwrap() > 0.0, "{report}");
+    // The VESC is not asked for IMU data then.
+    assert_eq!(fake.log().get_imu, 0);
 }
 
 #[test]

@@ -11,13 +11,12 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
-use fastrlap_serial::{SerialError, SerialPort, Worker};
+use fastrlap_serial::{HasLink, LinkHealth, SerialError, SerialPort, Worker};
 
 use crate::packet::{DecodeStats, Decoder, frame};
-use crate::protocol::{FwVersion, IMU_MASK, ImuData, Reply, Request, VALUES_MASK, Values};
+use crate::protocol::{FwVersion, IMU_MASK, Reply, Request, VALUES_MASK, Values};
+use fastrlap_imu::{G, ImuWindow, SharedImu};
 
-/// Standard gravity, m/s^2 per g.
-const G: f64 = 9.80665;
 /// No values for this long on an open link: the VESC is taken as gone.
 const SILENT_AFTER: Duration = Duration::from_millis(500);
 /// How long a new link has to answer COMM_FW_VERSION.
@@ -99,71 +98,23 @@ pub enum Setpoint {
 /// What the driver knows of the VESC now.
 #[derive(Debug, Clone, Default)]
 pub struct Status {
-    /// The VESC answered and the link is up.
-    pub connected: bool,
+    pub link: LinkHealth,
     /// As reported on the last connect.
     pub fw: Option<FwVersion>,
     /// The newest values and when they arrived.
     pub values: Option<(Values, Instant)>,
     pub values_received: u64,
     pub imu_received: u64,
-    /// Faults so far (link errors, silence); each was logged once.
-    pub faults: u64,
-    pub last_fault: Option<String>,
     /// Decoding over all connections.
     pub decode: DecodeStats,
     /// What the last poll sent.
     pub sent: Option<Setpoint>,
 }
 
-/// The IMU samples of one control period, as the state message carries them.
-#[derive(Debug, Clone, Copy, Default, PartialEq)]
-pub struct ImuWindow {
-    pub samples: u32,
-    /// Mean acceleration, body frame, gravity included, m/s^2.
-    pub accel: [f64; 3],
-    /// Mean angular rate, body frame, rad/s.
-    pub gyro: [f64; 3],
-    /// Largest horizontal acceleration of any sample, m/s^2.
-    pub peak_horizontal: f64,
-}
-
-#[derive(Debug, Default)]
-struct ImuSum {
-    n: u32,
-    accel: [f64; 3],
-    gyro: [f64; 3],
-    peak: f64,
-}
-
-impl ImuSum {
-    fn add(&mut self, d: &ImuData) {
-        let a = d.accel_g.map(|g| g * G);
-        let w = d.gyro_dps.map(f64::to_radians);
-        for i in 0..3 {
-            self.accel[i] += a[i];
-            self.gyro[i] += w[i];
-        }
-        self.peak = self.peak.max(a[0].hypot(a[1]));
-        self.n += 1;
-    }
-
-    fn take(&mut self) -> ImuWindow {
-        let s = std::mem::take(self);
-        let n = f64::from(s.n.max(1));
-        ImuWindow {
-            samples: s.n,
-            accel: s.accel.map(|a| a / n),
-            gyro: s.gyro.map(|w| w / n),
-            peak_horizontal: s.peak,
-        }
-    }
-}
-
 struct Shared {
     setpoint: Mutex<(Setpoint, Instant)>,
     status: Mutex<Status>,
-    imu: Mutex<ImuSum>,
+    imu: SharedImu,
 }
 
 fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
@@ -208,7 +159,7 @@ impl Vesc {
         let shared = Arc::new(Shared {
             setpoint: Mutex::new((Setpoint::Brake, Instant::now())),
             status: Mutex::new(Status::default()),
-            imu: Mutex::new(ImuSum::default()),
+            imu: SharedImu::default(),
         });
         let worker = {
             let shared = shared.clone();
@@ -240,19 +191,19 @@ impl Vesc {
     pub fn wheel_speed(&self, max_age: Duration) -> Option<f64> {
         let status = lock(&self.shared.status);
         let (values, at) = status.values?;
-        (status.connected && at.elapsed() <= max_age).then(|| self.settings.speed(values.erpm))
+        (status.link.connected && at.elapsed() <= max_age).then(|| self.settings.speed(values.erpm))
     }
 
     /// The IMU samples since the last call.
     pub fn take_imu(&self) -> ImuWindow {
-        lock(&self.shared.imu).take()
+        self.shared.imu.take()
     }
 
     /// Waits up to `timeout` for the VESC to answer; whether it did.
     pub fn wait_connected(&self, timeout: Duration) -> bool {
         let until = Instant::now() + timeout;
         loop {
-            if self.status().connected {
+            if self.status().link.connected {
                 return true;
             }
             if Instant::now() >= until {
@@ -279,26 +230,19 @@ fn run(settings: &VescSettings, shared: &Shared, stop: &AtomicBool) {
         "VESC (the car is braked when reachable)",
         &settings.port,
         stop,
-        |came_up| {
-            let result = session(settings, shared, stop, came_up);
-            lock(&shared.status).connected = false;
-            result
-        },
-        |fault| {
-            let mut status = lock(&shared.status);
-            status.faults += 1;
-            status.last_fault = Some(fault);
-        },
+        &shared.status,
+        || session(settings, shared, stop),
     );
 }
 
+impl HasLink for Status {
+    fn link(&mut self) -> &mut LinkHealth {
+        &mut self.link
+    }
+}
+
 /// One connection: hello, then polls until stopped (Ok) or a fault.
-fn session(
-    settings: &VescSettings,
-    shared: &Shared,
-    stop: &AtomicBool,
-    was_up: &mut bool,
-) -> Result<(), Fault> {
+fn session(settings: &VescSettings, shared: &Shared, stop: &AtomicBool) -> Result<(), Fault> {
     let mut port = SerialPort::open(&settings.port, settings.baud)?;
     let mut decoder = Decoder::new();
     let mut buf = [0u8; 1024];
@@ -333,11 +277,10 @@ fn session(
     );
     {
         let mut status = lock(&shared.status);
-        status.connected = true;
+        status.link.connected = true;
         status.fw = Some(fw);
         status.values = None;
     }
-    *was_up = true;
 
     let period = Duration::from_secs_f64(1.0 / settings.poll_hz);
     let mut next = Instant::now();
@@ -408,7 +351,9 @@ fn take_replies(decoder: &mut Decoder, shared: &Shared) -> (bool, Option<FwVersi
                 got_values = true;
             }
             Ok(Reply::Imu(d)) => {
-                lock(&shared.imu).add(&d);
+                shared
+                    .imu
+                    .add(d.accel_g.map(|g| g * G), d.gyro_dps.map(f64::to_radians));
                 lock(&shared.status).imu_received += 1;
             }
             Ok(Reply::FwVersion(v)) => fw = Some(v),
@@ -446,27 +391,5 @@ mod tests {
         assert_eq!(s.servo(-5.0), 1.0);
         assert_eq!(s.servo(5.0), 0.0);
         assert!((s.speed(8400.0) - 2.0).abs() < 1e-12);
-    }
-
-    #[test]
-    fn an_imu_window_is_the_mean_and_the_peak() {
-        let mut sum = ImuSum::default();
-        sum.add(&ImuData {
-            accel_g: [1.0, 0.0, 1.0],
-            gyro_dps: [0.0, 0.0, 180.0],
-            ..ImuData::default()
-        });
-        sum.add(&ImuData {
-            accel_g: [0.0, 0.0, 1.0],
-            gyro_dps: [0.0, 0.0, 0.0],
-            ..ImuData::default()
-        });
-        let w = sum.take();
-        assert_eq!(w.samples, 2);
-        assert!((w.accel[0] - G / 2.0).abs() < 1e-12);
-        assert!((w.accel[2] - G).abs() < 1e-12);
-        assert!((w.gyro[2] - std::f64::consts::PI / 2.0).abs() < 1e-12);
-        assert!((w.peak_horizontal - G).abs() < 1e-12);
-        assert_eq!(sum.take().samples, 0);
     }
 }

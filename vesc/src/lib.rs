@@ -7,5 +7,6 @@ pub mod driver;
 pub mod packet;
 pub mod protocol;
 
-pub use driver::{ImuWindow, Setpoint, Status, Vesc, VescSettings};
+pub use driver::{Setpoint, Status, Vesc, VescSettings};
+pub use fastrlap_imu::ImuWindow;
 pub use protocol::{FwVersion, ImuData, Values};

@@ -6,7 +6,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::Result;
 use clap::{Parser, Subcommand};
-use fastrlap_fakes::{FakeGps, FakeVesc, Trouble};
+use fastrlap_fakes::{FakeGps, FakeUm7, FakeVesc, Trouble};
 use fastrlap_gps::Protocol;
 use fastrlap_vesc::FwVersion;
 
@@ -65,6 +65,27 @@ enum Device {
         #[arg(long, default_value_t = 0.0)]
         speed: f64,
     },
+    /// A UM7 IMU broadcasting processed gyro and acceleration at 100 Hz.
+    Um7 {
+        /// Where the device appears.
+        #[arg(long, default_value = "/tmp/fastrlap-fake-um7")]
+        link: PathBuf,
+        /// Its yaw rate, rad/s.
+        #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
+        yaw_rate: f64,
+    },
+}
+
+/// Says where the fake is and keeps it running until the process is stopped.
+fn serve_forever(what: &str, link: &std::path::Path) -> Result<()> {
+    println!(
+        "fake {what} on {} (-> {}); Ctrl-C to stop",
+        link.display(),
+        std::fs::read_link(link)?.display()
+    );
+    loop {
+        std::thread::sleep(Duration::from_secs(3600));
+    }
 }
 
 fn main() -> Result<()> {
@@ -104,14 +125,11 @@ fn main() -> Result<()> {
                     Protocol::Nmea
                 };
                 let _fake = FakeGps::start(&link, protocol, lat, lon, speed)?;
-                println!(
-                    "fake GPS ({protocol:?}) on {} (-> {}); Ctrl-C to stop",
-                    link.display(),
-                    std::fs::read_link(&link)?.display()
-                );
-                loop {
-                    std::thread::sleep(Duration::from_secs(3600));
-                }
+                return serve_forever("GPS", &link);
+            }
+            Device::Um7 { link, yaw_rate } => {
+                let _fake = FakeUm7::start(&link, yaw_rate)?;
+                return serve_forever("UM7", &link);
             }
         };
     let fw = FwVersion {

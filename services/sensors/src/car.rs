@@ -12,6 +12,7 @@ use fastrlap_core::config::{
 };
 use fastrlap_core::messages::{SimTruth, Stamp, VehicleState};
 use fastrlap_gps::{Anchor, Gps, GpsSettings, Protocol};
+use fastrlap_imu::um7::{Um7, Um7Settings};
 use fastrlap_pose::{EkfSettings, HeadingEkf, Odometry};
 use fastrlap_vesc::{Setpoint, Vesc, VescSettings};
 
@@ -56,6 +57,21 @@ pub fn gps_settings(name: &str, car: &CarConfig) -> Result<GpsSettings> {
             GpsProtocol::Ubx => Protocol::Ubx,
         },
     })
+}
+
+/// The UM7 driver settings of car `name`, if its IMU is a UM7.
+pub fn um7_settings(name: &str, car: &CarConfig) -> Result<Option<Um7Settings>> {
+    let imu = car.imu.clone().unwrap_or_default();
+    if imu.source != ImuSource::Um7 {
+        return Ok(None);
+    }
+    let port = imu
+        .port
+        .with_context(|| format!("[cars.{name}.imu] source = \"um7\" needs its port"))?;
+    Ok(Some(Um7Settings {
+        port,
+        baud: imu.baud,
+    }))
 }
 
 /// The pose estimate.
@@ -107,10 +123,10 @@ impl Pose {
             Pose::Odometry(_) => None,
             Pose::GpsEkf { gps, anchor, .. } => {
                 let status = gps.status();
-                if !status.connected {
+                if !status.link.connected {
                     Some(format!(
                         "GPS: {}",
-                        status.last_fault.as_deref().unwrap_or("connecting")
+                        status.link.last_fault.as_deref().unwrap_or("connecting")
                     ))
                 } else if anchor.is_none() {
                     Some("GPS: no valid fix yet".into())
@@ -124,7 +140,7 @@ impl Pose {
     fn faults(&self) -> u64 {
         match self {
             Pose::Odometry(_) => 0,
-            Pose::GpsEkf { gps, .. } => gps.status().faults,
+            Pose::GpsEkf { gps, .. } => gps.status().link.faults,
         }
     }
 }
@@ -202,6 +218,8 @@ struct Sensed {
 /// The real car.
 pub struct CarVehicle {
     vesc: Vesc,
+    /// The UM7, where it is the IMU (else the VESC's).
+    um7: Option<Um7>,
     camera: Camera,
     converter: Converter,
     pose: Pose,
@@ -236,13 +254,15 @@ impl CarVehicle {
             },
         };
         let settings = vesc_settings(name, car)?;
-        if !settings.imu {
-            bail!("car {name:?}: the pose needs an IMU: set [cars.{name}.imu] source = \"vesc\"");
-        }
         let (camera, converter) = open_camera(name, camera)?;
+        let um7 = match um7_settings(name, car)? {
+            Some(s) => Some(Um7::start(s)?),
+            None => None,
+        };
         let vesc = Vesc::start(settings)?;
         Ok(CarVehicle {
             vesc,
+            um7,
             camera,
             converter,
             pose,
@@ -316,7 +336,10 @@ impl Vehicle for CarVehicle {
         });
         let dt = self.last_step.elapsed().as_secs_f64();
         self.last_step = Instant::now();
-        let imu = self.vesc.take_imu();
+        let imu = match &self.um7 {
+            Some(um7) => um7.take(),
+            None => self.vesc.take_imu(),
+        };
         let wheel_speed = self.vesc.wheel_speed(WHEEL_SPEED_MAX_AGE).unwrap_or(0.0);
         self.sensed = Sensed {
             accel: imu.accel,
@@ -338,17 +361,27 @@ impl Vehicle for CarVehicle {
 
     fn fault(&self) -> Option<String> {
         let status = self.vesc.status();
-        if !status.connected {
+        if !status.link.connected {
             return Some(format!(
                 "VESC on {}: {}",
                 self.vesc.settings().port.display(),
-                status.last_fault.as_deref().unwrap_or("connecting")
+                status.link.last_fault.as_deref().unwrap_or("connecting")
             ));
+        }
+        if let Some(um7) = &self.um7 {
+            let status = um7.status();
+            if !status.link.connected {
+                return Some(format!(
+                    "UM7: {}",
+                    status.link.last_fault.as_deref().unwrap_or("connecting")
+                ));
+            }
         }
         self.pose.fault()
     }
 
     fn faults(&self) -> u64 {
-        self.vesc.status().faults + self.pose.faults()
+        let um7 = self.um7.as_ref().map_or(0, |u| u.status().link.faults);
+        self.vesc.status().link.faults + um7 + self.pose.faults()
     }
 }
