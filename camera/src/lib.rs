@@ -5,6 +5,10 @@
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
+pub mod v4l2;
+
+pub use v4l2::V4l2Camera;
+
 /// The side of the square RGB frame on the bus.
 pub const SIZE: usize = 128;
 
@@ -99,6 +103,8 @@ pub enum CameraError {
     },
     #[error("{path}: {message}")]
     Recording { path: PathBuf, message: String },
+    #[error("camera {path}: {message}")]
+    Device { path: PathBuf, message: String },
 }
 
 /// Decodes a JPEG to RGB: (pixels, width, height).

@@ -5,7 +5,7 @@
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
-use fastrlap_camera::{Converter, Crop, Format, Replay};
+use fastrlap_camera::{Converter, Crop, Format, Replay, V4l2Camera};
 use fastrlap_core::clock::monotonic_ns;
 use fastrlap_core::config::{
     CameraConfig, CameraFormat, CarConfig, GpsProtocol, ImuSource, PoseSource,
@@ -147,8 +147,28 @@ impl Pose {
 
 /// Where frames come from.
 enum Camera {
+    /// A V4L2 device.
+    Device(Box<V4l2Camera>, Duration),
     /// Recorded buffers played at the camera's rate.
     Replay(Replay),
+}
+
+impl Camera {
+    /// Writes the newest frame into `rgb`; returns its capture time on CLOCK_MONOTONIC.
+    fn frame(&mut self, converter: &mut Converter, rgb: &mut [u8]) -> Result<u64> {
+        match self {
+            Camera::Device(camera, wait) => {
+                let (bytes, captured) = camera.newest(*wait)?;
+                converter.frame(bytes, rgb)?;
+                Ok(captured.unwrap_or_else(monotonic_ns))
+            }
+            Camera::Replay(replay) => {
+                let (buffer, at) = replay.newest();
+                converter.frame(buffer, rgb)?;
+                Ok(monotonic_ns().saturating_sub(at.elapsed().as_nanos() as u64))
+            }
+        }
+    }
 }
 
 fn open_camera(name: &str, c: &CameraConfig) -> Result<(Camera, Converter)> {
@@ -179,12 +199,10 @@ fn open_camera(name: &str, c: &CameraConfig) -> Result<(Camera, Converter)> {
         );
         Camera::Replay(replay)
     } else {
-        bail!(
-            "[cars.{name}.camera] device {}: V4L2 capture is not in this version; \
-             give a file of recorded {:?} buffers to replay instead",
-            c.device.display(),
-            c.format
-        );
+        let camera = V4l2Camera::open(&c.device, format, c.width, c.height, c.fps)?;
+        tracing::info!(device = %c.device.display(), width = c.width, height = c.height, fps = c.fps, format = ?c.format, "camera streaming");
+        // Two frame periods: a camera that delivers nothing for that long is failing.
+        Camera::Device(Box::new(camera), Duration::from_secs_f64(2.0 / c.fps))
     };
     Ok((camera, converter))
 }
@@ -195,10 +213,9 @@ pub fn check_camera(name: &str, car: &CarConfig) -> Result<(&'static str, f64)> 
     let Some(c) = &car.camera else {
         bail!("car {name:?} has no [cars.{name}.camera] table");
     };
-    let (camera, mut converter) = open_camera(name, c)?;
-    let Camera::Replay(replay) = &camera;
+    let (mut camera, mut converter) = open_camera(name, c)?;
     let mut frame = vec![0u8; fastrlap_camera::SIZE * fastrlap_camera::SIZE * 3];
-    converter.frame(replay.newest().0, &mut frame)?;
+    camera.frame(&mut converter, &mut frame)?;
     let format = match c.format {
         CameraFormat::Mjpeg => "mjpeg",
         CameraFormat::Yuyv => "yuyv",
@@ -225,7 +242,8 @@ pub struct CarVehicle {
     pose: Pose,
     sensed: Sensed,
     last_step: Instant,
-    camera_failing: Option<(Instant, u64)>,
+    /// Since when, how many, and the last error, while frames fail.
+    camera_failing: Option<(Instant, u64, String)>,
 }
 
 impl CarVehicle {
@@ -303,26 +321,27 @@ impl Vehicle for CarVehicle {
     }
 
     fn capture(&mut self, rgb: &mut [u8]) -> u64 {
-        let Camera::Replay(replay) = &self.camera;
-        let (buffer, at) = replay.newest();
-        let captured_ns = monotonic_ns().saturating_sub(at.elapsed().as_nanos() as u64);
-        match self.converter.frame(buffer, rgb) {
-            Ok(()) => {
-                if let Some((_, n)) = self.camera_failing.take() {
+        match self.camera.frame(&mut self.converter, rgb) {
+            Ok(captured_ns) => {
+                if let Some((_, n, _)) = self.camera_failing.take() {
                     tracing::info!("camera frames readable again after {n} bad ones");
                 }
+                captured_ns
             }
             Err(e) => {
                 rgb.fill(0);
-                let (since, n) = self.camera_failing.get_or_insert((Instant::now(), 0));
+                let (since, n, what) =
+                    self.camera_failing
+                        .get_or_insert((Instant::now(), 0, String::new()));
                 *n += 1;
+                *what = format!("{e:#}");
                 if *n == 1 || since.elapsed() >= CAMERA_REPORT_EVERY {
-                    tracing::warn!("camera: {e} ({n} bad frames so far, sent black)");
+                    tracing::warn!("camera: {e:#} ({n} bad frames so far, sent black)");
                     *since = Instant::now();
                 }
+                monotonic_ns()
             }
         }
-        captured_ns
     }
 
     fn scripted(&mut self) -> Option<(f64, f64)> {
@@ -367,6 +386,9 @@ impl Vehicle for CarVehicle {
                 self.vesc.settings().port.display(),
                 status.link.last_fault.as_deref().unwrap_or("connecting")
             ));
+        }
+        if let Some((_, _, what)) = &self.camera_failing {
+            return Some(format!("camera: {what}"));
         }
         if let Some(um7) = &self.um7 {
             let status = um7.status();
