@@ -43,6 +43,8 @@ pub struct FakeVescLog {
     pub last_brake_a: Option<f64>,
     /// Whether the newest motor command was the brake.
     pub braking: bool,
+    /// When the brake came after driving.
+    pub braking_since: Option<Instant>,
     /// The motor's electrical RPM now.
     pub erpm: f64,
     /// Times the device appeared at its path.
@@ -277,12 +279,16 @@ fn serve(
                     log.set_rpm += 1;
                     log.last_rpm = Some(r);
                     log.braking = false;
+                    log.braking_since = None;
                     motor = Motor::Rpm(r);
                     last_command = Instant::now();
                 }
                 Request::SetCurrentBrake(a) => {
                     log.set_brake += 1;
                     log.last_brake_a = Some(a);
+                    if !log.braking {
+                        log.braking_since = Some(Instant::now());
+                    }
                     log.braking = true;
                     motor = Motor::Brake;
                     last_command = Instant::now();

@@ -120,6 +120,29 @@ fn a_stale_setpoint_brakes_with_the_configured_current() {
 }
 
 #[test]
+fn a_setpoint_given_for_a_while_brakes_by_itself_when_it_runs_out() {
+    let (_dir, fake, vesc) = setup();
+    let drive = Setpoint::Drive {
+        speed: 1.0,
+        steering: 0.0,
+    };
+    assert!(drive_until(&vesc, &fake, drive, driving));
+    // Fresh for 50 ms only, far less than the driver's own 300 ms timeout.
+    let given = std::time::Instant::now();
+    vesc.set_for(drive, Duration::from_millis(50));
+    assert!(fake.wait_for(PATIENCE, |l| l.braking), "{:?}", fake.log());
+    let held = fake.log().braking_since.unwrap().duration_since(given);
+    assert!(
+        held < Duration::from_millis(300),
+        "held {held:?}: the driver's timeout, not the setpoint's"
+    );
+}
+
+fn driving(l: &fastrlap_fakes::FakeVescLog) -> bool {
+    l.last_rpm == Some(4200) && !l.braking
+}
+
+#[test]
 fn garbage_is_a_fault_and_the_driver_recovers() {
     let (_dir, fake, vesc) = setup();
     let drive = Setpoint::Drive {

@@ -162,6 +162,7 @@ struct Driver {
     seen_frames: Vec<(Stamp, u64)>,
     seen_states: Vec<VehicleState>,
     events: Vec<TelemetryEvent>,
+    last_command: Option<Instant>,
 }
 
 impl Driver {
@@ -176,6 +177,7 @@ impl Driver {
             seen_frames: Vec::new(),
             seen_states: Vec::new(),
             events: Vec::new(),
+            last_command: None,
         }
     }
 
@@ -203,6 +205,7 @@ impl Driver {
                             }
                         })
                         .unwrap();
+                    self.last_command = Some(Instant::now());
                 }
             }
             while let Some(s) = self.states.receive().unwrap() {
@@ -266,12 +269,14 @@ fn frames_and_state_at_the_control_rate_and_commands_reach_the_vesc() {
     // The odometry moves forward with the wheels.
     assert!(d.seen_states.last().unwrap().pose[0] > 0.05);
 
-    // Silence on the command topic: the car brakes (after command_timeout_ms).
-    let silent_from = Instant::now();
+    // Silence on the command topic: the car brakes once the last command is
+    // command_timeout_ms old (the VESC driver does it by itself, at its 100 Hz polls).
+    let last_command = d.last_command.expect("commands were sent");
     assert!(d.run(None, |_| fake.log().braking), "{:?}", fake.log());
+    let braked = fake.log().braking_since.expect("braking");
     eprintln!(
-        "braked {:.0} ms after the commands stopped (command_timeout_ms 300)",
-        silent_from.elapsed().as_secs_f64() * 1e3
+        "braked {:.0} ms after the last command was published (command_timeout_ms 300)",
+        braked.duration_since(last_command).as_secs_f64() * 1e3
     );
     stop(sensors, "fastrlap-sensors");
 }

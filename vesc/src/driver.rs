@@ -112,7 +112,8 @@ pub struct Status {
 }
 
 struct Shared {
-    setpoint: Mutex<(Setpoint, Instant)>,
+    /// The setpoint, when it was set, and until when it holds.
+    setpoint: Mutex<(Setpoint, Instant, Instant)>,
     status: Mutex<Status>,
     imu: SharedImu,
 }
@@ -157,7 +158,7 @@ impl Vesc {
             )));
         }
         let shared = Arc::new(Shared {
-            setpoint: Mutex::new((Setpoint::Brake, Instant::now())),
+            setpoint: Mutex::new((Setpoint::Brake, Instant::now(), Instant::now())),
             status: Mutex::new(Status::default()),
             imu: SharedImu::default(),
         });
@@ -180,7 +181,14 @@ impl Vesc {
 
     /// Sets what the next polls send (until `timeout` passes without a new one).
     pub fn set(&self, setpoint: Setpoint) {
-        *lock(&self.shared.setpoint) = (setpoint, Instant::now());
+        self.set_for(setpoint, self.settings.timeout);
+    }
+
+    /// Sets what the next polls send for at most `fresh_for` (and never longer than
+    /// `timeout`): then the driver brakes by itself, at its poll rate.
+    pub fn set_for(&self, setpoint: Setpoint, fresh_for: Duration) {
+        let valid_until = Instant::now() + fresh_for.min(self.settings.timeout);
+        *lock(&self.shared.setpoint) = (setpoint, Instant::now(), valid_until);
     }
 
     pub fn status(&self) -> Status {
@@ -292,8 +300,8 @@ fn session(settings: &VescSettings, shared: &Shared, stop: &AtomicBool) -> Resul
             let _ = port.write_all(&settings.poll_packets(Setpoint::Brake), write_within);
             return Ok(());
         }
-        let (setpoint, at) = *lock(&shared.setpoint);
-        let setpoint = if at < connected_at || at.elapsed() > settings.timeout {
+        let (setpoint, at, valid_until) = *lock(&shared.setpoint);
+        let setpoint = if at < connected_at || Instant::now() > valid_until {
             Setpoint::Brake
         } else {
             setpoint

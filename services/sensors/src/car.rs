@@ -349,10 +349,17 @@ impl Vehicle for CarVehicle {
     }
 
     fn step(&mut self, input: Input) -> Happened {
-        self.vesc.set(match input {
-            Input::Drive { speed, steering } => Setpoint::Drive { speed, steering },
-            Input::Brake => Setpoint::Brake,
-        });
+        match input {
+            Input::Drive {
+                speed,
+                steering,
+                fresh_for,
+            } => self.vesc.set_for(
+                Setpoint::Drive { speed, steering },
+                Duration::from_secs_f64(fresh_for),
+            ),
+            Input::Brake => self.vesc.set(Setpoint::Brake),
+        }
         let dt = self.last_step.elapsed().as_secs_f64();
         self.last_step = Instant::now();
         let imu = match &self.um7 {

@@ -349,6 +349,7 @@ impl Service<'_> {
             Some(a) if !brake => Input::Drive {
                 speed: f64::from(a.command.speed),
                 steering: f64::from(a.command.steering),
+                fresh_for: (timeout - (now - a.received_s)).max(0.0),
             },
             _ => Input::Brake,
         }

@@ -100,7 +100,10 @@ impl Vehicle for SimVehicle {
 
     fn step(&mut self, input: Input) -> Happened {
         let input = match input {
-            Input::Drive { speed, steering } => CarInput {
+            // A simulated step is atomic: staleness is decided at the next step.
+            Input::Drive {
+                speed, steering, ..
+            } => CarInput {
                 drive: Drive::Speed(speed),
                 steering,
             },

@@ -7,8 +7,15 @@ use fastrlap_core::messages::{SimTruth, Stamp, VehicleState};
 /// What the vehicle is told to do for one control period.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Input {
-    /// Hold this wheel speed (m/s, negative reverses) and steering angle (rad).
-    Drive { speed: f64, steering: f64 },
+    /// Hold this wheel speed (m/s, negative reverses) and steering angle (rad), for at
+    /// most `fresh_for` s: then the command is stale. A vehicle that acts between steps (a
+    /// car's motor driver) brakes by itself then, so silence brakes within the timeout,
+    /// not a control period later.
+    Drive {
+        speed: f64,
+        steering: f64,
+        fresh_for: f64,
+    },
     /// Brake to a stop, straight ahead: no command, a stale one, or a stop.
     Brake,
 }
