@@ -4,10 +4,10 @@
 
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{Arc, Mutex, MutexGuard};
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use fastrlap_serial::{Pty, Worker};
+use fastrlap_serial::{Pty, Worker, lock};
 use fastrlap_vesc::packet::{Decoder, frame};
 use fastrlap_vesc::protocol::{FwVersion, ImuData, Request, Values, firmware};
 
@@ -60,10 +60,6 @@ enum Motor {
 struct Shared {
     log: Mutex<FakeVescLog>,
     trouble: Mutex<Option<(Trouble, Instant)>>,
-}
-
-fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
-    m.lock().unwrap_or_else(|e| e.into_inner())
 }
 
 /// A fake VESC on a pseudo-terminal behind `path`.

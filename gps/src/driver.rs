@@ -4,10 +4,10 @@
 
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{Arc, Mutex, MutexGuard};
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use fastrlap_serial::{HasLink, LinkHealth, SerialError, SerialPort, Worker};
+use fastrlap_serial::{HasLink, LinkHealth, SerialError, SerialPort, Worker, lock};
 
 use crate::nmea::{self, Lines, Sentence};
 use crate::{Fix, ubx};
@@ -47,10 +47,6 @@ pub struct GpsStatus {
 struct Shared {
     status: Mutex<GpsStatus>,
     pending: Mutex<Vec<Fix>>,
-}
-
-fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
-    m.lock().unwrap_or_else(|e| e.into_inner())
 }
 
 /// A running GPS driver.

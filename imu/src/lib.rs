@@ -3,7 +3,7 @@
 //! (gravity included) and angular rate, and the largest horizontal acceleration of any one
 //! sample (collisions show there). The UM7's binary protocol and driver are in [`um7`].
 
-use std::sync::{Mutex, MutexGuard};
+use std::sync::Mutex;
 
 pub mod um7;
 
@@ -60,16 +60,12 @@ impl ImuSum {
 pub struct SharedImu(Mutex<ImuSum>);
 
 impl SharedImu {
-    fn lock(&self) -> MutexGuard<'_, ImuSum> {
-        self.0.lock().unwrap_or_else(|e| e.into_inner())
-    }
-
     pub fn add(&self, accel: [f64; 3], gyro: [f64; 3]) {
-        self.lock().add(accel, gyro);
+        fastrlap_serial::lock(&self.0).add(accel, gyro);
     }
 
     pub fn take(&self) -> ImuWindow {
-        self.lock().take()
+        fastrlap_serial::lock(&self.0).take()
     }
 }
 

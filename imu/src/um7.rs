@@ -9,10 +9,10 @@
 
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{Arc, Mutex, MutexGuard};
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use fastrlap_serial::{HasLink, LinkHealth, SerialError, SerialPort, Worker};
+use fastrlap_serial::{HasLink, LinkHealth, SerialError, SerialPort, Worker, lock};
 
 use crate::{G, ImuWindow, SharedImu};
 
@@ -182,10 +182,6 @@ pub struct Um7Status {
 struct Shared {
     status: Mutex<Um7Status>,
     imu: SharedImu,
-}
-
-fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
-    m.lock().unwrap_or_else(|e| e.into_inner())
 }
 
 /// A running UM7 driver.

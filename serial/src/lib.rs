@@ -248,8 +248,9 @@ pub trait HasLink {
     fn link(&mut self) -> &mut LinkHealth;
 }
 
-fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
-    // Plain values: a panic elsewhere cannot leave them half-written.
+/// Locks a driver's shared state. It holds plain values that a panic elsewhere cannot
+/// leave half-written, so a poisoned lock is taken as it is.
+pub fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
     m.lock().unwrap_or_else(|e| e.into_inner())
 }
 

@@ -8,10 +8,10 @@
 
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{Arc, Mutex, MutexGuard};
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use fastrlap_serial::{HasLink, LinkHealth, SerialError, SerialPort, Worker};
+use fastrlap_serial::{HasLink, LinkHealth, SerialError, SerialPort, Worker, lock};
 
 use crate::packet::{DecodeStats, Decoder, frame};
 use crate::protocol::{FwVersion, IMU_MASK, Reply, Request, VALUES_MASK, Values};
@@ -116,11 +116,6 @@ struct Shared {
     setpoint: Mutex<(Setpoint, Instant, Instant)>,
     status: Mutex<Status>,
     imu: SharedImu,
-}
-
-fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
-    // A panic elsewhere cannot leave these plain values half-written: keep going.
-    m.lock().unwrap_or_else(|e| e.into_inner())
 }
 
 /// Why settings were refused.
