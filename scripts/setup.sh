@@ -1,18 +1,24 @@
 #!/usr/bin/env bash
 # Installs what the project needs besides Rust, inside the project only:
 #   .venv/  a Python environment with onnxruntime 1.31.1 (the parity tests compare with it)
-#   .ort/   libonnxruntime.so.1.31.1 taken from that wheel, which the services load
+#   .ort/   libonnxruntime.so.1.31.1 taken from that wheel, which the services load, and
+#           libonnxruntime.so.1.20.1 from the 1.20.1 wheel (the oldest release the services
+#           support: JetPack's builds are of that age; a test runs the loop on it)
 # and, from Debian's packages, the HDF5 library the RECON importer links (libhdf5-dev).
 # Safe to run again: it does nothing when all are in place.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 ORT_VERSION=1.31.1
+ORT_OLDEST=1.20.1
 lib=".ort/libonnxruntime.so.$ORT_VERSION"
+oldest=".ort/libonnxruntime.so.$ORT_OLDEST"
 
 have_venv() { [ -x .venv/bin/python ] && .venv/bin/python -c "import onnxruntime, numpy" 2>/dev/null; }
 have_hdf5() { command -v pkg-config >/dev/null 2>&1 && pkg-config --exists hdf5; }
 
-if [ -f "$lib" ] && have_venv && have_hdf5; then
+have_systemd_analyze() { command -v systemd-analyze >/dev/null 2>&1; }
+
+if [ -f "$lib" ] && [ -f "$oldest" ] && have_venv && have_hdf5 && have_systemd_analyze; then
   exit 0
 fi
 
@@ -22,6 +28,16 @@ if ! have_hdf5; then
     apt-get update -qq && apt-get install -y -qq --no-install-recommends libhdf5-dev pkg-config >/dev/null
   else
     echo "setup: needs the HDF5 library (on Debian: sudo apt-get install libhdf5-dev pkg-config)" >&2
+    exit 1
+  fi
+fi
+
+if ! have_systemd_analyze; then
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
+    echo "setup: installing systemd with apt-get (systemd-analyze checks the units)" >&2
+    apt-get update -qq && apt-get install -y -qq --no-install-recommends systemd >/dev/null
+  else
+    echo "setup: needs systemd-analyze (on Debian: sudo apt-get install systemd)" >&2
     exit 1
   fi
 fi
@@ -53,4 +69,21 @@ if [ ! -f "$lib" ]; then
   cp "$src" "$lib.partial"
   mv "$lib.partial" "$lib"
   echo "setup: ONNX Runtime $ORT_VERSION in $lib" >&2
+fi
+
+if [ ! -f "$oldest" ]; then
+  echo "setup: fetching the onnxruntime==$ORT_OLDEST wheel for its library" >&2
+  tmp="$(mktemp -d)"
+  trap 'rm -rf "$tmp"' EXIT
+  .venv/bin/python -m pip download --quiet --disable-pip-version-check --no-deps \
+    --only-binary=:all: -d "$tmp" "onnxruntime==$ORT_OLDEST"
+  .venv/bin/python - "$tmp" "$ORT_OLDEST" "$oldest.partial" <<'PY'
+import glob, sys, zipfile
+folder, version, out = sys.argv[1:]
+wheel = glob.glob(f"{folder}/onnxruntime-{version}-*.whl")[0]
+with zipfile.ZipFile(wheel) as z, open(out, "wb") as f:
+    f.write(z.read(f"onnxruntime/capi/libonnxruntime.so.{version}"))
+PY
+  mv "$oldest.partial" "$oldest"
+  echo "setup: ONNX Runtime $ORT_OLDEST in $oldest" >&2
 fi

@@ -367,10 +367,24 @@ pub struct OnnxRuntimeConfig {
     /// `$ORT_DYLIB_PATH`, then `.ort/libonnxruntime.so.1.31.1` (what scripts/setup.sh
     /// installs).
     pub library: Option<PathBuf>,
-    /// Tried in order; the CPU always remains as the fallback.
+    /// Registered in order. One that the library cannot load is an error at start, never a
+    /// silent fall back; nodes a provider does not support still run on the CPU.
     pub execution_providers: Vec<ExecutionProvider>,
     /// Threads per inference (one keeps the control loop's other core free).
     pub intra_threads: usize,
+    /// Settings of the TensorRT provider (used when it is listed).
+    pub tensorrt: TensorRtConfig,
+}
+
+/// TensorRT builds an engine per model on first use (minutes on a Jetson); the cache keeps
+/// it across restarts.
+#[derive(Debug, Clone, Default, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct TensorRtConfig {
+    /// Half-precision engines (Jetson GPUs run them about twice as fast).
+    pub fp16: bool,
+    /// Folder for built engines, relative to this file; absent: no cache.
+    pub engine_cache: Option<PathBuf>,
 }
 
 impl Default for OnnxRuntimeConfig {
@@ -379,6 +393,7 @@ impl Default for OnnxRuntimeConfig {
             library: None,
             execution_providers: vec![ExecutionProvider::Cpu],
             intra_threads: 1,
+            tensorrt: TensorRtConfig::default(),
         }
     }
 }
@@ -843,6 +858,7 @@ mod tests {
             shipped.onnxruntime.intra_threads,
             builtin.onnxruntime.intra_threads
         );
+        assert_eq!(shipped.onnxruntime.tensorrt, builtin.onnxruntime.tensorrt);
         assert_eq!(
             shipped.onnxruntime.library.as_deref(),
             Some(Path::new("../.ort/libonnxruntime.so.1.31.1"))

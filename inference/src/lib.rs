@@ -12,6 +12,7 @@ use std::sync::OnceLock;
 use fastrlap_core::config::{Config, ExecutionProvider, OnnxRuntimeConfig};
 use fastrlap_onnx::nets::{self, ACTIONS, ENCODER_CHANNELS, FEATURES, IMAGE_SIZE, PROPRIO, names};
 use ort::environment::Environment;
+use ort::ep::{ExecutionProvider as _, ExecutionProviderDispatch};
 use ort::session::{Session, builder::GraphOptimizationLevel};
 use ort::value::{Tensor, TensorElementType, ValueType};
 
@@ -34,8 +35,15 @@ pub enum InferenceError {
         "ONNX Runtime was already loaded from {loaded} in this process; cannot switch to {wanted}"
     )]
     LibraryConflict { loaded: PathBuf, wanted: PathBuf },
-    #[error("execution provider {0} is not in this build (rebuild with --features {0})")]
-    ProviderNotBuilt(&'static str),
+    #[error(
+        "execution provider {provider} was requested ([onnxruntime] execution_providers) but \
+         cannot be used with {library}: {detail}"
+    )]
+    ProviderUnavailable {
+        provider: &'static str,
+        library: PathBuf,
+        detail: String,
+    },
     #[error("model {path}: {detail}")]
     Model { path: PathBuf, detail: String },
     #[error("running {what}: {detail}")]
@@ -75,34 +83,78 @@ pub fn library_path(ort: &OnnxRuntimeConfig, config: &Config) -> Result<PathBuf,
 
 static LOADED: OnceLock<(PathBuf, Environment)> = OnceLock::new();
 
+fn provider_name(p: ExecutionProvider) -> &'static str {
+    match p {
+        ExecutionProvider::Cpu => "cpu",
+        ExecutionProvider::Cuda => "cuda",
+        ExecutionProvider::Tensorrt => "tensorrt",
+    }
+}
+
+/// The provider to register before the CPU's, set to fail the session rather than fall back;
+/// `None` for the CPU, which ONNX Runtime always has. Refused when the loaded library lacks
+/// it, so that a CPU-only build is named at start, not found out by a slow car.
+fn provider(
+    p: ExecutionProvider,
+    settings: &OnnxRuntimeConfig,
+    config: &Config,
+    library: &Path,
+) -> Result<Option<ExecutionProviderDispatch>, InferenceError> {
+    let available = match p {
+        ExecutionProvider::Cpu => return Ok(None),
+        ExecutionProvider::Cuda => ort::ep::CUDA::is_available(),
+        ExecutionProvider::Tensorrt => ort::ep::TensorRT::is_available(),
+    };
+    let unavailable = |detail: String| InferenceError::ProviderUnavailable {
+        provider: provider_name(p),
+        library: library.to_path_buf(),
+        detail,
+    };
+    match available {
+        Ok(true) => {}
+        Ok(false) => return Err(unavailable("this build of ONNX Runtime lacks it".into())),
+        Err(e) => return Err(unavailable(e.to_string())),
+    }
+    let dispatch = match p {
+        ExecutionProvider::Cpu => return Ok(None),
+        ExecutionProvider::Cuda => ort::ep::CUDA::default().build(),
+        ExecutionProvider::Tensorrt => {
+            let trt = &settings.tensorrt;
+            let mut ep = ort::ep::TensorRT::default().with_fp16(trt.fp16);
+            if let Some(dir) = &trt.engine_cache {
+                ep = ep
+                    .with_engine_cache(true)
+                    .with_engine_cache_path(config.resolve(dir).display());
+            }
+            ep.build()
+        }
+    };
+    Ok(Some(dispatch.error_on_failure()))
+}
+
 /// ONNX Runtime, loaded once per process, with the configured execution providers.
-#[derive(Debug, Clone)]
+#[derive(Clone)]
 pub struct Runtime {
     env: &'static Environment,
-    providers: Vec<ExecutionProvider>,
+    providers: Vec<ExecutionProviderDispatch>,
     intra_threads: usize,
 }
 
+impl std::fmt::Debug for Runtime {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let providers: Vec<&str> = self.providers.iter().map(|p| p.name()).collect();
+        f.debug_struct("Runtime")
+            .field("providers", &providers)
+            .field("intra_threads", &self.intra_threads)
+            .finish()
+    }
+}
+
 impl Runtime {
-    /// Loads the runtime library named by the configuration (first call) and checks that the
-    /// requested execution providers are in this build.
+    /// Loads the runtime library named by the configuration (first call) and checks that it
+    /// offers each requested execution provider.
     pub fn init(config: &Config) -> Result<Runtime, InferenceError> {
         let settings = &config.onnxruntime;
-        for p in &settings.execution_providers {
-            match p {
-                ExecutionProvider::Cpu => {}
-                ExecutionProvider::Cuda => {
-                    if !cfg!(feature = "cuda") {
-                        return Err(InferenceError::ProviderNotBuilt("cuda"));
-                    }
-                }
-                ExecutionProvider::Tensorrt => {
-                    if !cfg!(feature = "tensorrt") {
-                        return Err(InferenceError::ProviderNotBuilt("tensorrt"));
-                    }
-                }
-            }
-        }
         let path = library_path(settings, config)?;
         let (loaded, env) = match LOADED.get() {
             Some(l) => l,
@@ -127,30 +179,27 @@ impl Runtime {
                 wanted: path,
             });
         }
+        let providers = settings
+            .execution_providers
+            .iter()
+            .filter_map(|&p| provider(p, settings, config, &path).transpose())
+            .collect::<Result<Vec<_>, _>>()?;
+        tracing::info!(providers = ?settings.execution_providers, "execution providers");
         Ok(Runtime {
             env,
-            providers: settings.execution_providers.clone(),
+            providers,
             intra_threads: settings.intra_threads,
         })
     }
 
     fn session(&self, path: &Path, bytes: &[u8]) -> Result<Session, InferenceError> {
         let fail = |e: ort::Error| model_error(path, e);
-        // `init` refused providers this build lacks, so the others are never asked for here.
-        let dispatch: Vec<ort::ep::ExecutionProviderDispatch> = self
-            .providers
-            .iter()
-            .filter_map(|p| match p {
-                #[cfg(feature = "cuda")]
-                ExecutionProvider::Cuda => Some(ort::ep::CUDA::default().build()),
-                #[cfg(feature = "tensorrt")]
-                ExecutionProvider::Tensorrt => Some(ort::ep::TensorRT::default().build()),
-                _ => None,
-            })
-            .collect();
+        let dispatch = self.providers.clone();
+        // `All`, not `Level3`: ort maps Level3 to ORT_ENABLE_LAYOUT, which ONNX Runtime
+        // 1.20 refuses ("graph_optimization_level is not valid").
         Session::builder(self.env)
             .map_err(fail)?
-            .with_optimization_level(GraphOptimizationLevel::Level3)
+            .with_optimization_level(GraphOptimizationLevel::All)
             .map_err(|e| fail(e.into()))?
             .with_intra_threads(self.intra_threads)
             .map_err(|e| fail(e.into()))?

@@ -1,0 +1,92 @@
+//! The services on the ONNX Runtime releases they support: the oldest (1.20.1, the age of
+//! JetPack's GPU builds) and the one the project is tested against (1.31.1), each from its
+//! PyPI wheel; and a requested execution provider the library lacks stops the service.
+
+use std::process::Command;
+
+use fastrlap_e2e::{OUTDOOR_D_CHECKPOINTS, TestCar, bin, root, track};
+
+/// Points the car's config at another runtime library and execution providers.
+fn use_onnxruntime(car: &TestCar, version: &str, providers: &str) {
+    let text = std::fs::read_to_string(&car.config).expect("config");
+    let library = root().join(format!(".ort/libonnxruntime.so.{version}"));
+    assert!(
+        library.is_file(),
+        "{} missing: run scripts/setup.sh",
+        library.display()
+    );
+    let text = text.replace(
+        "[onnxruntime]\n",
+        &format!("[onnxruntime]\nexecution_providers = {providers}\n# {version}\n"),
+    );
+    let text = text
+        .lines()
+        .map(|l| {
+            if l.starts_with("library = ") {
+                format!("library = {library:?}")
+            } else {
+                l.to_string()
+            }
+        })
+        .collect::<Vec<_>>()
+        .join("\n");
+    std::fs::write(&car.config, text).expect("write config");
+}
+
+#[test]
+fn the_loop_runs_on_onnxruntime_1_20_and_1_31() {
+    for version in ["1.20.1", "1.31.1"] {
+        let car = TestCar::new("ort");
+        use_onnxruntime(&car, version, "[\"cpu\"]");
+        let actor = car.goal_seeking_actor(-0.35, 3.0, 1);
+        let cp = car.checkpoints(&OUTDOOR_D_CHECKPOINTS);
+        let out = car.fastrlap(
+            &["run"],
+            &[
+                "--track",
+                &track("outdoor-d"),
+                "--checkpoints",
+                cp.to_str().unwrap(),
+                "--actor",
+                actor.to_str().unwrap(),
+                "--minutes",
+                "0.1",
+                "--json",
+            ],
+        );
+        let r: serde_json::Value = serde_json::from_str(out.trim()).expect("one JSON object");
+        let frames = r["frames"].as_f64().expect("frames");
+        let answered = r["commands"].as_f64().unwrap() - r["stop_commands"].as_f64().unwrap();
+        assert!(frames >= 50.0, "ONNX Runtime {version}: {out}");
+        assert!(
+            answered >= frames - 1.0,
+            "ONNX Runtime {version}: {answered} commands for {frames} frames"
+        );
+        assert!(
+            r["distance_m"].as_f64().unwrap() > 5.0,
+            "ONNX Runtime {version}: the actor drove: {out}"
+        );
+    }
+}
+
+#[test]
+fn a_requested_provider_the_library_lacks_stops_the_service_naming_it() {
+    for provider in ["cuda", "tensorrt"] {
+        let car = TestCar::new("ep");
+        use_onnxruntime(&car, "1.31.1", &format!("[{provider:?}, \"cpu\"]"));
+        let out = Command::new(bin("fastrlap-encoder"))
+            .args(car.args())
+            .env("RUST_LOG", "off")
+            .output()
+            .expect("run fastrlap-encoder");
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            !out.status.success(),
+            "{provider}: started anyway: {stderr}"
+        );
+        assert!(
+            stderr.contains(&format!("execution provider {provider} was requested")),
+            "{provider}: {stderr}"
+        );
+    }
+}
