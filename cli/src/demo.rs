@@ -93,6 +93,7 @@ pub fn record(args: &LapArgs, driver: DriverKind, name: &str) -> Result<(PathBuf
     let _ = std::fs::remove_file(&ready);
 
     let mut recorder = Service::launch(&RecorderArgs {
+        config: args.config.clone(),
         car: args.car.clone(),
         out: mcap.clone(),
         ready_file: Some(ready.clone()),

@@ -16,6 +16,7 @@ mod procs;
 mod report;
 mod runs;
 mod stack;
+mod status;
 
 use std::path::PathBuf;
 
@@ -87,6 +88,10 @@ enum Command {
     /// Bring up a real car: probe its devices, drive its wheels (off the ground).
     #[command(subcommand)]
     Car(car::CarCommand),
+    /// Health of a car's onboard services, from their heartbeats on the bus: alive or dead,
+    /// rates, what each is doing, last errors, the actor version. Exit status 3 when one is
+    /// not alive.
+    Status(status::StatusArgs),
 }
 
 /// Loads a track file with its error message as the whole story.
@@ -129,6 +134,7 @@ fn main() {
         Command::Map(args) => picture::map(args),
         Command::Bench(cmd) => bench::run(cmd),
         Command::Car(cmd) => car::run(cmd),
+        Command::Status(args) => status::run(args),
     };
     fastrlap_core::logging::exit_on_error("fastrlap", result);
 }

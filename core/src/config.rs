@@ -566,6 +566,48 @@ impl Default for UplinkConfig {
     }
 }
 
+/// Realtime settings of one onboard service, all optional; applied at its start, before it
+/// starts threads (which inherit them). What the kernel or the unit refuses is one warning,
+/// never a failure.
+#[derive(Debug, Clone, Default, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct RealtimeSettings {
+    /// CPUs it may run on, e.g. `[2, 3]` (empty: any).
+    pub cpu_affinity: Vec<usize>,
+    /// Nice level, -20 (first) to 19 (last); below 0 needs CAP_SYS_NICE.
+    pub nice: Option<i32>,
+    /// SCHED_FIFO at this priority, 1 to 99; needs CAP_SYS_NICE or `LimitRTPRIO=`.
+    pub sched_fifo: Option<i32>,
+    /// Lock all its memory in RAM (no page faults in the control path); needs
+    /// CAP_IPC_LOCK or `LimitMEMLOCK=infinity`.
+    pub mlockall: bool,
+}
+
+/// `[realtime.<service>]`, one table per onboard service.
+#[derive(Debug, Clone, Default, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct RealtimeConfig {
+    pub sensors: RealtimeSettings,
+    pub encoder: RealtimeSettings,
+    pub controller: RealtimeSettings,
+    pub uplink: RealtimeSettings,
+    pub recorder: RealtimeSettings,
+}
+
+impl RealtimeConfig {
+    /// The settings of the service called `name` (`sensors`, `encoder`, ...).
+    pub fn of(&self, name: &str) -> Option<&RealtimeSettings> {
+        match name {
+            "sensors" => Some(&self.sensors),
+            "encoder" => Some(&self.encoder),
+            "controller" => Some(&self.controller),
+            "uplink" => Some(&self.uplink),
+            "recorder" => Some(&self.recorder),
+            _ => None,
+        }
+    }
+}
+
 /// Settings of `fastrlap-trainer serve` (on the workstation).
 #[derive(Debug, Clone, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
@@ -619,6 +661,8 @@ pub struct Config {
     pub uplink: UplinkConfig,
     #[serde(default)]
     pub trainer: TrainerConfig,
+    #[serde(default)]
+    pub realtime: RealtimeConfig,
     /// Folder of the file, for resolving relative paths in it.
     #[serde(skip)]
     pub base_dir: PathBuf,
@@ -650,6 +694,7 @@ impl Default for Config {
             controller: ControllerConfig::default(),
             uplink: UplinkConfig::default(),
             trainer: TrainerConfig::default(),
+            realtime: RealtimeConfig::default(),
             base_dir: PathBuf::new(),
             path: PathBuf::from("(built-in configuration)"),
         }
@@ -793,6 +838,30 @@ impl Config {
             return Err(invalid(
                 "[uplink] spool_max_mib and resend_after_ms must be > 0".into(),
             ));
+        }
+        let r = &config.realtime;
+        for (name, rt) in [
+            ("sensors", &r.sensors),
+            ("encoder", &r.encoder),
+            ("controller", &r.controller),
+            ("uplink", &r.uplink),
+            ("recorder", &r.recorder),
+        ] {
+            if let Some(n) = rt.nice.filter(|n| !(-20..=19).contains(n)) {
+                return Err(invalid(format!(
+                    "[realtime.{name}] nice must be -20..=19, got {n}"
+                )));
+            }
+            if let Some(p) = rt.sched_fifo.filter(|p| !(1..=99).contains(p)) {
+                return Err(invalid(format!(
+                    "[realtime.{name}] sched_fifo must be 1..=99, got {p}"
+                )));
+            }
+            if let Some(c) = rt.cpu_affinity.iter().find(|&&c| c >= 1024) {
+                return Err(invalid(format!(
+                    "[realtime.{name}] cpu_affinity: no CPU {c}"
+                )));
+            }
         }
         let t = &config.trainer;
         if !(t.publish_every_s.is_finite() && t.publish_every_s > 0.0) {

@@ -1,5 +1,6 @@
 //! fastrlap-core: what the onboard services share, so that no service reaches into another:
-//! the bus message types and helpers, configuration, the clock, logging, and the layout of
+//! the bus message types and helpers, configuration, the clock, logging, health reporting
+//! (systemd and heartbeats), realtime settings, and the layout of
 //! recordings and of prior datasets.
 
 pub mod bus;
@@ -7,7 +8,10 @@ pub mod clock;
 pub mod config;
 pub mod control;
 pub mod dataset;
+pub mod health;
 pub mod launch;
 pub mod logging;
 pub mod messages;
+pub mod realtime;
 pub mod recording;
+pub mod systemd;

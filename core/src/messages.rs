@@ -276,6 +276,25 @@ impl TelemetryKind {
     }
 }
 
+/// The UTF-8 text in the first `len` bytes of `buf` (what is valid of it).
+fn read_text(buf: &[u8], len: u32) -> &str {
+    let len = (len as usize).min(buf.len());
+    match std::str::from_utf8(&buf[..len]) {
+        Ok(s) => s,
+        Err(e) => std::str::from_utf8(&buf[..e.valid_up_to()]).unwrap_or_default(),
+    }
+}
+
+/// Stores `text` in `buf`, cut to fit at a character boundary; returns the length.
+fn write_text(buf: &mut [u8], text: &str) -> u32 {
+    let mut end = text.len().min(buf.len());
+    while !text.is_char_boundary(end) {
+        end -= 1;
+    }
+    buf[..end].copy_from_slice(&text.as_bytes()[..end]);
+    end as u32
+}
+
 /// Bytes of free text a telemetry event can carry.
 pub const TELEMETRY_TEXT: usize = 96;
 
@@ -301,21 +320,12 @@ impl TelemetryEvent {
 
     /// The text, cut at a character boundary if it was too long.
     pub fn text(&self) -> &str {
-        let len = (self.text_len as usize).min(TELEMETRY_TEXT);
-        match std::str::from_utf8(&self.text[..len]) {
-            Ok(s) => s,
-            Err(e) => std::str::from_utf8(&self.text[..e.valid_up_to()]).unwrap_or_default(),
-        }
+        read_text(&self.text, self.text_len)
     }
 
     /// Stores `text`, cut to fit at a character boundary.
     pub fn set_text(&mut self, text: &str) {
-        let mut end = text.len().min(TELEMETRY_TEXT);
-        while !text.is_char_boundary(end) {
-            end -= 1;
-        }
-        self.text[..end].copy_from_slice(&text.as_bytes()[..end]);
-        self.text_len = end as u32;
+        self.text_len = write_text(&mut self.text, text);
     }
 }
 
@@ -408,6 +418,69 @@ impl fmt::Debug for ModelUpdate {
             .field("stamp", &self.stamp)
             .field("version", &self.version)
             .field("path", &self.path())
+            .finish()
+    }
+}
+
+/// Bytes of a status line or an error in a [`Heartbeat`].
+pub const HEALTH_TEXT: usize = 120;
+
+/// An onboard service is alive: published a few times a second from its own loop, so that
+/// `fastrlap status` tells a working service from a stuck or a dead one.
+#[repr(C)]
+#[derive(Clone, Copy, ZeroCopySend, PlacementDefault)]
+#[type_name("fastrlap::Heartbeat/1")]
+pub struct Heartbeat {
+    pub stamp: Stamp,
+    /// An `OnboardService` value (`fastrlap_core::health`).
+    pub service: u32,
+    pub pid: u32,
+    /// 1 once the service is ready (inputs open, models loaded).
+    pub ready: u32,
+    /// Errors since the service started.
+    pub errors: u32,
+    /// Work done per second (frames, features, commands, steps or messages).
+    pub rate_hz: f64,
+    /// How long ago the service last did its work, ms (a stuck input shows here).
+    pub idle_ms: u64,
+    /// The model it runs (the encoder's, the controller's actor), 0 if none.
+    pub model_version: u64,
+    /// CLOCK_MONOTONIC of the last error, ns; 0 if none.
+    pub last_error_ns: u64,
+    pub status_len: u32,
+    pub error_len: u32,
+    pub status: [u8; HEALTH_TEXT],
+    pub last_error: [u8; HEALTH_TEXT],
+}
+
+impl Heartbeat {
+    pub fn status(&self) -> &str {
+        read_text(&self.status, self.status_len)
+    }
+
+    pub fn set_status(&mut self, text: &str) {
+        self.status_len = write_text(&mut self.status, text);
+    }
+
+    pub fn last_error(&self) -> &str {
+        read_text(&self.last_error, self.error_len)
+    }
+
+    pub fn set_last_error(&mut self, text: &str) {
+        self.error_len = write_text(&mut self.last_error, text);
+    }
+}
+
+impl fmt::Debug for Heartbeat {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("Heartbeat")
+            .field("stamp", &self.stamp)
+            .field("service", &self.service)
+            .field("pid", &self.pid)
+            .field("ready", &self.ready)
+            .field("rate_hz", &self.rate_hz)
+            .field("status", &self.status())
+            .field("last_error", &self.last_error())
             .finish()
     }
 }

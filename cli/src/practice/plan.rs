@@ -70,6 +70,7 @@ impl Plan {
                     n => format!("practice.{n}.mcap"),
                 };
                 RecorderArgs {
+                    config,
                     car,
                     out: self.out.join(file),
                     ready_file: Some(self.out.join(".recorder-ready")),

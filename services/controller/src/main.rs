@@ -19,6 +19,7 @@ fn main() {
 fn real_main(args: ControllerArgs) -> Result<()> {
     let config = Config::load(args.config.as_deref())?;
     let car = config.car(&args.car)?.clone();
+    fastrlap_core::realtime::apply("controller", &config.realtime.controller);
     let bus = Bus::open(&args.car, "fastrlap-controller")?;
     run(
         &bus,

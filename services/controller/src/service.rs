@@ -10,6 +10,7 @@ use anyhow::Result;
 use fastrlap_core::bus::{Bus, BusPublisher, BusSubscriber, Delivery, Wake, wait};
 use fastrlap_core::clock::monotonic_ns;
 use fastrlap_core::config::{CarConfig, Config};
+use fastrlap_core::health::{BEAT_EVERY, Health, OnboardService};
 use fastrlap_core::messages::{
     Command, DriveMode, FEATURE_DIM, Features, MODEL_PATH, ModelUpdate, Stamp, StepRecord,
     TelemetryEvent, TelemetryKind, VehicleState, step_flags,
@@ -101,6 +102,7 @@ fn load_actor(runtime: &Runtime, update: &ModelUpdate) -> Result<Actor> {
 
 /// Runs until SIGINT/SIGTERM.
 pub fn run(bus: &Bus, config: &Config, car: &CarConfig, options: &Options) -> Result<()> {
+    let mut health = Health::start(bus, OnboardService::Controller)?;
     let runtime = Runtime::init(config)?;
     let mut actor = runtime.actor(&options.actor)?;
     let checkpoints = fastrlap_practice::checkpoints::Checkpoints::load(&options.checkpoints)?;
@@ -146,6 +148,11 @@ pub fn run(bus: &Bus, config: &Config, car: &CarConfig, options: &Options) -> Re
         watchdog_ms = config.controller.watchdog_ms,
         "controller ready"
     );
+    health.set_model_version(actor.info.version);
+    health.ready(&format!(
+        "waiting for features (actor version {})",
+        actor.info.version
+    ));
 
     let mut rng = Xoshiro256PlusPlus::seed_from_u64(options.seed ^ 0x5eed_ac70);
     let mut recent: VecDeque<VehicleState> = VecDeque::with_capacity(STATES_KEPT);
@@ -158,9 +165,10 @@ pub fn run(bus: &Bus, config: &Config, car: &CarConfig, options: &Options) -> Re
     let mut last_report = Instant::now();
     let mut last_offer = Instant::now();
     let mut ticks = 0u64;
-    let poll = Duration::from_millis((config.controller.watchdog_ms / 4).max(5));
+    let poll = Duration::from_millis((config.controller.watchdog_ms / 4).max(5)).min(BEAT_EVERY);
 
     loop {
+        health.tick();
         // Wake exactly when the newest features turn stale, so the stop is not late.
         let timeout = last_features_ns.map_or(poll, |t| {
             let due = (t + watchdog_ns).saturating_sub(monotonic_ns());
@@ -169,6 +177,7 @@ pub fn run(bus: &Bus, config: &Config, car: &CarConfig, options: &Options) -> Re
         let wake = wait(&waitset, timeout)?;
         if wake == Wake::Terminate || bus.termination_requested() {
             tracing::info!("termination requested");
+            health.stopping("termination requested");
             return Ok(());
         }
         if last_offer.elapsed() >= OFFER_HISTORY_EVERY {
@@ -190,12 +199,14 @@ pub fn run(bus: &Bus, config: &Config, car: &CarConfig, options: &Options) -> Re
                         "actor",
                     )?;
                     actor = new;
+                    health.set_model_version(actor.info.version);
                 }
                 Err(e) => {
                     tracing::warn!(
                         "refused a new actor, keeping version {}: {e:#}",
                         actor.info.version
                     );
+                    health.error(format!("refused actor version {}: {e:#}", update.version));
                     ports.telemetry(
                         0,
                         TelemetryKind::ModelRefused,
@@ -253,6 +264,7 @@ pub fn run(bus: &Bus, config: &Config, car: &CarConfig, options: &Options) -> Re
                         0.0,
                         "watchdog: features stale",
                     )?;
+                    health.set_status("stopped: no features");
                     mode = DriveMode::Stop;
                     practice.interrupt();
                 }
@@ -301,6 +313,7 @@ pub fn run(bus: &Bus, config: &Config, car: &CarConfig, options: &Options) -> Re
                 }
                 Err(e) => {
                     tracing::error!("actor failed: {e}");
+                    health.error(format!("actor failed: {e}"));
                     None
                 }
             }
@@ -333,6 +346,7 @@ pub fn run(bus: &Bus, config: &Config, car: &CarConfig, options: &Options) -> Re
         })?;
         step += 1;
         ticks += 1;
+        health.progress(1);
         stopped_for = None;
         if decision.mode != mode {
             ports.telemetry(
@@ -375,8 +389,15 @@ pub fn run(bus: &Bus, config: &Config, car: &CarConfig, options: &Options) -> Re
             }
         }
         if last_report.elapsed() >= Duration::from_secs(5) {
+            let per_s = ticks as f64 / last_report.elapsed().as_secs_f64();
+            health.set_status(format!(
+                "{} at {per_s:.1} Hz, actor version {}, {} laps",
+                mode.name(),
+                actor.info.version,
+                practice.laps()
+            ));
             tracing::info!(
-                ticks_per_s = ticks as f64 / last_report.elapsed().as_secs_f64(),
+                ticks_per_s = per_s,
                 mode = mode.name(),
                 laps = practice.laps(),
                 collisions = practice.collisions(),

@@ -12,6 +12,7 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result};
 use fastrlap_core::bus::{Bus, BusPublisher, Delivery, Ipc, WaitSet, Wake, wait};
 use fastrlap_core::config::Config;
+use fastrlap_core::health::{BEAT_EVERY, Health, OnboardService};
 use fastrlap_core::messages::{CameraFrame, FEATURE_DIM, Features, VehicleState};
 use fastrlap_inference::{Encoder, Runtime};
 use fastrlap_practice::features::pose_features;
@@ -85,6 +86,7 @@ pub fn load_encoder(config: &Config, options: &Options) -> Result<Encoder> {
 
 /// Runs until SIGINT/SIGTERM.
 pub fn run(bus: &Bus, mut encoder: Encoder, options: &Options) -> Result<()> {
+    let mut health = Health::start(bus, OnboardService::Encoder)?;
     let delivery = if options.lossless {
         Delivery::Lossless
     } else {
@@ -92,7 +94,7 @@ pub fn run(bus: &Bus, mut encoder: Encoder, options: &Options) -> Result<()> {
     };
     let mut features = bus.publisher_with::<Features>(delivery)?;
     if options.state_based {
-        return run_state_based(bus, &mut features);
+        return run_state_based(bus, &mut features, &mut health);
     }
     let frames = bus.subscriber::<CameraFrame>()?;
     let waitset = bus.waitset()?;
@@ -107,12 +109,17 @@ pub fn run(bus: &Bus, mut encoder: Encoder, options: &Options) -> Result<()> {
         lossless = options.lossless,
         "encoder ready"
     );
+    health.set_model_version(info.version);
+    health.ready(&format!(
+        "waiting for frames (encoder version {})",
+        info.version
+    ));
 
     let mut stack = FrameStack::default();
     let mut last_report = Instant::now();
     let mut last_offer = Instant::now();
     let (mut count, mut busy) = (0u64, Duration::ZERO);
-    while next_wake(bus, &waitset, &features, &mut last_offer)? {
+    while next_wake(bus, &waitset, &features, &mut last_offer, &mut health)? {
         frames.clear_events()?;
         while let Some(sample) = frames.receive()? {
             let started = Instant::now();
@@ -128,18 +135,24 @@ pub fn run(bus: &Bus, mut encoder: Encoder, options: &Options) -> Result<()> {
             })?;
             busy += started.elapsed();
             count += 1;
+            health.progress(1);
         }
         if last_report.elapsed() >= Duration::from_secs(5) {
             let secs = last_report.elapsed().as_secs_f64();
-            tracing::info!(
-                frames_per_s = count as f64 / secs,
-                mean_ms = if count > 0 {
+            let (per_s, mean_ms) = (
+                count as f64 / secs,
+                if count > 0 {
                     busy.as_secs_f64() * 1e3 / count as f64
                 } else {
                     0.0
                 },
-                "encoding"
             );
+            tracing::info!(frames_per_s = per_s, mean_ms, "encoding");
+            health.set_status(if count > 0 {
+                format!("encoding {per_s:.1} frames/s, {mean_ms:.1} ms each")
+            } else {
+                "waiting for frames".to_string()
+            });
             (count, busy) = (0, Duration::ZERO);
             last_report = Instant::now();
         }
@@ -155,10 +168,13 @@ fn next_wake(
     waitset: &WaitSet<Ipc>,
     features: &BusPublisher<Features>,
     last_offer: &mut Instant,
+    health: &mut Health,
 ) -> Result<bool> {
-    let wake = wait(waitset, OFFER_HISTORY_EVERY)?;
+    health.tick();
+    let wake = wait(waitset, BEAT_EVERY)?;
     if wake == Wake::Terminate || bus.termination_requested() {
         tracing::info!("termination requested");
+        health.stopping("termination requested");
         return Ok(false);
     }
     if last_offer.elapsed() >= OFFER_HISTORY_EVERY {
@@ -169,17 +185,23 @@ fn next_wake(
 }
 
 /// The state-based ablation: each state's pose estimate becomes its step's features.
-fn run_state_based(bus: &Bus, features: &mut BusPublisher<Features>) -> Result<()> {
+fn run_state_based(
+    bus: &Bus,
+    features: &mut BusPublisher<Features>,
+    health: &mut Health,
+) -> Result<()> {
     let states = bus.subscriber::<VehicleState>()?;
     let waitset = bus.waitset()?;
     let _guard = waitset
         .attach_notification(states.listener())
         .map_err(|e| anyhow::anyhow!("cannot wait on states: {e:?}"))?;
     tracing::info!("encoder ready: state-based (pose estimate as features, no camera)");
+    health.ready("state-based: pose estimates as features");
     let mut last_offer = Instant::now();
-    while next_wake(bus, &waitset, features, &mut last_offer)? {
+    while next_wake(bus, &waitset, features, &mut last_offer, health)? {
         states.clear_events()?;
         while let Some(sample) = states.receive()? {
+            health.progress(1);
             let state = sample.payload();
             features.publish(|f, _| {
                 f.stamp = state.stamp;

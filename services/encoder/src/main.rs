@@ -14,6 +14,7 @@ fn main() {
 fn real_main(args: EncoderArgs) -> Result<()> {
     let config = Config::load(args.config.as_deref())?;
     config.car(&args.car)?;
+    fastrlap_core::realtime::apply("encoder", &config.realtime.encoder);
     let options = Options {
         model: args.model,
         lossless: args.lockstep,

@@ -12,6 +12,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::Result;
 use fastrlap_core::bus::{Bus, BusSubscriber, GapCounter, Topic, Wake, wait};
+use fastrlap_core::health::{BEAT_EVERY, Health, OnboardService};
 use fastrlap_core::messages::{CameraFrame, Command, SimTruth, TelemetryEvent, VehicleState};
 use fastrlap_core::recording::{CommandRecord, McapLog, StateRecord, TelemetryRecord, TruthRecord};
 
@@ -27,10 +28,16 @@ use fastrlap_core::recording::{CommandRecord, McapLog, StateRecord, TelemetryRec
         the file."
 )]
 pub struct RecorderArgs {
+    /// Configuration file, for `[realtime.recorder]` [default: $FASTRLAP_CONFIG or
+    /// config/fastrlap.toml].
+    #[arg(long)]
+    pub config: Option<PathBuf>,
     /// Car whose topics fastrlap/NAME/... to record.
     #[arg(long, default_value = "sim")]
     pub car: String,
-    /// MCAP file to write (replaced if it exists).
+    /// MCAP file to write (replaced if it exists), or an existing folder: then each start
+    /// writes a new file CAR-UNIXTIME.mcap in it, so that a restarted recorder (a systemd
+    /// unit's) never overwrites a recording.
     #[arg(long)]
     pub out: PathBuf,
     /// Create this file once subscribed to every topic (lets a supervisor start the
@@ -44,6 +51,7 @@ impl ServiceArgs for RecorderArgs {
 
     fn to_args(&self) -> Vec<OsString> {
         CommandLine::new()
+            .path_opt("config", self.config.as_deref())
             .value("car", &self.car)
             .path("out", &self.out)
             .path_opt("ready-file", self.ready_file.as_deref())
@@ -137,10 +145,30 @@ impl Subscribers {
     }
 }
 
-/// Records `bus` into `out` until SIGINT/SIGTERM; then writes what is still queued, closes
-/// the file and returns what it recorded. `ready` is called once every subscriber is up.
+/// The file `--out` names: itself, or a new one in the folder it names.
+pub fn output_file(out: &Path, car: &str) -> PathBuf {
+    if !out.is_dir() {
+        return out.to_path_buf();
+    }
+    let secs = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_secs());
+    (0u32..)
+        .map(|n| match n {
+            0 => out.join(format!("{car}-{secs}.mcap")),
+            n => out.join(format!("{car}-{secs}-{n}.mcap")),
+        })
+        .find(|p| !p.exists())
+        .expect("an unused name")
+}
+
+/// Records `bus` into `out` (see [`output_file`]) until SIGINT/SIGTERM; then writes what is
+/// still queued, closes the file and returns what it recorded. `ready` is called once every
+/// subscriber is up.
 pub fn record(bus: &Bus, out: &Path, ready: impl FnOnce() -> Result<()>) -> Result<Stats> {
     let car = bus.car().to_string();
+    let out = &output_file(out, &car);
+    let mut health = Health::start(bus, OnboardService::Recorder)?;
     let log = McapLog::create(out, &car)?;
     let subs = Subscribers {
         camera: deepest(bus)?,
@@ -164,17 +192,27 @@ pub fn record(bus: &Bus, out: &Path, ready: impl FnOnce() -> Result<()>) -> Resu
     ];
     tracing::info!(car = %car, out = %out.display(), "recording");
     ready()?;
+    health.ready(&format!("recording to {}", out.display()));
 
     let mut stats = Stats::default();
     let mut last_report = (Instant::now(), 0u64);
     let mut written = 0u64;
     loop {
-        let wake = wait(&waitset, Duration::from_secs(1))?;
-        written += subs.drain(&log, &mut stats)?;
+        health.tick();
+        let wake = wait(&waitset, BEAT_EVERY)?;
+        let n = subs.drain(&log, &mut stats)?;
+        written += n;
+        // Idle is normal for a recorder: nothing on the bus, nothing to write.
+        health.progress(n);
         if last_report.0.elapsed() >= Duration::from_secs(5) {
+            let per_s = (written - last_report.1) as f64 / last_report.0.elapsed().as_secs_f64();
+            health.set_status(format!(
+                "recording {per_s:.0} messages/s to {}, {} dropped",
+                out.display(),
+                stats.dropped()
+            ));
             tracing::info!(
-                messages_per_s =
-                    (written - last_report.1) as f64 / last_report.0.elapsed().as_secs_f64(),
+                messages_per_s = per_s,
                 frames = stats.camera.received,
                 dropped = stats.dropped(),
                 "recording"
@@ -182,6 +220,7 @@ pub fn record(bus: &Bus, out: &Path, ready: impl FnOnce() -> Result<()>) -> Resu
             last_report = (Instant::now(), written);
         }
         if wake == Wake::Terminate || bus.termination_requested() {
+            health.stopping("termination requested: closing the recording");
             break;
         }
     }
@@ -208,11 +247,13 @@ mod tests {
     #[test]
     fn the_rendered_command_line_parses_back() {
         let all = RecorderArgs {
+            config: Some(PathBuf::from("a.toml")),
             car: "car-1".into(),
             out: PathBuf::from("run/practice.mcap"),
             ready_file: Some(PathBuf::from("run/.ready")),
         };
         let few = RecorderArgs {
+            config: None,
             ready_file: None,
             ..all.clone()
         };

@@ -10,6 +10,7 @@ use anyhow::{Context, Result, bail};
 use clap::Parser;
 use fastrlap_core::bus::{Bus, BusPublisher, BusSubscriber, Delivery, Ipc, WaitSet, Wake, wait};
 use fastrlap_core::config::{Backend, CarConfig, Config, SensorsConfig};
+use fastrlap_core::health::{BEAT_EVERY, Health, OnboardService};
 use fastrlap_core::launch::{CommandLine, ServiceArgs};
 use fastrlap_core::messages::{
     CameraFrame, Command, DriveMode, FRAME_SIZE, SimTruth, Stamp, TelemetryEvent, TelemetryKind,
@@ -211,6 +212,7 @@ struct Service<'a> {
     /// The device fault being reported, if any.
     fault: Option<String>,
     summary: Summary,
+    health: Health,
 }
 
 impl Service<'_> {
@@ -303,6 +305,9 @@ impl Service<'_> {
             match &fault {
                 Some(what) => {
                     tracing::warn!("device fault: {what}: braking until it is back");
+                    self.health.error(format!("device fault: {what}"));
+                    self.health
+                        .set_status(format!("braking: device fault: {what}"));
                     self.telemetry(TelemetryKind::DeviceFault, n, 0.0, what)?;
                     self.applied = None;
                 }
@@ -366,6 +371,7 @@ impl Service<'_> {
     ) -> Result<bool> {
         let mut last_note = Instant::now();
         loop {
+            self.health.tick();
             let answered = self.take_commands(commands, seq)?;
             let timeout = match deadline {
                 Some(d) => {
@@ -373,7 +379,7 @@ impl Service<'_> {
                     if now >= d {
                         return Ok(true);
                     }
-                    d - now
+                    (d - now).min(BEAT_EVERY)
                 }
                 None => {
                     if answered {
@@ -389,7 +395,7 @@ impl Service<'_> {
                         );
                         last_note = Instant::now();
                     }
-                    LOCKSTEP_OFFER_EVERY
+                    LOCKSTEP_OFFER_EVERY.min(BEAT_EVERY)
                 }
             };
             if wait(waitset, timeout)? == Wake::Terminate || self.bus.termination_requested() {
@@ -403,6 +409,7 @@ impl Service<'_> {
 /// [`Options::wait_for_trainer`]). False when termination was requested.
 fn wait_for_trainer(
     bus: &Bus,
+    health: &mut Health,
     waitset: &WaitSet<Ipc>,
     progress: &BusSubscriber<TrainerProgress>,
     latest: &mut Option<TrainerProgress>,
@@ -411,6 +418,7 @@ fn wait_for_trainer(
 ) -> Result<bool> {
     let mut last_note = Instant::now();
     loop {
+        health.tick();
         progress.clear_events()?;
         if let Some(p) = progress.latest()? {
             *latest = Some(*p.payload());
@@ -427,7 +435,7 @@ fn wait_for_trainer(
             );
             last_note = Instant::now();
         }
-        if wait(waitset, REPORT_EVERY)? == Wake::Terminate || bus.termination_requested() {
+        if wait(waitset, BEAT_EVERY)? == Wake::Terminate || bus.termination_requested() {
             return Ok(false);
         }
     }
@@ -436,6 +444,7 @@ fn wait_for_trainer(
 /// Runs the service until its laps or duration are done, or SIGINT/SIGTERM.
 pub fn run(bus: &Bus, config: &Config, options: Options) -> Result<Summary> {
     let car = config.car(&options.car)?;
+    let health = Health::start(bus, OnboardService::Sensors)?;
     let vehicle = vehicle(config, car, &options)?;
     // In lockstep a slow consumer (a recorder, say) slows the simulation instead of losing
     // data; on the clock nothing may stall the car.
@@ -499,6 +508,7 @@ pub fn run(bus: &Bus, config: &Config, options: Options) -> Result<Summary> {
         unknown_mode_warned: false,
         fault: None,
         summary: Summary::default(),
+        health,
     };
 
     let period = Duration::from_secs_f64(1.0 / service.settings.rate_hz);
@@ -511,6 +521,10 @@ pub fn run(bus: &Bus, config: &Config, options: Options) -> Result<Summary> {
     let started_s = service.vehicle.time_s();
     let mut last_report = (Instant::now(), 0u64);
     let mut stamp = service.publish_observation()?;
+    let backend = service.vehicle.backend();
+    service
+        .health
+        .ready(&format!("{backend} at {} Hz", service.settings.rate_hz));
     loop {
         let deadline = wall_period.map(|p| start + p.mul_f64((stamp.seq + 1) as f64));
         let mut go = service.wait(&commands, &waitset, stamp.seq, deadline)?;
@@ -520,10 +534,19 @@ pub fn run(bus: &Bus, config: &Config, options: Options) -> Result<Summary> {
             &trainer_waitset,
             service.options.wait_for_trainer,
         ) {
-            go = wait_for_trainer(bus, w, p, &mut trainer, stamp.seq, slack)?;
+            go = wait_for_trainer(
+                bus,
+                &mut service.health,
+                w,
+                p,
+                &mut trainer,
+                stamp.seq,
+                slack,
+            )?;
         }
         if !go {
             tracing::info!("termination requested");
+            service.health.stopping("termination requested: braking");
             break;
         }
         let input = if service.device_fault()? {
@@ -543,6 +566,7 @@ pub fn run(bus: &Bus, config: &Config, options: Options) -> Result<Summary> {
             service.telemetry(TelemetryKind::Collision, n as i64, peak, "ground truth")?;
         }
         stamp = service.publish_observation()?;
+        service.health.progress(1);
 
         let vehicle = &service.vehicle;
         let laps_done = service
@@ -555,8 +579,19 @@ pub fn run(bus: &Bus, config: &Config, options: Options) -> Result<Summary> {
             .is_some_and(|d| vehicle.time_s() - started_s >= d - 1e-9);
         if last_report.0.elapsed() >= REPORT_EVERY {
             let frames = service.summary.frames - last_report.1;
+            let per_s = frames as f64 / last_report.0.elapsed().as_secs_f64();
+            if service.fault.is_none() {
+                service.health.set_status(format!(
+                    "{backend}: {per_s:.1} frames/s, {}",
+                    if service.braking {
+                        "braking (no fresh command)"
+                    } else {
+                        "driving"
+                    }
+                ));
+            }
             tracing::info!(
-                frames_per_s = frames as f64 / last_report.0.elapsed().as_secs_f64(),
+                frames_per_s = per_s,
                 vehicle_time_s = vehicle.time_s(),
                 commands = service.summary.commands,
                 braking = service.braking,

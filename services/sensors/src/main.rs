@@ -20,6 +20,7 @@ fn real_main(args: SensorsArgs) -> Result<()> {
     }
     let config = Config::load(args.config.as_deref())?;
     config.car(&args.car)?;
+    fastrlap_core::realtime::apply("sensors", &config.realtime.sensors);
     let bus = Bus::open(&args.car, "fastrlap-sensors")?;
     let summary = run(
         &bus,

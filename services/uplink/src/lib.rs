@@ -19,6 +19,7 @@ use std::time::{Duration, Instant};
 use anyhow::Result;
 use fastrlap_core::bus::{Bus, BusPublisher, BusSubscriber, Wake, wait};
 use fastrlap_core::config::{UplinkConfig, ZenohConfig};
+use fastrlap_core::health::{Health, OnboardService};
 use fastrlap_core::messages::{ModelUpdate, StepRecord, TelemetryEvent, TrainerProgress};
 use fastrlap_link::wire::{
     self, Ack, Kind, Refusals, StepBatch, TelemetryBatch, TrainerStatus, WireStep, WireTelemetry,
@@ -162,6 +163,7 @@ fn spool_batch(
 /// Runs until SIGINT/SIGTERM.
 pub fn run(bus: &Bus, options: &Options) -> Result<()> {
     let car = &options.car;
+    let mut health = Health::start(bus, OnboardService::Uplink)?;
     let mut spool = Spool::open(&options.spool_dir, options.uplink.spool_max_mib << 20)?;
     let mut inbox = ActorInbox::new(car, &options.models_dir, &options.public_key)?;
     let session = session::open(&options.zenoh)?;
@@ -210,6 +212,8 @@ pub fn run(bus: &Bus, options: &Options) -> Result<()> {
         actor_version = inbox.version(),
         "uplink ready"
     );
+    health.set_model_version(inbox.version());
+    health.ready(&format!("connecting to {:?}", options.zenoh.connect));
 
     let mut batcher = Batcher {
         car: car.clone(),
@@ -228,8 +232,10 @@ pub fn run(bus: &Bus, options: &Options) -> Result<()> {
     let mut refusals = Refusals::default();
 
     loop {
+        health.tick();
         let wake = wait(&waitset, Duration::from_millis(50))?;
         let stopping = wake == Wake::Terminate || bus.termination_requested();
+        let steps_before = counts.steps;
 
         steps.clear_events()?;
         while let Some(sample) = steps.receive()? {
@@ -354,14 +360,24 @@ pub fn run(bus: &Bus, options: &Options) -> Result<()> {
                         m.set_path(&path);
                     })?;
                     tracing::info!(version = accepted.version, path = %path, "verified actor handed to the controller");
+                    health.set_model_version(accepted.version);
                 }
                 Err(e) => {
-                    tracing::warn!(key = %keys::actor(car), "refused an actor, keeping version {}: {e:#}", inbox.version())
+                    tracing::warn!(key = %keys::actor(car), "refused an actor, keeping version {}: {e:#}", inbox.version());
+                    health.error(format!("refused an actor: {e:#}"));
                 }
             }
         }
 
+        // Its loop ran: for the uplink, idle is normal (no steps while the car is stopped).
+        health.progress(counts.steps - steps_before);
         if last_report.elapsed() >= REPORT_EVERY || stopping {
+            health.set_status(format!(
+                "{} steps, acknowledged through {}, {} batches unacknowledged",
+                counts.steps,
+                acked.map_or("none".to_string(), |a| a.to_string()),
+                spool.pending_len()
+            ));
             let dt = last_report.elapsed().as_secs_f64();
             let new_steps = counts.steps - reported.steps;
             let new_bytes = counts.bytes_first_send - reported.bytes_first_send;
@@ -387,6 +403,7 @@ pub fn run(bus: &Bus, options: &Options) -> Result<()> {
                 unacknowledged_batches = spool.pending_len(),
                 "termination requested: unacknowledged batches stay in the spool"
             );
+            health.stopping("termination requested");
             return Ok(());
         }
     }

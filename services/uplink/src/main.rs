@@ -14,6 +14,7 @@ fn main() {
 fn real_main(args: UplinkArgs) -> Result<()> {
     let config = Config::load(args.config.as_deref())?;
     config.car(&args.car)?;
+    fastrlap_core::realtime::apply("uplink", &config.realtime.uplink);
     let (spool_dir, models_dir, public_key) = resolve_paths(&config);
     let mut zenoh = config.uplink.zenoh.clone();
     if !args.connect.is_empty() {
