@@ -12,6 +12,8 @@ else
 fi
 if cargo clippy --version >/dev/null 2>&1; then
   cargo clippy --workspace --all-targets --release -- -D warnings
+  # The car's build of the CLI (scripts/build-car.sh): without the trainer.
+  cargo clippy -p fastrlap --no-default-features --all-targets --release -- -D warnings
 else
   echo "note: clippy is not installed; skipping the lint check" >&2
 fi

@@ -5,12 +5,16 @@ mod bench;
 mod bench_bus;
 mod bench_link;
 mod car;
+#[cfg(feature = "trainer")]
 mod charts;
 mod demo;
+mod deploy;
 mod drive;
+#[cfg(feature = "trainer")]
 mod experiment;
 mod models;
 mod picture;
+#[cfg(feature = "trainer")]
 mod practice;
 mod procs;
 mod report;
@@ -54,9 +58,11 @@ enum Command {
     /// Drive with an actor through the onboard services (sensors, encoder, controller as
     /// processes) and report laps, collisions and the loop's latency.
     Run(runs::RunArgs),
+    #[cfg(feature = "trainer")]
     /// The whole method in one process in simulated time: demo lap, checkpoints, then
     /// practice with RLPD; writes DIR/metrics.json and DIR/laps.png.
     Experiment(experiment::ExperimentArgs),
+    #[cfg(feature = "trainer")]
     /// The whole system practising: every service as a supervised process (sensors on the
     /// simulator, encoder, controller, uplink, recorder, trainer), the demo lap, checkpoints,
     /// then autonomous practice with a live view; writes DIR/metrics.json, DIR/laps.png,
@@ -65,6 +71,7 @@ enum Command {
     /// Several runs' metrics side by side as a markdown table, and their best lap so far in
     /// one chart.
     Report(report::ReportArgs),
+    #[cfg(feature = "trainer")]
     /// Draw an experiment's lap chart (DIR/laps.png) again from its DIR/metrics.json.
     Chart {
         /// The experiment's --out folder.
@@ -92,6 +99,9 @@ enum Command {
     /// rates, what each is doing, last errors, the actor version. Exit status 3 when one is
     /// not alive.
     Status(status::StatusArgs),
+    /// Install files for a car: systemd units for the onboard services.
+    #[command(subcommand)]
+    Deploy(deploy::DeployCommand),
 }
 
 /// Loads a track file with its error message as the whole story.
@@ -108,10 +118,12 @@ pub fn parse_driver(s: &str) -> Result<DriverKind, String> {
 }
 
 // Experiments train in this process; see fastrlap-trainer's allocator note.
+#[cfg(feature = "trainer")]
 #[global_allocator]
 static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 fn main() {
+    #[cfg(feature = "trainer")]
     fastrlap_trainer::single_threaded_elementwise();
     fastrlap_core::logging::init();
     let cli = Cli::parse();
@@ -120,12 +132,15 @@ fn main() {
         Command::Checkpoints(args) => runs::checkpoints(args),
         Command::Run(args) => runs::run(args),
         Command::Model(cmd) => models::run(cmd),
+        #[cfg(feature = "trainer")]
         Command::Experiment(args) => {
             let out = args.out.clone();
             experiment::run(args).map(|m| experiment::print(&m, &out))
         }
+        #[cfg(feature = "trainer")]
         Command::Practice(args) => practice::run(args),
         Command::Report(args) => report::run(args),
+        #[cfg(feature = "trainer")]
         Command::Chart { dir } => experiment::chart(&dir),
         Command::Demo(args) => demo::run(args, DriverKind::Demo, "demo"),
         Command::Expert(args) => demo::run(args, DriverKind::Expert, "expert"),
@@ -135,6 +150,7 @@ fn main() {
         Command::Bench(cmd) => bench::run(cmd),
         Command::Car(cmd) => car::run(cmd),
         Command::Status(args) => status::run(args),
+        Command::Deploy(cmd) => deploy::run(cmd),
     };
     fastrlap_core::logging::exit_on_error("fastrlap", result);
 }

@@ -53,6 +53,7 @@ impl Service {
         })
     }
 
+    #[cfg(feature = "trainer")]
     /// Starts binary `name` with `args` under supervision: its output appended to `log`, in
     /// a process group of its own (a Ctrl-C reaches the supervisor, which stops the services
     /// in order), and sent SIGTERM if the supervisor dies.

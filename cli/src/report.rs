@@ -7,7 +7,7 @@ use anyhow::{Context, Result, bail};
 use clap::Args;
 use tiny_skia::Color;
 
-use crate::charts::Chart;
+use fastrlap_plot::Chart;
 use fastrlap_practice::metrics::Metrics;
 
 #[derive(Args)]

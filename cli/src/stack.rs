@@ -1,10 +1,10 @@
 //! The onboard stack as processes (sensors on the simulator, encoder, controller) and a
 //! monitor on the bus that measures what they do.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
-use anyhow::{Context, Result, bail};
+use anyhow::{Result, bail};
 use fastrlap_core::bus::{Bus, BusSubscriber, GapCounter, Topic, Wake, wait};
 use fastrlap_core::clock::monotonic_ns;
 use fastrlap_core::messages::{
@@ -31,12 +31,6 @@ pub struct StackOptions {
     pub eval: bool,
     /// Simulated seconds to drive.
     pub duration_s: f64,
-}
-
-pub fn path_arg(p: &Path) -> Result<String> {
-    p.to_str()
-        .map(str::to_string)
-        .with_context(|| format!("path {} is not UTF-8", p.display()))
 }
 
 /// Starts the encoder and the controller and waits until they listen.

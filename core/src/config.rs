@@ -928,10 +928,31 @@ mod tests {
             builtin.onnxruntime.intra_threads
         );
         assert_eq!(shipped.onnxruntime.tensorrt, builtin.onnxruntime.tensorrt);
+        assert_eq!(shipped.realtime, builtin.realtime);
         assert_eq!(
             shipped.onnxruntime.library.as_deref(),
             Some(Path::new("../.ort/libonnxruntime.so.1.31.1"))
         );
+    }
+
+    #[test]
+    fn realtime_settings_out_of_range_are_refused_naming_the_table() {
+        for (line, want) in [
+            ("nice = -21", "[realtime.encoder] nice"),
+            ("sched_fifo = 0", "[realtime.encoder] sched_fifo"),
+            ("cpu_affinity = [4096]", "[realtime.encoder] cpu_affinity"),
+        ] {
+            let text = format!("[cars.sim]\nbackend = \"sim\"\n[realtime.encoder]\n{line}\n");
+            let e = Config::parse(&text, Path::new("t.toml"))
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains(want), "{line}: {e}");
+        }
+        let text = "[cars.sim]\nbackend = \"sim\"\n[realtime.encodr]\nnice = 1\n";
+        let e = Config::parse(text, Path::new("t.toml"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("encodr"), "{e}");
     }
 
     /// The commented car example in the shipped file, uncommented, is what the defaults say.

@@ -60,7 +60,9 @@ pub fn apply(service: &str, settings: &RealtimeSettings) -> Outcome {
 
 fn explain(e: nix::errno::Errno, needs: &str) -> String {
     match e {
-        nix::errno::Errno::EPERM | nix::errno::Errno::ENOMEM => format!("{e}: needs {needs}"),
+        nix::errno::Errno::EPERM | nix::errno::Errno::EACCES | nix::errno::Errno::ENOMEM => {
+            format!("{e}: needs {needs}")
+        }
         _ => e.to_string(),
     }
 }

@@ -169,6 +169,27 @@ impl TestCar {
         String::from_utf8_lossy(&out.stdout).into_owned()
     }
 
+    /// `fastrlap run` on outdoor-d for `minutes` with the goal-seeking actor: its JSON report.
+    pub fn run_goal_seeking(&self, minutes: &str) -> serde_json::Value {
+        let actor = self.goal_seeking_actor(-0.35, 3.0, 1);
+        let cp = self.checkpoints(&OUTDOOR_D_CHECKPOINTS);
+        let out = self.fastrlap(
+            &["run"],
+            &[
+                "--track",
+                &track("outdoor-d"),
+                "--checkpoints",
+                cp.to_str().expect("utf-8"),
+                "--actor",
+                actor.to_str().expect("utf-8"),
+                "--minutes",
+                minutes,
+                "--json",
+            ],
+        );
+        serde_json::from_str(out.trim()).expect("one JSON object")
+    }
+
     /// Writes the scripted goal-seeking actor.
     pub fn goal_seeking_actor(&self, throttle: f32, gain: f32, version: u64) -> PathBuf {
         let path = self.path(&format!("actor-{version}.onnx"));
@@ -327,20 +348,7 @@ impl LinkedCar {
 
     /// The trainer of this car, from the car's config.
     pub fn trainer_args(&self) -> ServeArgs {
-        ServeArgs {
-            config: Some(self.car.config.clone()),
-            cars: vec![self.car.name.clone()],
-            demo: None,
-            checkpoints: None,
-            listen: Vec::new(),
-            data: None,
-            signing_key: None,
-            updates_per_step: None,
-            replay_capacity: None,
-            seed: 0,
-            no_pseudo_resets: false,
-            state_based: false,
-        }
+        ServeArgs::for_car(Some(self.car.config.clone()), self.car.name.clone())
     }
 
     pub fn trainer(&self, args: &ServeArgs) -> Child {

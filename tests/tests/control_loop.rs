@@ -26,23 +26,8 @@ fn num(v: &serde_json::Value, key: &str) -> f64 {
 #[test]
 fn thirty_seconds_at_ten_hertz_every_frame_answered() {
     let car = TestCar::new("loop");
-    let actor = car.goal_seeking_actor(-0.35, 3.0, 1);
-    let cp = car.checkpoints(&OUTDOOR_D_CHECKPOINTS);
-    let out = car.fastrlap(
-        &["run"],
-        &[
-            "--track",
-            &track("outdoor-d"),
-            "--checkpoints",
-            cp.to_str().unwrap(),
-            "--actor",
-            actor.to_str().unwrap(),
-            "--minutes",
-            "0.5",
-            "--json",
-        ],
-    );
-    let r = json(&out);
+    let r = car.run_goal_seeking("0.5");
+    let out = r.to_string();
     let frames = num(&r, "frames");
     assert!((frames - 301.0).abs() <= 2.0, "{frames} frames in 30 s");
     assert_eq!(num(&r, "frames_dropped"), 0.0, "no sequence gaps");

@@ -4,7 +4,7 @@
 
 use std::process::Command;
 
-use fastrlap_e2e::{OUTDOOR_D_CHECKPOINTS, TestCar, bin, root, track};
+use fastrlap_e2e::{TestCar, bin, root};
 
 /// Points the car's config at another runtime library and execution providers.
 fn use_onnxruntime(car: &TestCar, version: &str, providers: &str) {
@@ -38,23 +38,8 @@ fn the_loop_runs_on_onnxruntime_1_20_and_1_31() {
     for version in ["1.20.1", "1.31.1"] {
         let car = TestCar::new("ort");
         use_onnxruntime(&car, version, "[\"cpu\"]");
-        let actor = car.goal_seeking_actor(-0.35, 3.0, 1);
-        let cp = car.checkpoints(&OUTDOOR_D_CHECKPOINTS);
-        let out = car.fastrlap(
-            &["run"],
-            &[
-                "--track",
-                &track("outdoor-d"),
-                "--checkpoints",
-                cp.to_str().unwrap(),
-                "--actor",
-                actor.to_str().unwrap(),
-                "--minutes",
-                "0.1",
-                "--json",
-            ],
-        );
-        let r: serde_json::Value = serde_json::from_str(out.trim()).expect("one JSON object");
+        let r = car.run_goal_seeking("0.1");
+        let out = r.to_string();
         let frames = r["frames"].as_f64().expect("frames");
         let answered = r["commands"].as_f64().unwrap() - r["stop_commands"].as_f64().unwrap();
         assert!(frames >= 50.0, "ONNX Runtime {version}: {out}");

@@ -129,6 +129,16 @@ fn practice_learns_to_lap_and_survives_killed_services() {
                 s["steps_published"].as_u64().unwrap_or(0) > 300 * (killed.len() as u64 + 1)
             });
             if let (true, Some(pid)) = (driving, pid_of(&out, service)) {
+                if killed.is_empty() {
+                    // What a person checks on the car: every onboard service alive.
+                    let status = Command::new(bin("fastrlap"))
+                        .args(["status", "--car", &car.name, "--json"])
+                        .output()
+                        .expect("fastrlap status");
+                    let json: Value = serde_json::from_slice(&status.stdout).expect("JSON");
+                    assert!(status.status.success(), "{json}");
+                    assert_eq!(json["all_alive"], true, "{json}");
+                }
                 kill(Pid::from_raw(pid), Signal::SIGKILL).expect("kill");
                 killed.push(pid);
                 break;

@@ -80,6 +80,21 @@ impl Notified {
     }
 }
 
+/// `fastrlap status --car CAR --json` (exit status 3 when a service is not alive).
+fn fastrlap_status(car: &str) -> serde_json::Value {
+    let out = Command::new(bin("fastrlap"))
+        .args(["status", "--car", car, "--json"])
+        .env("RUST_LOG", "warn")
+        .output()
+        .expect("fastrlap status");
+    let code = out.status.code();
+    let json: serde_json::Value = serde_json::from_slice(&out.stdout)
+        .unwrap_or_else(|e| panic!("status JSON: {e}: {}", String::from_utf8_lossy(&out.stderr)));
+    let all_alive = json["all_alive"] == true;
+    assert_eq!(code, Some(if all_alive { 0 } else { 3 }), "{json}");
+    json
+}
+
 fn poll_for(services: &mut [Notified], how_long: Duration) {
     let until = Instant::now() + how_long;
     while Instant::now() < until {
@@ -169,9 +184,34 @@ fn every_service_is_ready_then_pings_the_watchdog_while_it_works() {
         );
     }
 
+    // `fastrlap status` sees all five alive, then the sensors dead within 2 s of a SIGKILL.
+    let status = fastrlap_status(&t.name);
+    assert_eq!(status["all_alive"], true, "{status}");
+    assert_eq!(status["actor_version"], 1, "{status}");
+    for s in status["services"].as_array().unwrap() {
+        assert!(s["rate_hz"].as_f64().unwrap() >= 0.0, "{s}");
+        assert_eq!(s["ready"], true, "{s}");
+    }
+
     // The frame source goes: the encoder waits on frames that never come.
-    services[0].stop();
-    let mut services = services.split_off(1);
+    let mut sensors = services.remove(0);
+    let mut child = sensors.child.take().unwrap();
+    child.kill().unwrap();
+    child.wait().unwrap();
+    let killed = Instant::now();
+    loop {
+        let status = fastrlap_status(&t.name);
+        let sensors = &status["services"][0];
+        assert_eq!(sensors["service"], "sensors");
+        if sensors["alive"] == false {
+            assert_eq!(status["all_alive"], false);
+            break;
+        }
+        assert!(
+            killed.elapsed() < Duration::from_secs(2),
+            "sensors still alive 2 s after SIGKILL: {status}"
+        );
+    }
     poll_for(&mut services, Duration::from_millis(800));
     let quiet_from = Instant::now();
     poll_for(&mut services, Duration::from_millis(1500));

@@ -89,6 +89,26 @@ pub struct ServeArgs {
     pub state_based: bool,
 }
 
+impl ServeArgs {
+    /// Serving `car` with every other setting from the config or its default.
+    pub fn for_car(config: Option<PathBuf>, car: String) -> ServeArgs {
+        ServeArgs {
+            config,
+            cars: vec![car],
+            demo: None,
+            checkpoints: None,
+            listen: Vec::new(),
+            data: None,
+            signing_key: None,
+            updates_per_step: None,
+            replay_capacity: None,
+            seed: 0,
+            no_pseudo_resets: false,
+            state_based: false,
+        }
+    }
+}
+
 impl ServiceArgs for ServeArgs {
     const BINARY: &'static str = "fastrlap-trainer";
 
@@ -451,18 +471,8 @@ mod tests {
             state_based: true,
         };
         let few = ServeArgs {
-            config: None,
-            cars: vec!["car-1".into()],
-            demo: None,
-            checkpoints: None,
-            listen: Vec::new(),
-            data: None,
-            signing_key: None,
-            updates_per_step: None,
-            replay_capacity: None,
-            no_pseudo_resets: false,
-            state_based: false,
-            ..all.clone()
+            seed: all.seed,
+            ..ServeArgs::for_car(None, "car-1".into())
         };
         for args in [all, few] {
             let line = std::iter::once(OsString::from(ServeArgs::BINARY)).chain(args.to_args());

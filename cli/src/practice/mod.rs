@@ -35,7 +35,6 @@ use serde::Serialize;
 
 use crate::experiment::Ablations;
 use crate::procs::{Service, wait_for_file};
-use crate::stack::path_arg;
 use fastrlap_practice::laps::{LapCounter, TruthPoint};
 use fastrlap_practice::metrics::{Lap, Metrics, Run};
 

@@ -1,0 +1,387 @@
+//! `fastrlap deploy systemd`: the systemd units of the onboard services for one install
+//! layout. Template units (`%i` = the car's name) under `fastrlap@.target`; each command
+//! line is rendered from the service's own argument type, as every other launcher does.
+
+use std::ffi::OsString;
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result};
+use clap::{Args, Subcommand};
+use fastrlap_controller::ControllerArgs;
+use fastrlap_core::bus::validate_car_name;
+use fastrlap_core::config::Config;
+use fastrlap_core::health::OnboardService;
+use fastrlap_core::launch::ServiceArgs;
+use fastrlap_encoder::EncoderArgs;
+use fastrlap_recorder::RecorderArgs;
+use fastrlap_sensors::SensorsArgs;
+use fastrlap_uplink::UplinkArgs;
+
+#[derive(Subcommand)]
+pub enum DeployCommand {
+    /// Write the systemd units of the onboard services (and the trainer's) for an install
+    /// made by scripts/install-car.sh.
+    Systemd(SystemdArgs),
+}
+
+#[derive(Args)]
+pub struct SystemdArgs {
+    /// The car the units will run (`systemctl enable fastrlap@NAME.target`); its
+    /// [cars.NAME] table is checked when the config file is at hand.
+    #[arg(long)]
+    car: String,
+    /// Folder to write the unit files to (e.g. /etc/systemd/system).
+    #[arg(long)]
+    out: PathBuf,
+    /// Where the install put bin/, lib/ and share/fastrlap/.
+    #[arg(long, default_value = "/opt/fastrlap")]
+    prefix: PathBuf,
+    /// The configuration the services read.
+    #[arg(long, default_value = "/etc/fastrlap/fastrlap.toml")]
+    config: PathBuf,
+    /// The ONNX Runtime library the units name in ORT_DYLIB_PATH [default:
+    /// PREFIX/lib/libonnxruntime.so.1.31.1].
+    #[arg(long)]
+    ort_library: Option<PathBuf>,
+    /// Folder of the services' state: checkpoints, spool, actors, recordings.
+    #[arg(long, default_value = "/var/lib/fastrlap")]
+    state: PathBuf,
+}
+
+pub fn run(cmd: DeployCommand) -> Result<()> {
+    match cmd {
+        DeployCommand::Systemd(args) => systemd(args),
+    }
+}
+
+/// Stands for the car in rendered command lines, replaced by `%i` after escaping.
+const CAR: &str = "\u{1}car\u{1}";
+
+/// One argument in systemd's ExecStart syntax: `%` and `$` escaped (systemd expands them),
+/// quoted when it holds spaces, quotes or backslashes.
+fn exec_word(word: &str) -> String {
+    let escaped = word
+        .replace('%', "%%")
+        .replace('$', "$$")
+        .replace(CAR, "%i");
+    if escaped.is_empty() || escaped.contains([' ', '\t', '"', '\'', '\\', ';']) {
+        format!("\"{}\"", escaped.replace('\\', "\\\\").replace('"', "\\\""))
+    } else {
+        escaped
+    }
+}
+
+fn exec_line(binary: &Path, args: &[OsString]) -> Result<String> {
+    let mut words = vec![exec_word(utf8(binary.as_os_str())?)];
+    for a in args {
+        words.push(exec_word(utf8(a)?));
+    }
+    Ok(words.join(" "))
+}
+
+fn utf8(s: &std::ffi::OsStr) -> Result<&str> {
+    s.to_str()
+        .with_context(|| format!("{s:?} is not UTF-8, which a unit file cannot hold"))
+}
+
+/// What differs between the services' units.
+struct Unit {
+    service: OnboardService,
+    description: &'static str,
+    exec: String,
+    after: Vec<String>,
+    /// Files that must exist before it starts (systemd says which is missing).
+    asserts: Vec<PathBuf>,
+    /// The control path: allowed realtime scheduling and locked memory (see [realtime]).
+    realtime: bool,
+    /// Needs the ONNX Runtime library.
+    onnx: bool,
+    network: bool,
+    watchdog_s: u32,
+}
+
+fn render(unit: &Unit, layout: &Layout) -> Result<String> {
+    let name = unit.service.name();
+    let mut u = String::new();
+    u += &format!(
+        "# Written by `fastrlap deploy systemd`; %i is the car's name.\n[Unit]\nDescription=fastrlap {name} of car %i: {}\nPartOf=fastrlap@%i.target\n",
+        unit.description
+    );
+    for a in &unit.after {
+        u += &format!("After={a}\n");
+    }
+    if unit.network {
+        u += "After=network-online.target\nWants=network-online.target\n";
+    }
+    for p in &unit.asserts {
+        u += &format!(
+            "AssertPathExists={}\n",
+            utf8(p.as_os_str())?.replace(CAR, "%i")
+        );
+    }
+    // Ten failed starts a minute, then systemd gives up and says so.
+    u += "StartLimitIntervalSec=60\nStartLimitBurst=10\n\n[Service]\n";
+    // READY=1 once on the bus with its inputs open; WATCHDOG=1 from its loop while it works.
+    u += "Type=notify\nNotifyAccess=main\n";
+    u += &format!("WatchdogSec={}s\n", unit.watchdog_s);
+    u += &format!("ExecStart={}\n", unit.exec);
+    u += "Restart=on-failure\nRestartSec=1s\nTimeoutStopSec=10s\n";
+    u += "User=fastrlap\nGroup=fastrlap\n";
+    // Serial devices (VESC, IMU, GPS), the camera, the gamepad.
+    u += "SupplementaryGroups=dialout video input\n";
+    // /var/lib/fastrlap/<car>: checkpoints, spool, actors, recordings.
+    u += &format!(
+        "StateDirectory={state} {state}/%i {state}/%i/recordings\n",
+        state = layout.state_name
+    );
+    u += "Environment=RUST_LOG=info\n";
+    if unit.onnx {
+        // Used when the config names no [onnxruntime] library.
+        let lib = utf8(layout.ort_library.as_os_str())?;
+        u += &format!(
+            "Environment=\"ORT_DYLIB_PATH={}\"\n",
+            lib.replace('%', "%%")
+                .replace('\\', "\\\\")
+                .replace('"', "\\\"")
+        );
+    }
+    if unit.realtime {
+        // What [realtime] may ask for without root: SCHED_FIFO up to 99, nice down to -20,
+        // mlockall. CPU affinity needs nothing.
+        u += "LimitRTPRIO=99\nLimitNICE=-20\nLimitMEMLOCK=infinity\n";
+    }
+    u += "\n[Install]\nWantedBy=fastrlap@%i.target\n";
+    Ok(u)
+}
+
+struct Layout {
+    bin: PathBuf,
+    ort_library: PathBuf,
+    /// StateDirectory= takes a name below /var/lib.
+    state_name: String,
+}
+
+fn systemd(args: SystemdArgs) -> Result<()> {
+    validate_car_name(&args.car)?;
+    if args.config.is_file() {
+        let config = Config::load(Some(&args.config))?;
+        config.car(&args.car)?;
+    } else {
+        tracing::warn!(
+            config = %args.config.display(),
+            "the config is not here to check [cars.{}] against (it is checked when the services start)",
+            args.car
+        );
+    }
+    let state_name = args
+        .state
+        .strip_prefix("/var/lib")
+        .ok()
+        .and_then(|p| p.to_str())
+        .filter(|p| !p.is_empty())
+        .with_context(|| {
+            format!(
+                "--state {} must be a folder below /var/lib (systemd's StateDirectory=)",
+                args.state.display()
+            )
+        })?
+        .to_string();
+    let layout = Layout {
+        bin: args.prefix.join("bin"),
+        ort_library: args.ort_library.clone().unwrap_or_else(|| {
+            args.prefix.join(format!(
+                "lib/libonnxruntime.so.{}",
+                fastrlap_inference::ORT_VERSION
+            ))
+        }),
+        state_name,
+    };
+    let config = Some(args.config.clone());
+    let car_state = args.state.join(CAR);
+    let exec = |binary: &str, a: Vec<OsString>| exec_line(&layout.bin.join(binary), &a);
+    let sensors = SensorsArgs {
+        config: config.clone(),
+        car: CAR.into(),
+        track: None,
+        seed: 0,
+        lockstep: false,
+        time_scale: 1.0,
+        driver: None,
+        laps: None,
+        duration: None,
+        wait_for_trainer: false,
+    };
+    let encoder = EncoderArgs {
+        config: config.clone(),
+        car: CAR.into(),
+        model: None,
+        lockstep: false,
+        state_based: false,
+    };
+    let actor = args.prefix.join("share/fastrlap/models/actor-initial.onnx");
+    let checkpoints = car_state.join("checkpoints.toml");
+    let controller = ControllerArgs {
+        config: config.clone(),
+        car: CAR.into(),
+        actor: actor.clone(),
+        checkpoints: checkpoints.clone(),
+        eval: false,
+        seed: 0,
+        lockstep: false,
+        no_pseudo_resets: false,
+        first_step: 0,
+    };
+    let uplink = UplinkArgs {
+        config: config.clone(),
+        car: CAR.into(),
+        connect: Vec::new(),
+        spool: None,
+        models: None,
+        public_key: None,
+    };
+    let recorder = RecorderArgs {
+        config: config.clone(),
+        car: CAR.into(),
+        out: car_state.join("recordings"),
+        ready_file: None,
+    };
+    let unit_name = |s: OnboardService| format!("fastrlap-{}@%i.service", s.name());
+    let units = [
+        Unit {
+            service: OnboardService::Sensors,
+            description: "camera, VESC, IMU and GPS on the bus at the control rate",
+            exec: exec(SensorsArgs::BINARY, sensors.to_args())?,
+            after: Vec::new(),
+            asserts: Vec::new(),
+            realtime: true,
+            onnx: false,
+            network: false,
+            watchdog_s: 2,
+        },
+        Unit {
+            service: OnboardService::Encoder,
+            description: "camera frames to features (ONNX)",
+            exec: exec(EncoderArgs::BINARY, encoder.to_args())?,
+            after: vec![unit_name(OnboardService::Sensors)],
+            asserts: Vec::new(),
+            realtime: true,
+            onnx: true,
+            network: false,
+            watchdog_s: 3,
+        },
+        Unit {
+            service: OnboardService::Controller,
+            description: "the practising state machine and the actor (ONNX)",
+            exec: exec(ControllerArgs::BINARY, controller.to_args())?,
+            after: vec![
+                unit_name(OnboardService::Sensors),
+                unit_name(OnboardService::Encoder),
+            ],
+            asserts: vec![actor, checkpoints],
+            realtime: true,
+            onnx: true,
+            network: false,
+            watchdog_s: 3,
+        },
+        Unit {
+            service: OnboardService::Uplink,
+            description: "steps to the trainer, actors back (zenoh)",
+            exec: exec(UplinkArgs::BINARY, uplink.to_args())?,
+            after: vec![unit_name(OnboardService::Controller)],
+            asserts: Vec::new(),
+            realtime: false,
+            onnx: false,
+            network: true,
+            watchdog_s: 5,
+        },
+        Unit {
+            service: OnboardService::Recorder,
+            description: "the bus to MCAP",
+            exec: exec(RecorderArgs::BINARY, recorder.to_args())?,
+            after: vec![unit_name(OnboardService::Sensors)],
+            asserts: Vec::new(),
+            realtime: false,
+            onnx: false,
+            network: false,
+            watchdog_s: 5,
+        },
+    ];
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("cannot create {}", args.out.display()))?;
+    let mut written = Vec::new();
+    for unit in &units {
+        let file = format!("fastrlap-{}@.service", unit.service.name());
+        write(&args.out.join(&file), &render(unit, &layout)?)?;
+        written.push(file);
+    }
+    let wants: Vec<String> = units.iter().map(|u| unit_name(u.service)).collect();
+    write(
+        &args.out.join("fastrlap@.target"),
+        &format!(
+            "# Written by `fastrlap deploy systemd`; %i is the car's name.\n[Unit]\n\
+             Description=fastrlap onboard services of car %i\nWants={}\n\n[Install]\n\
+             WantedBy=multi-user.target\n",
+            wants.join(" ")
+        ),
+    )?;
+    written.push("fastrlap@.target".into());
+    #[cfg(feature = "trainer")]
+    {
+        write(
+            &args.out.join("fastrlap-trainer@.service"),
+            &trainer_unit(&args, &layout)?,
+        )?;
+        written.push("fastrlap-trainer@.service".into());
+    }
+    println!(
+        "{}: {}\nenable with: systemctl daemon-reload && systemctl enable --now fastrlap@{}.target",
+        args.out.display(),
+        written.join(", "),
+        args.car
+    );
+    Ok(())
+}
+
+/// The trainer on the workstation: one per car (`fastrlap-trainer@NAME`), reading the demo
+/// lap from its state folder.
+#[cfg(feature = "trainer")]
+fn trainer_unit(args: &SystemdArgs, layout: &Layout) -> Result<String> {
+    use fastrlap_trainer::serve::ServeArgs;
+    let demo = PathBuf::from("/var/lib/fastrlap-trainer")
+        .join(CAR)
+        .join("demo.mcap");
+    let serve = ServeArgs {
+        demo: Some(demo.clone()),
+        ..ServeArgs::for_car(Some(args.config.clone()), CAR.into())
+    };
+    let exec = exec_line(&layout.bin.join(ServeArgs::BINARY), &serve.to_args())?;
+    Ok(format!(
+        "# Written by `fastrlap deploy systemd`; %i is the car it trains.\n[Unit]\n\
+         Description=fastrlap trainer for car %i (RLPD, on the workstation)\n\
+         After=network-online.target\nWants=network-online.target\n\
+         AssertPathExists={}\n\n[Service]\nType=exec\nExecStart={exec}\n\
+         Restart=on-failure\nRestartSec=5s\nUser=fastrlap\nGroup=fastrlap\n\
+         StateDirectory=fastrlap-trainer fastrlap-trainer/%i\nEnvironment=RUST_LOG=info\n\n\
+         [Install]\nWantedBy=multi-user.target\n",
+        utf8(demo.as_os_str())?.replace(CAR, "%i")
+    ))
+}
+
+fn write(path: &Path, text: &str) -> Result<()> {
+    std::fs::write(path, text).with_context(|| format!("cannot write {}", path.display()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn exec_words_escape_what_systemd_expands() {
+        assert_eq!(exec_word("/opt/fastrlap/bin/x"), "/opt/fastrlap/bin/x");
+        assert_eq!(exec_word(CAR), "%i");
+        assert_eq!(exec_word("50%"), "50%%");
+        assert_eq!(exec_word("$HOME"), "$$HOME");
+        assert_eq!(exec_word("/a b/c"), "\"/a b/c\"");
+        assert_eq!(exec_word(&format!("/var/{CAR}/x")), "/var/%i/x");
+    }
+}
