@@ -57,7 +57,7 @@ fn model_error(path: &Path, detail: impl std::fmt::Display) -> InferenceError {
     }
 }
 
-/// The library path the config, the environment or the default points at.
+/// The library path the config, the environment, the checkout or the install points at.
 pub fn library_path(ort: &OnnxRuntimeConfig, config: &Config) -> Result<PathBuf, InferenceError> {
     let mut tried = Vec::new();
     let candidates = [
@@ -69,6 +69,16 @@ pub fn library_path(ort: &OnnxRuntimeConfig, config: &Config) -> Result<PathBuf,
             PathBuf::from(format!(".ort/libonnxruntime.so.{ORT_VERSION}")),
             "the project's .ort folder",
         )),
+        // An install (scripts/install-car.sh): PREFIX/bin/<service>, PREFIX/lib/<library>.
+        std::env::current_exe()
+            .ok()
+            .and_then(|exe| Some(exe.parent()?.parent()?.join("lib")))
+            .map(|lib| {
+                (
+                    lib.join(format!("libonnxruntime.so.{ORT_VERSION}")),
+                    "the install's lib folder",
+                )
+            }),
     ];
     for (path, source) in candidates.into_iter().flatten() {
         if path.is_file() {

@@ -5,7 +5,7 @@
 //! it feeds) go quiet, so systemd would restart them, while the others go on.
 
 use std::os::unix::net::UnixDatagram;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 
 use std::time::{Duration, Instant};
@@ -233,4 +233,30 @@ fn every_service_is_ready_then_pings_the_watchdog_while_it_works() {
             s.name
         );
     }
+}
+
+/// Under systemd, stderr is the journal's stream and `JOURNAL_STREAM` names it: the
+/// services then log to journald. Where journald is not running (here), they say so once
+/// and log plain lines to the stream, as systemd without journald expects.
+#[test]
+fn journal_logging_falls_back_to_the_stream_without_journald() {
+    use std::os::unix::fs::MetadataExt;
+    if Path::new("/run/systemd/journal/socket").exists() {
+        eprintln!("journald runs here: the fallback cannot be seen");
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("stderr");
+    let file = std::fs::File::create(&path).unwrap();
+    let meta = file.metadata().unwrap();
+    let status = Command::new(bin("fastrlap-encoder"))
+        .args(["--config", "/nonexistent/fastrlap.toml"])
+        .env("JOURNAL_STREAM", format!("{}:{}", meta.dev(), meta.ino()))
+        .stderr(file)
+        .status()
+        .unwrap();
+    assert!(!status.success());
+    let log = std::fs::read_to_string(&path).unwrap();
+    assert!(log.contains("journald is not reachable"), "{log}");
+    assert!(log.contains("/nonexistent/fastrlap.toml"), "{log}");
 }

@@ -5,7 +5,7 @@ use std::process::Child;
 use std::time::{Duration, Instant};
 
 use fastrlap_controller::ControllerArgs;
-use fastrlap_core::bus::{Bus, BusSubscriber};
+use fastrlap_core::bus::{Bus, BusPublisher, BusSubscriber, Delivery};
 use fastrlap_core::messages::{StepRecord, TelemetryEvent, TelemetryKind};
 use fastrlap_e2e::{
     LinkedCar, OUTDOOR_D_CHECKPOINTS, StatusWatch, stop, track, wait_for_consumers,
@@ -399,5 +399,95 @@ fn a_lockstep_run_waits_for_the_trainer_and_keeps_its_updates_per_step() {
     stop(uplink, "uplink");
     stop(controller, "controller");
     stop(encoder, "encoder");
+    stop(trainer, "trainer");
+}
+
+/// Waits until the uplink subscribes the steps.
+fn wait_for_uplink(bus: &Bus) {
+    let start = Instant::now();
+    while bus.subscriber_count::<StepRecord>().unwrap() == 0 {
+        assert!(
+            start.elapsed() < Duration::from_secs(60),
+            "the uplink did not subscribe"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+/// Publishes steps `from..to` as a controller would, from `publisher`.
+fn publish_steps(publisher: &mut BusPublisher<StepRecord>, from: u64, to: u64) {
+    for step in from..to {
+        publisher
+            .publish(|r, stamp| {
+                r.stamp = stamp;
+                r.step = step;
+                r.flags = if step == from {
+                    fastrlap_core::messages::step_flags::EPISODE_START
+                } else {
+                    0
+                };
+            })
+            .unwrap();
+        std::thread::sleep(Duration::from_millis(2));
+    }
+}
+
+/// A controller that starts afresh (a systemd restart, or the next day) numbers its steps
+/// from 0 again: the uplink continues the spool's numbering instead of dropping them as
+/// duplicates, and a restarted uplink keeps doing so without spooling the replayed
+/// history twice.
+#[test]
+fn a_controller_numbering_from_zero_again_loses_no_step() {
+    let l = LinkedCar::new("renumber");
+    let trainer = l.trainer(&ServeArgs {
+        updates_per_step: Some(0.0),
+        ..l.trainer_args()
+    });
+    let mut uplink = l.uplink();
+    let bus = l.car.bus("test-controller");
+    let session = l.session();
+    let mut status = StatusWatch::new(&session);
+    let through = |status: &mut StatusWatch, last: u64, what: &str| {
+        status.wait_for(Duration::from_secs(90), what, |s| {
+            s.cars.first().is_some_and(|c| c.through == Some(last))
+        });
+    };
+
+    let mut first = bus.publisher_with(Delivery::Lossless).unwrap();
+    wait_for_uplink(&bus);
+    publish_steps(&mut first, 0, 300);
+    through(&mut status, 299, "the first controller's 300 steps");
+    drop(first);
+
+    let mut second = bus.publisher_with(Delivery::Lossless).unwrap();
+    publish_steps(&mut second, 0, 100);
+    through(
+        &mut status,
+        399,
+        "the second controller's steps, renumbered",
+    );
+
+    // The uplink restarts: the topic's history hands it the second controller's steps
+    // again, which it must recognise as spooled.
+    stop(uplink, "uplink");
+    uplink = l.uplink();
+    wait_for_uplink(&bus);
+    second.offer_history().unwrap();
+    publish_steps(&mut second, 100, 150);
+    through(&mut status, 449, "steps after the uplink's restart");
+
+    let mut stored = l.stored_steps();
+    let n = stored.len();
+    stored.sort_unstable();
+    stored.dedup();
+    assert_eq!(stored.len(), n, "a step was stored twice");
+    assert_eq!(stored, (0..450).collect::<Vec<_>>(), "0 lost, 0 duplicated");
+    assert!(
+        l.log("fastrlap-uplink")
+            .contains("renumbered to continue from 300"),
+        "{}",
+        l.log("fastrlap-uplink")
+    );
+    stop(uplink, "uplink");
     stop(trainer, "trainer");
 }

@@ -228,7 +228,6 @@ pub fn run(bus: &Bus, options: &Options) -> Result<()> {
     let mut last_report = Instant::now();
     let mut reported = Counts::default();
     let mut acked: Option<u64> = None;
-    let mut restart_warned = false;
     let mut refusals = Refusals::default();
 
     loop {
@@ -240,25 +239,36 @@ pub fn run(bus: &Bus, options: &Options) -> Result<()> {
         steps.clear_events()?;
         while let Some(sample) = steps.receive()? {
             let r = sample.payload();
+            let publisher = sample.user_header().instance;
             let expected = spool.next_step() + batcher.steps.len() as u64;
-            if r.step < expected {
-                // Replayed from the topic's history after a restart: already spooled.
-                counts.replayed_duplicates += 1;
+            let mut step = match spool.renumbering() {
+                Some((instance, offset)) if instance == publisher => r.step + offset,
+                _ => r.step,
+            };
+            if step < expected {
                 let history = <StepRecord as fastrlap_core::bus::Topic>::HISTORY as u64;
-                if r.step + history < expected && !restart_warned {
-                    tracing::error!(
-                        step = r.step,
-                        expected,
-                        "the controller's step numbers went back (was it restarted?): its \
-                         steps are dropped as duplicates until they pass {expected}"
+                let new_publisher = spool.renumbering().is_none_or(|(i, _)| i != publisher);
+                if step + history < expected && new_publisher {
+                    // A controller started afresh (a systemd restart, a new day) numbers
+                    // from its --first-step; the history of a running one is never this
+                    // far behind. Its steps continue the spool's numbering, so that none
+                    // is dropped as a duplicate.
+                    tracing::warn!(
+                        from = r.step,
+                        to = expected,
+                        "a new controller numbers its steps from {}: renumbered to continue from {expected}",
+                        r.step
                     );
-                    restart_warned = true;
+                    spool.set_renumbering(publisher, expected - r.step)?;
+                    step = expected;
+                } else {
+                    // Replayed from the topic's history after a restart: already spooled.
+                    counts.replayed_duplicates += 1;
+                    continue;
                 }
-                continue;
             }
-            restart_warned = false;
-            if r.step > expected {
-                let lost = r.step - expected;
+            if step > expected {
+                let lost = step - expected;
                 spool_batch(&mut spool, &mut counts, batcher.take())?;
                 tracing::warn!(
                     lost,
@@ -268,9 +278,11 @@ pub fn run(bus: &Bus, options: &Options) -> Result<()> {
                 counts.lost += lost;
                 batcher.lost_before = lost;
                 // The spool's numbering moves on past the hole.
-                spool.skip_to(r.step);
+                spool.skip_to(step);
             }
-            batcher.steps.push(WireStep::from(r));
+            let mut wire = WireStep::from(r);
+            wire.step = step;
+            batcher.steps.push(wire);
             batcher.started.get_or_insert_with(Instant::now);
             counts.steps += 1;
             if batcher.steps.len() >= batcher.size {

@@ -53,7 +53,14 @@ pub struct Spool {
     next_step: u64,
     /// The trainer's acknowledgement, as last written to `ACKED_FILE`.
     acked: Option<u64>,
+    /// A controller whose numbering started over, as last written to `RENUMBER_FILE`.
+    renumbering: Option<(u64, u64)>,
 }
+
+/// The publisher instance of a controller whose step numbers started over, and the offset
+/// that continues the spool's numbering: a restarted uplink must go on renumbering it, or
+/// it would spool the history it replays again under new numbers.
+const RENUMBER_FILE: &str = "renumber";
 
 /// The newest acknowledgement, so a restarted uplink does not send again what the trainer
 /// has (losing this file only costs a resend).
@@ -93,6 +100,12 @@ impl Spool {
             acked: std::fs::read_to_string(dir.join(ACKED_FILE))
                 .ok()
                 .and_then(|t| t.trim().parse().ok()),
+            renumbering: std::fs::read_to_string(dir.join(RENUMBER_FILE))
+                .ok()
+                .and_then(|t| {
+                    let (i, o) = t.trim().split_once(' ')?;
+                    Some((i.parse().ok()?, o.parse().ok()?))
+                }),
         };
         let opened = Instant::now();
         for (first, path) in names {
@@ -216,6 +229,22 @@ impl Spool {
         Ok(())
     }
 
+    /// See [`RENUMBER_FILE`]: (publisher instance, offset), if a controller was renumbered.
+    pub fn renumbering(&self) -> Option<(u64, u64)> {
+        self.renumbering
+    }
+
+    /// Records that steps of publisher `instance` are spooled as their number plus `offset`.
+    pub fn set_renumbering(&mut self, instance: u64, offset: u64) -> Result<(), SpoolError> {
+        let path = self.dir.join(RENUMBER_FILE);
+        let tmp = self.dir.join(format!("{RENUMBER_FILE}.partial"));
+        std::fs::write(&tmp, format!("{instance} {offset}\n"))
+            .and_then(|()| std::fs::rename(&tmp, &path))
+            .map_err(|error| SpoolError::Write { path, error })?;
+        self.renumbering = Some((instance, offset));
+        Ok(())
+    }
+
     /// The trainer has every step up to `through`: forget those batches, delete segments
     /// that hold nothing else. Returns the batches released.
     pub fn acknowledge(&mut self, through: u64) -> usize {
@@ -321,5 +350,16 @@ mod tests {
         let s = Spool::open(dir.path(), u64::MAX).unwrap();
         assert_eq!(s.pending_len(), 0);
         assert_eq!(s.next_step(), 50);
+    }
+
+    #[test]
+    fn a_renumbering_survives_a_restart() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut s = Spool::open(dir.path(), 1 << 20).unwrap();
+        assert_eq!(s.renumbering(), None);
+        s.set_renumbering(123_456_789, 300).unwrap();
+        drop(s);
+        let s = Spool::open(dir.path(), 1 << 20).unwrap();
+        assert_eq!(s.renumbering(), Some((123_456_789, 300)));
     }
 }
