@@ -11,7 +11,7 @@
 # Then: scripts/build-car.sh && sudo scripts/install-car.sh --car NAME --ort-library FILE
 set -euo pipefail
 cd "$(dirname "$0")/.."
-services=(-p fastrlap-sensors -p fastrlap-encoder -p fastrlap-controller -p fastrlap-uplink -p fastrlap-recorder)
+services=(-p fastrlap-sensors -p fastrlap-encoder -p fastrlap-controller -p fastrlap-uplink -p fastrlap-recorder -p fastrlap-bridge)
 cargo build --release --locked "${services[@]}" --bins
 cargo build --release --locked -p fastrlap --no-default-features --bin fastrlap
 echo "build-car: onboard set in ${CARGO_TARGET_DIR:-target}/release" >&2

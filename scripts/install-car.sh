@@ -48,7 +48,7 @@ while [ $# -gt 0 ]; do
   esac
 done
 
-binaries=(fastrlap fastrlap-sensors fastrlap-encoder fastrlap-controller fastrlap-uplink fastrlap-recorder)
+binaries=(fastrlap fastrlap-sensors fastrlap-encoder fastrlap-controller fastrlap-uplink fastrlap-recorder fastrlap-bridge)
 for b in "${binaries[@]}"; do
   if [ ! -x "$bin_dir/$b" ]; then
     echo "install-car: $bin_dir/$b is missing: run scripts/build-car.sh first (or pass --bin-dir)" >&2

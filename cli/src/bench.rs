@@ -153,15 +153,71 @@ pub struct LoopBenchArgs {
     car: String,
     #[arg(long)]
     config: Option<PathBuf>,
+    /// Serve the live view (fastrlap-bridge) on ADDR:PORT during the run.
+    #[arg(long)]
+    live: Option<String>,
+    /// With --live: a viewer that subscribes to every channel and never reads (a tiny
+    /// receive buffer), to show that a slow client does not slow the loop.
+    #[arg(long, requires = "live")]
+    stalled_client: bool,
     /// Print one JSON object instead of text.
     #[arg(long)]
     json: bool,
 }
 
+#[derive(Serialize)]
+struct LoopBench<'a> {
+    live: Option<&'a str>,
+    stalled_client: bool,
+    #[serde(flatten)]
+    report: &'a crate::stack::RunReport,
+}
+
+/// A Foxglove client that subscribes to every channel and then never reads again.
+fn stalled_client(addr: &str) -> Result<tungstenite::WebSocket<std::net::TcpStream>> {
+    use tungstenite::client::IntoClientRequest;
+    let stream = std::net::TcpStream::connect(addr)?;
+    // The smallest receive buffer the kernel allows: the server's queue fills at once.
+    nix::sys::socket::setsockopt(&stream, nix::sys::socket::sockopt::RcvBuf, &1024)?;
+    let mut request = format!("ws://{addr}").into_client_request()?;
+    request.headers_mut().insert(
+        "Sec-WebSocket-Protocol",
+        "foxglove.websocket.v1, foxglove.sdk.v1".parse()?,
+    );
+    let (mut ws, _) = tungstenite::client(request, stream)
+        .map_err(|e| anyhow::anyhow!("cannot connect the stalled client to {addr}: {e}"))?;
+    let start = Instant::now();
+    let mut channels = Vec::new();
+    while channels.is_empty() {
+        if start.elapsed() > Duration::from_secs(30) {
+            anyhow::bail!("no channels advertised by {addr}");
+        }
+        if let tungstenite::Message::Text(t) = ws.read()? {
+            let v: serde_json::Value = serde_json::from_str(&t)?;
+            if v["op"] == "advertise" {
+                channels.extend(v["channels"].as_array().into_iter().flatten().cloned());
+            }
+        }
+    }
+    let subscriptions: Vec<serde_json::Value> = channels
+        .iter()
+        .enumerate()
+        .map(|(i, c)| serde_json::json!({"id": i, "channelId": c["id"]}))
+        .collect();
+    ws.send(tungstenite::Message::text(
+        serde_json::json!({"op": "subscribe", "subscriptions": subscriptions}).to_string(),
+    ))?;
+    tracing::info!(
+        channels = channels.len(),
+        "stalled client subscribed; it reads no more"
+    );
+    Ok(ws)
+}
+
 fn bench_loop(args: LoopBenchArgs) -> Result<()> {
     let dir = tempfile::tempdir()?;
     let lap = crate::demo::LapArgs {
-        track: args.track.clone(),
+        track: Some(args.track.clone()),
         out: dir.path().to_path_buf(),
         car: args.car.clone(),
         config: args.config.clone(),
@@ -193,8 +249,16 @@ fn bench_loop(args: LoopBenchArgs) -> Result<()> {
         &actor,
         fastrlap_onnx::nets::ActorWeights::goal_seeking(-0.35, 3.0).to_onnx(&info),
     )?;
+    let mut bridge = match &args.live {
+        Some(addr) => Some(crate::live::launch(&args.car, addr, Some(cp.clone()))?),
+        None => None,
+    };
+    let _stalled = match (&args.live, args.stalled_client) {
+        (Some(addr), true) => Some(stalled_client(addr)?),
+        _ => None,
+    };
     let options = crate::stack::StackOptions {
-        car: args.car,
+        car: args.car.clone(),
         config: args.config,
         track: args.track,
         actor,
@@ -205,11 +269,26 @@ fn bench_loop(args: LoopBenchArgs) -> Result<()> {
         duration_s: args.seconds,
     };
     let report = crate::stack::run(&options, 1.0 / config.sensors.rate_hz)?;
+    if let Some(b) = bridge.as_mut() {
+        b.stop(Duration::from_secs(10))?;
+    }
     if args.json {
-        println!("{}", serde_json::to_string(&report)?);
-    } else {
         println!(
-            "loop over {:.0} s in real time ({} frames, {} dropped, {} commands): frame->command p50 {:.0} us, p99 {:.0} us, max {:.0} us; 10 Hz period jitter p99 {:.0} us",
+            "{}",
+            serde_json::to_string(&LoopBench {
+                live: args.live.as_deref(),
+                stalled_client: args.stalled_client,
+                report: &report,
+            })?
+        );
+    } else {
+        let live = match (&args.live, args.stalled_client) {
+            (Some(a), true) => format!(", live view on {a} with a stalled client"),
+            (Some(a), false) => format!(", live view on {a}"),
+            (None, _) => String::new(),
+        };
+        println!(
+            "loop over {:.0} s in real time{live} ({} frames, {} dropped, {} commands): frame->command p50 {:.0} us, p99 {:.0} us, max {:.0} us; 10 Hz period jitter p99 {:.0} us",
             report.sim_time_s,
             report.frames,
             report.frames_dropped,

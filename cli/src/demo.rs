@@ -1,5 +1,6 @@
-//! `fastrlap demo` and `fastrlap expert`: one scripted lap through the real services,
-//! recorded to MCAP.
+//! `fastrlap demo` and `fastrlap expert`: one lap through the real services, recorded to
+//! MCAP: a scripted driver's, or a person's (`fastrlap demo --teleop`), recorded while the
+//! pad's record button is held.
 
 use std::path::PathBuf;
 use std::time::Duration;
@@ -18,9 +19,9 @@ use crate::procs::{Service, wait_for_file};
 
 #[derive(Args)]
 pub struct LapArgs {
-    /// Track file (format 1).
+    /// Track file (format 1); a real car (--teleop) drives where it is.
     #[arg(long)]
-    pub track: PathBuf,
+    pub track: Option<PathBuf>,
     /// Folder for the recording and its summary.
     #[arg(long)]
     pub out: PathBuf,
@@ -41,8 +42,30 @@ pub struct LapArgs {
     pub timeout_s: u64,
 }
 
+/// `fastrlap demo`: a scripted lap, or a person's with --teleop.
+#[derive(Args)]
+pub struct DemoArgs {
+    #[command(flatten)]
+    pub lap: LapArgs,
+    /// A person drives the lap with the gamepad (hold the deadman to drive, the record
+    /// button while recording). The lap ends back at the start (the simulator's ground
+    /// truth) or when the record button is released.
+    #[arg(long)]
+    pub teleop: bool,
+    /// With --teleop: the gamepad [default: the config's [teleop] joystick].
+    #[arg(long, requires = "teleop", conflicts_with = "keyboard")]
+    pub joystick: Option<PathBuf>,
+    /// With --teleop, simulator only: the keyboard instead (r starts and ends the
+    /// recording).
+    #[arg(long, requires = "teleop")]
+    pub keyboard: bool,
+    /// With --teleop: serve the live view for Foxglove on ADDR:PORT while driving.
+    #[arg(long, requires = "teleop", num_args = 0..=1, default_missing_value = crate::live::DEFAULT_ADDR)]
+    pub live: Option<String>,
+}
+
 /// `DIR/demo.json`: what the lap was.
-#[derive(Debug, Serialize, PartialEq)]
+#[derive(Debug, Serialize, serde::Deserialize, PartialEq)]
 pub struct LapSummary {
     pub lap_time_s: f64,
     pub distance_m: f64,
@@ -81,8 +104,12 @@ pub fn summarise(recording: &Recording) -> Result<LapSummary> {
 /// Drives one lap with `driver` ("demo" or "expert"), records it as `DIR/<name>.mcap` and
 /// summarises it in `DIR/<name>.json`.
 pub fn record(args: &LapArgs, driver: DriverKind, name: &str) -> Result<(PathBuf, LapSummary)> {
+    let track = args
+        .track
+        .as_ref()
+        .context("--track: the scripted drivers drive a simulated track")?;
     // Refuse bad input here, before any process starts.
-    crate::load_track(&args.track)?;
+    crate::load_track(track)?;
     let config = fastrlap_core::config::Config::load(args.config.as_deref())?;
     config.car(&args.car)?;
     std::fs::create_dir_all(&args.out)
@@ -104,7 +131,7 @@ pub fn record(args: &LapArgs, driver: DriverKind, name: &str) -> Result<(PathBuf
     let sensors_args = SensorsArgs {
         config: args.config.clone(),
         car: args.car.clone(),
-        track: Some(args.track.clone()),
+        track: Some(track.clone()),
         seed: args.seed,
         lockstep: args.time_scale.is_none(),
         time_scale: args.time_scale.unwrap_or(1.0),
@@ -113,7 +140,7 @@ pub fn record(args: &LapArgs, driver: DriverKind, name: &str) -> Result<(PathBuf
         duration: None,
         wait_for_trainer: false,
     };
-    tracing::info!(track = %args.track.display(), %driver, "driving one lap");
+    tracing::info!(track = %track.display(), %driver, "driving one lap");
     let mut sensors = Service::launch(&sensors_args)?;
     let status = sensors
         .wait_timeout(Duration::from_secs(args.timeout_s))?
@@ -136,12 +163,23 @@ pub fn record(args: &LapArgs, driver: DriverKind, name: &str) -> Result<(PathBuf
     Ok((mcap, summary))
 }
 
-/// `fastrlap demo` / `fastrlap expert`.
-pub fn run(args: LapArgs, driver: DriverKind, name: &str) -> Result<()> {
-    let (mcap, summary) = record(&args, driver, name)?;
+/// `fastrlap demo`.
+pub fn run_demo(args: DemoArgs) -> Result<()> {
+    if !args.teleop {
+        return run(args.lap, DriverKind::Demo, "demo");
+    }
+    let (mcap, summary) = record_teleop(&args)?;
+    print_summary("demo", &args.lap, &mcap, &summary);
+    Ok(())
+}
+
+fn print_summary(name: &str, args: &LapArgs, mcap: &std::path::Path, summary: &LapSummary) {
+    let place = args
+        .track
+        .as_ref()
+        .map_or(format!("car {}", args.car), |t| t.display().to_string());
     println!(
-        "{name} lap on {}: {:.2} s, {:.1} m, {} collision(s), {} frames ({} dropped) -> {}",
-        args.track.display(),
+        "{name} lap on {place}: {:.2} s, {:.1} m, {} collision(s), {} frames ({} dropped) -> {}",
         summary.lap_time_s,
         summary.distance_m,
         summary.collisions,
@@ -149,5 +187,181 @@ pub fn run(args: LapArgs, driver: DriverKind, name: &str) -> Result<()> {
         summary.dropped_frames,
         mcap.display()
     );
+}
+
+/// `fastrlap expert` (and the scripted `fastrlap demo`).
+pub fn run(args: LapArgs, driver: DriverKind, name: &str) -> Result<()> {
+    let (mcap, summary) = record(&args, driver, name)?;
+    print_summary(name, &args, &mcap, &summary);
     Ok(())
+}
+
+/// Summarises a person's lap: from the first recorded frame to the last, with distance and
+/// collisions from the ground truth where there is one (the simulator), else from the pose
+/// estimates and the telemetry.
+pub fn summarise_teleop(recording: &Recording) -> Result<LapSummary> {
+    let (first, last) = match (recording.states.first(), recording.states.last()) {
+        (Some(f), Some(l)) if l.seq > f.seq => (f, l),
+        _ => bail!("the recording holds less than two states: was the record button held?"),
+    };
+    let (distance_m, collisions) = match (recording.truth.first(), recording.truth.last()) {
+        (Some(a), Some(b)) => (b.distance_m - a.distance_m, b.collisions - a.collisions),
+        _ => {
+            let d = recording
+                .states
+                .windows(2)
+                .map(|w| {
+                    let (a, b) = (w[0].pose, w[1].pose);
+                    f64::from((b[0] - a[0]).hypot(b[1] - a[1]))
+                })
+                .sum();
+            let c = recording
+                .telemetry
+                .iter()
+                .filter(|t| t.kind == TelemetryKind::Collision.name())
+                .count() as u32;
+            (d, c)
+        }
+    };
+    Ok(LapSummary {
+        lap_time_s: last.sensor_time_s - first.sensor_time_s,
+        distance_m,
+        collisions,
+        frames: recording.camera_frames,
+        dropped_frames: (last.seq - first.seq + 1).saturating_sub(recording.camera_frames as u64),
+    })
+}
+
+/// Why a person's demo lap ended.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum LapEnd {
+    BackAtStart,
+    RecordReleased,
+}
+
+/// `fastrlap demo --teleop`: a person drives; the recorder runs while the record button
+/// is held, and the lap ends back at the start (the simulator) or when it is released.
+pub fn record_teleop(args: &DemoArgs) -> Result<(PathBuf, LapSummary)> {
+    let lap = &args.lap;
+    let config = fastrlap_core::config::Config::load(lap.config.as_deref())?;
+    let car = config.car(&lap.car)?;
+    let simulated = car.backend == fastrlap_core::config::Backend::Sim;
+    std::fs::create_dir_all(&lap.out)
+        .with_context(|| format!("cannot create {}", lap.out.display()))?;
+    let mcap = lap.out.join("demo.mcap");
+    let summary_path = lap.out.join("demo.json");
+    let ready = lap.out.join(".demo.recorder-ready");
+    let _ = std::fs::remove_file(&ready);
+    let mut services = Vec::new();
+    match (&lap.track, simulated) {
+        (Some(track), true) => {
+            crate::load_track(track)?;
+            let scale = lap.time_scale.unwrap_or(1.0);
+            services.push(Service::launch(&crate::teleop::sim_sensors(
+                &lap.config,
+                &lap.car,
+                track,
+                lap.seed,
+                scale,
+            ))?);
+        }
+        (None, true) => bail!("car {:?} is simulated: give its --track", lap.car),
+        (Some(_), false) => bail!(
+            "car {:?} is a real car: it drives where it is (leave out --track)",
+            lap.car
+        ),
+        (None, false) => {}
+    }
+    if let Some(addr) = &args.live {
+        services.push(crate::live::launch(&lap.car, addr, None)?);
+    }
+    let bus = fastrlap_core::bus::Bus::open(&lap.car, "fastrlap-demo")?;
+    let input = crate::teleop::Input::open(&config.teleop, args.joystick.clone(), args.keyboard)?;
+    let mut teleop = crate::teleop::Teleop::new(&bus, &config, &lap.car, input)?;
+    let states = bus.subscriber()?;
+    let telemetry = bus.subscriber::<fastrlap_core::messages::TelemetryEvent>()?;
+    let waitset = bus.waitset()?;
+    let _guard = waitset
+        .attach_notification(states.listener())
+        .map_err(|e| anyhow::anyhow!("cannot wait on the car's state: {e:?}"))?;
+    println!(
+        "demo lap by teleop: hold the deadman to drive, hold record while you drive the lap{}",
+        if simulated {
+            "; it ends back at the start"
+        } else {
+            "; release it at the end"
+        }
+    );
+    let start = std::time::Instant::now();
+    let mut recorder: Option<Service> = None;
+    let mut recording = false;
+    let end = loop {
+        teleop.tick(&states)?;
+        let wants = teleop.controls.record;
+        if wants && recorder.is_none() {
+            tracing::info!("record pressed: starting the recorder");
+            recorder = Some(Service::launch(&RecorderArgs {
+                config: lap.config.clone(),
+                car: lap.car.clone(),
+                out: mcap.clone(),
+                ready_file: Some(ready.clone()),
+            })?);
+        }
+        if let Some(r) = recorder.as_mut() {
+            if let Some(status) = r.try_wait()? {
+                bail!("fastrlap-recorder ended ({status}) during the lap");
+            }
+            if !recording && ready.exists() {
+                tracing::info!("recording the demo lap");
+                recording = true;
+                // Laps from before the recording do not end it.
+                while telemetry.receive()?.is_some() {}
+            }
+        }
+        if recording {
+            let mut back = false;
+            while let Some(e) = telemetry.receive()? {
+                back |= e.payload().telemetry_kind() == Some(TelemetryKind::LapCompleted);
+            }
+            if back {
+                break LapEnd::BackAtStart;
+            }
+            if !wants {
+                break LapEnd::RecordReleased;
+            }
+        }
+        if teleop.controls.quit {
+            bail!("quit before the lap was recorded");
+        }
+        if start.elapsed() > Duration::from_secs(lap.timeout_s) {
+            bail!("no demo lap recorded within {} s", lap.timeout_s);
+        }
+        for s in &mut services {
+            if let Some(status) = s.try_wait()? {
+                bail!("a service of the demo lap ended ({status})");
+            }
+        }
+        if !crate::teleop::wait_input(&bus, &waitset, crate::teleop::INPUT_EVERY)? {
+            bail!("interrupted before the lap was recorded");
+        }
+    };
+    tracing::info!(?end, "demo lap done");
+    teleop.stop()?;
+    let mut recorder = recorder.context("the recorder never started")?;
+    let status = recorder.stop(Duration::from_secs(30))?;
+    if !status.success() {
+        bail!("fastrlap-recorder failed ({status})");
+    }
+    let _ = std::fs::remove_file(&ready);
+    for mut s in services {
+        s.stop(Duration::from_secs(10))?;
+    }
+    let recording = Recording::read(&mcap, Some(&lap.car), false)?;
+    let summary = summarise_teleop(&recording)?;
+    std::fs::write(
+        &summary_path,
+        serde_json::to_string_pretty(&summary)? + "\n",
+    )
+    .with_context(|| format!("cannot write {}", summary_path.display()))?;
+    Ok((mcap, summary))
 }

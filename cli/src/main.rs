@@ -10,8 +10,10 @@ mod charts;
 mod demo;
 mod deploy;
 mod drive;
+mod estop;
 #[cfg(feature = "trainer")]
 mod experiment;
+mod live;
 mod models;
 mod picture;
 #[cfg(feature = "trainer")]
@@ -21,6 +23,7 @@ mod report;
 mod runs;
 mod stack;
 mod status;
+mod teleop;
 
 use std::path::PathBuf;
 
@@ -49,8 +52,8 @@ enum Command {
     /// (in-process, no bus).
     Drive(drive::DriveArgs),
     /// Record the slow demonstration lap through the real services: DIR/demo.mcap and
-    /// DIR/demo.json.
-    Demo(demo::LapArgs),
+    /// DIR/demo.json; the scripted demo driver's, or a person's with --teleop.
+    Demo(demo::DemoArgs),
     /// Record one lap of the privileged expert likewise: DIR/expert.mcap, DIR/expert.json.
     Expert(demo::LapArgs),
     /// Pick checkpoints from a demo recording's pose estimates.
@@ -99,6 +102,13 @@ enum Command {
     /// rates, what each is doing, last errors, the actor version. Exit status 3 when one is
     /// not alive.
     Status(status::StatusArgs),
+    /// Latch a car's e-stop (it brakes within one control period and stays stopped), or
+    /// release it with --release; from the trainer's machine with --remote (signed, over
+    /// zenoh). Waits until the car confirms.
+    Estop(estop::EstopArgs),
+    /// Drive a car by hand: a gamepad (hold the deadman) or, in the simulator, the keyboard,
+    /// through the command topic; with --track, on a simulated car started for it.
+    Teleop(teleop::TeleopArgs),
     /// Install files for a car: systemd units for the onboard services.
     #[command(subcommand)]
     Deploy(deploy::DeployCommand),
@@ -142,7 +152,7 @@ fn main() {
         Command::Report(args) => report::run(args),
         #[cfg(feature = "trainer")]
         Command::Chart { dir } => experiment::chart(&dir),
-        Command::Demo(args) => demo::run(args, DriverKind::Demo, "demo"),
+        Command::Demo(args) => demo::run_demo(args),
         Command::Expert(args) => demo::run(args, DriverKind::Expert, "expert"),
         Command::CheckTrack { file } => check_track(&file),
         Command::Render(args) => picture::render(args),
@@ -151,6 +161,8 @@ fn main() {
         Command::Car(cmd) => car::run(cmd),
         Command::Status(args) => status::run(args),
         Command::Deploy(cmd) => deploy::run(cmd),
+        Command::Estop(args) => estop::run(args),
+        Command::Teleop(args) => teleop::run(args),
     };
     fastrlap_core::logging::exit_on_error("fastrlap", result);
 }

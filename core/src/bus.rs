@@ -22,8 +22,8 @@ use iceoryx2::waitset::WaitSetRunResult;
 
 use crate::clock::monotonic_ns;
 use crate::messages::{
-    CameraFrame, Command, Features, Heartbeat, ModelUpdate, SimTruth, Stamp, StepRecord,
-    TelemetryEvent, TelemetryKind, TrainerProgress, VehicleState,
+    CameraFrame, Command, EstopRequest, Features, Heartbeat, ModelUpdate, SimTruth, Stamp,
+    StepRecord, TelemetryEvent, TelemetryKind, TrainerProgress, VehicleState,
 };
 
 /// The iceoryx2 service flavour used everywhere: inter-process, single-threaded ports.
@@ -151,6 +151,9 @@ topic!(SimTruth, "truth", history 1, buffer 16, max_buffer 256);
 topic!(ModelUpdate, "model", history 1, buffer 4, max_buffer 4);
 topic!(TrainerProgress, "trainer", history 1, buffer 4, max_buffer 16);
 // Each service's last beat reaches a `fastrlap status` that joins later (history per publisher).
+// No history: a latch is the sensors' to hold (and to report in every state), never a
+// request replayed to a restarted subscriber.
+topic!(EstopRequest, "estop", history 0, buffer 16, max_buffer 64, publishers 8);
 topic!(Heartbeat, "health", history 1, buffer 64, max_buffer 64, publishers 12);
 
 /// Checks a car name for use in service names and zenoh keys.

@@ -583,6 +583,53 @@ pub struct RealtimeSettings {
     pub mlockall: bool,
 }
 
+/// `[teleop]`: a person driving with a gamepad (the Linux joystick interface). The
+/// defaults fit an XInput pad (a Logitech F710 in X mode).
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct TeleopConfig {
+    /// The joystick device (or a FIFO delivering its `js_event` records).
+    pub joystick: PathBuf,
+    /// Axis of the throttle: the left stick's vertical.
+    pub throttle_axis: u8,
+    /// The joystick interface reports up as negative: forward is up when true.
+    pub invert_throttle: bool,
+    /// Axis of the steering: the right stick's horizontal.
+    pub steering_axis: u8,
+    /// The joystick interface reports right as positive; steering is positive left.
+    pub invert_steering: bool,
+    /// Hold to drive (LB); released, the car stops.
+    pub deadman_button: u8,
+    /// Hold while recording the demo lap (RB).
+    pub record_button: u8,
+    /// Latches the e-stop (B).
+    pub estop_button: u8,
+    /// Wheel speed at full throttle, m/s (the demo lap is slow).
+    pub max_speed: f32,
+    /// Stick travel ignored around the centre, as a fraction of full travel.
+    pub deadzone: f32,
+    /// The pad silent for longer than this stops the car, ms.
+    pub silence_ms: u64,
+}
+
+impl Default for TeleopConfig {
+    fn default() -> Self {
+        TeleopConfig {
+            joystick: PathBuf::from("/dev/input/js0"),
+            throttle_axis: 1,
+            invert_throttle: true,
+            steering_axis: 3,
+            invert_steering: true,
+            deadman_button: 4,
+            record_button: 5,
+            estop_button: 1,
+            max_speed: 1.5,
+            deadzone: 0.05,
+            silence_ms: 500,
+        }
+    }
+}
+
 /// `[realtime.<service>]`, one table per onboard service.
 #[derive(Debug, Clone, Default, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
@@ -663,6 +710,8 @@ pub struct Config {
     pub trainer: TrainerConfig,
     #[serde(default)]
     pub realtime: RealtimeConfig,
+    #[serde(default)]
+    pub teleop: TeleopConfig,
     /// Folder of the file, for resolving relative paths in it.
     #[serde(skip)]
     pub base_dir: PathBuf,
@@ -695,6 +744,7 @@ impl Default for Config {
             uplink: UplinkConfig::default(),
             trainer: TrainerConfig::default(),
             realtime: RealtimeConfig::default(),
+            teleop: TeleopConfig::default(),
             base_dir: PathBuf::new(),
             path: PathBuf::from("(built-in configuration)"),
         }
@@ -862,6 +912,30 @@ impl Config {
                     "[realtime.{name}] cpu_affinity: no CPU {c}"
                 )));
             }
+        }
+        let p = &config.teleop;
+        let distinct = p.deadman_button != p.record_button
+            && p.deadman_button != p.estop_button
+            && p.record_button != p.estop_button
+            && p.throttle_axis != p.steering_axis;
+        if !distinct {
+            return Err(invalid(
+                "[teleop] deadman, record and e-stop buttons, and the throttle and steering \
+                 axes, must all differ"
+                    .into(),
+            ));
+        }
+        if !(p.max_speed.is_finite() && p.max_speed > 0.0) {
+            return Err(invalid(format!(
+                "[teleop] max_speed must be > 0 m/s, got {}",
+                p.max_speed
+            )));
+        }
+        if !(0.0..0.5).contains(&p.deadzone) || p.silence_ms == 0 {
+            return Err(invalid(format!(
+                "[teleop] deadzone must be in [0, 0.5) (got {}) and silence_ms > 0 (got {})",
+                p.deadzone, p.silence_ms
+            )));
         }
         let t = &config.trainer;
         if !(t.publish_every_s.is_finite() && t.publish_every_s > 0.0) {

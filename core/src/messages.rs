@@ -60,7 +60,7 @@ impl fmt::Debug for CameraFrame {
 /// What the vehicle's own sensors say, once per frame (same `seq` as the frame).
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, PlacementDefault)]
-#[type_name("fastrlap::VehicleState/2")]
+#[type_name("fastrlap::VehicleState/3")]
 pub struct VehicleState {
     pub stamp: Stamp,
     /// The sensors' clock at capture (simulated time in the simulator), ns.
@@ -78,6 +78,9 @@ pub struct VehicleState {
     pub pose: [f32; 3],
     /// Wheel surface speed, m/s.
     pub wheel_speed: f32,
+    /// 1 while the e-stop is latched: the sensors brake and refuse motion commands, so
+    /// whoever drives knows from the state it answers.
+    pub estop: u32,
 }
 
 /// Who produced a command, and so how the car is being driven.
@@ -92,6 +95,8 @@ pub enum DriveMode {
     Recover = 2,
     /// A scripted driver (demo or expert lap).
     Scripted = 3,
+    /// A person with a gamepad or a keyboard (`fastrlap teleop`, a teleoperated demo lap).
+    Teleop = 4,
 }
 
 impl DriveMode {
@@ -102,6 +107,7 @@ impl DriveMode {
             1 => Some(DriveMode::Practice),
             2 => Some(DriveMode::Recover),
             3 => Some(DriveMode::Scripted),
+            4 => Some(DriveMode::Teleop),
             _ => None,
         }
     }
@@ -112,6 +118,7 @@ impl DriveMode {
             DriveMode::Practice => "practice",
             DriveMode::Recover => "recover",
             DriveMode::Scripted => "scripted",
+            DriveMode::Teleop => "teleop",
         }
     }
 }
@@ -241,6 +248,11 @@ pub enum TelemetryKind {
     DeviceFault = 8,
     /// The car's devices are all back after a fault; `index`: faults so far.
     DeviceRecovered = 9,
+    /// The e-stop latched: the car brakes and stays stopped. `index`: an [`EstopSource`]
+    /// value; `text`: who and why.
+    EstopLatched = 10,
+    /// The e-stop was released on purpose. `index`: an [`EstopSource`] value.
+    EstopReleased = 11,
 }
 
 impl TelemetryKind {
@@ -256,6 +268,8 @@ impl TelemetryKind {
             ModelRefused,
             DeviceFault,
             DeviceRecovered,
+            EstopLatched,
+            EstopReleased,
         ]
         .into_iter()
         .find(|k| *k as u32 == v)
@@ -272,6 +286,8 @@ impl TelemetryKind {
             TelemetryKind::ModelRefused => "model_refused",
             TelemetryKind::DeviceFault => "device_fault",
             TelemetryKind::DeviceRecovered => "device_recovered",
+            TelemetryKind::EstopLatched => "estop_latched",
+            TelemetryKind::EstopReleased => "estop_released",
         }
     }
 }
@@ -336,6 +352,98 @@ impl fmt::Debug for TelemetryEvent {
             .field("kind", &self.telemetry_kind())
             .field("index", &self.index)
             .field("value", &self.value)
+            .field("text", &self.text())
+            .finish()
+    }
+}
+
+/// Who asked for an e-stop or its release.
+#[repr(u32)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum EstopSource {
+    /// `fastrlap estop` on the car's machine.
+    Command = 1,
+    /// The gamepad's e-stop button.
+    Pad = 2,
+    /// The keyboard in `fastrlap teleop --keyboard`.
+    Keyboard = 3,
+    /// The trainer's machine, over zenoh, signed (relayed by the uplink).
+    Trainer = 4,
+    /// The sensors service itself: a latch it found from before its start.
+    Sensors = 5,
+}
+
+impl EstopSource {
+    pub fn from_u32(v: u32) -> Option<EstopSource> {
+        use EstopSource::*;
+        [Command, Pad, Keyboard, Trainer, Sensors]
+            .into_iter()
+            .find(|s| *s as u32 == v)
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            EstopSource::Command => "fastrlap estop",
+            EstopSource::Pad => "gamepad",
+            EstopSource::Keyboard => "keyboard",
+            EstopSource::Trainer => "trainer",
+            EstopSource::Sensors => "sensors",
+        }
+    }
+}
+
+/// Bytes of free text an e-stop request can carry.
+pub const ESTOP_TEXT: usize = 64;
+
+/// Latch or release the e-stop. The sensors service holds the latch: it brakes, refuses
+/// motion commands and says so in every state until a release arrives.
+#[repr(C)]
+#[derive(Clone, Copy, ZeroCopySend, PlacementDefault)]
+#[type_name("fastrlap::EstopRequest/1")]
+pub struct EstopRequest {
+    pub stamp: Stamp,
+    /// 1 latches, 0 releases.
+    pub latch: u32,
+    /// An [`EstopSource`] value.
+    pub source: u32,
+    pub text_len: u32,
+    pub text: [u8; ESTOP_TEXT],
+}
+
+impl EstopRequest {
+    /// A request to latch (`latch`) or release, from `source`, saying `why`.
+    pub fn new(latch: bool, source: EstopSource, why: &str) -> EstopRequest {
+        let mut r = EstopRequest {
+            stamp: Stamp::default(),
+            latch: u32::from(latch),
+            source: source as u32,
+            text_len: 0,
+            text: [0; ESTOP_TEXT],
+        };
+        r.set_text(why);
+        r
+    }
+
+    pub fn estop_source(&self) -> Option<EstopSource> {
+        EstopSource::from_u32(self.source)
+    }
+
+    /// Why, in a few words, cut at a character boundary if it was too long.
+    pub fn text(&self) -> &str {
+        read_text(&self.text, self.text_len)
+    }
+
+    pub fn set_text(&mut self, text: &str) {
+        self.text_len = write_text(&mut self.text, text);
+    }
+}
+
+impl fmt::Debug for EstopRequest {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("EstopRequest")
+            .field("stamp", &self.stamp)
+            .field("latch", &self.latch)
+            .field("source", &self.estop_source())
             .field("text", &self.text())
             .finish()
     }

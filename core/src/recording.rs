@@ -59,6 +59,9 @@ pub struct StateRecord {
     pub velocity: [f32; 3],
     pub pose: [f32; 3],
     pub wheel_speed: f32,
+    /// The e-stop was latched (see `VehicleState::estop`).
+    #[serde(default)]
+    pub estop: bool,
 }
 
 impl From<&VehicleState> for StateRecord {
@@ -74,6 +77,7 @@ impl From<&VehicleState> for StateRecord {
             velocity: s.velocity,
             pose: s.pose,
             wheel_speed: s.wheel_speed,
+            estop: s.estop != 0,
         }
     }
 }
@@ -89,7 +93,7 @@ impl JsonRecord for StateRecord {
         r#""gyro":{"type":"array","items":{"type":"number"},"minItems":3,"maxItems":3},"#,
         r#""velocity":{"type":"array","items":{"type":"number"},"minItems":3,"maxItems":3},"#,
         r#""pose":{"type":"array","items":{"type":"number"},"minItems":3,"maxItems":3},"#,
-        r#""wheel_speed":{"type":"number"}}}"#
+        r#""wheel_speed":{"type":"number"},"estop":{"type":"boolean"}}}"#
     );
 }
 
@@ -370,7 +374,7 @@ pub struct WriteError {
 }
 
 /// A record encoded as JSON under its JSON Schema.
-struct Json<T>(T);
+pub struct Json<T>(pub T);
 
 impl<T: JsonRecord> Encode for Json<T> {
     type Error = serde_json::Error;
@@ -392,11 +396,13 @@ impl<T: JsonRecord> Encode for Json<T> {
     }
 }
 
-fn timestamp(ns: u64) -> Timestamp {
+/// Foxglove's timestamp of a CLOCK_MONOTONIC (or any) time in ns.
+pub fn timestamp(ns: u64) -> Timestamp {
     Timestamp::new((ns / 1_000_000_000) as u32, (ns % 1_000_000_000) as u32)
 }
 
-fn pose(capture_ns: u64, frame: &str, x: f64, y: f64, yaw: f64) -> PoseInFrame {
+/// A planar pose (x, y, yaw) in `frame`.
+pub fn pose(capture_ns: u64, frame: &str, x: f64, y: f64, yaw: f64) -> PoseInFrame {
     PoseInFrame {
         timestamp: Some(timestamp(capture_ns)),
         frame_id: frame.to_string(),

@@ -20,5 +20,10 @@ pub fn actor(car: &str) -> String {
     format!("fastrlap/{car}/actor")
 }
 
+/// Signed e-stop orders for `car` ([`crate::wire::EstopOrder`]).
+pub fn estop(car: &str) -> String {
+    format!("fastrlap/{car}/estop")
+}
+
 /// The trainer's status ([`crate::wire::TrainerStatus`]).
 pub const TRAINER_STATUS: &str = "fastrlap/trainer/status";

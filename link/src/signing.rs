@@ -2,7 +2,9 @@
 //! public key and loads no actor whose signature does not verify.
 //!
 //! What is signed: a domain tag, the car, the actor's version and its SHA-256, so a
-//! signature can be moved neither to another car nor to another file or version.
+//! signature can be moved neither to another car nor to another file or version. E-stop
+//! orders are signed with the same key under their own domain tag, with their time of
+//! issue, so nobody else on the network can stop or release a car, nor replay an order.
 
 use std::io::Read;
 use std::path::{Path, PathBuf};
@@ -10,9 +12,10 @@ use std::path::{Path, PathBuf};
 use ed25519_dalek::{Signature, Signer, SigningKey, VerifyingKey};
 use sha2::{Digest, Sha256};
 
-use crate::wire::ActorRelease;
+use crate::wire::{ActorRelease, EstopOrder};
 
 const DOMAIN: &[u8] = b"fastrlap actor release 1\0";
+const ESTOP_DOMAIN: &[u8] = b"fastrlap estop order 1\0";
 
 /// Why a key could not be used or a signature was refused.
 #[derive(Debug, thiserror::Error)]
@@ -33,6 +36,19 @@ pub enum SigningError {
     Exists { path: PathBuf },
     #[error("the signature does not verify with the trainer's public key")]
     BadSignature,
+    #[error("the order is for car {0:?}")]
+    OtherCar(String),
+    #[error(
+        "the order was issued at {issued_unix_ms} ms (Unix), the car's clock says {now_unix_ms}: \
+         older than {window_s} s, from the future, or not newer than the last order accepted \
+         ({last_unix_ms} ms); replayed, or the clocks disagree"
+    )]
+    Stale {
+        issued_unix_ms: u64,
+        now_unix_ms: u64,
+        last_unix_ms: u64,
+        window_s: u64,
+    },
     #[error("the file's SHA-256 is {actual}, the release says {claimed}")]
     HashMismatch { actual: String, claimed: String },
 }
@@ -109,6 +125,92 @@ impl ActorSigner {
             signature: signature.to_vec(),
             onnx: onnx.to_vec(),
         }
+    }
+}
+
+fn estop_message(order: &EstopOrder) -> Vec<u8> {
+    let mut m = ESTOP_DOMAIN.to_vec();
+    m.extend_from_slice(order.car.as_bytes());
+    m.push(0);
+    m.push(u8::from(order.latch));
+    m.extend_from_slice(&order.issued_unix_ms.to_le_bytes());
+    m.extend_from_slice(order.why.as_bytes());
+    m
+}
+
+/// Now, ms since the Unix epoch.
+pub fn unix_ms() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_millis() as u64)
+}
+
+impl ActorSigner {
+    /// A signed e-stop latch (`latch`) or release for `car`, issued now.
+    pub fn estop(&self, car: &str, latch: bool, why: &str) -> EstopOrder {
+        let mut order = EstopOrder {
+            car: car.to_string(),
+            latch,
+            issued_unix_ms: unix_ms(),
+            why: why.to_string(),
+            signature: Vec::new(),
+        };
+        order.signature = self.key.sign(&estop_message(&order)).to_bytes().to_vec();
+        order
+    }
+}
+
+/// How far an e-stop order's time of issue may be from the car's clock.
+pub const ESTOP_WINDOW_S: u64 = 60;
+
+/// The car's side of e-stop orders: the trainer's key, and the newest order accepted.
+#[derive(Debug, Clone)]
+pub struct EstopVerifier {
+    key: VerifyingKey,
+    last_unix_ms: u64,
+}
+
+impl EstopVerifier {
+    pub fn new(verifier: &ActorVerifier) -> EstopVerifier {
+        EstopVerifier {
+            key: verifier.key,
+            last_unix_ms: 0,
+        }
+    }
+
+    /// Accepts `order` only if the trainer signed it for `car`, it was issued within
+    /// [`ESTOP_WINDOW_S`] of `now_unix_ms`, and it is newer than every order accepted.
+    pub fn verify(
+        &mut self,
+        car: &str,
+        order: &EstopOrder,
+        now_unix_ms: u64,
+    ) -> Result<(), SigningError> {
+        let signature: [u8; 64] = order
+            .signature
+            .as_slice()
+            .try_into()
+            .map_err(|_| SigningError::BadSignature)?;
+        self.key
+            .verify_strict(&estop_message(order), &Signature::from_bytes(&signature))
+            .map_err(|_| SigningError::BadSignature)?;
+        if order.car != car {
+            return Err(SigningError::OtherCar(order.car.clone()));
+        }
+        let window = ESTOP_WINDOW_S * 1000;
+        if order.issued_unix_ms <= self.last_unix_ms
+            || order.issued_unix_ms + window < now_unix_ms
+            || order.issued_unix_ms > now_unix_ms + window
+        {
+            return Err(SigningError::Stale {
+                issued_unix_ms: order.issued_unix_ms,
+                now_unix_ms,
+                last_unix_ms: self.last_unix_ms,
+                window_s: ESTOP_WINDOW_S,
+            });
+        }
+        self.last_unix_ms = order.issued_unix_ms;
+        Ok(())
     }
 }
 
@@ -219,6 +321,54 @@ mod tests {
             ActorSigner::load(&secret).unwrap(),
             ActorVerifier::load(&public).unwrap(),
         )
+    }
+
+    /// A signed order verifies once; a replay, a stale one, another car's, another key's,
+    /// a changed one and an unsigned one are refused.
+    #[test]
+    fn estop_orders_verify_once_and_only_from_the_trainer() {
+        let dir = tempfile::tempdir().unwrap();
+        let (signer, verifier) = pair(dir.path(), "a");
+        let (other, _) = pair(dir.path(), "b");
+        let mut car = EstopVerifier::new(&verifier);
+        let order = signer.estop("sim", true, "test");
+        let now = order.issued_unix_ms;
+        car.verify("sim", &order, now).unwrap();
+        assert!(matches!(
+            car.verify("sim", &order, now),
+            Err(SigningError::Stale { .. })
+        ));
+
+        let mut fresh = EstopVerifier::new(&verifier);
+        let late = now + (ESTOP_WINDOW_S + 1) * 1000;
+        assert!(matches!(
+            fresh.verify("sim", &order, late),
+            Err(SigningError::Stale { .. })
+        ));
+        assert!(matches!(
+            fresh.verify("car-2", &order, now),
+            Err(SigningError::OtherCar(_))
+        ));
+        let forged = other.estop("sim", false, "test");
+        assert!(matches!(
+            fresh.verify("sim", &forged, now),
+            Err(SigningError::BadSignature)
+        ));
+        let mut changed = order.clone();
+        changed.latch = false;
+        assert!(matches!(
+            fresh.verify("sim", &changed, now),
+            Err(SigningError::BadSignature)
+        ));
+        let unsigned = EstopOrder {
+            signature: Vec::new(),
+            ..order.clone()
+        };
+        assert!(matches!(
+            fresh.verify("sim", &unsigned, now),
+            Err(SigningError::BadSignature)
+        ));
+        fresh.verify("sim", &order, now).unwrap();
     }
 
     #[test]

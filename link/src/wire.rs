@@ -28,6 +28,7 @@ pub enum Kind {
     Ack = 3,
     Actor = 4,
     Status = 5,
+    Estop = 6,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -289,6 +290,20 @@ pub struct ActorRelease {
     pub sha256: [u8; 32],
     pub signature: Vec<u8>,
     pub onnx: Vec<u8>,
+}
+
+/// An e-stop latch or release for one car from the trainer's machine, signed with the
+/// trainer's key (see [`crate::signing::EstopSigner`]).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EstopOrder {
+    pub car: String,
+    /// Latch (true) or release.
+    pub latch: bool,
+    /// When it was issued, ms since the Unix epoch: the car refuses stale and replayed
+    /// orders.
+    pub issued_unix_ms: u64,
+    pub why: String,
+    pub signature: Vec<u8>,
 }
 
 /// What the trainer knows of one car.

@@ -44,6 +44,8 @@ pub fn vehicle_state(r: &Reading, stamp: Stamp, sensor_time_ns: u64) -> VehicleS
         velocity: to32(r.velocity),
         pose: to32(r.pose),
         wheel_speed: r.wheel_speed as f32,
+        // The sensors service says whether the e-stop holds.
+        estop: 0,
     }
 }
 

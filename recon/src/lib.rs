@@ -272,6 +272,7 @@ fn write_drive(traj: &Trajectory, path: &Path, rate_hz: f64) -> Result<u32> {
             velocity: [traj.linear_velocity[i] as f32, 0.0, 0.0],
             pose,
             wheel_speed: traj.linear_velocity[i] as f32,
+            estop: false,
         });
         log.camera(t, SIZE as u32, SIZE as u32, &traj.frames[i]);
         log.command(CommandRecord {

@@ -461,3 +461,148 @@ pub fn wait_for_consumers(bus: &Bus, timeout: Duration) {
         std::thread::sleep(Duration::from_millis(20));
     }
 }
+
+/// A Foxglove WebSocket client (the `foxglove.websocket.v1` protocol, which foxglove 0.30
+/// names `foxglove.sdk.v1`), written from the protocol's description rather than the
+/// server's code, to check what a viewer gets.
+pub struct FoxgloveClient {
+    ws: tungstenite::WebSocket<tungstenite::stream::MaybeTlsStream<std::net::TcpStream>>,
+    pub server_info: serde_json::Value,
+    /// Every channel advertised so far.
+    pub channels: Vec<serde_json::Value>,
+}
+
+impl FoxgloveClient {
+    /// Connects to `addr` (host:port), retrying until `timeout`, and reads the server's
+    /// greeting until its info and every channel in `want` (topics) have arrived.
+    pub fn connect(addr: &str, want: &[String], timeout: Duration) -> FoxgloveClient {
+        use tungstenite::client::IntoClientRequest;
+        let start = Instant::now();
+        let ws = loop {
+            let mut request = format!("ws://{addr}")
+                .into_client_request()
+                .expect("request");
+            // foxglove 0.30's server negotiates only its SDK names (`foxglove.sdk.v1`, the
+            // same messages as `foxglove.websocket.v1`, schemas inline); a client offering
+            // only the older name is refused with a 400.
+            request.headers_mut().insert(
+                "Sec-WebSocket-Protocol",
+                "foxglove.websocket.v1, foxglove.sdk.v1"
+                    .parse()
+                    .expect("header"),
+            );
+            match tungstenite::connect(request) {
+                Ok((ws, response)) => {
+                    let protocol = response.headers().get("Sec-WebSocket-Protocol");
+                    assert_eq!(
+                        protocol.and_then(|p| p.to_str().ok()),
+                        Some("foxglove.sdk.v1"),
+                        "the subprotocol the server chose"
+                    );
+                    break ws;
+                }
+                Err(e) => {
+                    assert!(start.elapsed() < timeout, "cannot connect to {addr}: {e}");
+                    std::thread::sleep(Duration::from_millis(200));
+                }
+            }
+        };
+        let mut client = FoxgloveClient {
+            ws,
+            server_info: serde_json::Value::Null,
+            channels: Vec::new(),
+        };
+        if let tungstenite::stream::MaybeTlsStream::Plain(s) = client.ws.get_mut() {
+            s.set_read_timeout(Some(Duration::from_millis(500)))
+                .expect("read timeout");
+        }
+        loop {
+            let have = |topic: &String| client.channels.iter().any(|c| c["topic"] == **topic);
+            if !client.server_info.is_null() && want.iter().all(have) {
+                return client;
+            }
+            assert!(
+                start.elapsed() < timeout,
+                "server info {} and channels {:?}: not all of {want:?}",
+                client.server_info,
+                client
+                    .channels
+                    .iter()
+                    .map(|c| c["topic"].clone())
+                    .collect::<Vec<_>>()
+            );
+            client.read_one();
+        }
+    }
+
+    /// Reads one frame; notes server info and advertisements; returns a binary frame.
+    fn read_one(&mut self) -> Option<Vec<u8>> {
+        match self.ws.read() {
+            Ok(tungstenite::Message::Text(text)) => {
+                let v: serde_json::Value =
+                    serde_json::from_str(&text).expect("JSON from the server");
+                match v["op"].as_str() {
+                    Some("serverInfo") => self.server_info = v,
+                    Some("advertise") => {
+                        self.channels
+                            .extend(v["channels"].as_array().expect("channels").iter().cloned());
+                    }
+                    _ => {}
+                }
+                None
+            }
+            Ok(tungstenite::Message::Binary(data)) => Some(data.to_vec()),
+            Ok(_) => None,
+            Err(tungstenite::Error::Io(e))
+                if matches!(
+                    e.kind(),
+                    std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
+                ) =>
+            {
+                None
+            }
+            Err(e) => panic!("the live view's connection failed: {e}"),
+        }
+    }
+
+    /// The advertised channel of `topic`.
+    pub fn channel(&self, topic: &str) -> &serde_json::Value {
+        self.channels
+            .iter()
+            .find(|c| c["topic"] == topic)
+            .unwrap_or_else(|| panic!("no channel {topic}"))
+    }
+
+    /// Subscribes to `topic` under subscription `id`.
+    pub fn subscribe(&mut self, topic: &str, id: u32) {
+        let channel = self.channel(topic)["id"].as_u64().expect("channel id");
+        let msg = serde_json::json!({
+            "op": "subscribe",
+            "subscriptions": [{"id": id, "channelId": channel}],
+        });
+        self.ws
+            .send(tungstenite::Message::text(msg.to_string()))
+            .expect("send subscribe");
+    }
+
+    /// The payload of the next message for subscription `id`: opcode 1, the subscription
+    /// id (u32, little-endian), the log time (u64), the message.
+    pub fn next_message(&mut self, id: u32, timeout: Duration) -> Vec<u8> {
+        let start = Instant::now();
+        loop {
+            assert!(
+                start.elapsed() < timeout,
+                "no message for subscription {id}"
+            );
+            let Some(data) = self.read_one() else {
+                continue;
+            };
+            if data.len() >= 13
+                && data[0] == 1
+                && u32::from_le_bytes(data[1..5].try_into().expect("4 bytes")) == id
+            {
+                return data[13..].to_vec();
+            }
+        }
+    }
+}

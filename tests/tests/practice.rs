@@ -3,14 +3,18 @@
 //! services are killed with SIGKILL on the way; they must come back and lose no step. A
 //! second run practises beside it on the same machine, so both run under load, and each
 //! one's recorded ground truth must hold every sample once, in order, and agree with its
-//! metrics.
+//! metrics. The run beside serves the live view, where a Foxglove client watches its
+//! camera, and is e-stopped and released on the way.
 
 use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
+use fastrlap_core::messages::{
+    Command as CarCommand, DriveMode, SimTruth, StepRecord, TelemetryEvent, TelemetryKind,
+};
 use fastrlap_core::recording::Recording;
-use fastrlap_e2e::{TestCar, bin, stored_steps, track};
+use fastrlap_e2e::{FoxgloveClient, TestCar, bin, free_port, stored_steps, track};
 use fastrlap_practice::laps::{LapCounter, TruthPoint};
 use nix::sys::signal::{Signal, kill};
 use nix::unistd::Pid;
@@ -41,7 +45,13 @@ fn processes_of(car: &str) -> Vec<String> {
     found
 }
 
-fn start_practice(car: &TestCar, out: &Path, minutes: &str, utd: &str) -> std::process::Child {
+fn start_practice(
+    car: &TestCar,
+    out: &Path,
+    minutes: &str,
+    utd: &str,
+    extra: &[&str],
+) -> std::process::Child {
     Command::new(bin("fastrlap"))
         .args([
             "practice",
@@ -53,6 +63,7 @@ fn start_practice(car: &TestCar, out: &Path, minutes: &str, utd: &str) -> std::p
         .args(["--utd", utd, "--start-training", "256"])
         .args(["--out", out.to_str().unwrap()])
         .args(car.args())
+        .args(extra)
         .env("RUST_LOG", "warn")
         .stdin(Stdio::null())
         .stdout(Stdio::null())
@@ -102,15 +113,147 @@ fn check_truth_against_metrics(out: &Path, car: &str) -> Value {
     m
 }
 
+/// What a person does beside a practising car: watches it in Foxglove, then hits the
+/// e-stop and later releases it.
+fn watch_and_estop(car: &str, config: &Path, out: &Path, live: &str) {
+    let start = Instant::now();
+    let driving = || {
+        read_json(&out.join("services.json"))
+            .is_some_and(|s| s["steps_published"].as_u64().unwrap_or(0) > 300)
+    };
+    while !driving() {
+        assert!(
+            start.elapsed() < Duration::from_secs(900),
+            "the run beside did not start driving"
+        );
+        std::thread::sleep(Duration::from_millis(200));
+    }
+
+    // The live view: server info, the channels, and the camera as a 128x128 JPEG.
+    let topic = |name: &str| format!("/fastrlap/{car}/{name}");
+    let want: Vec<String> = [
+        "camera/jpeg",
+        "pose",
+        "truth_pose",
+        "state",
+        "command",
+        "mode",
+        "telemetry",
+        "laps",
+        "trainer",
+        "checkpoints",
+    ]
+    .iter()
+    .map(|n| topic(n))
+    .collect();
+    let mut client = FoxgloveClient::connect(live, &want, Duration::from_secs(60));
+    assert_eq!(client.server_info["op"], "serverInfo");
+    assert_eq!(
+        client.channel(&topic("camera/jpeg"))["schemaName"],
+        "foxglove.CompressedImage"
+    );
+    client.subscribe(&topic("camera/jpeg"), 7);
+    let payload = client.next_message(7, Duration::from_secs(30));
+    let image = <foxglove::messages::CompressedImage as foxglove::Decode>::decode(&payload[..])
+        .expect("a CompressedImage");
+    assert_eq!(image.format, "jpeg");
+    let jpeg = image.data.to_vec();
+    let mut decoder = zune_jpeg::JpegDecoder::new(&jpeg);
+    let pixels = decoder.decode().expect("a JPEG");
+    let info = decoder.info().expect("JPEG header");
+    assert_eq!((info.width, info.height), (128, 128));
+    assert_eq!(pixels.len(), 128 * 128 * 3);
+    drop(client);
+
+    // The e-stop: within 100 ms every command is a stop, the car comes to rest, and no
+    // practice step is recorded until the release.
+    let bus = fastrlap_core::bus::Bus::open(car, "test-estop").expect("bus");
+    let commands = bus
+        .subscriber_with_buffer::<CarCommand>(256)
+        .expect("commands");
+    let steps = bus
+        .subscriber_with_buffer::<StepRecord>(256)
+        .expect("steps");
+    let truth = bus.subscriber_with_buffer::<SimTruth>(256).expect("truth");
+    let telemetry = bus
+        .subscriber_with_buffer::<TelemetryEvent>(256)
+        .expect("telemetry");
+    let estop = |extra: &[&str]| {
+        let out = Command::new(bin("fastrlap"))
+            .args(["estop", "--car", car, "--config", config.to_str().unwrap()])
+            .args(["--timeout-s", "30"])
+            .args(extra)
+            .output()
+            .expect("fastrlap estop");
+        assert!(
+            out.status.success(),
+            "fastrlap estop {extra:?}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    };
+    estop(&[]);
+    let mut seen_commands = Vec::new();
+    let mut seen_steps = Vec::new();
+    let mut seen_truth = Vec::new();
+    let mut latched_ns = None;
+    let until = Instant::now() + Duration::from_secs(3);
+    while Instant::now() < until {
+        while let Some(c) = commands.receive().unwrap() {
+            seen_commands.push(*c.payload());
+        }
+        while let Some(s) = steps.receive().unwrap() {
+            seen_steps.push(s.payload().stamp.capture_ns);
+        }
+        while let Some(t) = truth.receive().unwrap() {
+            seen_truth.push(*t.payload());
+        }
+        while let Some(e) = telemetry.receive().unwrap() {
+            if e.payload().telemetry_kind() == Some(TelemetryKind::EstopLatched) {
+                latched_ns = Some(e.payload().stamp.capture_ns);
+            }
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let latched_ns = latched_ns.expect("no estop_latched telemetry");
+    let after = latched_ns + 100_000_000;
+    let late: Vec<_> = seen_commands
+        .iter()
+        .filter(|c| c.stamp.capture_ns > after)
+        .collect();
+    assert!(late.len() > 3, "{} commands while latched", late.len());
+    assert!(
+        late.iter().all(|c| c.drive_mode() == Some(DriveMode::Stop)),
+        "a command drove while the e-stop was latched"
+    );
+    let last = seen_truth.last().expect("ground truth while latched");
+    let speed = last.velocity[0].hypot(last.velocity[1]);
+    assert!(speed < 0.05, "still at {speed:.2} m/s under the e-stop");
+    assert!(
+        seen_steps.iter().all(|&t| t <= after),
+        "practice steps recorded while the e-stop was latched"
+    );
+    estop(&["--release"]);
+}
+
 #[test]
 fn practice_learns_to_lap_and_survives_killed_services() {
     let car = TestCar::new("practice");
     let out = car.path("run");
-    let mut practice = start_practice(&car, &out, "6", "8");
+    let mut practice = start_practice(&car, &out, "6", "8", &[]);
     // A second run on the same machine, under its own name: load for both.
     let beside = TestCar::new("beside");
     let beside_out = beside.path("run");
-    let mut practice_beside = start_practice(&beside, &beside_out, "3", "2");
+    let live = format!("127.0.0.1:{}", free_port());
+    let mut practice_beside = start_practice(&beside, &beside_out, "3", "2", &["--live", &live]);
+    let person = {
+        let (name, config, out, live) = (
+            beside.name.clone(),
+            beside.config.clone(),
+            beside_out.clone(),
+            live.clone(),
+        );
+        std::thread::spawn(move || watch_and_estop(&name, &config, &out, &live))
+    };
 
     // Once the car drives, kill the encoder, then the uplink, each once.
     let start = Instant::now();
@@ -163,6 +306,17 @@ fn practice_learns_to_lap_and_survives_killed_services() {
         status_beside.success(),
         "the run beside failed ({status_beside})"
     );
+    if let Err(panic) = person.join() {
+        std::panic::resume_unwind(panic);
+    }
+    let rec = Recording::read(&beside_out.join("practice.mcap"), Some(&beside.name), false)
+        .expect("practice.mcap");
+    for kind in ["estop_latched", "estop_released"] {
+        assert!(
+            rec.telemetry.iter().any(|t| t.kind == kind),
+            "the recording holds no {kind}"
+        );
+    }
 
     // Every service ended with the runs.
     for c in [&car, &beside] {

@@ -6,7 +6,7 @@ use std::time::{Duration, Instant};
 
 use fastrlap_controller::ControllerArgs;
 use fastrlap_core::bus::{Bus, BusPublisher, BusSubscriber, Delivery};
-use fastrlap_core::messages::{StepRecord, TelemetryEvent, TelemetryKind};
+use fastrlap_core::messages::{StepRecord, TelemetryEvent, TelemetryKind, VehicleState};
 use fastrlap_e2e::{
     LinkedCar, OUTDOOR_D_CHECKPOINTS, StatusWatch, stop, track, wait_for_consumers,
 };
@@ -488,6 +488,146 @@ fn a_controller_numbering_from_zero_again_loses_no_step() {
         "{}",
         l.log("fastrlap-uplink")
     );
+    stop(uplink, "uplink");
+    stop(trainer, "trainer");
+}
+
+/// The newest state's e-stop flag, waiting up to `timeout` for it to read `want`.
+fn estop_reads(states: &BusSubscriber<VehicleState>, want: bool, timeout: Duration) -> bool {
+    let start = Instant::now();
+    let mut now = None;
+    while start.elapsed() < timeout {
+        while let Some(s) = states.receive().unwrap() {
+            now = Some(s.payload().estop != 0);
+        }
+        if now == Some(want) {
+            return true;
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    false
+}
+
+/// From the trainer's machine the e-stop goes over zenoh, signed: garbage, unsigned,
+/// forged, another car's and replayed orders are refused and logged; the trainer's own
+/// latch and release (`fastrlap estop --remote`) are obeyed.
+#[test]
+fn e_stop_orders_over_zenoh_must_be_the_trainers() {
+    let l = LinkedCar::new("estop");
+    let trainer = l.trainer(&ServeArgs {
+        updates_per_step: Some(0.0),
+        ..l.trainer_args()
+    });
+    let uplink = l.uplink();
+    let sensors = l.spawn_logged(&SensorsArgs {
+        lockstep: false,
+        ..l.car.sensors(&track("indoor-c"))
+    });
+    let bus = l.car.bus("test-estop");
+    let states = bus.subscriber::<VehicleState>().unwrap();
+    assert!(
+        estop_reads(&states, false, Duration::from_secs(60)),
+        "no state from the sensors"
+    );
+    let session = l.session();
+    let orders = session
+        .declare_subscriber(keys::estop(&l.car.name))
+        .wait()
+        .unwrap();
+    let put = |payload: Vec<u8>| {
+        session
+            .put(keys::estop(&l.car.name), payload)
+            .wait()
+            .unwrap()
+    };
+    let ours = ActorSigner::load(&l.car.path("keys/actor.key")).unwrap();
+    let (other_key, _) = generate(&l.car.path("other"), "other").unwrap();
+    let other = ActorSigner::load(&other_key).unwrap();
+    let unsigned = wire::EstopOrder {
+        signature: Vec::new(),
+        ..ours.estop(&l.car.name, true, "unsigned")
+    };
+    let mut changed = ours.estop(&l.car.name, false, "release");
+    changed.latch = true;
+    let bad: Vec<Vec<u8>> = [
+        unsigned,
+        other.estop(&l.car.name, true, "forged"),
+        ours.estop("someone-else", true, "another car's"),
+        changed,
+    ]
+    .iter()
+    .map(|o| wire::encode(Kind::Estop, o, false))
+    .chain([b"\x00garbage".to_vec()])
+    .collect();
+    // Sent again until the uplink (connecting to the trainer meanwhile) has seen them all.
+    let refusals = || {
+        l.log("fastrlap-uplink")
+            .matches("refused an e-stop order")
+            .count()
+    };
+    let start = Instant::now();
+    while refusals() < bad.len() {
+        assert!(
+            start.elapsed() < Duration::from_secs(90),
+            "{} refusals logged:\n{}",
+            refusals(),
+            l.log("fastrlap-uplink")
+        );
+        for payload in &bad {
+            put(payload.clone());
+        }
+        std::thread::sleep(Duration::from_millis(500));
+    }
+    assert!(
+        estop_reads(&states, false, Duration::from_secs(1)),
+        "a refused order latched the e-stop"
+    );
+
+    // The trainer's own orders, as a person sends them from its machine.
+    let estop = |extra: &[&str]| {
+        let out = std::process::Command::new(fastrlap_e2e::bin("fastrlap"))
+            .args(["estop", "--remote", "--car", &l.car.name])
+            .args(["--config", l.car.config.to_str().unwrap()])
+            .args(["--connect", &l.endpoint, "--timeout-s", "30"])
+            .args(extra)
+            .output()
+            .expect("fastrlap estop --remote");
+        assert!(
+            out.status.success(),
+            "fastrlap estop --remote {extra:?}: {}\nthe uplink's log:\n{}",
+            String::from_utf8_lossy(&out.stderr),
+            l.log("fastrlap-uplink")
+        );
+    };
+    estop(&["--why", "test"]);
+    assert!(
+        estop_reads(&states, true, Duration::from_secs(5)),
+        "the trainer's latch did not latch"
+    );
+    let latch = std::iter::from_fn(|| orders.try_recv().ok().flatten())
+        .map(|s| s.payload().to_bytes().to_vec())
+        .find(|p| {
+            wire::decode::<wire::EstopOrder>(Kind::Estop, p)
+                .is_ok_and(|o| o.latch && o.why == "test")
+        })
+        .expect("the latch order on the key");
+    estop(&["--release"]);
+    assert!(
+        estop_reads(&states, false, Duration::from_secs(5)),
+        "the trainer's release did not release"
+    );
+    // A recorded latch played again is refused.
+    put(latch);
+    std::thread::sleep(Duration::from_secs(1));
+    assert!(
+        estop_reads(&states, false, Duration::from_secs(1)),
+        "a replayed order latched the e-stop"
+    );
+    assert!(
+        l.log("fastrlap-uplink")
+            .contains("not newer than the last order accepted")
+    );
+    stop(sensors, "sensors");
     stop(uplink, "uplink");
     stop(trainer, "trainer");
 }

@@ -75,6 +75,7 @@ fn drive(seed: u64, index: usize, steps: u64, path: &Path, done: &AtomicU64) -> 
             velocity: f(r.velocity),
             pose: f(r.pose),
             wheel_speed: r.wheel_speed as f32,
+            estop: false,
         });
         rover.render(&mut frame);
         log.camera(t, FRAME_SIZE as u32, FRAME_SIZE as u32, &frame);

@@ -261,6 +261,7 @@ pub fn ticks_from_recording(
                 velocity: state.velocity,
                 pose: state.pose,
                 wheel_speed: state.wheel_speed,
+                estop: u32::from(state.estop),
             },
             features,
             action: action_of(command.speed, command.steering, car),

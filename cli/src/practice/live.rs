@@ -41,9 +41,11 @@ impl View {
         let fmt = |v: Option<f64>| v.map_or("-".to_string(), |x| format!("{x:.1} s"));
         let best = seen.laps.laps().iter().map(|l| l.lap_s).reduce(f64::min);
         let mode = match seen.mode {
+            _ if seen.estop => "E-STOP",
             Some(DriveMode::Practice) => "PRACTICE",
             Some(DriveMode::Recover) => "RECOVER",
             Some(DriveMode::Scripted) => "SCRIPTED",
+            Some(DriveMode::Teleop) => "TELEOP",
             Some(DriveMode::Stop) | None => "STOP",
         };
         format!(

@@ -87,6 +87,14 @@ pub struct PracticeArgs {
     /// The car of the config to practise with.
     #[arg(long, default_value = "sim")]
     pub car: String,
+    /// A demo lap recorded already (`fastrlap demo --teleop --out DIR` for this car, or
+    /// this --name): DIR/demo.mcap and DIR/demo.json. Without it the scripted demo driver
+    /// records one.
+    #[arg(long)]
+    pub demo: Option<PathBuf>,
+    /// Serve the live view for Foxglove on ADDR:PORT while practising.
+    #[arg(long, num_args = 0..=1, default_missing_value = crate::live::DEFAULT_ADDR)]
+    pub live: Option<String>,
     /// This run's name on the bus (fastrlap/NAME/...) [default: the car's name]; runs side
     /// by side on one machine need different names.
     #[arg(long)]
@@ -111,6 +119,32 @@ fn check(args: &PracticeArgs) -> Result<()> {
         );
     }
     Ok(())
+}
+
+/// A demo lap from an earlier `fastrlap demo`: its recording (checked to be `car`'s) and
+/// its summary.
+fn recorded_demo(dir: &Path, car: &str) -> Result<(PathBuf, crate::demo::LapSummary)> {
+    let mcap = dir.join("demo.mcap");
+    let json = dir.join("demo.json");
+    let text = std::fs::read_to_string(&json)
+        .with_context(|| format!("--demo {}: cannot read {}", dir.display(), json.display()))?;
+    let summary: crate::demo::LapSummary = serde_json::from_str(&text).with_context(|| {
+        format!(
+            "--demo {}: {} is not a demo summary",
+            dir.display(),
+            json.display()
+        )
+    })?;
+    fastrlap_core::recording::Recording::read(&mcap, Some(car), false).with_context(|| {
+        format!(
+            "--demo {}: the demo must be recorded for car {car:?} (the practice run's --name)",
+            dir.display()
+        )
+    })?;
+    let mcap = mcap
+        .canonicalize()
+        .with_context(|| format!("{}", mcap.display()))?;
+    Ok((mcap, summary))
 }
 
 /// Waits until the encoder and the controller listen, so that the first frame is answered.
@@ -158,16 +192,21 @@ pub fn run(args: PracticeArgs) -> Result<()> {
     let scene = Arc::new(Scene::new(track, &params.camera));
     let expert_s = crate::experiment::expert_lap(&scene, &params, f64::from(car.max_speed))?;
     println!("expert lap (privileged, for reference): {expert_s:.2} s");
-    let lap_args = crate::demo::LapArgs {
-        track: args.track.clone(),
-        out: out.clone(),
-        car: name.clone(),
-        config: Some(config_path.clone()),
-        seed: args.seed,
-        time_scale: None,
-        timeout_s: 900,
+    let (demo, summary) = match &args.demo {
+        Some(dir) => recorded_demo(dir, &name)?,
+        None => {
+            let lap_args = crate::demo::LapArgs {
+                track: Some(args.track.clone()),
+                out: out.clone(),
+                car: name.clone(),
+                config: Some(config_path.clone()),
+                seed: args.seed,
+                time_scale: None,
+                timeout_s: 900,
+            };
+            crate::demo::record(&lap_args, fastrlap_sim::DriverKind::Demo, "demo")?
+        }
     };
-    let (demo, summary) = crate::demo::record(&lap_args, fastrlap_sim::DriverKind::Demo, "demo")?;
     println!(
         "demo lap: {:.2} s, {} collision(s) -> {}",
         summary.lap_time_s,
@@ -224,7 +263,18 @@ pub fn run(args: PracticeArgs) -> Result<()> {
         },
         out.join("logs").display()
     );
+    let live = match &args.live {
+        Some(addr) => Some(crate::live::launch(
+            &name,
+            addr,
+            Some(supervisor.plan.checkpoints.clone()),
+        )?),
+        None => None,
+    };
     let result = practise(&bus, &watch, &mut seen, &mut supervisor, args.minutes);
+    if let Some(mut live) = live {
+        let _ = live.stop(Duration::from_secs(10));
+    }
     supervisor.stop_all(&seen);
     let completed = result?;
 
@@ -413,6 +463,8 @@ mod tests {
             ablations: Ablations::default(),
             config: None,
             car: "sim".into(),
+            demo: None,
+            live: None,
             name: Some("run-a".into()),
         };
         let path = write_run_config(&base, &args, "run-a", dir.path()).unwrap();

@@ -13,6 +13,8 @@ pub(super) struct Seen {
     pub(super) lap_paths: Vec<Vec<Vec2>>,
     pub(super) next_step: u64,
     pub(super) mode: Option<DriveMode>,
+    /// The e-stop holds (the sensors' telemetry says so).
+    pub(super) estop: bool,
     pub(super) actor_on_car: Option<i64>,
     pub(super) progress: Option<TrainerProgress>,
     pub(super) new_laps: Vec<Lap>,
@@ -80,6 +82,8 @@ impl Watch {
                             seen.mode = DriveMode::from_u32(e.index as u32)
                         }
                         Some(TelemetryKind::ModelLoaded) => seen.actor_on_car = Some(e.index),
+                        Some(TelemetryKind::EstopLatched) => seen.estop = true,
+                        Some(TelemetryKind::EstopReleased) => seen.estop = false,
                         _ => {}
                     }
                 })?

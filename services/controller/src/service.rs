@@ -1,6 +1,7 @@
 //! The controller service: each tick on new features it runs the state machine and the
 //! actor, and publishes the command, a step record and telemetry. A watchdog stops the car
-//! when features or state go stale; new actors are swapped in between ticks after a check.
+//! when features or state go stale, and while the e-stop holds (the state says so) it
+//! commands a stop and records no step; new actors are swapped in between ticks after a check.
 
 use std::collections::VecDeque;
 use std::path::PathBuf;
@@ -12,8 +13,8 @@ use fastrlap_core::clock::monotonic_ns;
 use fastrlap_core::config::{CarConfig, Config};
 use fastrlap_core::health::{BEAT_EVERY, Health, OnboardService};
 use fastrlap_core::messages::{
-    Command, DriveMode, FEATURE_DIM, Features, MODEL_PATH, ModelUpdate, Stamp, StepRecord,
-    TelemetryEvent, TelemetryKind, VehicleState, step_flags,
+    Command, DriveMode, EstopRequest, FEATURE_DIM, Features, MODEL_PATH, ModelUpdate, Stamp,
+    StepRecord, TelemetryEvent, TelemetryKind, VehicleState, step_flags,
 };
 use fastrlap_inference::{Actor, Runtime};
 use rand::SeedableRng;
@@ -121,6 +122,10 @@ pub fn run(bus: &Bus, config: &Config, car: &CarConfig, options: &Options) -> Re
     let features: BusSubscriber<Features> = bus.subscriber()?;
     let states: BusSubscriber<VehicleState> = bus.subscriber()?;
     let models: BusSubscriber<ModelUpdate> = bus.subscriber()?;
+    // The sensors hold the latch and say so in every state; a request seen here stops the
+    // car's commands at once, before the first state that shows it.
+    let estops: BusSubscriber<EstopRequest> = bus.subscriber()?;
+    let mut estop_requested = false;
     let mut ports = Ports {
         commands: bus.publisher_with(delivery)?,
         steps: bus.publisher_with(delivery)?,
@@ -136,6 +141,7 @@ pub fn run(bus: &Bus, config: &Config, car: &CarConfig, options: &Options) -> Re
         attach(features.listener())?,
         attach(states.listener())?,
         attach(models.listener())?,
+        attach(estops.listener())?,
     ];
     let watchdog_ns = config.controller.watchdog_ms * 1_000_000;
     tracing::info!(
@@ -217,8 +223,16 @@ pub fn run(bus: &Bus, config: &Config, car: &CarConfig, options: &Options) -> Re
                 }
             }
         }
+        estops.clear_events()?;
+        while let Some(r) = estops.receive()? {
+            estop_requested = r.payload().latch != 0;
+        }
         states.clear_events()?;
         while let Some(s) = states.receive()? {
+            if s.payload().estop != 0 {
+                // From here the states carry the latch, and its release.
+                estop_requested = false;
+            }
             if recent.len() == STATES_KEPT {
                 recent.pop_front();
             }
@@ -296,6 +310,25 @@ pub fn run(bus: &Bus, config: &Config, car: &CarConfig, options: &Options) -> Re
             continue;
         }
 
+        if state.estop != 0 || estop_requested {
+            // The e-stop holds: stop, record no step, and start a new episode after it.
+            if mode != DriveMode::Stop {
+                tracing::warn!("e-stop latched: stop; practice paused");
+                ports.telemetry(
+                    state.sensor_time_ns,
+                    TelemetryKind::ModeChange,
+                    DriveMode::Stop as i64,
+                    0.0,
+                    "e-stop",
+                )?;
+                health.set_status("stopped: e-stop latched");
+                mode = DriveMode::Stop;
+            }
+            practice.interrupt();
+            ports.command(f.stamp, 0.0, 0.0, DriveMode::Stop)?;
+            health.progress(1);
+            continue;
+        }
         let t = state.sensor_time_ns as f64 * 1e-9;
         let tick = practice.observe(t, &state);
         let policy_action = if tick.policy {

@@ -313,6 +313,8 @@ impl Vehicle for CarVehicle {
             velocity: [s.wheel_speed as f32, 0.0, 0.0],
             pose: [x as f32, y as f32, yaw as f32],
             wheel_speed: s.wheel_speed as f32,
+            // The sensors service says whether the e-stop holds.
+            estop: 0,
         }
     }
 

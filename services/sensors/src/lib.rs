@@ -1,6 +1,7 @@
 //! fastrlap-sensors: owns the vehicle. Publishes camera frames, vehicle state (and, in the
 //! simulator, ground truth) at the control rate and applies the newest command each step;
-//! with no command for a while it brakes to a stop, as a real car's failsafe does.
+//! with no command for a while it brakes to a stop, as a real car's failsafe does. It holds
+//! the e-stop latch: while latched it brakes, whatever the commands say.
 
 use std::collections::VecDeque;
 use std::path::PathBuf;
@@ -13,13 +14,14 @@ use fastrlap_core::config::{Backend, CarConfig, Config, SensorsConfig};
 use fastrlap_core::health::{BEAT_EVERY, Health, OnboardService};
 use fastrlap_core::launch::{CommandLine, ServiceArgs};
 use fastrlap_core::messages::{
-    CameraFrame, Command, DriveMode, FRAME_SIZE, SimTruth, Stamp, TelemetryEvent, TelemetryKind,
-    TrainerProgress, VehicleState,
+    CameraFrame, Command, DriveMode, EstopRequest, FRAME_SIZE, SimTruth, Stamp, TelemetryEvent,
+    TelemetryKind, TrainerProgress, VehicleState,
 };
 use fastrlap_sim::DriverKind;
 use std::ffi::OsString;
 
 pub mod car;
+pub mod estop;
 pub mod sim_vehicle;
 pub mod vehicle;
 
@@ -36,7 +38,9 @@ use vehicle::{Input, Vehicle};
     long_about = "Owns the vehicle: publishes camera frames, vehicle state and (in the simulator) \
         ground truth on the car's iceoryx2 bus at the configured rate, and applies the newest \
         command each step. With no command for command_timeout_ms it brakes to a stop. \
-        Stops on SIGINT/SIGTERM, or after --laps / --duration."
+        It holds the e-stop: latched (fastrlap estop, a gamepad, the trainer), it brakes and \
+        refuses motion commands until a release; the latch survives a restart of this \
+        service. Stops on SIGINT/SIGTERM, or after --laps / --duration."
 )]
 pub struct SensorsArgs {
     /// Configuration file [default: $FASTRLAP_CONFIG or config/fastrlap.toml].
@@ -192,6 +196,12 @@ struct Ports {
     driver_commands: Option<BusPublisher<Command>>,
 }
 
+/// What the service listens to.
+struct Inputs {
+    commands: BusSubscriber<Command>,
+    estop: BusSubscriber<EstopRequest>,
+}
+
 /// The command being applied and when it arrived (sensor clock, s).
 #[derive(Debug, Clone, Copy)]
 struct Applied {
@@ -211,6 +221,9 @@ struct Service<'a> {
     unknown_mode_warned: bool,
     /// The device fault being reported, if any.
     fault: Option<String>,
+    estop: estop::Latch,
+    /// Frames published while the e-stop held: the controller records no step for them.
+    estopped_frames: u64,
     summary: Summary,
     health: Health,
 }
@@ -226,7 +239,8 @@ impl Service<'_> {
     fn publish_observation(&mut self) -> Result<Stamp> {
         let vehicle = &mut self.vehicle;
         let stamp = self.ports.frames.next_stamp();
-        let state = vehicle.state(stamp);
+        let mut state = vehicle.state(stamp);
+        state.estop = u32::from(self.estop.latched().is_some());
         self.ports.states.publish(|s, _| *s = state)?;
         if let Some(truth) = vehicle.truth(stamp) {
             self.ports.truth.publish(|t, _| *t = truth)?;
@@ -243,6 +257,9 @@ impl Service<'_> {
         }
         self.recent.push_back(stamp);
         self.summary.frames += 1;
+        if state.estop != 0 {
+            self.estopped_frames += 1;
+        }
 
         if let (Some((speed, steering)), Some(publisher)) =
             (self.vehicle.scripted(), self.ports.driver_commands.as_mut())
@@ -296,6 +313,44 @@ impl Service<'_> {
         Ok(answered)
     }
 
+    /// Applies every pending e-stop request; a latch drops the command being applied, so
+    /// that a release waits for a fresh one.
+    fn take_estop(&mut self, requests: &BusSubscriber<EstopRequest>) -> Result<()> {
+        requests.clear_events()?;
+        while let Some(sample) = requests.receive()? {
+            let request = *sample.payload();
+            match self.estop.apply(&request) {
+                Some(estop::Change::Latched(l)) => self.latched(&l)?,
+                Some(estop::Change::Released(source)) => {
+                    tracing::warn!("e-stop released by {}", source.name());
+                    self.health
+                        .set_status("e-stop released: waiting for commands");
+                    self.telemetry(
+                        TelemetryKind::EstopReleased,
+                        source as i64,
+                        0.0,
+                        source.name(),
+                    )?;
+                    self.applied = None;
+                }
+                None => tracing::debug!(?request, "e-stop request changes nothing"),
+            }
+        }
+        Ok(())
+    }
+
+    fn latched(&mut self, l: &estop::Latched) -> Result<()> {
+        tracing::warn!(
+            "E-STOP latched by {}: braking until `fastrlap estop --release`",
+            l.why
+        );
+        self.health
+            .set_status(format!("E-STOP latched ({})", l.why));
+        self.telemetry(TelemetryKind::EstopLatched, l.source as i64, 0.0, &l.why)?;
+        self.applied = None;
+        Ok(())
+    }
+
     /// Whether a device is failing now; reports each fault and each recovery once. A
     /// command from before a fault is not resumed after it.
     fn device_fault(&mut self) -> Result<bool> {
@@ -321,8 +376,13 @@ impl Service<'_> {
         Ok(self.fault.is_some())
     }
 
-    /// The input for the next step: the applied command, or the brakes if it is stale.
+    /// The input for the next step: the applied command, or the brakes if it is stale or
+    /// the e-stop holds.
     fn input(&mut self) -> Input {
+        if self.estop.latched().is_some() {
+            self.applied = None;
+            return Input::Brake;
+        }
         let timeout = self.settings.command_timeout_ms as f64 / 1000.0;
         let now = self.vehicle.time_s();
         let fresh = self
@@ -364,7 +424,7 @@ impl Service<'_> {
     /// taking commands as they come. False when termination was requested.
     fn wait(
         &mut self,
-        commands: &BusSubscriber<Command>,
+        inputs: &Inputs,
         waitset: &WaitSet<Ipc>,
         seq: u64,
         deadline: Option<Instant>,
@@ -372,7 +432,8 @@ impl Service<'_> {
         let mut last_note = Instant::now();
         loop {
             self.health.tick();
-            let answered = self.take_commands(commands, seq)?;
+            self.take_estop(&inputs.estop)?;
+            let answered = self.take_commands(&inputs.commands, seq)?;
             let timeout = match deadline {
                 Some(d) => {
                     let now = Instant::now();
@@ -462,7 +523,10 @@ pub fn run(bus: &Bus, config: &Config, options: Options) -> Result<Summary> {
             None => None,
         },
     };
-    let commands = bus.subscriber::<Command>()?;
+    let inputs = Inputs {
+        commands: bus.subscriber()?,
+        estop: bus.subscriber()?,
+    };
     let progress = match options.wait_for_trainer {
         Some(_) => Some(bus.subscriber::<TrainerProgress>()?),
         None => None,
@@ -481,10 +545,17 @@ pub fn run(bus: &Bus, config: &Config, options: Options) -> Result<Summary> {
         _ => None,
     };
     let waitset = bus.waitset()?;
-    // Commands wake the WaitSet for as long as this guard lives.
-    let _guard = waitset
-        .attach_notification(commands.listener())
-        .map_err(|e| anyhow::anyhow!("cannot wait on commands: {e:?}"))?;
+    // Commands and e-stop requests wake the WaitSet for as long as these guards live.
+    let attach = |l| {
+        waitset
+            .attach_notification(l)
+            .map_err(|e| anyhow::anyhow!("cannot wait on commands: {e:?}"))
+    };
+    let _guards = [
+        attach(inputs.commands.listener())?,
+        attach(inputs.estop.listener())?,
+    ];
+    let latch = estop::Latch::open(&estop::latch_file(&options.car));
     tracing::info!(
         car = %options.car,
         track = ?options.track,
@@ -507,9 +578,15 @@ pub fn run(bus: &Bus, config: &Config, options: Options) -> Result<Summary> {
         braking: true,
         unknown_mode_warned: false,
         fault: None,
+        estop: latch,
+        estopped_frames: 0,
         summary: Summary::default(),
         health,
     };
+    if let Some(l) = service.estop.latched().cloned() {
+        tracing::warn!(file = %service.estop.file().display(), "the e-stop was latched when this service last ran");
+        service.latched(&l)?;
+    }
 
     let period = Duration::from_secs_f64(1.0 / service.settings.rate_hz);
     let wall_period = match service.options.pacing {
@@ -527,12 +604,15 @@ pub fn run(bus: &Bus, config: &Config, options: Options) -> Result<Summary> {
         .ready(&format!("{backend} at {} Hz", service.settings.rate_hz));
     loop {
         let deadline = wall_period.map(|p| start + p.mul_f64((stamp.seq + 1) as f64));
-        let mut go = service.wait(&commands, &waitset, stamp.seq, deadline)?;
-        if let (true, Some(p), Some(w), Some(slack)) = (
+        let mut go = service.wait(&inputs, &waitset, stamp.seq, deadline)?;
+        // While the e-stop holds the controller records no steps: nothing for the trainer
+        // to catch up with, and those frames never will be steps.
+        if let (true, Some(p), Some(w), Some(slack), None) = (
             go,
             &progress,
             &trainer_waitset,
             service.options.wait_for_trainer,
+            service.estop.latched(),
         ) {
             go = wait_for_trainer(
                 bus,
@@ -540,7 +620,7 @@ pub fn run(bus: &Bus, config: &Config, options: Options) -> Result<Summary> {
                 w,
                 p,
                 &mut trainer,
-                stamp.seq,
+                stamp.seq.saturating_sub(service.estopped_frames),
                 slack,
             )?;
         }
@@ -580,7 +660,7 @@ pub fn run(bus: &Bus, config: &Config, options: Options) -> Result<Summary> {
         if last_report.0.elapsed() >= REPORT_EVERY {
             let frames = service.summary.frames - last_report.1;
             let per_s = frames as f64 / last_report.0.elapsed().as_secs_f64();
-            if service.fault.is_none() {
+            if service.fault.is_none() && service.estop.latched().is_none() {
                 service.health.set_status(format!(
                     "{backend}: {per_s:.1} frames/s, {}",
                     if service.braking {

@@ -66,6 +66,11 @@ impl ActorInbox {
         self.version
     }
 
+    /// The trainer's public key, which signs e-stop orders too.
+    pub fn verifier(&self) -> &ActorVerifier {
+        &self.verifier
+    }
+
     /// Deletes actors older than the `KEEP` newest (the controller has loaded or refused
     /// them long ago).
     fn prune(&self, newest: u64) {

@@ -20,9 +20,13 @@ use anyhow::Result;
 use fastrlap_core::bus::{Bus, BusPublisher, BusSubscriber, Wake, wait};
 use fastrlap_core::config::{UplinkConfig, ZenohConfig};
 use fastrlap_core::health::{Health, OnboardService};
-use fastrlap_core::messages::{ModelUpdate, StepRecord, TelemetryEvent, TrainerProgress};
+use fastrlap_core::messages::{
+    EstopRequest, EstopSource, ModelUpdate, StepRecord, TelemetryEvent, TrainerProgress,
+};
+use fastrlap_link::signing::{EstopVerifier, unix_ms};
 use fastrlap_link::wire::{
-    self, Ack, Kind, Refusals, StepBatch, TelemetryBatch, TrainerStatus, WireStep, WireTelemetry,
+    self, Ack, EstopOrder, Kind, Refusals, StepBatch, TelemetryBatch, TrainerStatus, WireStep,
+    WireTelemetry,
 };
 use fastrlap_link::{keys, session};
 use zenoh::Wait;
@@ -40,7 +44,8 @@ use crate::spool::{Spool, SpoolError};
         keeps every batch in a disk spool until the trainer acknowledges it (so a dropped \
         link or a crash loses nothing) and publishes them on fastrlap/CAR/steps and \
         fastrlap/CAR/telemetry. Actors on fastrlap/CAR/actor are loaded only if the \
-        trainer's key signed them. Stops on SIGINT/SIGTERM; the spool stays."
+        trainer's key signed them; so are e-stop orders on fastrlap/CAR/estop, which it hands \
+        to the sensors service. Stops on SIGINT/SIGTERM; the spool stays."
 )]
 pub struct UplinkArgs {
     /// Configuration file [default: $FASTRLAP_CONFIG or config/fastrlap.toml].
@@ -184,6 +189,12 @@ pub fn run(bus: &Bus, options: &Options) -> Result<()> {
         .declare_subscriber(keys::actor(car))
         .wait()
         .map_err(|e| z("subscribe actors", e))?;
+    let estop_orders = session
+        .declare_subscriber(keys::estop(car))
+        .wait()
+        .map_err(|e| z("subscribe e-stop orders", e))?;
+    let mut estop_verifier = EstopVerifier::new(inbox.verifier());
+    let mut estops: BusPublisher<EstopRequest> = bus.publisher()?;
     let statuses = session
         .declare_subscriber(keys::TRAINER_STATUS)
         .wait()
@@ -358,6 +369,29 @@ pub fn run(bus: &Bus, options: &Options) -> Result<()> {
             counts.bytes_sent += p.payload.len() as u64;
             p.sent = Some(Instant::now());
             sent += 1;
+        }
+
+        while let Ok(Some(sample)) = estop_orders.try_recv() {
+            let payload = sample.payload().to_bytes();
+            let order = wire::decode::<EstopOrder>(Kind::Estop, &payload)
+                .map_err(anyhow::Error::from)
+                .and_then(|o| {
+                    estop_verifier.verify(car, &o, unix_ms())?;
+                    Ok(o)
+                });
+            match order {
+                Ok(order) => {
+                    tracing::warn!(latch = order.latch, why = %order.why, "signed e-stop order from the trainer's machine");
+                    estops.publish(|r, stamp| {
+                        *r = EstopRequest::new(order.latch, EstopSource::Trainer, &order.why);
+                        r.stamp = stamp;
+                    })?;
+                }
+                Err(e) => {
+                    tracing::warn!(key = %keys::estop(car), "refused an e-stop order: {e:#}");
+                    health.error(format!("refused an e-stop order: {e:#}"));
+                }
+            }
         }
 
         while let Ok(Some(sample)) = actors.try_recv() {

@@ -1,0 +1,21 @@
+//! `fastrlap-bridge`: the live view for Foxglove (see the library).
+
+use anyhow::Result;
+use clap::Parser;
+use fastrlap_bridge::BridgeArgs;
+use fastrlap_core::bus::Bus;
+
+fn main() {
+    fastrlap_core::logging::init();
+    fastrlap_core::logging::exit_on_error("fastrlap-bridge", real_main(BridgeArgs::parse()));
+}
+
+fn real_main(args: BridgeArgs) -> Result<()> {
+    let bus = Bus::open(&args.car, "fastrlap-bridge")?;
+    fastrlap_bridge::serve(&bus, &args, |port| match &args.ready_file {
+        // The port, for whoever asked for port 0.
+        Some(p) => std::fs::write(p, format!("{port}\n"))
+            .map_err(|e| anyhow::anyhow!("cannot write {}: {e}", p.display())),
+        None => Ok(()),
+    })
+}
