@@ -116,15 +116,18 @@ fn teleop_drives_while_the_deadman_is_held_and_stops_without_it() {
     let mut phase = |hold: Hold, for_s: f64, truths: &mut Vec<_>, cmds: &mut Vec<_>| {
         let until = Instant::now() + Duration::from_secs_f64(for_s);
         let mut last_send = None::<Instant>;
+        let mut last_send_ns = 0;
         while Instant::now() < until {
             if last_send.is_none_or(|t| t.elapsed() >= Duration::from_millis(50)) {
                 send(&mut pad, hold, t_ms());
                 last_send = Some(Instant::now());
+                last_send_ns = monotonic_ns();
             }
             drain(&truth, truths);
             drain(&commands, cmds);
             wait(&waitset, Duration::from_millis(10)).unwrap();
         }
+        last_send_ns
     };
 
     // The deadman held, the stick forward, for 5 s.
@@ -152,7 +155,8 @@ fn teleop_drives_while_the_deadman_is_held_and_stops_without_it() {
     phase(stick_only, 2.0, &mut truths, &mut cmds);
     let late: Vec<_> = cmds
         .iter()
-        .filter(|(at, _)| *at > released_at + 150_000_000)
+        // When the teleop published it, not when this (busy) test got to it.
+        .filter(|(_, c)| c.stamp.capture_ns > released_at + 150_000_000)
         .collect();
     assert!(
         !late.is_empty(),
@@ -167,8 +171,7 @@ fn teleop_drives_while_the_deadman_is_held_and_stops_without_it() {
     assert!(rest < 0.05, "still at {rest:.2} m/s after the release");
 
     // Driving again, then the pad falls silent (the FIFO stays open).
-    phase(forward, 2.0, &mut truths, &mut cmds);
-    let silent_from = monotonic_ns();
+    let silent_from = phase(forward, 2.0, &mut truths, &mut cmds);
     let until = Instant::now() + Duration::from_secs(3);
     while Instant::now() < until {
         drain(&truth, &mut truths);
@@ -177,13 +180,13 @@ fn teleop_drives_while_the_deadman_is_held_and_stops_without_it() {
     }
     let first_stop = cmds
         .iter()
-        .find(|(at, c)| *at > silent_from && c.drive_mode() == Some(DriveMode::Stop))
-        .map(|(at, _)| *at)
+        .find(|(_, c)| c.stamp.capture_ns > silent_from && c.drive_mode() == Some(DriveMode::Stop))
+        .map(|(_, c)| c.stamp.capture_ns)
         .expect("no stop after the pad fell silent");
     let after_s = (first_stop - silent_from) as f64 * 1e-9;
-    // 0.5 s of silence, then the stop at once (received here within one control period).
+    // 0.5 s of silence, then the stop at once (the teleop looks every 20 ms).
     assert!(
-        (0.45..=0.5 + 0.25).contains(&after_s),
+        (0.49..=0.5 + 0.25).contains(&after_s),
         "the stop came {after_s:.3} s after the pad fell silent"
     );
     let stopped_by = first_stop + 1_000_000_000;
