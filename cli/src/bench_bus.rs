@@ -7,7 +7,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
 use clap::{Args, ValueEnum};
-use fastrlap_core::bus::{Bus, GapCounter, Topic, Wake, wait};
+use fastrlap_core::bus::{Bus, GapCounter, Topic, Wake, attach, wait};
 use fastrlap_core::clock::monotonic_ns;
 use fastrlap_core::messages::{CameraFrame, FRAME_BYTES, FRAME_SIZE};
 use serde::Serialize;
@@ -162,9 +162,7 @@ fn iceoryx2_latencies(args: &BusBenchArgs) -> Result<(Vec<u64>, u64)> {
     let bus = Bus::open(&car, "fastrlap-bench-subscriber")?;
     let frames = bus.subscriber_with_buffer::<CameraFrame>(CameraFrame::MAX_BUFFER)?;
     let waitset = bus.waitset()?;
-    let _guard = waitset
-        .attach_notification(frames.listener())
-        .map_err(|e| anyhow::anyhow!("cannot wait on frames: {e:?}"))?;
+    let _guard = attach(&waitset, [frames.listener()])?;
     let mut publisher = peer_process("iceoryx2", &car, args)?;
     let mut latencies = Vec::with_capacity(args.frames as usize);
     let mut gaps = GapCounter::default();

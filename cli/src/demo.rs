@@ -281,9 +281,7 @@ pub fn record_teleop(args: &DemoArgs) -> Result<(PathBuf, LapSummary)> {
     let states = bus.subscriber()?;
     let telemetry = bus.subscriber::<fastrlap_core::messages::TelemetryEvent>()?;
     let waitset = bus.waitset()?;
-    let _guard = waitset
-        .attach_notification(states.listener())
-        .map_err(|e| anyhow::anyhow!("cannot wait on the car's state: {e:?}"))?;
+    let _guard = fastrlap_core::bus::attach(&waitset, [states.listener()])?;
     println!(
         "demo lap by teleop: hold the deadman to drive, hold record while you drive the lap{}",
         if simulated {

@@ -5,7 +5,7 @@ use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use anyhow::{Result, bail};
-use fastrlap_core::bus::{Bus, BusSubscriber, GapCounter, Topic, Wake, wait};
+use fastrlap_core::bus::{Bus, BusSubscriber, GapCounter, Topic, Wake, attach, wait};
 use fastrlap_core::clock::monotonic_ns;
 use fastrlap_core::messages::{
     CameraFrame, Command, DriveMode, Features, SimTruth, TelemetryEvent, TelemetryKind,
@@ -151,17 +151,15 @@ impl Monitor {
     /// Waits until `sensors` exits (draining as it goes), or `timeout`.
     pub fn follow(&mut self, bus: &Bus, sensors: &mut Service, timeout: Duration) -> Result<()> {
         let waitset = bus.waitset()?;
-        let attach = |l| {
-            waitset
-                .attach_notification(l)
-                .map_err(|e| anyhow::anyhow!("cannot wait on a topic: {e:?}"))
-        };
         let subs = &self.subs;
-        let _g = [
-            attach(subs.truth.listener())?,
-            attach(subs.telemetry.listener())?,
-            attach(subs.commands.listener())?,
-        ];
+        let _g = attach(
+            &waitset,
+            [
+                subs.truth.listener(),
+                subs.telemetry.listener(),
+                subs.commands.listener(),
+            ],
+        )?;
         let start = Instant::now();
         loop {
             if wait(&waitset, Duration::from_millis(200))? == Wake::Terminate {

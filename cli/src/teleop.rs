@@ -11,7 +11,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
 use clap::Args;
-use fastrlap_core::bus::{Bus, BusPublisher, BusSubscriber, Ipc, WaitSet, Wake, wait};
+use fastrlap_core::bus::{Bus, BusPublisher, BusSubscriber, Ipc, WaitSet, Wake, attach, wait};
 use fastrlap_core::config::{Backend, Config, TeleopConfig};
 use fastrlap_core::messages::{Command, DriveMode, EstopRequest, EstopSource, VehicleState};
 use fastrlap_joystick::Joystick;
@@ -450,9 +450,7 @@ pub fn run(args: TeleopArgs) -> Result<()> {
     let mut teleop = Teleop::new(&bus, &config, &args.car, input)?;
     let states = bus.subscriber()?;
     let waitset = bus.waitset()?;
-    let _guard = waitset
-        .attach_notification(states.listener())
-        .map_err(|e| anyhow::anyhow!("cannot wait on the car's state: {e:?}"))?;
+    let _guard = attach(&waitset, [states.listener()])?;
     let start = Instant::now();
     let mut last_note = Instant::now();
     loop {

@@ -18,7 +18,7 @@ use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::port::{BackpressureAction, BackpressureInfo};
 use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample;
-use iceoryx2::waitset::WaitSetRunResult;
+use iceoryx2::waitset::{WaitSetGuard, WaitSetRunResult};
 
 use crate::clock::monotonic_ns;
 use crate::messages::{
@@ -60,6 +60,21 @@ pub fn wait(waitset: &WaitSet<Ipc>, timeout: Duration) -> Result<Wake, BusError>
         _ if woke => Wake::Data,
         _ => Wake::Timeout,
     })
+}
+
+/// Makes each of `listeners` wake `waitset` for as long as the returned guards live.
+pub fn attach<'w, 'l>(
+    waitset: &'w WaitSet<Ipc>,
+    listeners: impl IntoIterator<Item = &'l Listener<Ipc>>,
+) -> Result<Vec<WaitSetGuard<'w, 'l, Ipc>>, BusError> {
+    listeners
+        .into_iter()
+        .map(|l| {
+            waitset
+                .attach_notification(l)
+                .map_err(|e| fail("attach a topic to a WaitSet", e))
+        })
+        .collect()
 }
 
 /// What a publisher does when a subscriber's queue is full.

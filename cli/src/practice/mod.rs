@@ -15,7 +15,7 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result, bail};
 use clap::Args;
 use fastrlap_controller::ControllerArgs;
-use fastrlap_core::bus::{Bus, BusSubscriber, Topic, Wake, wait};
+use fastrlap_core::bus::{Bus, BusSubscriber, Topic, Wake, attach, wait};
 use fastrlap_core::config::Config;
 use fastrlap_core::launch::ServiceArgs;
 use fastrlap_core::messages::{
@@ -340,17 +340,15 @@ fn practise(
     wait_for_consumers(bus, supervisor, seen)?;
     supervisor.start(Role::Sensors, seen)?;
     let waitset = bus.waitset()?;
-    let attach = |l| {
-        waitset
-            .attach_notification(l)
-            .map_err(|e| anyhow::anyhow!("cannot wait on a topic: {e:?}"))
-    };
-    let _g = [
-        attach(watch.truth.listener())?,
-        attach(watch.telemetry.listener())?,
-        attach(watch.steps.listener())?,
-        attach(watch.progress.listener())?,
-    ];
+    let _g = attach(
+        &waitset,
+        [
+            watch.truth.listener(),
+            watch.telemetry.listener(),
+            watch.steps.listener(),
+            watch.progress.listener(),
+        ],
+    )?;
     let mut view = View::new(minutes);
     let mut state_written = Instant::now();
     loop {

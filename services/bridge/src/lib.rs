@@ -15,7 +15,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context as _, Result, bail};
 use clap::Parser;
-use fastrlap_core::bus::{Bus, BusSubscriber, Wake, wait};
+use fastrlap_core::bus::{Bus, BusSubscriber, Wake, attach, wait};
 use fastrlap_core::launch::{CommandLine, ServiceArgs};
 use fastrlap_core::messages::{
     CameraFrame, Command, DriveMode, SimTruth, TelemetryEvent, TelemetryKind, TrainerProgress,
@@ -423,19 +423,17 @@ pub fn serve(bus: &Bus, args: &BridgeArgs, ready: impl FnOnce(u16) -> Result<()>
         trainer: bus.subscriber()?,
     };
     let waitset = bus.waitset()?;
-    let attach = |l| {
-        waitset
-            .attach_notification(l)
-            .map_err(|e| anyhow::anyhow!("cannot wait on a topic: {e:?}"))
-    };
-    let _guards = [
-        attach(subs.camera.listener())?,
-        attach(subs.state.listener())?,
-        attach(subs.command.listener())?,
-        attach(subs.telemetry.listener())?,
-        attach(subs.truth.listener())?,
-        attach(subs.trainer.listener())?,
-    ];
+    let _guards = attach(
+        &waitset,
+        [
+            subs.camera.listener(),
+            subs.state.listener(),
+            subs.command.listener(),
+            subs.telemetry.listener(),
+            subs.truth.listener(),
+            subs.trainer.listener(),
+        ],
+    )?;
     let port = server.port();
     tracing::info!(
         car = %car,

@@ -8,7 +8,7 @@ use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use anyhow::Result;
-use fastrlap_core::bus::{Bus, BusPublisher, BusSubscriber, Delivery, Wake, wait};
+use fastrlap_core::bus::{Bus, BusPublisher, BusSubscriber, Delivery, Wake, attach, wait};
 use fastrlap_core::clock::monotonic_ns;
 use fastrlap_core::config::{CarConfig, Config};
 use fastrlap_core::health::{BEAT_EVERY, Health, OnboardService};
@@ -132,17 +132,15 @@ pub fn run(bus: &Bus, config: &Config, car: &CarConfig, options: &Options) -> Re
         telemetry: bus.publisher_with(delivery)?,
     };
     let waitset = bus.waitset()?;
-    let attach = |l| {
-        waitset
-            .attach_notification(l)
-            .map_err(|e| anyhow::anyhow!("cannot wait on a topic: {e:?}"))
-    };
-    let _guards = [
-        attach(features.listener())?,
-        attach(states.listener())?,
-        attach(models.listener())?,
-        attach(estops.listener())?,
-    ];
+    let _guards = attach(
+        &waitset,
+        [
+            features.listener(),
+            states.listener(),
+            models.listener(),
+            estops.listener(),
+        ],
+    )?;
     let watchdog_ns = config.controller.watchdog_ms * 1_000_000;
     tracing::info!(
         car = %options.car,

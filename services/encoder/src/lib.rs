@@ -10,7 +10,7 @@ use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
-use fastrlap_core::bus::{Bus, BusPublisher, Delivery, Ipc, WaitSet, Wake, wait};
+use fastrlap_core::bus::{Bus, BusPublisher, Delivery, Ipc, WaitSet, Wake, attach, wait};
 use fastrlap_core::config::Config;
 use fastrlap_core::health::{BEAT_EVERY, Health, OnboardService};
 use fastrlap_core::messages::{CameraFrame, FEATURE_DIM, Features, VehicleState};
@@ -98,9 +98,7 @@ pub fn run(bus: &Bus, mut encoder: Encoder, options: &Options) -> Result<()> {
     }
     let frames = bus.subscriber::<CameraFrame>()?;
     let waitset = bus.waitset()?;
-    let _guard = waitset
-        .attach_notification(frames.listener())
-        .map_err(|e| anyhow::anyhow!("cannot wait on frames: {e:?}"))?;
+    let _guard = attach(&waitset, [frames.listener()])?;
     let info = encoder.info.clone();
     tracing::info!(
         model = %info.path.display(),
@@ -192,9 +190,7 @@ fn run_state_based(
 ) -> Result<()> {
     let states = bus.subscriber::<VehicleState>()?;
     let waitset = bus.waitset()?;
-    let _guard = waitset
-        .attach_notification(states.listener())
-        .map_err(|e| anyhow::anyhow!("cannot wait on states: {e:?}"))?;
+    let _guard = attach(&waitset, [states.listener()])?;
     tracing::info!("encoder ready: state-based (pose estimate as features, no camera)");
     health.ready("state-based: pose estimates as features");
     let mut last_offer = Instant::now();

@@ -11,7 +11,7 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use anyhow::Result;
-use fastrlap_core::bus::{Bus, BusSubscriber, GapCounter, Topic, Wake, wait};
+use fastrlap_core::bus::{Bus, BusSubscriber, GapCounter, Topic, Wake, attach, wait};
 use fastrlap_core::health::{BEAT_EVERY, Health, OnboardService};
 use fastrlap_core::messages::{CameraFrame, Command, SimTruth, TelemetryEvent, VehicleState};
 use fastrlap_core::recording::{CommandRecord, McapLog, StateRecord, TelemetryRecord, TruthRecord};
@@ -178,18 +178,16 @@ pub fn record(bus: &Bus, out: &Path, ready: impl FnOnce() -> Result<()>) -> Resu
         truth: deepest(bus)?,
     };
     let waitset = bus.waitset()?;
-    let attach = |l| {
-        waitset
-            .attach_notification(l)
-            .map_err(|e| anyhow::anyhow!("cannot wait on a topic: {e:?}"))
-    };
-    let _guards = [
-        attach(subs.camera.listener())?,
-        attach(subs.state.listener())?,
-        attach(subs.command.listener())?,
-        attach(subs.telemetry.listener())?,
-        attach(subs.truth.listener())?,
-    ];
+    let _guards = attach(
+        &waitset,
+        [
+            subs.camera.listener(),
+            subs.state.listener(),
+            subs.command.listener(),
+            subs.telemetry.listener(),
+            subs.truth.listener(),
+        ],
+    )?;
     tracing::info!(car = %car, out = %out.display(), "recording");
     ready()?;
     health.ready(&format!("recording to {}", out.display()));

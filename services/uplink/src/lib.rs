@@ -17,7 +17,7 @@ use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use anyhow::Result;
-use fastrlap_core::bus::{Bus, BusPublisher, BusSubscriber, Wake, wait};
+use fastrlap_core::bus::{Bus, BusPublisher, BusSubscriber, Wake, attach, wait};
 use fastrlap_core::config::{UplinkConfig, ZenohConfig};
 use fastrlap_core::health::{Health, OnboardService};
 use fastrlap_core::messages::{
@@ -205,12 +205,7 @@ pub fn run(bus: &Bus, options: &Options) -> Result<()> {
     let mut models: BusPublisher<ModelUpdate> = bus.publisher()?;
     let mut progress: BusPublisher<TrainerProgress> = bus.publisher()?;
     let waitset = bus.waitset()?;
-    let attach = |l| {
-        waitset
-            .attach_notification(l)
-            .map_err(|e| anyhow::anyhow!("cannot wait on a topic: {e:?}"))
-    };
-    let _guards = [attach(steps.listener())?, attach(telemetry.listener())?];
+    let _guards = attach(&waitset, [steps.listener(), telemetry.listener()])?;
     let resend_after = Duration::from_millis(options.uplink.resend_after_ms);
     tracing::info!(
         car = %car,
