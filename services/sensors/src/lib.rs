@@ -9,7 +9,9 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
 use clap::Parser;
-use fastrlap_core::bus::{Bus, BusPublisher, BusSubscriber, Delivery, Ipc, WaitSet, Wake, wait};
+use fastrlap_core::bus::{
+    Bus, BusPublisher, BusSubscriber, Delivery, Ipc, WaitSet, Wake, attach, wait,
+};
 use fastrlap_core::config::{Backend, CarConfig, Config, SensorsConfig};
 use fastrlap_core::health::{BEAT_EVERY, Health, OnboardService};
 use fastrlap_core::launch::{CommandLine, ServiceArgs};
@@ -464,42 +466,56 @@ impl Service<'_> {
             }
         }
     }
-}
 
-/// Waits until the trainer has caught up with frame `seq` (see
-/// [`Options::wait_for_trainer`]). False when termination was requested.
-fn wait_for_trainer(
-    bus: &Bus,
-    health: &mut Health,
-    waitset: &WaitSet<Ipc>,
-    progress: &BusSubscriber<TrainerProgress>,
-    latest: &mut Option<TrainerProgress>,
-    seq: u64,
-    slack: u64,
-) -> Result<bool> {
-    let mut last_note = Instant::now();
-    loop {
-        health.tick();
-        progress.clear_events()?;
-        if let Some(p) = progress.latest()? {
-            *latest = Some(*p.payload());
-        }
-        let ready = latest.is_some_and(|p| p.caught_up == 1 && p.steps_through + slack >= seq);
-        if ready {
-            return Ok(true);
-        }
-        if last_note.elapsed() > REPORT_EVERY {
-            tracing::info!(
-                frame = seq,
-                trainer = ?latest.map(|p| (p.steps_through, p.updates, p.caught_up == 1)),
-                "lockstep: waiting for the trainer (steps it has, updates, caught up)"
-            );
-            last_note = Instant::now();
-        }
-        if wait(waitset, BEAT_EVERY)? == Wake::Terminate || bus.termination_requested() {
-            return Ok(false);
+    /// Waits until the trainer has caught up with frame `seq` (see
+    /// [`Options::wait_for_trainer`]), or until the e-stop latches: a latch is taken at
+    /// once, whatever the trainer is doing. False when termination was requested.
+    fn wait_for_trainer(
+        &mut self,
+        inputs: &Inputs,
+        trainer: &TrainerWait,
+        latest: &mut Option<TrainerProgress>,
+        seq: u64,
+    ) -> Result<bool> {
+        let mut last_note = Instant::now();
+        loop {
+            self.health.tick();
+            self.take_estop(&inputs.estop)?;
+            if self.estop.latched().is_some() {
+                return Ok(true);
+            }
+            trainer.progress.clear_events()?;
+            if let Some(p) = trainer.progress.latest()? {
+                *latest = Some(*p.payload());
+            }
+            let ready =
+                latest.is_some_and(|p| p.caught_up == 1 && p.steps_through + trainer.slack >= seq);
+            if ready {
+                return Ok(true);
+            }
+            if last_note.elapsed() > REPORT_EVERY {
+                tracing::info!(
+                    frame = seq,
+                    trainer = ?latest.map(|p| (p.steps_through, p.updates, p.caught_up == 1)),
+                    "lockstep: waiting for the trainer (steps it has, updates, caught up)"
+                );
+                last_note = Instant::now();
+            }
+            if wait(&trainer.waitset, BEAT_EVERY)? == Wake::Terminate
+                || self.bus.termination_requested()
+            {
+                return Ok(false);
+            }
         }
     }
+}
+
+/// The trainer's progress, for [`Options::wait_for_trainer`]: it wakes a WaitSet of its
+/// own (with the e-stop), so that commands are not taken while the car waits for it.
+struct TrainerWait {
+    progress: BusSubscriber<TrainerProgress>,
+    waitset: WaitSet<Ipc>,
+    slack: u64,
 }
 
 /// Runs the service until its laps or duration are done, or SIGINT/SIGTERM.
@@ -527,34 +543,24 @@ pub fn run(bus: &Bus, config: &Config, options: Options) -> Result<Summary> {
         commands: bus.subscriber()?,
         estop: bus.subscriber()?,
     };
-    let progress = match options.wait_for_trainer {
-        Some(_) => Some(bus.subscriber::<TrainerProgress>()?),
+    let trainer_wait = match options.wait_for_trainer {
+        Some(slack) => Some(TrainerWait {
+            progress: bus.subscriber()?,
+            waitset: bus.waitset()?,
+            slack,
+        }),
         None => None,
     };
     let mut trainer = None;
-    // The trainer's progress wakes a WaitSet of its own: commands are not taken meanwhile.
-    let trainer_waitset = match progress {
-        Some(_) => Some(bus.waitset()?),
-        None => None,
-    };
-    let _trainer_guard = match (&trainer_waitset, &progress) {
-        (Some(w), Some(p)) => Some(
-            w.attach_notification(p.listener())
-                .map_err(|e| anyhow::anyhow!("cannot wait on the trainer's progress: {e:?}"))?,
-        ),
-        _ => None,
+    let _trainer_guards = match &trainer_wait {
+        Some(t) => attach(&t.waitset, [t.progress.listener(), inputs.estop.listener()])?,
+        None => Vec::new(),
     };
     let waitset = bus.waitset()?;
-    // Commands and e-stop requests wake the WaitSet for as long as these guards live.
-    let attach = |l| {
-        waitset
-            .attach_notification(l)
-            .map_err(|e| anyhow::anyhow!("cannot wait on commands: {e:?}"))
-    };
-    let _guards = [
-        attach(inputs.commands.listener())?,
-        attach(inputs.estop.listener())?,
-    ];
+    let _guards = attach(
+        &waitset,
+        [inputs.commands.listener(), inputs.estop.listener()],
+    )?;
     let latch = estop::Latch::open(&estop::latch_file(&options.car));
     tracing::info!(
         car = %options.car,
@@ -607,22 +613,9 @@ pub fn run(bus: &Bus, config: &Config, options: Options) -> Result<Summary> {
         let mut go = service.wait(&inputs, &waitset, stamp.seq, deadline)?;
         // While the e-stop holds the controller records no steps: nothing for the trainer
         // to catch up with, and those frames never will be steps.
-        if let (true, Some(p), Some(w), Some(slack), None) = (
-            go,
-            &progress,
-            &trainer_waitset,
-            service.options.wait_for_trainer,
-            service.estop.latched(),
-        ) {
-            go = wait_for_trainer(
-                bus,
-                &mut service.health,
-                w,
-                p,
-                &mut trainer,
-                stamp.seq.saturating_sub(service.estopped_frames),
-                slack,
-            )?;
+        if let (true, Some(t), None) = (go, &trainer_wait, service.estop.latched()) {
+            let seq = stamp.seq.saturating_sub(service.estopped_frames);
+            go = service.wait_for_trainer(&inputs, t, &mut trainer, seq)?;
         }
         if !go {
             tracing::info!("termination requested");

@@ -6,7 +6,9 @@ use std::sync::atomic::{AtomicU32, Ordering};
 use std::time::{Duration, Instant};
 
 use fastrlap_core::bus::{Bus, BusSubscriber, Topic, nodes, wait};
-use fastrlap_core::messages::{CameraFrame, Command, DriveMode, SimTruth, Stamp, VehicleState};
+use fastrlap_core::messages::{
+    CameraFrame, Command, DriveMode, EstopRequest, EstopSource, SimTruth, Stamp, VehicleState,
+};
 
 static NEXT: AtomicU32 = AtomicU32::new(0);
 
@@ -50,6 +52,8 @@ fn sensors(car: &TestCar, extra: &[&str]) -> Child {
         .args(["--track", repo("tracks/indoor-c.toml").to_str().unwrap()])
         .args(extra)
         .env("RUST_LOG", "warn")
+        // The e-stop latch file stays with the test.
+        .env("RUNTIME_DIRECTORY", car._dir.path())
         .stdin(Stdio::null())
         .spawn()
         .expect("start fastrlap-sensors")
@@ -250,6 +254,74 @@ fn lockstep_waits_for_the_answer_to_each_frame() {
         "30 steps of 0.1 s"
     );
     assert!(speed(last) > 1.0);
+    stop(child);
+}
+
+/// In lockstep with the trainer the car waits for it between frames; an e-stop must not
+/// wait with it.
+#[test]
+fn waiting_for_the_trainer_the_e_stop_latches_at_once() {
+    let car = test_car("estop-trainer");
+    let bus = Bus::open(&car.name, "test-driver").expect("bus");
+    let frames = bus
+        .subscriber_with_buffer::<CameraFrame>(64)
+        .expect("frames");
+    let states = bus
+        .subscriber_with_buffer::<VehicleState>(64)
+        .expect("states");
+    let mut commands = bus.publisher::<Command>().expect("commands");
+    let mut estop = bus.publisher::<EstopRequest>().expect("estop");
+    let waitset = bus.waitset().expect("waitset");
+    let _g = waitset
+        .attach_notification(frames.listener())
+        .expect("attach");
+    let child = sensors(&car, &["--lockstep", "--wait-for-trainer"]);
+
+    // Answer every frame until none comes for a second: no trainer has caught up.
+    let start = Instant::now();
+    let mut last_frame = Instant::now();
+    let mut answered = 0;
+    while answered == 0 || last_frame.elapsed() < Duration::from_secs(1) {
+        assert!(
+            start.elapsed() < Duration::from_secs(60),
+            "the car never waited for the trainer ({answered} frames answered)"
+        );
+        wait(&waitset, Duration::from_millis(100)).expect("wait");
+        for frame in drain_frames(&frames) {
+            commands
+                .publish(|c, stamp| {
+                    *c = Command {
+                        stamp,
+                        answers: frame,
+                        speed: 1.0,
+                        steering: 0.0,
+                        mode: DriveMode::Practice as u32,
+                    }
+                })
+                .expect("command");
+            answered += 1;
+            last_frame = Instant::now();
+        }
+    }
+    drain(&states);
+
+    estop
+        .publish(|r, stamp| {
+            *r = EstopRequest::new(true, EstopSource::Command, "test");
+            r.stamp = stamp;
+        })
+        .expect("e-stop request");
+    let t = Instant::now();
+    loop {
+        assert!(
+            t.elapsed() < Duration::from_secs(10),
+            "no state shows the e-stop while the car waits for the trainer"
+        );
+        if drain(&states).iter().any(|s| s.estop != 0) {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
     stop(child);
 }
 
