@@ -220,7 +220,8 @@ struct Subscribers {
 #[derive(Default)]
 struct Memory {
     last_jpeg: Option<Instant>,
-    mode: Option<ModeRecord>,
+    /// The last command's mode, for the log line.
+    mode: Option<DriveMode>,
     estop: bool,
     updates: Option<(Instant, u64)>,
     updates_per_s: f64,
@@ -332,12 +333,13 @@ impl Subscribers {
             let c = c.payload();
             let t = c.stamp.capture_ns;
             ch.command.log_with_time(&Json(CommandRecord::from(c)), t);
-            let mode = ModeRecord {
-                mode: c.drive_mode().unwrap_or(DriveMode::Stop).name().to_string(),
+            let mode = c.drive_mode().unwrap_or(DriveMode::Stop);
+            memory.mode = Some(mode);
+            let record = ModeRecord {
+                mode: mode.name().to_string(),
                 estop: memory.estop,
             };
-            memory.mode = Some(mode.clone());
-            ch.mode.log_with_time(&Json(mode), t);
+            ch.mode.log_with_time(&Json(record), t);
         }
         while let Some(e) = self.telemetry.receive()? {
             let e = e.payload();
@@ -467,7 +469,7 @@ pub fn serve(bus: &Bus, args: &BridgeArgs, ready: impl FnOnce(u16) -> Result<()>
             tracing::info!(
                 clients = server.client_count(),
                 camera_fps = per_s,
-                mode = ?memory.mode.as_ref().map(|m| m.mode.as_str()),
+                mode = ?memory.mode.map(DriveMode::name),
                 "live view"
             );
             last_report = (Instant::now(), memory.jpegs);
