@@ -252,29 +252,20 @@ pub fn record_teleop(args: &DemoArgs) -> Result<(PathBuf, LapSummary)> {
     let summary_path = lap.out.join("demo.json");
     let ready = lap.out.join(".demo.recorder-ready");
     let _ = std::fs::remove_file(&ready);
-    let mut services = Vec::new();
-    match (&lap.track, simulated) {
-        (Some(track), true) => {
-            crate::load_track(track)?;
-            let scale = lap.time_scale.unwrap_or(1.0);
-            services.push(Service::launch(&crate::teleop::sim_sensors(
-                &lap.config,
-                &lap.car,
-                track,
-                lap.seed,
-                scale,
-            ))?);
-        }
-        (None, true) => bail!("car {:?} is simulated: give its --track", lap.car),
-        (Some(_), false) => bail!(
-            "car {:?} is a real car: it drives where it is (leave out --track)",
-            lap.car
-        ),
-        (None, false) => {}
+    if simulated && lap.track.is_none() {
+        bail!("car {:?} is simulated: give its --track", lap.car);
     }
-    if let Some(addr) = &args.live {
-        services.push(crate::live::launch(&lap.car, addr, None)?);
-    }
+    let mut services = crate::teleop::launch_beside(
+        &config,
+        &crate::teleop::Setting {
+            config_path: &lap.config,
+            car: &lap.car,
+            track: lap.track.as_deref(),
+            seed: lap.seed,
+            time_scale: lap.time_scale.unwrap_or(1.0),
+            live: args.live.as_deref(),
+        },
+    )?;
     let bus = fastrlap_core::bus::Bus::open(&lap.car, "fastrlap-demo")?;
     let input = crate::teleop::Input::open(&config.teleop, args.joystick.clone(), args.keyboard)?;
     let mut teleop = crate::teleop::Teleop::new(&bus, &config, &lap.car, input)?;

@@ -5,7 +5,7 @@
 
 use std::io::Read;
 use std::os::fd::AsFd;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
@@ -396,55 +396,69 @@ pub fn wait_input(bus: &Bus, waitset: &WaitSet<Ipc>, most: Duration) -> Result<b
 /// How often the teleop loop looks at the input between states.
 pub const INPUT_EVERY: Duration = Duration::from_millis(20);
 
-/// The sensors of a simulated car on the clock for a person to drive.
-pub fn sim_sensors(
-    config: &Option<PathBuf>,
-    car: &str,
-    track: &std::path::Path,
-    seed: u64,
-    time_scale: f64,
-) -> SensorsArgs {
-    SensorsArgs {
-        config: config.clone(),
-        car: car.to_string(),
-        track: Some(track.to_path_buf()),
-        seed,
-        lockstep: false,
-        time_scale,
-        driver: None,
-        laps: None,
-        duration: None,
-        wait_for_trainer: false,
+/// Where a person drives from.
+pub struct Setting<'a> {
+    pub config_path: &'a Option<PathBuf>,
+    pub car: &'a str,
+    /// A simulated car's course: its sensors (the simulator) are started for it on the
+    /// clock. None drives the car's running sensors service.
+    pub track: Option<&'a Path>,
+    pub seed: u64,
+    pub time_scale: f64,
+    /// Serve the live view (fastrlap-bridge) on this address.
+    pub live: Option<&'a str>,
+}
+
+/// Starts the services a person driving `setting.car` needs beside the car's own. A real
+/// car drives where it is: a track for it is refused.
+pub fn launch_beside(config: &Config, setting: &Setting) -> Result<Vec<Service>> {
+    let mut services = Vec::new();
+    match (setting.track, config.car(setting.car)?.backend) {
+        (Some(track), Backend::Sim) => {
+            crate::load_track(track)?;
+            services.push(Service::launch(&SensorsArgs {
+                config: setting.config_path.clone(),
+                car: setting.car.to_string(),
+                track: Some(track.to_path_buf()),
+                seed: setting.seed,
+                lockstep: false,
+                time_scale: setting.time_scale,
+                driver: None,
+                laps: None,
+                duration: None,
+                wait_for_trainer: false,
+            })?);
+        }
+        (Some(_), Backend::Car) => bail!(
+            "car {:?} is a real car: it drives where it is (leave out --track)",
+            setting.car
+        ),
+        (None, _) => {
+            tracing::info!(car = %setting.car, "driving the car's running sensors service")
+        }
     }
+    if let Some(addr) = setting.live {
+        services.push(crate::live::launch(setting.car, addr, None)?);
+    }
+    Ok(services)
 }
 
 pub fn run(args: TeleopArgs) -> Result<()> {
     let config = Config::load(args.config.as_deref())?;
-    let car = config.car(&args.car)?;
     if !(args.time_scale > 0.0 && args.time_scale.is_finite()) {
         bail!("--time-scale must be > 0");
     }
-    let mut services = Vec::new();
-    match (&args.track, car.backend) {
-        (Some(track), Backend::Sim) => {
-            crate::load_track(track)?;
-            services.push(Service::launch(&sim_sensors(
-                &args.config,
-                &args.car,
-                track,
-                args.seed,
-                args.time_scale,
-            ))?);
-        }
-        (Some(_), Backend::Car) => bail!(
-            "car {:?} is a real car: it drives where it is (leave out --track)",
-            args.car
-        ),
-        (None, _) => tracing::info!(car = %args.car, "driving the car's running sensors service"),
-    }
-    if let Some(addr) = &args.live {
-        services.push(crate::live::launch(&args.car, addr, None)?);
-    }
+    let mut services = launch_beside(
+        &config,
+        &Setting {
+            config_path: &args.config,
+            car: &args.car,
+            track: args.track.as_deref(),
+            seed: args.seed,
+            time_scale: args.time_scale,
+            live: args.live.as_deref(),
+        },
+    )?;
     let bus = Bus::open(&args.car, "fastrlap-teleop")?;
     let input = Input::open(&config.teleop, args.joystick.clone(), args.keyboard)?;
     let mut teleop = Teleop::new(&bus, &config, &args.car, input)?;
