@@ -12,11 +12,14 @@ else
 fi
 if cargo clippy --version >/dev/null 2>&1; then
   cargo clippy --workspace --all-targets --release -- -D warnings
-  # The car's build of the CLI (scripts/build-car.sh): without the trainer.
-  cargo clippy -p fastrlap --no-default-features --all-targets --release -- -D warnings
+  # The car's build of the CLI (scripts/build-car.sh): without the trainer. Its tests are
+  # those of the full build, linted above.
+  cargo clippy -p fastrlap --no-default-features --release -- -D warnings
 else
   echo "note: clippy is not installed; skipping the lint check" >&2
 fi
 # The end-to-end tests start the service binaries, which `cargo test` alone does not build.
 cargo build --workspace --release --bins
-cargo test --workspace --release
+# --tests: unit and integration tests; the project has no doc tests, and rustdoc would
+# otherwise compile every library once more to find none.
+cargo test --workspace --release --tests

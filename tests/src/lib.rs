@@ -472,6 +472,16 @@ pub struct FoxgloveClient {
     pub channels: Vec<serde_json::Value>,
 }
 
+impl Drop for FoxgloveClient {
+    /// A closing handshake, so that the server sees a client leave, not a reset.
+    fn drop(&mut self) {
+        if self.ws.close(None).is_ok() {
+            let deadline = Instant::now() + Duration::from_secs(2);
+            while Instant::now() < deadline && self.ws.read().is_ok() {}
+        }
+    }
+}
+
 impl FoxgloveClient {
     /// Connects to `addr` (host:port), retrying until `timeout`, and reads the server's
     /// greeting until its info and every channel in `want` (topics) have arrived.

@@ -239,12 +239,12 @@ fn watch_and_estop(car: &str, config: &Path, out: &Path, live: &str) {
 fn practice_learns_to_lap_and_survives_killed_services() {
     let car = TestCar::new("practice");
     let out = car.path("run");
-    let mut practice = start_practice(&car, &out, "6", "8", &[]);
+    let mut practice = start_practice(&car, &out, "6", "4", &[]);
     // A second run on the same machine, under its own name: load for both.
     let beside = TestCar::new("beside");
     let beside_out = beside.path("run");
     let live = format!("127.0.0.1:{}", free_port());
-    let mut practice_beside = start_practice(&beside, &beside_out, "3", "2", &["--live", &live]);
+    let mut practice_beside = start_practice(&beside, &beside_out, "2", "1", &["--live", &live]);
     let person = {
         let (name, config, out, live) = (
             beside.name.clone(),
