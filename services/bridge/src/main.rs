@@ -4,9 +4,22 @@ use anyhow::Result;
 use clap::Parser;
 use fastrlap_bridge::BridgeArgs;
 use fastrlap_core::bus::Bus;
+use fastrlap_core::config::RealtimeSettings;
+
+/// The live view runs behind the control loop: on a car's few cores a viewer must never
+/// make a command late.
+const NICE: i32 = 10;
 
 fn main() {
     fastrlap_core::logging::init();
+    // Before the server's threads start: they inherit it.
+    fastrlap_core::realtime::apply(
+        "bridge",
+        &RealtimeSettings {
+            nice: Some(NICE),
+            ..RealtimeSettings::default()
+        },
+    );
     fastrlap_core::logging::exit_on_error("fastrlap-bridge", real_main(BridgeArgs::parse()));
 }
 
