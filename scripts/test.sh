@@ -11,15 +11,15 @@ else
   echo "note: rustfmt is not installed; skipping the formatting check" >&2
 fi
 if cargo clippy --version >/dev/null 2>&1; then
-  cargo clippy --workspace --all-targets --release -- -D warnings
+  cargo clippy --workspace --all-targets --profile ci -- -D warnings
   # The car's build of the CLI (scripts/build-car.sh): without the trainer. Its tests are
   # those of the full build, linted above.
-  cargo clippy -p fastrlap --no-default-features --release -- -D warnings
+  cargo clippy -p fastrlap --no-default-features --profile ci -- -D warnings
 else
   echo "note: clippy is not installed; skipping the lint check" >&2
 fi
 # The end-to-end tests start the service binaries, which `cargo test` alone does not build.
-cargo build --workspace --release --bins
+cargo build --workspace --profile ci --bins
 # --tests: unit and integration tests; the project has no doc tests, and rustdoc would
 # otherwise compile every library once more to find none.
-cargo test --workspace --release --tests
+cargo test --workspace --profile ci --tests
