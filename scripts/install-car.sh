@@ -99,7 +99,8 @@ models_dir = "/var/lib/fastrlap/models"
 public_key = "actor.pub"            # the trainer's key: copy it to $config_dir/actor.pub
 
 [uplink.zenoh]
-connect = ["tcp/127.0.0.1:7447"]    # the trainer's address, e.g. "tcp/192.168.1.10:7447"
+connect = ["tcp/127.0.0.1:7447"]    # the trainer over mutual TLS, e.g. "tls/192.168.1.10:7447", with
+# tls = { root_ca = "ca.crt", cert = "$car.crt", key = "$car.key" }  # fastrlap-trainer enroll --car $car
 
 # [realtime.sensors]               # optional, per service; see the README
 # cpu_affinity = [3]

@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Installs what the project needs besides Rust, inside the project only:
 #   .venv/  a Python environment with onnxruntime 1.31.1 (the parity tests compare with it)
+#           and eclipse-zenoh 1.10.2 (an independent zenoh client for the TLS tests)
 #   .ort/   libonnxruntime.so.1.31.1 taken from that wheel, which the services load, and
 #           libonnxruntime.so.1.20.1 from the 1.20.1 wheel (the oldest release the services
 #           support: JetPack's builds are of that age; a test runs the loop on it)
@@ -10,15 +11,17 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 ORT_VERSION=1.31.1
 ORT_OLDEST=1.20.1
+ZENOH_VERSION=1.10.2
 lib=".ort/libonnxruntime.so.$ORT_VERSION"
 oldest=".ort/libonnxruntime.so.$ORT_OLDEST"
 
 have_venv() { [ -x .venv/bin/python ] && .venv/bin/python -c "import onnxruntime, numpy" 2>/dev/null; }
+have_zenoh() { [ -x .venv/bin/python ] && .venv/bin/python -c "import zenoh" 2>/dev/null; }
 have_hdf5() { command -v pkg-config >/dev/null 2>&1 && pkg-config --exists hdf5; }
 
 have_systemd_analyze() { command -v systemd-analyze >/dev/null 2>&1; }
 
-if [ -f "$lib" ] && [ -f "$oldest" ] && have_venv && have_hdf5 && have_systemd_analyze; then
+if [ -f "$lib" ] && [ -f "$oldest" ] && have_venv && have_zenoh && have_hdf5 && have_systemd_analyze; then
   exit 0
 fi
 
@@ -57,6 +60,11 @@ if ! have_venv; then
   rm -rf .venv
   python3 -m venv .venv
   .venv/bin/python -m pip install --quiet --disable-pip-version-check "onnxruntime==$ORT_VERSION"
+fi
+
+if ! have_zenoh; then
+  echo "setup: installing eclipse-zenoh==$ZENOH_VERSION into .venv" >&2
+  .venv/bin/python -m pip install --quiet --disable-pip-version-check "eclipse-zenoh==$ZENOH_VERSION"
 fi
 
 if [ ! -f "$lib" ]; then

@@ -127,7 +127,7 @@ fn remote(args: &EstopArgs, timeout: Duration) -> Result<()> {
             key.display()
         )
     })?;
-    let mut zenoh = config.trainer.zenoh.clone();
+    let mut zenoh = config.resolve_zenoh(&config.trainer.zenoh);
     zenoh.connect = if args.connect.is_empty() {
         zenoh
             .listen
@@ -140,7 +140,7 @@ fn remote(args: &EstopArgs, timeout: Duration) -> Result<()> {
     zenoh.listen = Vec::new();
     // A client of the trainer's session, which routes the order on to the car's uplink.
     zenoh.mode = fastrlap_core::config::ZenohMode::Client;
-    let session = session::open(&zenoh)?;
+    let session = session::open(&zenoh, "trainer.zenoh", &session::Access::Open)?;
     let z = |what: &str, e: zenoh::Error| anyhow::anyhow!("zenoh: cannot {what}: {e}");
     let orders = session
         .declare_publisher(keys::estop(&args.car))

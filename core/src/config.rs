@@ -487,15 +487,18 @@ pub enum ZenohMode {
     Client,
 }
 
-/// TLS material for `tls/...` endpoints (zenoh built with `transport_tls`).
+/// Mutual TLS for `tls/...` endpoints: each side proves who it is with a certificate of the
+/// trainer's CA (`fastrlap-trainer keygen`, `fastrlap-trainer enroll`). Paths are relative
+/// to the config file.
 #[derive(Debug, Clone, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct TlsConfig {
-    /// CA certificate that signed the other side's certificate (PEM).
+    /// The CA certificate that signed both sides' certificates (PEM).
     pub root_ca: PathBuf,
-    /// This side's certificate and private key (PEM), for a listener or mutual TLS.
-    pub cert: Option<PathBuf>,
-    pub key: Option<PathBuf>,
+    /// This side's certificate (PEM); its common name is the car's name, or the trainer's.
+    pub cert: PathBuf,
+    /// Its private key (PEM).
+    pub key: PathBuf,
 }
 
 /// One side's zenoh session: how it finds the other side.
@@ -515,6 +518,10 @@ pub struct ZenohConfig {
     pub multicast_scouting: bool,
     #[serde(default)]
     pub tls: Option<TlsConfig>,
+    /// Plain `tcp/` beyond loopback (anyone on the network may read and write the link) is
+    /// refused unless this is true.
+    #[serde(default)]
+    pub allow_insecure: bool,
 }
 
 fn default_zenoh_mode() -> ZenohMode {
@@ -554,6 +561,7 @@ impl Default for UplinkConfig {
                 connect: vec![DEFAULT_TRAINER_ENDPOINT.to_string()],
                 multicast_scouting: false,
                 tls: None,
+                allow_insecure: false,
             },
             batch_steps: 10,
             compress: true,
@@ -681,6 +689,7 @@ impl Default for TrainerConfig {
                 connect: Vec::new(),
                 multicast_scouting: false,
                 tls: None,
+                allow_insecure: false,
             },
             signing_key: PathBuf::from("../var/keys/actor.key"),
             data_dir: PathBuf::from("../var/trainer"),
@@ -968,6 +977,17 @@ impl Config {
         } else {
             self.base_dir.join(p)
         }
+    }
+
+    /// `zenoh` (one of this file's `[*.zenoh]` tables) with its TLS paths resolved.
+    pub fn resolve_zenoh(&self, zenoh: &ZenohConfig) -> ZenohConfig {
+        let mut z = zenoh.clone();
+        if let Some(tls) = &mut z.tls {
+            tls.root_ca = self.resolve(&tls.root_ca);
+            tls.cert = self.resolve(&tls.cert);
+            tls.key = self.resolve(&tls.key);
+        }
+        z
     }
 }
 

@@ -269,8 +269,6 @@ impl ActorVerifier {
 /// Writes a new key pair: `<stem>.key` (secret, mode 0600) and `<stem>.pub`; refuses to
 /// overwrite either. Returns the two paths.
 pub fn generate(dir: &Path, stem: &str) -> Result<(PathBuf, PathBuf), SigningError> {
-    use std::io::Write;
-    use std::os::unix::fs::OpenOptionsExt;
     let secret_path = dir.join(format!("{stem}.key"));
     let public_path = dir.join(format!("{stem}.pub"));
     for p in [&secret_path, &public_path] {
@@ -291,16 +289,10 @@ pub fn generate(dir: &Path, stem: &str) -> Result<(PathBuf, PathBuf), SigningErr
         })?;
     let key = SigningKey::from_bytes(&seed);
     let write = |path: &Path, text: String, mode: u32| {
-        std::fs::OpenOptions::new()
-            .write(true)
-            .create_new(true)
-            .mode(mode)
-            .open(path)
-            .and_then(|mut f| f.write_all(text.as_bytes()).and_then(|_| f.sync_all()))
-            .map_err(|error| SigningError::Write {
-                path: path.to_path_buf(),
-                error,
-            })
+        crate::files::create(path, &text, mode).map_err(|error| SigningError::Write {
+            path: path.to_path_buf(),
+            error,
+        })
     };
     write(&secret_path, hex(&key.to_bytes()) + "\n", 0o600)?;
     write(

@@ -8,12 +8,12 @@ use fastrlap_controller::ControllerArgs;
 use fastrlap_core::bus::{Bus, BusPublisher, BusSubscriber, Delivery};
 use fastrlap_core::messages::{StepRecord, TelemetryEvent, TelemetryKind, VehicleState};
 use fastrlap_e2e::{
-    LinkedCar, OUTDOOR_D_CHECKPOINTS, StatusWatch, stop, track, wait_for_consumers,
+    LinkedCar, OUTDOOR_D_CHECKPOINTS, StatusWatch, stop, track, wait_for_consumers, zero_steps,
 };
 use fastrlap_encoder::EncoderArgs;
 use fastrlap_link::keys;
 use fastrlap_link::signing::{ActorSigner, generate};
-use fastrlap_link::wire::{self, Kind, StepBatch, WireStep};
+use fastrlap_link::wire::{self, Kind};
 use fastrlap_sensors::SensorsArgs;
 use fastrlap_trainer::serve::ServeArgs;
 use zenoh::Wait;
@@ -151,28 +151,7 @@ fn the_trainer_gets_every_step_and_the_car_drives_its_signed_actors() {
 
     // Garbage and forged actors on every key: refused, logged, nobody falls over.
     let put = |key: String, payload: Vec<u8>| session.put(key, payload).wait().unwrap();
-    let good = wire::encode(
-        Kind::Steps,
-        &StepBatch {
-            car: name.clone(),
-            lost_before: 0,
-            steps: vec![WireStep {
-                step: 1_000_000,
-                episode: 0,
-                frame_seq: 0,
-                capture_ns: 0,
-                sensor_time_ns: 0,
-                actor_version: 0,
-                features: vec![0.0; 1568],
-                proprio: vec![0.0; 14],
-                action: [0.0; 2],
-                reward: 0.0,
-                flags: 0,
-                checkpoint: 0,
-            }],
-        },
-        false,
-    );
+    let good = wire::encode(Kind::Steps, &zero_steps(&name, 1_000_000..1_000_001), false);
     let mut wrong_version = good.clone();
     wrong_version[4] = 99;
     for key in [

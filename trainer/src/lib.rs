@@ -9,6 +9,7 @@ pub mod conv;
 pub mod dataset;
 pub mod demo;
 pub mod fused;
+pub mod keys;
 pub mod nets;
 pub mod pretrain;
 pub mod progress;

@@ -59,17 +59,14 @@ enum Command {
     /// The prior dataset the encoder is pre-trained on.
     #[command(subcommand)]
     Dataset(DatasetCommand),
-    /// Writes a new key pair for signing actors: the .key stays with the trainer, the .pub
-    /// goes to each car (its [uplink] public_key).
-    Keygen {
-        /// Configuration file [default: $FASTRLAP_CONFIG or config/fastrlap.toml].
-        #[arg(long)]
-        config: Option<PathBuf>,
-        /// Secret key to write; the public key goes beside it as .pub [default: the
-        /// config's [trainer] signing_key].
-        #[arg(long)]
-        out: Option<PathBuf>,
-    },
+    /// Writes the trainer's keys, whichever are missing: the actor signing key (.key stays
+    /// here, .pub goes to each car), a certificate authority and the trainer's certificate
+    /// for mutual TLS with the cars. Prints the config lines that use them.
+    Keygen(fastrlap_trainer::keys::KeygenArgs),
+    /// Writes one car's bundle for mutual TLS: its certificate and key (common name: the
+    /// car's name), the CA certificate and the actor public key. Prints the car's config
+    /// lines.
+    Enroll(fastrlap_trainer::keys::EnrollArgs),
 }
 
 #[derive(Args)]
@@ -195,23 +192,6 @@ fn generate_dataset(worlds: usize, hours: f64, seed: u64, out: PathBuf) -> Resul
     Ok(())
 }
 
-fn keygen(config: Option<PathBuf>, out: Option<PathBuf>) -> Result<()> {
-    let config = Config::load(config.as_deref())?;
-    let out = out.unwrap_or_else(|| config.resolve(&config.trainer.signing_key));
-    let dir = out.parent().map(Path::to_path_buf).unwrap_or_default();
-    let stem = out
-        .file_stem()
-        .and_then(|s| s.to_str())
-        .context("the key needs a file name")?;
-    let (secret, public) = fastrlap_link::signing::generate(&dir, stem)?;
-    println!(
-        "signing key {} (keep it here)\npublic key  {} (copy it to each car: [uplink] public_key)",
-        secret.display(),
-        public.display()
-    );
-    Ok(())
-}
-
 fn serve(args: fastrlap_trainer::serve::ServeArgs) -> Result<()> {
     let config = Config::load(args.config.as_deref())?;
     let mut cars = Vec::new();
@@ -254,7 +234,7 @@ fn serve(args: fastrlap_trainer::serve::ServeArgs) -> Result<()> {
         None => None,
     };
     let t = &config.trainer;
-    let mut zenoh = t.zenoh.clone();
+    let mut zenoh = config.resolve_zenoh(&t.zenoh);
     if !args.listen.is_empty() {
         zenoh.listen = args.listen;
     }
@@ -356,7 +336,8 @@ fn main() {
     let result = match cli.command {
         Command::Bench { seconds, json } => bench(seconds, json),
         Command::Serve(args) => serve(args),
-        Command::Keygen { config, out } => keygen(config, out),
+        Command::Keygen(args) => fastrlap_trainer::keys::keygen(args),
+        Command::Enroll(args) => fastrlap_trainer::keys::enroll(args),
         Command::Pretrain(args) => pretrain(args),
         Command::Dataset(DatasetCommand::Generate {
             worlds,

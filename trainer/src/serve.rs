@@ -198,7 +198,11 @@ pub fn serve(options: ServeOptions) -> Result<()> {
     let stop = iceoryx2_bb_posix::signal::SignalHandler::termination_requested;
     let _ = stop();
 
-    let session = session::open(&options.zenoh)?;
+    let session = session::open(
+        &options.zenoh,
+        "trainer.zenoh",
+        &session::Access::Cars(&options.cars),
+    )?;
     let z = |what: String, e: zenoh::Error| anyhow::anyhow!("zenoh: cannot {what}: {e}");
     let mut online = Replay::new(options.replay_capacity);
     let mut cars = Vec::new();

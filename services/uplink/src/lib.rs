@@ -171,7 +171,7 @@ pub fn run(bus: &Bus, options: &Options) -> Result<()> {
     let mut health = Health::start(bus, OnboardService::Uplink)?;
     let mut spool = Spool::open(&options.spool_dir, options.uplink.spool_max_mib << 20)?;
     let mut inbox = ActorInbox::new(car, &options.models_dir, &options.public_key)?;
-    let session = session::open(&options.zenoh)?;
+    let session = session::open(&options.zenoh, "uplink.zenoh", &session::Access::Open)?;
     let z = |what: &str, e: zenoh::Error| anyhow::anyhow!("zenoh: cannot {what}: {e}");
     let steps_pub = session
         .declare_publisher(keys::steps(car))

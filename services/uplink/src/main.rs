@@ -16,7 +16,7 @@ fn real_main(args: UplinkArgs) -> Result<()> {
     config.car(&args.car)?;
     fastrlap_core::realtime::apply("uplink", &config.realtime.uplink);
     let (spool_dir, models_dir, public_key) = resolve_paths(&config);
-    let mut zenoh = config.uplink.zenoh.clone();
+    let mut zenoh = config.resolve_zenoh(&config.uplink.zenoh);
     if !args.connect.is_empty() {
         zenoh.connect = args.connect;
     }
