@@ -178,7 +178,10 @@ fn watch_and_estop(car: &str, config: &Path, out: &Path, live: &str) {
     let telemetry = bus
         .subscriber_with_buffer::<TelemetryEvent>(256)
         .expect("telemetry");
-    let estop = |extra: &[&str]| {
+    // Latched from the trainer's side over the run's TLS link (the trainer's certificate
+    // through its access control), released on the car's bus.
+    let run_config = out.join("fastrlap.toml");
+    let estop = |config: &Path, extra: &[&str]| {
         let out = Command::new(bin("fastrlap"))
             .args(["estop", "--car", car, "--config", config.to_str().unwrap()])
             .args(["--timeout-s", "30"])
@@ -191,7 +194,7 @@ fn watch_and_estop(car: &str, config: &Path, out: &Path, live: &str) {
             String::from_utf8_lossy(&out.stderr)
         );
     };
-    estop(&[]);
+    estop(&run_config, &["--remote"]);
     let mut seen_commands = Vec::new();
     let mut seen_steps = Vec::new();
     let mut seen_truth = Vec::new();
@@ -232,7 +235,27 @@ fn watch_and_estop(car: &str, config: &Path, out: &Path, live: &str) {
         seen_steps.iter().all(|&t| t <= after),
         "practice steps recorded while the e-stop was latched"
     );
-    estop(&["--release"]);
+    estop(config, &["--release"]);
+}
+
+/// The steps the run published, once each in the trainer's store (in arrival order: after
+/// an uplink's restart, newer steps may land before the spooled ones it sends again; the
+/// learner still gets them in order).
+fn every_step_stored_once(out: &Path, car: &str) -> u64 {
+    let state = read_json(&out.join("services.json")).expect("services.json");
+    let published = state["steps_published"].as_u64().unwrap();
+    let mut stored = stored_steps(&out.join("trainer"), car);
+    assert_eq!(
+        stored.len() as u64,
+        published,
+        "{car}: steps lost or duplicated"
+    );
+    stored.sort_unstable();
+    assert!(
+        stored.iter().enumerate().all(|(i, s)| *s == i as u64),
+        "{car}: the trainer's steps are not 0..{published}, each once"
+    );
+    published
 }
 
 #[test]
@@ -240,11 +263,12 @@ fn practice_learns_to_lap_and_survives_killed_services() {
     let car = TestCar::new("practice");
     let out = car.path("run");
     let mut practice = start_practice(&car, &out, "6", "4", &[]);
-    // A second run on the same machine, under its own name: load for both.
+    // A second run on the same machine, under its own name, over mutual TLS: load for both.
     let beside = TestCar::new("beside");
     let beside_out = beside.path("run");
     let live = format!("127.0.0.1:{}", free_port());
-    let mut practice_beside = start_practice(&beside, &beside_out, "2", "1", &["--live", &live]);
+    let mut practice_beside =
+        start_practice(&beside, &beside_out, "2", "1", &["--live", &live, "--tls"]);
     let person = {
         let (name, config, out, live) = (
             beside.name.clone(),
@@ -324,22 +348,18 @@ fn practice_learns_to_lap_and_survives_killed_services() {
         assert!(leftover.is_empty(), "still running: {leftover:?}");
     }
 
-    // The killed services came back, and the trainer has every step once. Its log holds
-    // them in arrival order: after the uplink's restart, newer steps may land before the
-    // spooled ones it sends again (the learner still gets them in order).
+    // The killed services came back, and the trainer has every step once.
     let state = read_json(&out.join("services.json")).expect("services.json");
     for service in ["fastrlap-encoder", "fastrlap-uplink"] {
         assert_eq!(state["services"][service]["restarts"], 1, "{state}");
     }
-    let published = state["steps_published"].as_u64().unwrap();
-    let stored = stored_steps(&out.join("trainer"), &car.name);
+    let published = every_step_stored_once(&out, &car.name);
     assert!(published > 3000, "{published} steps in 6 minutes");
-    assert_eq!(stored.len() as u64, published, "steps lost or duplicated");
-    let mut sorted = stored.clone();
-    sorted.sort_unstable();
+    // Over TLS as well.
+    let beside_published = every_step_stored_once(&beside_out, &beside.name);
     assert!(
-        sorted.iter().enumerate().all(|(i, s)| *s == i as u64),
-        "the trainer's steps are not 0..{published}, each once"
+        beside_published > 900,
+        "{beside_published} steps in 2 minutes"
     );
 
     // The metrics are complete and agree with the recordings' ground truth.

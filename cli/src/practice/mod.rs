@@ -99,6 +99,11 @@ pub struct PracticeArgs {
     /// by side on one machine need different names.
     #[arg(long)]
     pub name: Option<String>,
+    /// Run the link between the car and the trainer over mutual TLS on loopback, with a CA,
+    /// the trainer's certificate and the car's made for this run (in OUT/keys) and the
+    /// trainer's access control on, as between two machines.
+    #[arg(long)]
+    pub tls: bool,
 }
 
 /// Refuses bad arguments before anything starts.
@@ -147,6 +152,37 @@ fn recorded_demo(dir: &Path, car: &str) -> Result<(PathBuf, crate::demo::LapSumm
     Ok((mcap, summary))
 }
 
+/// A CA and the certificates of the trainer and of car `name` in `dir`, as
+/// `fastrlap-trainer keygen` and `enroll` make them; the file names are [`tls_files`]'.
+fn tls_keys(dir: &Path, name: &str) -> Result<()> {
+    use fastrlap_link::pki::{self, Authority, Role};
+    pki::check_car_name(name).context("--tls")?;
+    let ca = Authority::in_dir(dir);
+    ca.create()?;
+    let hosts = pki::default_trainer_hosts();
+    let trainer = tls_files(dir, "trainer");
+    ca.issue(
+        pki::TRAINER_NAME,
+        Role::Trainer { hosts: &hosts },
+        &trainer.cert,
+        &trainer.key,
+        false,
+    )?;
+    let car = tls_files(dir, name);
+    ca.issue(name, Role::Car, &car.cert, &car.key, false)?;
+    Ok(())
+}
+
+/// Where the run keeps the certificate and key of `who` (a car, or `trainer`), with the CA
+/// beside them, as keygen and enroll name them.
+fn tls_files(dir: &Path, who: &str) -> fastrlap_core::config::TlsConfig {
+    fastrlap_core::config::TlsConfig {
+        root_ca: dir.join("ca.crt"),
+        cert: dir.join(format!("{who}.crt")),
+        key: dir.join(format!("{who}.key")),
+    }
+}
+
 /// Waits until the encoder and the controller listen, so that the first frame is answered.
 fn wait_for_consumers(bus: &Bus, supervisor: &mut Supervisor, seen: &Seen) -> Result<()> {
     let start = Instant::now();
@@ -185,6 +221,9 @@ pub fn run(args: PracticeArgs) -> Result<()> {
     // What the encoder and the trainer will load, checked here rather than in a restart loop.
     fastrlap_inference::Runtime::init(&config)?.encoder(&config.resolve(&config.encoder.model))?;
     fastrlap_link::signing::generate(&out.join("keys"), "actor")?;
+    if args.tls {
+        tls_keys(&out.join("keys"), &name)?;
+    }
 
     // The references: the privileged expert (in-process) and the slow demo lap (through
     // the services, recorded as the car would record it).
@@ -464,6 +503,7 @@ mod tests {
             demo: None,
             live: None,
             name: Some("run-a".into()),
+            tls: false,
         };
         let path = write_run_config(&base, &args, "run-a", dir.path()).unwrap();
         let c = Config::load(Some(&path)).unwrap();
@@ -474,5 +514,20 @@ mod tests {
         assert_eq!(c.uplink.zenoh.connect, c.trainer.zenoh.listen);
         assert_ne!(c.trainer.zenoh.listen, base.trainer.zenoh.listen);
         assert!(c.resolve(&c.encoder.model).is_file());
+        assert!(c.trainer.zenoh.listen[0].starts_with("tcp/127.0.0.1:"));
+        assert_eq!(c.trainer.zenoh.tls, None);
+
+        // With --tls, both ends on a tls/ port with their own certificates of the run's CA.
+        let tls = PracticeArgs { tls: true, ..args };
+        let path = write_run_config(&base, &tls, "run-a", dir.path()).unwrap();
+        let c = Config::load(Some(&path)).unwrap();
+        assert!(c.trainer.zenoh.listen[0].starts_with("tls/127.0.0.1:"));
+        assert_eq!(c.uplink.zenoh.connect, c.trainer.zenoh.listen);
+        let keys = dir.path().join("keys");
+        let (car, trainer) = (c.uplink.zenoh.tls.unwrap(), c.trainer.zenoh.tls.unwrap());
+        assert_eq!(car.root_ca, keys.join("ca.crt"));
+        assert_eq!(trainer.root_ca, car.root_ca);
+        assert_eq!(car.cert, keys.join("run-a.crt"));
+        assert_eq!(trainer.key, keys.join("trainer.key"));
     }
 }

@@ -215,7 +215,16 @@ pub(super) fn write_run_config(
     table.insert("encoder".into(), toml::Value::Table(encoder));
 
     let here = |p: &str| -> Result<toml::Value> { Ok(path_arg(&out.join(p))?.into()) };
-    let endpoint = toml::Value::Array(vec![format!("tcp/127.0.0.1:{}", free_port()?).into()]);
+    let proto = if args.tls { "tls" } else { "tcp" };
+    let endpoint = toml::Value::Array(vec![format!("{proto}/127.0.0.1:{}", free_port()?).into()]);
+    let tls = |who: &str| -> Result<toml::Value> {
+        let files = super::tls_files(&out.join("keys"), who);
+        Ok(toml::Value::Table(toml::Table::from_iter([
+            ("root_ca".to_string(), path_arg(&files.root_ca)?.into()),
+            ("cert".to_string(), path_arg(&files.cert)?.into()),
+            ("key".to_string(), path_arg(&files.key)?.into()),
+        ])))
+    };
     let mut uplink = section(&mut table, "uplink")?;
     let mut uplink_zenoh = section(&mut uplink, "zenoh")?;
     uplink.insert("spool_dir".into(), here("spool")?);
@@ -224,6 +233,10 @@ pub(super) fn write_run_config(
     uplink_zenoh.insert("connect".into(), endpoint.clone());
     uplink_zenoh.insert("listen".into(), toml::Value::Array(vec![]));
     uplink_zenoh.insert("multicast_scouting".into(), false.into());
+    uplink_zenoh.remove("tls");
+    if args.tls {
+        uplink_zenoh.insert("tls".into(), tls(name)?);
+    }
     uplink.insert("zenoh".into(), toml::Value::Table(uplink_zenoh));
     table.insert("uplink".into(), toml::Value::Table(uplink));
     let mut trainer = section(&mut table, "trainer")?;
@@ -236,6 +249,10 @@ pub(super) fn write_run_config(
     trainer_zenoh.insert("listen".into(), endpoint);
     trainer_zenoh.insert("connect".into(), toml::Value::Array(vec![]));
     trainer_zenoh.insert("multicast_scouting".into(), false.into());
+    trainer_zenoh.remove("tls");
+    if args.tls {
+        trainer_zenoh.insert("tls".into(), tls("trainer")?);
+    }
     trainer.insert("zenoh".into(), toml::Value::Table(trainer_zenoh));
     table.insert("trainer".into(), toml::Value::Table(trainer));
 
