@@ -36,7 +36,7 @@ fn json_list(items: &[String]) -> String {
 
 /// Who may do what on a session's links.
 pub enum Access<'a> {
-    /// Whatever the other side's certificate (a car reaching its trainer, or a test).
+    /// Any peer the link admits (a car's uplink reaching its trainer, `fastrlap estop`).
     Open,
     /// The trainer's: over TLS, each of `cars` may only put its steps and telemetry and
     /// read its acks, actors, e-stop orders and the trainer's status; the trainer's own

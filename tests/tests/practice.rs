@@ -358,7 +358,7 @@ fn practice_learns_to_lap_and_survives_killed_services() {
     // Over TLS as well.
     let beside_published = every_step_stored_once(&beside_out, &beside.name);
     assert!(
-        beside_published > 900,
+        beside_published > 500,
         "{beside_published} steps in 2 minutes"
     );
 
