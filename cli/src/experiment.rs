@@ -166,13 +166,12 @@ pub fn run(args: ExperimentArgs) -> Result<Metrics> {
     tracing::info!(transitions = demo.len(), "demo buffer");
 
     // Practice.
-    let device = candle_core::Device::Cpu;
     let agent_config = AgentConfig {
         action_range: config.controller.action_range,
         ..AgentConfig::default()
     };
     let per_update = agent_config.utd as f64;
-    let mut agent = Agent::new(agent_config.clone(), args.seed, &device)?;
+    let mut agent = Agent::new(agent_config.clone(), args.seed);
     let mut online = Replay::new(config.trainer.replay_capacity);
     let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(args.seed ^ 0xBA7C);
     let mut sim = Sim::new(scene.clone(), params.clone(), args.seed.wrapping_add(1));
@@ -240,7 +239,7 @@ pub fn run(args: ExperimentArgs) -> Result<Metrics> {
                 best_lap_s = best.unwrap_or(f64::NAN),
                 collisions = sim.collisions(),
                 updates = agent.updates,
-                temperature = agent.temperature().unwrap_or(f32::NAN),
+                temperature = agent.temperature(),
                 "practising"
             );
             last_report = Instant::now();
@@ -270,7 +269,7 @@ pub fn run(args: ExperimentArgs) -> Result<Metrics> {
         &agent,
         agent.updates,
         &format!("experiment on {}", metrics.track),
-    )?;
+    );
     std::fs::write(args.out.join("actor.onnx"), onnx)?;
     Ok(metrics)
 }

@@ -3,6 +3,7 @@
 
 use candle_core::backprop::GradStore;
 use candle_core::{CpuStorage, InplaceOp2, Layout, Result, Tensor, Var, bail};
+use multiversion::multiversion;
 
 use crate::nets::Params;
 use crate::storage::{f32_values, f32_values_mut};
@@ -27,11 +28,97 @@ impl Default for AdamConfig {
     }
 }
 
-/// Updates the packed moments [m; v] from a gradient.
-struct Moments {
+/// Adam's constants for step `t` (from 1), the bias corrections folded in.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Rates {
     beta1: f32,
     beta2: f32,
+    /// lr * sqrt(1 - beta2^t) / (1 - beta1^t)
+    lr_t: f32,
+    /// eps * sqrt(1 - beta2^t), so that the correction is exact.
+    eps_t: f32,
 }
+
+impl Rates {
+    pub(crate) fn new(c: &AdamConfig, t: u64) -> Rates {
+        let t = t as i32;
+        let bc1 = 1.0 - c.beta1.powi(t);
+        let bc2 = (1.0 - c.beta2.powi(t)).sqrt();
+        Rates {
+            beta1: c.beta1 as f32,
+            beta2: c.beta2 as f32,
+            lr_t: (c.lr * bc2 / bc1) as f32,
+            eps_t: (c.eps * bc2) as f32,
+        }
+    }
+
+    /// The moments' update from a gradient.
+    #[inline(always)]
+    fn moments(&self, m: &mut f32, v: &mut f32, g: f32) {
+        let (b1, b2) = (self.beta1, self.beta2);
+        *m = b1 * *m + (1.0 - b1) * g;
+        *v = b2 * *v + (1.0 - b2) * g * g;
+    }
+
+    /// The parameter's move from the updated moments.
+    #[inline(always)]
+    fn delta(&self, m: f32, v: f32) -> f32 {
+        self.lr_t * m / (v.sqrt() + self.eps_t)
+    }
+
+    /// One step of `p` with gradient `g`, moments `m` and `v` in place.
+    pub(crate) fn step(&self, p: &mut [f32], m: &mut [f32], v: &mut [f32], g: &[f32]) {
+        step(self, p, m, v, g);
+    }
+
+    /// [`Rates::step`], then `target <- target + tau (p - target)` in the same pass.
+    pub(crate) fn step_and_blend(
+        &self,
+        p: &mut [f32],
+        m: &mut [f32],
+        v: &mut [f32],
+        g: &[f32],
+        target: &mut [f32],
+        tau: f32,
+    ) {
+        step_and_blend(self, p, m, v, g, target, tau);
+    }
+}
+
+// Compiled for AVX-512 and AVX2 beside the baseline; the CPU's best runs.
+#[multiversion(targets(
+    "x86_64+avx512f+avx512vl+avx512bw+avx512dq+avx+avx2+fma",
+    "x86_64+avx+avx2+fma"
+))]
+fn step(r: &Rates, p: &mut [f32], m: &mut [f32], v: &mut [f32], g: &[f32]) {
+    for (((p, m), v), g) in p.iter_mut().zip(m).zip(v).zip(g) {
+        r.moments(m, v, *g);
+        *p -= r.delta(*m, *v);
+    }
+}
+
+#[multiversion(targets(
+    "x86_64+avx512f+avx512vl+avx512bw+avx512dq+avx+avx2+fma",
+    "x86_64+avx+avx2+fma"
+))]
+fn step_and_blend(
+    r: &Rates,
+    p: &mut [f32],
+    m: &mut [f32],
+    v: &mut [f32],
+    g: &[f32],
+    target: &mut [f32],
+    tau: f32,
+) {
+    for ((((p, m), v), g), t) in p.iter_mut().zip(m).zip(v).zip(g).zip(target) {
+        r.moments(m, v, *g);
+        *p -= r.delta(*m, *v);
+        *t += tau * (*p - *t);
+    }
+}
+
+/// Updates the packed moments [m; v] from a gradient.
+struct Moments(Rates);
 
 impl InplaceOp2 for Moments {
     fn name(&self) -> &'static str {
@@ -52,22 +139,15 @@ impl InplaceOp2 for Moments {
             bail!("adam: {} moments for {n} parameters", mv.len());
         }
         let (m, v) = mv.split_at_mut(n);
-        let (b1, b2) = (self.beta1, self.beta2);
         for ((m, v), g) in m.iter_mut().zip(v.iter_mut()).zip(g) {
-            *m = b1 * *m + (1.0 - b1) * g;
-            *v = b2 * *v + (1.0 - b2) * g * g;
+            self.0.moments(m, v, *g);
         }
         Ok(())
     }
 }
 
 /// Moves a parameter by the bias-corrected moments.
-struct Step {
-    /// lr * sqrt(1 - beta2^t) / (1 - beta1^t)
-    lr_t: f32,
-    /// eps * sqrt(1 - beta2^t), so that the correction is exact.
-    eps_t: f32,
-}
+struct Step(Rates);
 
 impl InplaceOp2 for Step {
     fn name(&self) -> &'static str {
@@ -85,7 +165,7 @@ impl InplaceOp2 for Step {
         let p = f32_values_mut(s1, l1, "adam: parameters")?;
         let (m, v) = mv.split_at(p.len());
         for ((p, m), v) in p.iter_mut().zip(m).zip(v) {
-            *p -= self.lr_t * m / (v.sqrt() + self.eps_t);
+            *p -= self.0.delta(*m, *v);
         }
         Ok(())
     }
@@ -120,18 +200,8 @@ impl Adam {
     /// One step with the gradients in `grads`; parameters without a gradient stay put.
     pub fn step(&mut self, grads: &GradStore) -> Result<()> {
         self.t += 1;
-        let c = self.config;
-        let t = self.t as i32;
-        let bc1 = 1.0 - c.beta1.powi(t);
-        let bc2 = (1.0 - c.beta2.powi(t)).sqrt();
-        let moments = Moments {
-            beta1: c.beta1 as f32,
-            beta2: c.beta2 as f32,
-        };
-        let step = Step {
-            lr_t: (c.lr * bc2 / bc1) as f32,
-            eps_t: (c.eps * bc2) as f32,
-        };
+        let rates = Rates::new(&self.config, self.t);
+        let (moments, step) = (Moments(rates), Step(rates));
         for ((_, var), mv) in self.params.iter().zip(&self.moments) {
             let Some(g) = grads.get(var.as_tensor()) else {
                 continue;

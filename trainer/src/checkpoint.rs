@@ -24,28 +24,15 @@ pub struct Counters {
     pub config: AgentConfig,
 }
 
-fn tensors(agent: &Agent) -> HashMap<String, Tensor> {
-    let mut map = HashMap::new();
-    for (name, v) in agent.actor.params.0.iter().chain(&agent.critic.params.0) {
-        map.insert(name.clone(), v.as_tensor().clone());
-    }
-    for (name, v) in &agent.target.params.0 {
-        map.insert(format!("target.{name}"), v.as_tensor().clone());
-    }
-    map.insert(
-        "temperature".into(),
-        agent.log_temperature.as_tensor().clone(),
-    );
-    for (prefix, opt) in [
-        ("actor_opt", &agent.actor_opt),
-        ("critic_opt", &agent.critic_opt),
-        ("temperature_opt", &agent.temperature_opt),
-    ] {
-        for (name, t) in opt.state() {
-            map.insert(format!("{prefix}.{name}"), t);
-        }
-    }
-    map
+fn tensors(agent: &Agent) -> Result<HashMap<String, Tensor>> {
+    agent
+        .tensors()
+        .into_iter()
+        .map(|(name, shape, values)| {
+            let t = Tensor::from_vec(values, shape, &candle_core::Device::Cpu)?;
+            Ok((name, t))
+        })
+        .collect()
 }
 
 /// Writes `DIR/checkpoint.safetensors` and `DIR/checkpoint.json` (atomically: temp files
@@ -56,14 +43,15 @@ pub fn save(agent: &Agent, dir: &Path) -> Result<()> {
     let js = dir.join("checkpoint.json");
     let tmp_st = dir.join("checkpoint.safetensors.partial");
     let tmp_js = dir.join("checkpoint.json.partial");
-    candle_core::safetensors::save(&tensors(agent), &tmp_st)?;
+    candle_core::safetensors::save(&tensors(agent)?, &tmp_st)?;
+    let (actor_steps, critic_steps, temperature_steps) = agent.optimizer_steps();
     let counters = Counters {
         format: 1,
         seed: agent.seed,
         updates: agent.updates,
-        actor_steps: agent.actor_opt.t,
-        critic_steps: agent.critic_opt.t,
-        temperature_steps: agent.temperature_opt.t,
+        actor_steps,
+        critic_steps,
+        temperature_steps,
         config: agent.config.clone(),
     };
     std::fs::write(&tmp_js, serde_json::to_string_pretty(&counters)?)?;
@@ -73,7 +61,7 @@ pub fn save(agent: &Agent, dir: &Path) -> Result<()> {
 }
 
 /// Restores an agent saved by [`save`].
-pub fn load(dir: &Path, device: &candle_core::Device) -> Result<Agent> {
+pub fn load(dir: &Path) -> Result<Agent> {
     let js = dir.join("checkpoint.json");
     let counters: Counters = serde_json::from_str(
         &std::fs::read_to_string(&js).with_context(|| format!("cannot read {}", js.display()))?,
@@ -87,44 +75,31 @@ pub fn load(dir: &Path, device: &candle_core::Device) -> Result<Agent> {
         );
     }
     let st = dir.join("checkpoint.safetensors");
-    let saved = candle_core::safetensors::load(&st, device)
+    let saved = candle_core::safetensors::load(&st, &candle_core::Device::Cpu)
         .with_context(|| format!("cannot read {}", st.display()))?;
-    let get = |name: &str| -> candle_core::Result<Tensor> {
-        saved
+    let get = |name: &str, shape: &[usize]| -> Result<Vec<f32>> {
+        let t = saved
             .get(name)
-            .cloned()
-            .ok_or_else(|| candle_core::Error::Msg(format!("{} lacks {name}", st.display())))
-    };
-    let mut agent = Agent::new(counters.config.clone(), counters.seed, device)?;
-    let restore = |name: &str, v: &candle_core::Var| -> Result<()> {
-        let t = get(name)?;
-        if t.dims() != v.dims() {
+            .with_context(|| format!("{} lacks {name}", st.display()))?;
+        if t.dims() != shape {
             bail!(
-                "{}: {name} has shape {:?}, expected {:?}",
+                "{}: {name} has shape {:?}, expected {shape:?}",
                 st.display(),
-                t.dims(),
-                v.dims()
+                t.dims()
             );
         }
-        v.set(&t)?;
-        Ok(())
+        t.flatten_all()?
+            .to_vec1::<f32>()
+            .with_context(|| format!("{}: {name} is not f32", st.display()))
     };
-    for (name, v) in agent.actor.params.0.iter().chain(&agent.critic.params.0) {
-        restore(name, v)?;
-    }
-    for (name, v) in &agent.target.params.0 {
-        restore(&format!("target.{name}"), v)?;
-    }
-    restore("temperature", &agent.log_temperature)?;
-    agent
-        .actor_opt
-        .restore(&|n| get(&format!("actor_opt.{n}")), counters.actor_steps)?;
-    agent
-        .critic_opt
-        .restore(&|n| get(&format!("critic_opt.{n}")), counters.critic_steps)?;
-    agent.temperature_opt.restore(
-        &|n| get(&format!("temperature_opt.{n}")),
-        counters.temperature_steps,
+    let mut agent = Agent::new(counters.config.clone(), counters.seed);
+    agent.restore(
+        &get,
+        (
+            counters.actor_steps,
+            counters.critic_steps,
+            counters.temperature_steps,
+        ),
     )?;
     agent.updates = counters.updates;
     Ok(agent)

@@ -128,18 +128,7 @@ impl CustomOp3 for ConvOp {
                     .zip(xs.chunks_exact(g.image()))
                 {
                     im2col(&g, xi, &mut cols);
-                    matmul(
-                        g.rows(),
-                        g.f,
-                        g.cols(),
-                        yi,
-                        &cols,
-                        g.cols() as isize,
-                        1,
-                        w,
-                        g.f as isize,
-                        1,
-                    );
+                    matmul(g.rows(), g.f, g.cols(), yi, &cols, g.cols(), 1, w, g.f, 1);
                     for row in yi.chunks_exact_mut(g.f) {
                         for (v, bias) in row.iter_mut().zip(b) {
                             *v += bias;
@@ -222,9 +211,9 @@ impl CustomOp3 for ConvGrad {
                     &mut part,
                     &cols,
                     1,
-                    g.cols() as isize,
+                    g.cols(),
                     dyi,
-                    g.f as isize,
+                    g.f,
                     1,
                 );
                 for (a, p) in dw.iter_mut().zip(&part) {
@@ -237,18 +226,7 @@ impl CustomOp3 for ConvGrad {
                 }
                 if let Some(dxs) = dxs.as_deref_mut() {
                     // dcols = dy w^T, then back onto the pixels.
-                    matmul(
-                        g.rows(),
-                        g.cols(),
-                        g.f,
-                        &mut cols,
-                        dyi,
-                        g.f as isize,
-                        1,
-                        w,
-                        1,
-                        g.f as isize,
-                    );
+                    matmul(g.rows(), g.cols(), g.f, &mut cols, dyi, g.f, 1, w, 1, g.f);
                     col2im_add(&g, &cols, &mut dxs[i * g.image()..(i + 1) * g.image()]);
                 }
             }

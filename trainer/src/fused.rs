@@ -1,13 +1,12 @@
 //! Fused CPU kernels for the hot spots of an update: LayerNorm forward and backward in one
 //! pass each (composed from tensor ops it is a dozen allocations and broadcast reductions,
 //! and most of the backward time), and the Polyak blend of the target critics in place.
-// Unsafe: the gemm crate takes raw pointers and strides; each call checks its lengths first.
-#![allow(unsafe_code)]
 
 use candle_core::{CpuStorage, CustomOp3, InplaceOp2, Layout, Result, Shape, Tensor, bail};
 
 use fastrlap_onnx::nets::LN_EPSILON;
 
+use crate::agent::kernels::{Mat, gemm};
 use crate::storage::{f32_values, f32_values_mut};
 
 /// Rows of width `n` of `x`, and how many rows share one set of gains (the gains are
@@ -299,42 +298,13 @@ impl CustomOp3 for DenseOp {
         let work = |e: usize, ye: &mut [f32]| {
             let xe = &x[e * rows * inputs..(e + 1) * rows * inputs];
             let we = &w[e * inputs * outputs..(e + 1) * inputs * outputs];
-            assert!(
-                xe.len() == rows * inputs && we.len() == inputs * outputs,
-                "dense: operands of {} and {} values for {rows} x {inputs} x {outputs}",
-                xe.len(),
-                we.len()
+            gemm(
+                ye,
+                outputs,
+                true,
+                Mat::new(xe, rows, inputs),
+                Mat::new(we, inputs, outputs),
             );
-            assert_eq!(
-                ye.len(),
-                rows * outputs,
-                "dense: the output is {rows} x {outputs}"
-            );
-            // SAFETY: the checks above: the slices hold exactly rows x inputs, inputs x
-            // outputs and rows x outputs row-major values, as the strides say.
-            unsafe {
-                gemm::gemm(
-                    rows,
-                    outputs,
-                    inputs,
-                    ye.as_mut_ptr(),
-                    1,
-                    outputs as isize,
-                    true,
-                    xe.as_ptr(),
-                    1,
-                    inputs as isize,
-                    we.as_ptr(),
-                    1,
-                    outputs as isize,
-                    1.0,
-                    1.0,
-                    false,
-                    false,
-                    false,
-                    gemm::Parallelism::None,
-                );
-            }
         };
         if heads > 1 {
             use rayon::prelude::*;
@@ -375,21 +345,8 @@ impl CustomOp3 for DenseOp {
 /// cores.
 struct DenseGrad;
 
-/// One past the largest index a `rows` x `cols` matrix with these strides reaches (0 when
-/// empty). Negative strides, which reach below the slice's start, are refused.
-fn reach(rows: usize, cols: usize, row_stride: isize, col_stride: isize) -> usize {
-    assert!(
-        row_stride >= 0 && col_stride >= 0,
-        "matmul: negative strides ({row_stride}, {col_stride})"
-    );
-    if rows == 0 || cols == 0 {
-        return 0;
-    }
-    (rows - 1) * row_stride as usize + (cols - 1) * col_stride as usize + 1
-}
-
-/// C = A B for row-major slices with explicit strides (as the gemm crate takes them):
-/// `lhs`/`rhs` strides are (row, column) of the matrices as multiplied.
+/// C = A B for row-major slices with explicit strides: `lhs`/`rhs` strides are (row,
+/// column) of the matrices as multiplied.
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn matmul(
     m: usize,
@@ -397,48 +354,20 @@ pub(crate) fn matmul(
     k: usize,
     dst: &mut [f32],
     lhs: &[f32],
-    lhs_rs: isize,
-    lhs_cs: isize,
+    lhs_rs: usize,
+    lhs_cs: usize,
     rhs: &[f32],
-    rhs_rs: isize,
-    rhs_cs: isize,
+    rhs_rs: usize,
+    rhs_cs: usize,
 ) {
     assert_eq!(dst.len(), m * n, "matmul: the product is {m} x {n}");
-    assert!(
-        lhs.len() >= reach(m, k, lhs_rs, lhs_cs),
-        "matmul: {} values for a {m} x {k} left operand with strides ({lhs_rs}, {lhs_cs})",
-        lhs.len()
+    gemm(
+        dst,
+        n,
+        false,
+        Mat::with_strides(lhs, m, k, lhs_rs, lhs_cs),
+        Mat::with_strides(rhs, k, n, rhs_rs, rhs_cs),
     );
-    assert!(
-        rhs.len() >= reach(k, n, rhs_rs, rhs_cs),
-        "matmul: {} values for a {k} x {n} right operand with strides ({rhs_rs}, {rhs_cs})",
-        rhs.len()
-    );
-    // SAFETY: the checks above: `dst` holds the m x n product, and each operand holds
-    // every element its non-negative strides reach.
-    unsafe {
-        gemm::gemm(
-            m,
-            n,
-            k,
-            dst.as_mut_ptr(),
-            1,
-            n as isize,
-            false,
-            lhs.as_ptr(),
-            lhs_cs,
-            lhs_rs,
-            rhs.as_ptr(),
-            rhs_cs,
-            rhs_rs,
-            0.0,
-            1.0,
-            false,
-            false,
-            false,
-            gemm::Parallelism::None,
-        );
-    }
 }
 
 impl CustomOp3 for DenseGrad {
@@ -470,30 +399,8 @@ impl CustomOp3 for DenseGrad {
             let we = &w[e * sw..(e + 1) * sw];
             let dye = &dy[e * rows * outputs..(e + 1) * rows * outputs];
             // dx = dy w^T; dw = x^T dy; db = column sums of dy.
-            matmul(
-                rows,
-                inputs,
-                outputs,
-                dx,
-                dye,
-                outputs as isize,
-                1,
-                we,
-                1,
-                outputs as isize,
-            );
-            matmul(
-                inputs,
-                outputs,
-                rows,
-                dw,
-                xe,
-                1,
-                inputs as isize,
-                dye,
-                outputs as isize,
-                1,
-            );
+            matmul(rows, inputs, outputs, dx, dye, outputs, 1, we, 1, outputs);
+            matmul(inputs, outputs, rows, dw, xe, 1, inputs, dye, outputs, 1);
             for row in dye.chunks_exact(outputs) {
                 for (d, g) in db.iter_mut().zip(row) {
                     *d += g;

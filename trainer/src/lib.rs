@@ -1,9 +1,10 @@
-//! fastrlap-trainer: RLPD on the encoder's features in candle, the replay buffers it learns
-//! from, checkpoints, and the export of the actor as ONNX for the car; and offline, the prior
-//! dataset and the encoder's pre-training on it.
+//! fastrlap-trainer: RLPD on the encoder's features (explicit forward and backward passes),
+//! the replay buffers it learns from, checkpoints, and the export of the actor as ONNX for
+//! the car; and offline, the prior dataset and the encoder's pre-training on it (candle).
 
 pub mod adam;
 pub mod agent;
+pub mod bench;
 pub mod checkpoint;
 pub mod conv;
 pub mod dataset;
@@ -21,13 +22,8 @@ pub mod store;
 use fastrlap_onnx::nets::ModelInfo;
 
 /// The actor as an ONNX model (the project's writer), with its version.
-pub fn export_actor(
-    agent: &agent::Agent,
-    version: u64,
-    note: &str,
-) -> candle_core::Result<Vec<u8>> {
-    let weights = agent.actor.to_weights()?;
-    Ok(weights.to_onnx(&ModelInfo {
+pub fn export_actor(agent: &agent::Agent, version: u64, note: &str) -> Vec<u8> {
+    agent.actor_weights().to_onnx(&ModelInfo {
         version,
         description: format!(
             "fastrlap actor, RLPD after {} updates{}",
@@ -38,7 +34,7 @@ pub fn export_actor(
                 format!("; {note}")
             }
         ),
-    }))
+    })
 }
 
 /// Keeps candle's element-wise ops on one thread unless `CANDLE_NUM_THREADS` says otherwise.

@@ -4,22 +4,19 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
-use candle_core::Device;
 use clap::{Args, Parser, Subcommand};
 use fastrlap_core::config::Config;
-use fastrlap_core::messages::{FEATURE_DIM, PROPRIO_DIM};
 use fastrlap_core::recording::Recording;
 use fastrlap_inference::Runtime;
 use fastrlap_practice::checkpoints::Checkpoints;
 use fastrlap_practice::machine::Options;
-use fastrlap_trainer::agent::{Agent, AgentConfig, Batch};
+use fastrlap_trainer::agent::AgentConfig;
 use fastrlap_trainer::serve::{self, ServeOptions};
 use fastrlap_trainer::{dataset, demo};
-use rand::{RngExt, SeedableRng};
-use serde::Serialize;
 
-// Training allocates and frees large temporaries every step; the system allocator hands
-// them back to the kernel each time, and the page faults cost a fifth of an update.
+// Pre-training (candle) allocates and frees large temporaries every step; the system
+// allocator hands them back to the kernel each time, and the page faults cost a fifth of a
+// step.
 #[global_allocator]
 static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
@@ -27,7 +24,7 @@ static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 #[command(
     name = "fastrlap-trainer",
     version,
-    about = "Trains the car's actor with RLPD (candle) and exports it as ONNX; offline, makes \
+    about = "Trains the car's actor with RLPD and exports it as ONNX; offline, makes \
              the prior dataset and pre-trains the encoder on it"
 )]
 struct Cli {
@@ -38,7 +35,8 @@ struct Cli {
 #[derive(Subcommand)]
 enum Command {
     /// Updates per second at the release's configuration (batch 512, UTD 8, 10 critics) on
-    /// random data, with where an update's time goes.
+    /// random data, with the matrix FLOPs of an update and the rate this machine multiplies
+    /// matrices at.
     Bench {
         /// Seconds to measure (after a warm-up).
         #[arg(long, default_value_t = 20.0)]
@@ -46,6 +44,9 @@ enum Command {
         /// Print one JSON object instead of text.
         #[arg(long)]
         json: bool,
+        /// Training threads [default: one per core, at most 10 (one per critic head)].
+        #[arg(long)]
+        threads: Option<usize>,
     },
     /// Trains on the step records that cars send over zenoh and sends them signed actors
     /// every few seconds, until SIGINT/SIGTERM. Every step is stored before it is
@@ -194,6 +195,14 @@ fn generate_dataset(worlds: usize, hours: f64, seed: u64, out: PathBuf) -> Resul
 
 fn serve(args: fastrlap_trainer::serve::ServeArgs) -> Result<()> {
     let config = Config::load(args.config.as_deref())?;
+    let threads = args
+        .threads
+        .unwrap_or_else(fastrlap_trainer::bench::default_threads);
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build_global()
+        .context("cannot start the training threads")?;
+    tracing::info!(threads, "training threads");
     let mut cars = Vec::new();
     for name in &args.cars {
         cars.push(config.car(name)?.clone());
@@ -258,73 +267,13 @@ fn serve(args: fastrlap_trainer::serve::ServeArgs) -> Result<()> {
     })
 }
 
-#[derive(Serialize)]
-struct BenchReport {
-    critic_updates_per_s: f64,
-    actor_updates_per_s: f64,
-    updates: u64,
-    seconds: f64,
-    threads: usize,
-    parameters_actor: usize,
-    parameters_critic: usize,
-}
-
-fn random_batch(n: usize, rng: &mut impl rand::Rng) -> Batch {
-    let mut v = |len: usize, scale: f32| {
-        (0..len)
-            .map(|_| rng.random::<f32>() * scale)
-            .collect::<Vec<_>>()
-    };
-    Batch {
-        features: v(n * FEATURE_DIM, 2.0),
-        proprio: v(n * PROPRIO_DIM, 1.0),
-        actions: v(n * 2, 1.0),
-        rewards: v(n, 1.0),
-        next_features: v(n * FEATURE_DIM, 2.0),
-        next_proprio: v(n * PROPRIO_DIM, 1.0),
-        masks: vec![1.0; n],
-    }
-}
-
-fn bench(seconds: f64, json: bool) -> Result<()> {
-    let device = Device::Cpu;
-    let config = AgentConfig::default();
-    let mut agent = Agent::new(config.clone(), 0, &device)?;
-    let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(1);
-    let batches: Vec<Batch> = (0..4)
-        .map(|_| random_batch(config.batch_size, &mut rng))
-        .collect();
-    for b in &batches {
-        agent.update(b)?;
-    }
-    let start = Instant::now();
-    let mut n = 0u64;
-    while start.elapsed().as_secs_f64() < seconds {
-        agent.update(&batches[n as usize % batches.len()])?;
-        n += 1;
-    }
-    let secs = start.elapsed().as_secs_f64();
-    let report = BenchReport {
-        critic_updates_per_s: (n * config.utd as u64) as f64 / secs,
-        actor_updates_per_s: n as f64 / secs,
-        updates: n,
-        seconds: secs,
-        threads: std::thread::available_parallelism().map_or(1, |p| p.get()),
-        parameters_actor: agent.actor.params.count(),
-        parameters_critic: agent.critic.params.count(),
-    };
+fn bench(seconds: f64, json: bool, threads: Option<usize>) -> Result<()> {
+    let threads = threads.unwrap_or_else(fastrlap_trainer::bench::default_threads);
+    let report = fastrlap_trainer::bench::run(seconds, threads)?;
     if json {
         println!("{}", serde_json::to_string(&report)?);
     } else {
-        println!(
-            "RLPD (batch {}, UTD {}, {} critics) on {} threads: {:.1} actor updates/s, {:.1} critic updates/s",
-            config.batch_size,
-            config.utd,
-            fastrlap_trainer::nets::ENSEMBLE,
-            report.threads,
-            report.actor_updates_per_s,
-            report.critic_updates_per_s
-        );
+        println!("{}", report.text());
     }
     Ok(())
 }
@@ -334,7 +283,11 @@ fn main() {
     fastrlap_core::logging::init();
     let cli = Cli::parse();
     let result = match cli.command {
-        Command::Bench { seconds, json } => bench(seconds, json),
+        Command::Bench {
+            seconds,
+            json,
+            threads,
+        } => bench(seconds, json, threads),
         Command::Serve(args) => serve(args),
         Command::Keygen(args) => fastrlap_trainer::keys::keygen(args),
         Command::Enroll(args) => fastrlap_trainer::keys::enroll(args),

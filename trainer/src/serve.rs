@@ -9,7 +9,6 @@ use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
-use candle_core::Device;
 use fastrlap_core::config::ZenohConfig;
 use fastrlap_core::messages::TelemetryKind;
 use fastrlap_link::signing::ActorSigner;
@@ -77,6 +76,9 @@ pub struct ServeArgs {
     /// Online transitions kept [default: the config's [trainer] replay_capacity].
     #[arg(long)]
     pub replay_capacity: Option<usize>,
+    /// Training threads [default: one per core, at most 10 (one per critic head)].
+    #[arg(long)]
+    pub threads: Option<usize>,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Ablation: the demo's transitions without pseudo-resets (as the car practises with
@@ -102,6 +104,7 @@ impl ServeArgs {
             signing_key: None,
             updates_per_step: None,
             replay_capacity: None,
+            threads: None,
             seed: 0,
             no_pseudo_resets: false,
             state_based: false,
@@ -124,6 +127,7 @@ impl ServiceArgs for ServeArgs {
             .path_opt("signing-key", self.signing_key.as_deref())
             .value_opt("updates-per-step", self.updates_per_step)
             .value_opt("replay-capacity", self.replay_capacity)
+            .value_opt("threads", self.threads)
             .value("seed", self.seed)
             .flag("no-pseudo-resets", self.no_pseudo_resets)
             .flag("state-based", self.state_based)
@@ -180,14 +184,13 @@ pub fn serve(options: ServeOptions) -> Result<()> {
             options.data_dir.display()
         )
     })?;
-    let device = Device::Cpu;
     let checkpoint_dir = options.data_dir.join("checkpoint");
     let mut agent = if checkpoint_dir.join("checkpoint.json").exists() {
-        let a = crate::checkpoint::load(&checkpoint_dir, &device)?;
+        let a = crate::checkpoint::load(&checkpoint_dir)?;
         tracing::info!(updates = a.updates, dir = %checkpoint_dir.display(), "resumed from the checkpoint");
         a
     } else {
-        Agent::new(options.agent.clone(), options.seed, &device)?
+        Agent::new(options.agent.clone(), options.seed)
     };
     let mut version: u64 = std::fs::read_to_string(version_file(&options))
         .ok()
@@ -356,7 +359,7 @@ pub fn serve(options: ServeOptions) -> Result<()> {
 
         if last_publish.elapsed() >= options.publish_every && agent.updates > published_updates {
             version += 1;
-            let onnx = crate::export_actor(&agent, version, "online RLPD")?;
+            let onnx = crate::export_actor(&agent, version, "online RLPD");
             for car in &cars {
                 let release = signer.release(&car.name, version, &onnx);
                 if let Err(e) = car
@@ -435,7 +438,7 @@ pub fn serve(options: ServeOptions) -> Result<()> {
                 online_transitions = online.len(),
                 new_transitions = received_transitions,
                 actor_version = version,
-                temperature = agent.temperature().unwrap_or(f32::NAN),
+                temperature = agent.temperature(),
                 refused = refusals.count(),
                 "training"
             );
@@ -470,6 +473,7 @@ mod tests {
             signing_key: Some(PathBuf::from("actor.key")),
             updates_per_step: Some(0.5),
             replay_capacity: Some(5000),
+            threads: Some(4),
             seed: 9,
             no_pseudo_resets: true,
             state_based: true,

@@ -1,10 +1,9 @@
-//! The exported actor computes what candle computes: candle vs ONNX Runtime (ort) vs
-//! Python's onnxruntime, max abs diff 1e-5.
+//! The exported actor computes what the trainer computes: the trainer's forward pass vs
+//! ONNX Runtime (ort) vs Python's onnxruntime, max abs diff 1e-5.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use candle_core::{Device, Tensor};
 use fastrlap_core::config::Config;
 use fastrlap_core::messages::{FEATURE_DIM, PROPRIO_DIM};
 use fastrlap_inference::Runtime;
@@ -32,8 +31,7 @@ fn read_f32(path: &Path) -> Vec<f32> {
 }
 
 #[test]
-fn candle_ort_and_python_agree_on_the_exported_actor() {
-    let dev = Device::Cpu;
+fn the_trainer_ort_and_python_agree_on_the_exported_actor() {
     let mut agent = Agent::new(
         AgentConfig {
             batch_size: 64,
@@ -41,9 +39,7 @@ fn candle_ort_and_python_agree_on_the_exported_actor() {
             ..AgentConfig::default()
         },
         5,
-        &dev,
-    )
-    .unwrap();
+    );
     // Train a little so that no layer is at its initial value.
     let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(1);
     let mut v = |n: usize| {
@@ -65,11 +61,7 @@ fn candle_ort_and_python_agree_on_the_exported_actor() {
     }
     let dir = tempfile::tempdir().unwrap();
     let model = dir.path().join("actor.onnx");
-    std::fs::write(
-        &model,
-        fastrlap_trainer::export_actor(&agent, 3, "test").unwrap(),
-    )
-    .unwrap();
+    std::fs::write(&model, fastrlap_trainer::export_actor(&agent, 3, "test")).unwrap();
 
     let mut config = Config::default();
     config.onnxruntime.library = Some(root().join(".ort/libonnxruntime.so.1.31.1"));
@@ -81,15 +73,7 @@ fn candle_ort_and_python_agree_on_the_exported_actor() {
 
     let features = &b.features[..FEATURE_DIM];
     let proprio = &b.proprio[..PROPRIO_DIM];
-    let (mean, log_std) = agent
-        .actor
-        .forward(
-            &Tensor::from_slice(features, (1, FEATURE_DIM), &dev).unwrap(),
-            &Tensor::from_slice(proprio, (1, PROPRIO_DIM), &dev).unwrap(),
-        )
-        .unwrap();
-    let mean: Vec<f32> = mean.flatten_all().unwrap().to_vec1().unwrap();
-    let log_std: Vec<f32> = log_std.flatten_all().unwrap().to_vec1().unwrap();
+    let (mean, log_std) = agent.policy(features, proprio).unwrap();
     let ort = actor.run(features, proprio).unwrap();
 
     f32_file(&dir.path().join("f.in"), features);
@@ -117,8 +101,8 @@ fn candle_ort_and_python_agree_on_the_exported_actor() {
     let py_log_std = read_f32(&dir.path().join("log_std.f32"));
     for k in 0..2 {
         for (name, a, b) in [
-            ("candle/ort mean", mean[k], ort.mean[k]),
-            ("candle/ort log_std", log_std[k], ort.log_std[k]),
+            ("trainer/ort mean", mean[k], ort.mean[k]),
+            ("trainer/ort log_std", log_std[k], ort.log_std[k]),
             ("ort/python mean", ort.mean[k], py_mean[k]),
             ("ort/python log_std", ort.log_std[k], py_log_std[k]),
         ] {

@@ -265,11 +265,11 @@ pub fn run(args: PracticeArgs) -> Result<()> {
         action_range: config.controller.action_range,
         ..AgentConfig::default()
     };
-    let agent = Agent::new(agent_config, args.seed, &candle_core::Device::Cpu)?;
+    let agent = Agent::new(agent_config, args.seed);
     let actor = out.join("actor-initial.onnx");
     std::fs::write(
         &actor,
-        fastrlap_trainer::export_actor(&agent, 0, "untrained actor")?,
+        fastrlap_trainer::export_actor(&agent, 0, "untrained actor"),
     )?;
     drop(agent);
 

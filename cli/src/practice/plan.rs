@@ -90,6 +90,7 @@ impl Plan {
                     updates_per_step: lockstep
                         .then(|| f64::from(self.args.utd) / AgentConfig::default().utd as f64),
                     replay_capacity: None,
+                    threads: None,
                     seed,
                     no_pseudo_resets: ablations.no_pseudo_resets,
                     state_based: ablations.state_based,

@@ -1,0 +1,1173 @@
+//! RLPD (Ball et al. 2023) as FastRLAP uses it: SAC with a 10-critic ensemble whose target
+//! is the minimum of two random heads, LayerNorm in the critics, a high update-to-data ratio,
+//! and the shifted-tanh policy around the previous action.
+//!
+//! The update is written out as explicit forward and backward passes over buffers made
+//! once: an update allocates nothing and builds no graph. Each critic head's forward pass,
+//! backward pass, Adam step and Polyak blend run as one task, the heads on all cores.
+
+pub(crate) mod kernels;
+#[cfg(test)]
+mod oracle;
+pub mod params;
+pub mod policy;
+
+use anyhow::{Result, bail};
+use fastrlap_onnx::nets::{
+    ACTIONS, ActorWeights, Dense, FEATURES, HIDDEN, LayerNorm, PROJECTION, PROPRIO,
+};
+use rand::{RngExt, SeedableRng};
+use rand_distr::{Distribution, StandardNormal};
+use rand_xoshiro::Xoshiro256PlusPlus;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use crate::adam::{AdamConfig, Rates};
+pub use kernels::gemm_rate;
+use kernels::{Activation, Mat, NormCache};
+use params::{ACTOR_OUT, CRITIC_IN, ENSEMBLE, Named, actor, critic, head, projection};
+
+/// Index of the previous action inside the proprioception (the squash centre).
+pub const PREV_ACTION: usize = 12;
+
+/// The update rule's settings; defaults are the authors' release.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct AgentConfig {
+    pub gamma: f64,
+    /// Polyak rate of the target critics.
+    pub tau: f64,
+    pub lr: f64,
+    pub initial_temperature: f64,
+    /// Target entropy at the start...
+    pub target_entropy: f64,
+    /// ...lowered by this much per update after `entropy_decay_after` updates.
+    pub target_entropy_decay: f64,
+    pub entropy_decay_after: u64,
+    /// Samples per update: `utd` critic minibatches of batch/utd, then one actor and one
+    /// temperature step on the last minibatch.
+    pub batch_size: usize,
+    pub utd: usize,
+    /// Half-width of the shifted tanh.
+    pub action_range: f32,
+}
+
+impl Default for AgentConfig {
+    fn default() -> Self {
+        AgentConfig {
+            gamma: 0.99,
+            tau: 0.005,
+            lr: 3e-4,
+            initial_temperature: 0.1,
+            target_entropy: -3.0,
+            target_entropy_decay: 1e-5,
+            entropy_decay_after: 1024,
+            batch_size: 512,
+            utd: 8,
+            action_range: 0.2,
+        }
+    }
+}
+
+/// A batch of transitions, row-major.
+#[derive(Debug, Clone, Default)]
+pub struct Batch {
+    pub features: Vec<f32>,
+    pub proprio: Vec<f32>,
+    pub actions: Vec<f32>,
+    pub rewards: Vec<f32>,
+    pub next_features: Vec<f32>,
+    pub next_proprio: Vec<f32>,
+    /// 0 where the transition ends in a terminal state, else 1.
+    pub masks: Vec<f32>,
+}
+
+impl Batch {
+    pub fn len(&self) -> usize {
+        self.rewards.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.rewards.is_empty()
+    }
+
+    /// Refuses a batch whose columns do not hold `len()` rows of the networks' widths.
+    fn check(&self) -> Result<()> {
+        let n = self.len();
+        for (what, values, width) in [
+            ("features", &self.features, FEATURES),
+            ("proprio", &self.proprio, PROPRIO),
+            ("actions", &self.actions, ACTIONS),
+            ("next_features", &self.next_features, FEATURES),
+            ("next_proprio", &self.next_proprio, PROPRIO),
+            ("masks", &self.masks, 1),
+        ] {
+            if values.len() != n * width {
+                bail!(
+                    "batch: {what} has {} values, expected {n} rows of {width}",
+                    values.len()
+                );
+            }
+        }
+        Ok(())
+    }
+
+    /// Rows `from..to`, borrowed.
+    fn rows(&self, from: usize, to: usize) -> Rows<'_> {
+        fn take(v: &[f32], w: usize, from: usize, to: usize) -> &[f32] {
+            &v[from * w..to * w]
+        }
+        let take = |v, w| take(v, w, from, to);
+        Rows {
+            n: to - from,
+            features: take(&self.features, FEATURES),
+            proprio: take(&self.proprio, PROPRIO),
+            actions: take(&self.actions, ACTIONS),
+            rewards: take(&self.rewards, 1),
+            next_features: take(&self.next_features, FEATURES),
+            next_proprio: take(&self.next_proprio, PROPRIO),
+            masks: take(&self.masks, 1),
+        }
+    }
+}
+
+/// A minibatch: rows of a [`Batch`].
+#[derive(Clone, Copy)]
+struct Rows<'a> {
+    n: usize,
+    features: &'a [f32],
+    proprio: &'a [f32],
+    actions: &'a [f32],
+    rewards: &'a [f32],
+    next_features: &'a [f32],
+    next_proprio: &'a [f32],
+    masks: &'a [f32],
+}
+
+/// What one update did.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct UpdateInfo {
+    pub critic_loss: f32,
+    pub actor_loss: f32,
+    pub temperature: f32,
+    pub entropy: f32,
+    pub q: f32,
+}
+
+/// Adam's moments for one flat buffer, and the steps taken.
+#[derive(Debug, Clone)]
+struct Moments {
+    m: Vec<f32>,
+    v: Vec<f32>,
+    t: u64,
+}
+
+impl Moments {
+    fn new(len: usize) -> Moments {
+        Moments {
+            m: vec![0.0; len],
+            v: vec![0.0; len],
+            t: 0,
+        }
+    }
+
+    /// The constants of the next step (and counts it).
+    fn next(&mut self, config: &AdamConfig) -> Rates {
+        self.t += 1;
+        Rates::new(config, self.t)
+    }
+}
+
+/// `N` disjoint, increasing ranges of `buf`, mutably.
+fn split_mut<const N: usize>(
+    mut buf: &mut [f32],
+    ranges: [std::ops::Range<usize>; N],
+) -> [&mut [f32]; N] {
+    let mut consumed = 0;
+    ranges.map(|r| {
+        assert!(r.start >= consumed, "split_mut: ranges overlap");
+        let (_, rest) = std::mem::take(&mut buf).split_at_mut(r.start - consumed);
+        let (part, rest) = rest.split_at_mut(r.len());
+        buf = rest;
+        consumed = r.end;
+        part
+    })
+}
+
+/// Buffers of one projection (features and proprioception, each Dense -> LayerNorm ->
+/// tanh) over `rows` rows, and its output: a [rows, width] block whose first 100 columns
+/// the projection writes (a critic's pass puts the action after them).
+struct ProjectionPass {
+    z_f: Vec<f32>,
+    xhat_f: Vec<f32>,
+    inv_f: Vec<f32>,
+    z_p: Vec<f32>,
+    xhat_p: Vec<f32>,
+    inv_p: Vec<f32>,
+    out: Vec<f32>,
+    width: usize,
+    dz_f: Vec<f32>,
+    dz_p: Vec<f32>,
+}
+
+impl ProjectionPass {
+    fn new(rows: usize, width: usize) -> ProjectionPass {
+        let h = rows * PROJECTION;
+        ProjectionPass {
+            z_f: vec![0.0; h],
+            xhat_f: vec![0.0; h],
+            inv_f: vec![0.0; rows],
+            z_p: vec![0.0; h],
+            xhat_p: vec![0.0; h],
+            inv_p: vec![0.0; rows],
+            out: vec![0.0; rows * width],
+            width,
+            dz_f: vec![0.0; h],
+            dz_p: vec![0.0; h],
+        }
+    }
+
+    /// `net` is the actor's or the critic's buffer (both start with their projection).
+    fn forward(&mut self, net: &[f32], features: &[f32], proprio: &[f32]) {
+        use projection::*;
+        let rows = self.inv_f.len();
+        kernels::dense_norm(
+            Mat::new(features, rows, FEATURES),
+            &net[FEATURES_W.at(0)],
+            &net[FEATURES_B.at(0)],
+            &net[FEATURES_GAIN.at(0)],
+            &net[FEATURES_BIAS.at(0)],
+            Activation::Tanh,
+            &mut self.z_f,
+            NormCache {
+                xhat: &mut self.xhat_f,
+                inv: &mut self.inv_f,
+            },
+            &mut self.out,
+            self.width,
+        );
+        kernels::dense_norm(
+            Mat::new(proprio, rows, PROPRIO),
+            &net[PROPRIO_W.at(0)],
+            &net[PROPRIO_B.at(0)],
+            &net[PROPRIO_GAIN.at(0)],
+            &net[PROPRIO_BIAS.at(0)],
+            Activation::Tanh,
+            &mut self.z_p,
+            NormCache {
+                xhat: &mut self.xhat_p,
+                inv: &mut self.inv_p,
+            },
+            &mut self.out[PROJECTION..],
+            self.width,
+        );
+    }
+
+    /// Sets the columns after the projection (the action of a critic's input).
+    fn set_action(&mut self, action: &[f32]) {
+        for (row, a) in self
+            .out
+            .chunks_exact_mut(self.width)
+            .zip(action.chunks_exact(ACTIONS))
+        {
+            row[2 * PROJECTION..].copy_from_slice(a);
+        }
+    }
+
+    /// Gradients of the projection's parameters into `grad` (the network's gradient
+    /// buffer) from `dy` [rows, 100] at its output.
+    fn backward(
+        &mut self,
+        net: &[f32],
+        features: &[f32],
+        proprio: &[f32],
+        dy: &[f32],
+        grad: &mut [f32],
+    ) {
+        use projection::*;
+        let rows = self.inv_f.len();
+        let [dw_f, db_f, dg_f, dbias_f, dw_p, db_p, dg_p, dbias_p] = split_mut(
+            grad,
+            [
+                FEATURES_W.at(0),
+                FEATURES_B.at(0),
+                FEATURES_GAIN.at(0),
+                FEATURES_BIAS.at(0),
+                PROPRIO_W.at(0),
+                PROPRIO_B.at(0),
+                PROPRIO_GAIN.at(0),
+                PROPRIO_BIAS.at(0),
+            ],
+        );
+        let stride = 2 * PROJECTION;
+        kernels::norm_backward(
+            dy,
+            stride,
+            &self.out,
+            self.width,
+            &self.xhat_f,
+            &self.inv_f,
+            &net[FEATURES_GAIN.at(0)],
+            Activation::Tanh,
+            &mut self.dz_f,
+            dg_f,
+            dbias_f,
+        );
+        kernels::dense_weight_grad(Mat::new(features, rows, FEATURES), &self.dz_f, dw_f, db_f);
+        kernels::norm_backward(
+            &dy[PROJECTION..],
+            stride,
+            &self.out[PROJECTION..],
+            self.width,
+            &self.xhat_p,
+            &self.inv_p,
+            &net[PROPRIO_GAIN.at(0)],
+            Activation::Tanh,
+            &mut self.dz_p,
+            dg_p,
+            dbias_p,
+        );
+        kernels::dense_weight_grad(Mat::new(proprio, rows, PROPRIO), &self.dz_p, dw_p, db_p);
+    }
+}
+
+/// The actor's buffers over `rows` rows.
+struct ActorPass {
+    projection: ProjectionPass,
+    h1: Vec<f32>,
+    h2: Vec<f32>,
+    /// [rows, 4]: mean, then the raw (unclamped) log-std.
+    out: Vec<f32>,
+    d_out: Vec<f32>,
+    dh2: Vec<f32>,
+    dh1: Vec<f32>,
+    dx: Vec<f32>,
+}
+
+impl ActorPass {
+    fn new(rows: usize) -> ActorPass {
+        let h = rows * HIDDEN;
+        ActorPass {
+            projection: ProjectionPass::new(rows, 2 * PROJECTION),
+            h1: vec![0.0; h],
+            h2: vec![0.0; h],
+            out: vec![0.0; rows * ACTOR_OUT],
+            d_out: vec![0.0; rows * ACTOR_OUT],
+            dh2: vec![0.0; h],
+            dh1: vec![0.0; h],
+            dx: vec![0.0; rows * 2 * PROJECTION],
+        }
+    }
+
+    fn rows(&self) -> usize {
+        self.out.len() / ACTOR_OUT
+    }
+
+    fn forward(&mut self, net: &[f32], features: &[f32], proprio: &[f32]) {
+        let rows = self.rows();
+        self.projection.forward(net, features, proprio);
+        let x = Mat::new(&self.projection.out, rows, 2 * PROJECTION);
+        kernels::dense(
+            x,
+            &net[actor::W1.at(0)],
+            &net[actor::B1.at(0)],
+            &mut self.h1,
+            HIDDEN,
+        );
+        kernels::relu(&mut self.h1);
+        let h1 = Mat::new(&self.h1, rows, HIDDEN);
+        kernels::dense(
+            h1,
+            &net[actor::W2.at(0)],
+            &net[actor::B2.at(0)],
+            &mut self.h2,
+            HIDDEN,
+        );
+        kernels::relu(&mut self.h2);
+        let h2 = Mat::new(&self.h2, rows, HIDDEN);
+        kernels::dense(
+            h2,
+            &net[actor::W3.at(0)],
+            &net[actor::B3.at(0)],
+            &mut self.out,
+            ACTOR_OUT,
+        );
+    }
+
+    /// Row `r`'s mean and clamped log-std of action coordinate `c`.
+    fn gaussian(&self, r: usize, c: usize) -> (f32, f32) {
+        let o = &self.out[r * ACTOR_OUT..(r + 1) * ACTOR_OUT];
+        (o[c], policy::clamp_log_std(o[ACTIONS + c]))
+    }
+
+    /// Gradients of every actor parameter into `grad` from `self.d_out`.
+    fn backward(&mut self, net: &[f32], features: &[f32], proprio: &[f32], grad: &mut [f32]) {
+        let rows = self.rows();
+        {
+            let [proj, dw1, db1, dw2, db2, dw3, db3] = split_mut(
+                grad,
+                [
+                    0..projection::LEN,
+                    actor::W1.at(0),
+                    actor::B1.at(0),
+                    actor::W2.at(0),
+                    actor::B2.at(0),
+                    actor::W3.at(0),
+                    actor::B3.at(0),
+                ],
+            );
+            let h2 = Mat::new(&self.h2, rows, HIDDEN);
+            kernels::dense_weight_grad(h2, &self.d_out, dw3, db3);
+            let w3 = Mat::new(&net[actor::W3.at(0)], HIDDEN, ACTOR_OUT);
+            let d_out = Mat::new(&self.d_out, rows, ACTOR_OUT);
+            kernels::gemm(&mut self.dh2, HIDDEN, false, d_out, w3.t());
+            kernels::relu_backward(&mut self.dh2, &self.h2);
+            let h1 = Mat::new(&self.h1, rows, HIDDEN);
+            kernels::dense_weight_grad(h1, &self.dh2, dw2, db2);
+            let w2 = Mat::new(&net[actor::W2.at(0)], HIDDEN, HIDDEN);
+            let dh2 = Mat::new(&self.dh2, rows, HIDDEN);
+            kernels::gemm(&mut self.dh1, HIDDEN, false, dh2, w2.t());
+            kernels::relu_backward(&mut self.dh1, &self.h1);
+            let x = Mat::new(&self.projection.out, rows, 2 * PROJECTION);
+            kernels::dense_weight_grad(x, &self.dh1, dw1, db1);
+            let w1 = Mat::new(&net[actor::W1.at(0)], 2 * PROJECTION, HIDDEN);
+            let dh1 = Mat::new(&self.dh1, rows, HIDDEN);
+            kernels::gemm(&mut self.dx, 2 * PROJECTION, false, dh1, w1.t());
+            self.projection
+                .backward(net, features, proprio, &self.dx, proj);
+        }
+    }
+}
+
+/// One critic head's buffers over `rows` rows.
+struct HeadPass {
+    z1: Vec<f32>,
+    xhat1: Vec<f32>,
+    inv1: Vec<f32>,
+    a1: Vec<f32>,
+    z2: Vec<f32>,
+    xhat2: Vec<f32>,
+    inv2: Vec<f32>,
+    a2: Vec<f32>,
+    q: Vec<f32>,
+    dq: Vec<f32>,
+    da2: Vec<f32>,
+    dz2: Vec<f32>,
+    da1: Vec<f32>,
+    dz1: Vec<f32>,
+    /// The gradient at the input: [rows, 100] at the projection (critic steps) or
+    /// [rows, 2] at the action (actor steps).
+    dx: Vec<f32>,
+}
+
+impl HeadPass {
+    fn new(rows: usize) -> HeadPass {
+        let h = rows * HIDDEN;
+        HeadPass {
+            z1: vec![0.0; h],
+            xhat1: vec![0.0; h],
+            inv1: vec![0.0; rows],
+            a1: vec![0.0; h],
+            z2: vec![0.0; h],
+            xhat2: vec![0.0; h],
+            inv2: vec![0.0; rows],
+            a2: vec![0.0; h],
+            q: vec![0.0; rows],
+            dq: vec![0.0; rows],
+            da2: vec![0.0; h],
+            dz2: vec![0.0; h],
+            da1: vec![0.0; h],
+            dz1: vec![0.0; h],
+            dx: vec![0.0; rows * 2 * PROJECTION],
+        }
+    }
+
+    /// Q of this head (`h`, its block of the critic) for the [rows, 102] inputs `x`.
+    fn forward(&mut self, h: &[f32], x: &[f32]) {
+        let rows = self.q.len();
+        kernels::dense_norm(
+            Mat::new(x, rows, CRITIC_IN),
+            &h[head::W1.at(0)],
+            &h[head::B1.at(0)],
+            &h[head::GAIN1.at(0)],
+            &h[head::BIAS1.at(0)],
+            Activation::Relu,
+            &mut self.z1,
+            NormCache {
+                xhat: &mut self.xhat1,
+                inv: &mut self.inv1,
+            },
+            &mut self.a1,
+            HIDDEN,
+        );
+        kernels::dense_norm(
+            Mat::new(&self.a1, rows, HIDDEN),
+            &h[head::W2.at(0)],
+            &h[head::B2.at(0)],
+            &h[head::GAIN2.at(0)],
+            &h[head::BIAS2.at(0)],
+            Activation::Relu,
+            &mut self.z2,
+            NormCache {
+                xhat: &mut self.xhat2,
+                inv: &mut self.inv2,
+            },
+            &mut self.a2,
+            HIDDEN,
+        );
+        kernels::dense(
+            Mat::new(&self.a2, rows, HIDDEN),
+            &h[head::W3.at(0)],
+            &h[head::B3.at(0)],
+            &mut self.q,
+            1,
+        );
+    }
+
+    /// From `self.dq` back to the input columns `inputs` (into `self.dx`), and into the
+    /// head's gradient block `grad`: every parameter's gradient with `weights`, else (the
+    /// head held constant) only the layer norms' as a by-product.
+    fn backward(
+        &mut self,
+        h: &[f32],
+        x: &[f32],
+        grad: &mut [f32],
+        weights: bool,
+        inputs: std::ops::Range<usize>,
+    ) {
+        let rows = self.q.len();
+        let w3 = &h[head::W3.at(0)];
+        kernels::outer(&mut self.da2, &self.dq, w3);
+        let [dw1, db1, dg1, dbias1, dw2, db2, dg2, dbias2, dw3, db3] = split_mut(
+            grad,
+            [
+                head::W1.at(0),
+                head::B1.at(0),
+                head::GAIN1.at(0),
+                head::BIAS1.at(0),
+                head::W2.at(0),
+                head::B2.at(0),
+                head::GAIN2.at(0),
+                head::BIAS2.at(0),
+                head::W3.at(0),
+                head::B3.at(0),
+            ],
+        );
+        if weights {
+            kernels::dense_weight_grad(Mat::new(&self.a2, rows, HIDDEN), &self.dq, dw3, db3);
+        }
+        kernels::norm_backward(
+            &self.da2,
+            HIDDEN,
+            &self.a2,
+            HIDDEN,
+            &self.xhat2,
+            &self.inv2,
+            &h[head::GAIN2.at(0)],
+            Activation::Relu,
+            &mut self.dz2,
+            dg2,
+            dbias2,
+        );
+        if weights {
+            kernels::dense_weight_grad(Mat::new(&self.a1, rows, HIDDEN), &self.dz2, dw2, db2);
+        }
+        let w2 = Mat::new(&h[head::W2.at(0)], HIDDEN, HIDDEN);
+        kernels::gemm(
+            &mut self.da1,
+            HIDDEN,
+            false,
+            Mat::new(&self.dz2, rows, HIDDEN),
+            w2.t(),
+        );
+        kernels::norm_backward(
+            &self.da1,
+            HIDDEN,
+            &self.a1,
+            HIDDEN,
+            &self.xhat1,
+            &self.inv1,
+            &h[head::GAIN1.at(0)],
+            Activation::Relu,
+            &mut self.dz1,
+            dg1,
+            dbias1,
+        );
+        if weights {
+            kernels::dense_weight_grad(Mat::new(x, rows, CRITIC_IN), &self.dz1, dw1, db1);
+        }
+        // The input's gradient: dz1 times the rows `inputs` of w1, transposed.
+        let w1 = &h[head::W1.at(0)][inputs.start * HIDDEN..inputs.end * HIDDEN];
+        let width = inputs.len();
+        kernels::gemm(
+            &mut self.dx[..rows * width],
+            width,
+            false,
+            Mat::new(&self.dz1, rows, HIDDEN),
+            Mat::new(w1, width, HIDDEN).t(),
+        );
+    }
+}
+
+/// Every buffer of an update over minibatches of `rows` rows.
+struct Workspace {
+    rows: usize,
+    eps: Vec<f32>,
+    action: Vec<f32>,
+    log_prob: Vec<f32>,
+    y: Vec<f32>,
+    actor: ActorPass,
+    critic: ProjectionPass,
+    target: ProjectionPass,
+    heads: Vec<HeadPass>,
+    target_heads: Vec<HeadPass>,
+    d_input: Vec<f32>,
+    /// The heads' gradient blocks of an actor step, which changes no critic parameter.
+    frozen_grad: Vec<f32>,
+}
+
+impl Workspace {
+    fn new(rows: usize) -> Workspace {
+        Workspace {
+            rows,
+            eps: vec![0.0; rows * ACTIONS],
+            action: vec![0.0; rows * ACTIONS],
+            log_prob: vec![0.0; rows],
+            y: vec![0.0; rows],
+            actor: ActorPass::new(rows),
+            critic: ProjectionPass::new(rows, CRITIC_IN),
+            target: ProjectionPass::new(rows, CRITIC_IN),
+            heads: (0..ENSEMBLE).map(|_| HeadPass::new(rows)).collect(),
+            target_heads: (0..2).map(|_| HeadPass::new(rows)).collect(),
+            d_input: vec![0.0; rows * 2 * PROJECTION],
+            frozen_grad: vec![0.0; ENSEMBLE * head::LEN],
+        }
+    }
+}
+
+/// Samples the policy for every row of `pass` with noise `eps`, around the previous
+/// action in `proprio`: actions into `action`, log-probabilities into `log_prob`.
+fn sample(
+    pass: &ActorPass,
+    proprio: &[f32],
+    eps: &[f32],
+    d: f32,
+    action: &mut [f32],
+    log_prob: &mut [f32],
+) {
+    for (r, lp) in log_prob.iter_mut().enumerate() {
+        *lp = 0.0;
+        for c in 0..ACTIONS {
+            let (mean, log_std) = pass.gaussian(r, c);
+            let prev = proprio[r * PROPRIO + PREV_ACTION + c];
+            let s = policy::squash(mean, log_std, prev, eps[r * ACTIONS + c], d);
+            action[r * ACTIONS + c] = s.action;
+            *lp += s.log_prob;
+        }
+    }
+}
+
+/// The noise generator of update `n`.
+fn update_rng(seed: u64, n: u64) -> Xoshiro256PlusPlus {
+    Xoshiro256PlusPlus::seed_from_u64(seed ^ n.wrapping_mul(0x9E37_79B9_7F4A_7C15))
+}
+
+/// A checkpoint's tensors: the values of one by name, checked against its shape.
+pub type Lookup<'a> = dyn Fn(&str, &[usize]) -> Result<Vec<f32>> + 'a;
+
+/// Actor, critic ensemble, target critics, temperature and their optimisers, each network
+/// one flat buffer (laid out in [`params`]).
+pub struct Agent {
+    pub config: AgentConfig,
+    /// Full updates (utd critic steps + actor + temperature) done.
+    pub updates: u64,
+    pub seed: u64,
+    actor: Vec<f32>,
+    critic: Vec<f32>,
+    target: Vec<f32>,
+    log_temperature: f32,
+    actor_opt: Moments,
+    critic_opt: Moments,
+    temperature_opt: Moments,
+    actor_grad: Vec<f32>,
+    critic_grad: Vec<f32>,
+    /// Noise of the current update: reseeded from (seed, update count) at each update, so
+    /// that a run resumed from a checkpoint draws the same noise.
+    rng: Xoshiro256PlusPlus,
+    work: Option<Workspace>,
+    single: Option<ActorPass>,
+}
+
+impl Agent {
+    pub fn new(config: AgentConfig, seed: u64) -> Agent {
+        let (actor, critic) = params::initial(seed);
+        Agent {
+            log_temperature: config.initial_temperature.ln() as f32,
+            config,
+            updates: 0,
+            seed,
+            target: critic.clone(),
+            actor_opt: Moments::new(actor::LEN),
+            critic_opt: Moments::new(critic::LEN),
+            temperature_opt: Moments::new(1),
+            actor_grad: vec![0.0; actor::LEN],
+            critic_grad: vec![0.0; critic::LEN],
+            actor,
+            critic,
+            rng: update_rng(seed, u64::MAX),
+            work: None,
+            single: None,
+        }
+    }
+
+    pub fn temperature(&self) -> f32 {
+        self.log_temperature.exp()
+    }
+
+    pub fn target_entropy(&self) -> f64 {
+        let past = self.updates.saturating_sub(self.config.entropy_decay_after);
+        self.config.target_entropy - self.config.target_entropy_decay * past as f64
+    }
+
+    fn adam(&self) -> AdamConfig {
+        AdamConfig {
+            lr: self.config.lr,
+            ..AdamConfig::default()
+        }
+    }
+
+    fn draw_noise(rng: &mut Xoshiro256PlusPlus, eps: &mut [f32]) {
+        for e in eps {
+            *e = StandardNormal.sample(rng);
+        }
+    }
+
+    /// One update on `batch` (of `batch_size` transitions).
+    pub fn update(&mut self, batch: &Batch) -> Result<UpdateInfo> {
+        batch.check()?;
+        let utd = self.config.utd.max(1);
+        let mini = batch.len() / utd;
+        if mini == 0 {
+            bail!(
+                "a batch of {} transitions cannot make {utd} minibatches",
+                batch.len()
+            );
+        }
+        if self.work.as_ref().is_none_or(|w| w.rows != mini) {
+            self.work = Some(Workspace::new(mini));
+        }
+        self.rng = update_rng(self.seed, self.updates);
+        let mut info = UpdateInfo::default();
+        for k in 0..utd {
+            let (loss, q) = self.critic_step(batch.rows(k * mini, (k + 1) * mini));
+            info.critic_loss += loss / utd as f32;
+            info.q = q;
+        }
+        let last = batch.rows((utd - 1) * mini, utd * mini);
+        let (loss, entropy) = self.actor_step(last);
+        self.temperature_step(entropy);
+        self.updates += 1;
+        info.actor_loss = loss;
+        info.entropy = entropy;
+        info.temperature = self.temperature();
+        Ok(info)
+    }
+
+    /// One critic step: the target from two random target heads at (s', a' ~ pi(s')),
+    /// then the mean squared error of every head, Adam, and the Polyak blend. Returns the
+    /// loss and the mean Q.
+    fn critic_step(&mut self, b: Rows) -> (f32, f32) {
+        let adam = self.adam();
+        let (gamma, tau, d) = (
+            self.config.gamma as f32,
+            self.config.tau as f32,
+            self.config.action_range,
+        );
+        let Agent {
+            actor,
+            critic,
+            target,
+            critic_opt,
+            critic_grad,
+            rng,
+            work,
+            ..
+        } = self;
+        let w = work.as_mut().expect("made by update");
+        Self::draw_noise(rng, &mut w.eps);
+        let i = rng.random_range(0..ENSEMBLE);
+        let mut j = rng.random_range(0..ENSEMBLE - 1);
+        if j >= i {
+            j += 1;
+        }
+        let Workspace {
+            eps,
+            action,
+            log_prob,
+            y,
+            actor: actor_pass,
+            critic: critic_in,
+            target: target_in,
+            heads,
+            target_heads,
+            d_input,
+            ..
+        } = w;
+        rayon::join(
+            || {
+                actor_pass.forward(actor, b.next_features, b.next_proprio);
+                sample(actor_pass, b.next_proprio, eps, d, action, log_prob);
+            },
+            || {
+                rayon::join(
+                    || target_in.forward(target, b.next_features, b.next_proprio),
+                    || critic_in.forward(critic, b.features, b.proprio),
+                )
+            },
+        );
+        target_in.set_action(action);
+        critic_in.set_action(b.actions);
+        let block = |e: usize| critic::HEADS + e * head::LEN..critic::HEADS + (e + 1) * head::LEN;
+        {
+            let (ti, tj) = target_heads.split_at_mut(1);
+            let x = &target_in.out;
+            rayon::join(
+                || ti[0].forward(&target[block(i)], x),
+                || tj[0].forward(&target[block(j)], x),
+            );
+        }
+        for (r, y) in y.iter_mut().enumerate() {
+            let (qi, qj) = (target_heads[0].q[r], target_heads[1].q[r]);
+            *y = policy::bootstrap(b.rewards[r], b.masks[r], qi, qj, gamma);
+        }
+
+        let rates = critic_opt.next(&adam);
+        let scale = 2.0 / (ENSEMBLE * b.n) as f32;
+        let (proj_p, heads_p) = critic.split_at_mut(critic::HEADS);
+        let (proj_g, heads_g) = critic_grad.split_at_mut(critic::HEADS);
+        let (proj_m, heads_m) = critic_opt.m.split_at_mut(critic::HEADS);
+        let (proj_v, heads_v) = critic_opt.v.split_at_mut(critic::HEADS);
+        let (proj_t, heads_t) = target.split_at_mut(critic::HEADS);
+        let x = &critic_in.out;
+        let y = &*y;
+        let (squares, q_sum) = heads
+            .par_iter_mut()
+            .zip(heads_p.par_chunks_mut(head::LEN))
+            .zip(heads_g.par_chunks_mut(head::LEN))
+            .zip(heads_m.par_chunks_mut(head::LEN))
+            .zip(heads_v.par_chunks_mut(head::LEN))
+            .zip(heads_t.par_chunks_mut(head::LEN))
+            .map(|(((((pass, p), g), m), v), t)| {
+                pass.forward(p, x);
+                let (mut squares, mut q_sum) = (0.0f32, 0.0f32);
+                for ((dq, q), y) in pass.dq.iter_mut().zip(&pass.q).zip(y) {
+                    let diff = q - y;
+                    squares += diff * diff;
+                    q_sum += q;
+                    *dq = diff * scale;
+                }
+                pass.backward(p, x, g, true, 0..2 * PROJECTION);
+                rates.step_and_blend(p, m, v, g, t, tau);
+                (squares, q_sum)
+            })
+            .reduce(|| (0.0, 0.0), |a, b| (a.0 + b.0, a.1 + b.1));
+
+        d_input.fill(0.0);
+        for pass in heads.iter() {
+            kernels::add(d_input, &pass.dx);
+        }
+        critic_in.backward(proj_p, b.features, b.proprio, d_input, proj_g);
+        rates.step_and_blend(proj_p, proj_m, proj_v, proj_g, proj_t, tau);
+        let n = (ENSEMBLE * b.n) as f32;
+        (squares / n, q_sum / n)
+    }
+
+    /// The actor's step on a minibatch: temperature x log pi - mean Q over the heads (held
+    /// constant), and Adam. Returns the loss and the entropy estimate.
+    fn actor_step(&mut self, b: Rows) -> (f32, f32) {
+        let adam = self.adam();
+        let d = self.config.action_range;
+        let temperature = self.temperature();
+        let Agent {
+            actor,
+            critic,
+            actor_opt,
+            actor_grad,
+            rng,
+            work,
+            ..
+        } = self;
+        let w = work.as_mut().expect("made by update");
+        Self::draw_noise(rng, &mut w.eps);
+        let Workspace {
+            eps,
+            action,
+            log_prob,
+            actor: actor_pass,
+            critic: critic_in,
+            heads,
+            frozen_grad,
+            ..
+        } = w;
+        rayon::join(
+            || {
+                actor_pass.forward(actor, b.features, b.proprio);
+                sample(actor_pass, b.proprio, eps, d, action, log_prob);
+            },
+            || critic_in.forward(critic, b.features, b.proprio),
+        );
+        critic_in.set_action(action);
+        let x = &critic_in.out;
+        let dq = -1.0 / (ENSEMBLE * b.n) as f32;
+        let q_sum: f32 = heads
+            .par_iter_mut()
+            .zip(critic[critic::HEADS..].par_chunks(head::LEN))
+            .zip(frozen_grad.par_chunks_mut(head::LEN))
+            .map(|((pass, p), g)| {
+                pass.forward(p, x);
+                pass.dq.fill(dq);
+                pass.backward(p, x, g, false, 2 * PROJECTION..CRITIC_IN);
+                pass.q.iter().sum::<f32>()
+            })
+            .sum();
+
+        let n = b.n as f32;
+        let d_log_prob = temperature / n;
+        for r in 0..b.n {
+            for c in 0..ACTIONS {
+                let d_action: f32 = heads.iter().map(|h| h.dx[r * ACTIONS + c]).sum();
+                let (mean, _) = actor_pass.gaussian(r, c);
+                let raw = actor_pass.out[r * ACTOR_OUT + ACTIONS + c];
+                let prev = b.proprio[r * PROPRIO + PREV_ACTION + c];
+                let (dm, dl) = policy::squash_backward(
+                    mean,
+                    raw,
+                    prev,
+                    eps[r * ACTIONS + c],
+                    d,
+                    d_action,
+                    d_log_prob,
+                );
+                actor_pass.d_out[r * ACTOR_OUT + c] = dm;
+                actor_pass.d_out[r * ACTOR_OUT + ACTIONS + c] = dl;
+            }
+        }
+        actor_pass.backward(actor, b.features, b.proprio, actor_grad);
+        let rates = actor_opt.next(&adam);
+        rates.step(actor, &mut actor_opt.m, &mut actor_opt.v, actor_grad);
+
+        let log_prob_sum: f32 = log_prob.iter().sum();
+        let loss = (temperature * log_prob_sum - q_sum / ENSEMBLE as f32) / n;
+        (loss, -log_prob_sum / n)
+    }
+
+    /// temperature * (entropy - target): lowers the temperature when entropy is above
+    /// target.
+    fn temperature_step(&mut self, entropy: f32) {
+        let gap = (f64::from(entropy) - self.target_entropy()) as f32;
+        let grad = [gap * self.log_temperature.exp()];
+        let rates = self.temperature_opt.next(&self.adam());
+        let mut p = [self.log_temperature];
+        rates.step(
+            &mut p,
+            &mut self.temperature_opt.m,
+            &mut self.temperature_opt.v,
+            &grad,
+        );
+        self.log_temperature = p[0];
+    }
+
+    /// The policy's mean and clamped log-std for one observation.
+    pub fn policy(&mut self, features: &[f32], proprio: &[f32]) -> Result<([f32; 2], [f32; 2])> {
+        if features.len() != FEATURES || proprio.len() != PROPRIO {
+            bail!(
+                "an observation is {FEATURES} features and {PROPRIO} proprioception values, \
+                 not {} and {}",
+                features.len(),
+                proprio.len()
+            );
+        }
+        let pass = self.single.get_or_insert_with(|| ActorPass::new(1));
+        pass.forward(&self.actor, features, proprio);
+        let (m0, l0) = pass.gaussian(0, 0);
+        let (m1, l1) = pass.gaussian(0, 1);
+        Ok(([m0, m1], [l0, l1]))
+    }
+
+    /// The policy's action for one observation: its mean (`explore = false`) or a sample,
+    /// squashed around the previous action in `proprio`.
+    pub fn act(
+        &mut self,
+        features: &[f32],
+        proprio: &[f32],
+        explore: bool,
+    ) -> Result<[f32; ACTIONS]> {
+        let (mean, log_std) = self.policy(features, proprio)?;
+        let mut eps = [0.0f32; ACTIONS];
+        if explore {
+            Self::draw_noise(&mut self.rng, &mut eps);
+        }
+        Ok(std::array::from_fn(|c| {
+            policy::squash(
+                mean[c],
+                log_std[c],
+                proprio[PREV_ACTION + c],
+                eps[c],
+                self.config.action_range,
+            )
+            .action
+        }))
+    }
+
+    /// The actor as plain weights, for the ONNX writer.
+    pub fn actor_weights(&self) -> ActorWeights {
+        use projection::*;
+        let p = &self.actor;
+        let dense = |w: params::Seg, b: params::Seg, inputs: usize, outputs: usize| Dense {
+            inputs,
+            outputs,
+            w: p[w.at(0)].to_vec(),
+            b: p[b.at(0)].to_vec(),
+        };
+        let norm = |g: params::Seg, b: params::Seg| LayerNorm {
+            gain: p[g.at(0)].to_vec(),
+            bias: p[b.at(0)].to_vec(),
+        };
+        ActorWeights {
+            feature_proj: dense(FEATURES_W, FEATURES_B, FEATURES, PROJECTION),
+            feature_norm: norm(FEATURES_GAIN, FEATURES_BIAS),
+            proprio_proj: dense(PROPRIO_W, PROPRIO_B, PROPRIO, PROJECTION),
+            proprio_norm: norm(PROPRIO_GAIN, PROPRIO_BIAS),
+            hidden1: dense(actor::W1, actor::B1, 2 * PROJECTION, HIDDEN),
+            hidden2: dense(actor::W2, actor::B2, HIDDEN, HIDDEN),
+            head: dense(actor::W3, actor::B3, HIDDEN, ACTOR_OUT),
+        }
+    }
+
+    /// Every tensor a checkpoint holds, by name: the networks, the targets
+    /// (`target.`), the log-temperature and each optimiser's moments (`<opt>.adam.<name>`,
+    /// [m; v]), with their shapes.
+    pub fn tensors(&self) -> Vec<(String, Vec<usize>, Vec<f32>)> {
+        let mut out = Vec::new();
+        let nets = [
+            (
+                "actor_opt",
+                params::actor_tensors(),
+                &self.actor,
+                &self.actor_opt,
+            ),
+            (
+                "critic_opt",
+                params::critic_tensors(),
+                &self.critic,
+                &self.critic_opt,
+            ),
+        ];
+        for (opt, tensors, values, moments) in &nets {
+            for t in tensors {
+                out.push((t.name.clone(), t.shape.clone(), t.gather(values)));
+                let mut mv = t.gather(&moments.m);
+                mv.extend(t.gather(&moments.v));
+                out.push((format!("{opt}.adam.{}", t.name), vec![mv.len()], mv));
+            }
+        }
+        for t in params::critic_tensors() {
+            out.push((
+                format!("target.{}", t.name),
+                t.shape.clone(),
+                t.gather(&self.target),
+            ));
+        }
+        out.push(("temperature".into(), vec![1], vec![self.log_temperature]));
+        let o = &self.temperature_opt;
+        out.push((
+            "temperature_opt.adam.temperature".into(),
+            vec![2],
+            vec![o.m[0], o.v[0]],
+        ));
+        out
+    }
+
+    /// Steps each optimiser has taken: (actor, critic, temperature).
+    pub fn optimizer_steps(&self) -> (u64, u64, u64) {
+        (self.actor_opt.t, self.critic_opt.t, self.temperature_opt.t)
+    }
+
+    /// Restores what [`Agent::tensors`] wrote: `get(name, shape)` gives the values of a
+    /// tensor, checked against its shape.
+    pub fn restore(&mut self, get: &Lookup, steps: (u64, u64, u64)) -> Result<()> {
+        let restore_net = |tensors: &[Named],
+                           values: &mut Vec<f32>,
+                           moments: &mut Moments,
+                           opt: &str|
+         -> Result<()> {
+            for t in tensors {
+                t.scatter(values, &get(&t.name, &t.shape)?);
+                let mv = get(&format!("{opt}.adam.{}", t.name), &[2 * t.count()])?;
+                let (m, v) = mv.split_at(t.count());
+                t.scatter(&mut moments.m, m);
+                t.scatter(&mut moments.v, v);
+            }
+            Ok(())
+        };
+        restore_net(
+            &params::actor_tensors(),
+            &mut self.actor,
+            &mut self.actor_opt,
+            "actor_opt",
+        )?;
+        restore_net(
+            &params::critic_tensors(),
+            &mut self.critic,
+            &mut self.critic_opt,
+            "critic_opt",
+        )?;
+        for t in params::critic_tensors() {
+            t.scatter(
+                &mut self.target,
+                &get(&format!("target.{}", t.name), &t.shape)?,
+            );
+        }
+        self.log_temperature = get("temperature", &[1])?[0];
+        let mv = get("temperature_opt.adam.temperature", &[2])?;
+        (self.temperature_opt.m[0], self.temperature_opt.v[0]) = (mv[0], mv[1]);
+        (self.actor_opt.t, self.critic_opt.t, self.temperature_opt.t) = steps;
+        Ok(())
+    }
+
+    /// Parameters of the actor and of the critic.
+    pub fn parameter_counts() -> (usize, usize) {
+        (actor::LEN, critic::LEN)
+    }
+}
+
+/// Matrix multiply-adds (as FLOPs, 2 per multiply-add) of one full update: `utd` critic
+/// steps of `rows` rows (the actor at s', the target's projection and the two drawn target
+/// heads, every head forward and backward with the projection's weight gradients), then
+/// the actor step (actor forward and backward, every head forward and backward to the
+/// action).
+pub fn update_flops(config: &AgentConfig) -> f64 {
+    let rows = (config.batch_size / config.utd.max(1)) as f64;
+    let mm = |k: usize, n: usize| 2.0 * rows * k as f64 * n as f64;
+    let projection = mm(FEATURES, PROJECTION) + mm(PROPRIO, PROJECTION);
+    let actor_mlp = mm(2 * PROJECTION, HIDDEN) + mm(HIDDEN, HIDDEN) + mm(HIDDEN, ACTOR_OUT);
+    let head = mm(CRITIC_IN, HIDDEN) + mm(HIDDEN, HIDDEN) + mm(HIDDEN, 1);
+    // Backward: the weight gradient of each layer, and the input gradient where needed.
+    let head_backward = head + mm(HIDDEN, HIDDEN) + mm(HIDDEN, 2 * PROJECTION) + mm(HIDDEN, 1);
+    let head_to_action = mm(HIDDEN, 1) + mm(HIDDEN, HIDDEN) + mm(HIDDEN, ACTIONS);
+    let actor_backward = actor_mlp
+        + mm(HIDDEN, ACTOR_OUT)
+        + mm(HIDDEN, HIDDEN)
+        + mm(HIDDEN, 2 * PROJECTION)
+        + projection;
+    let e = ENSEMBLE as f64;
+    let critic_step = (projection + actor_mlp)
+        + projection
+        + 2.0 * head
+        + projection
+        + e * (head + head_backward)
+        + projection;
+    let actor_step =
+        projection + actor_mlp + projection + e * (head + head_to_action) + actor_backward;
+    config.utd.max(1) as f64 * critic_step + actor_step
+}

@@ -1,0 +1,133 @@
+//! `fastrlap-trainer bench`: updates per second at the release's configuration on random
+//! data, beside the matrix arithmetic an update needs and the rate this machine multiplies
+//! matrices at, so that the distance to the hardware's limit is in plain sight.
+
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use rand::{Rng, RngExt, SeedableRng};
+use serde::Serialize;
+
+use crate::agent::{self, Agent, AgentConfig, Batch};
+use crate::nets::ENSEMBLE;
+use fastrlap_onnx::nets::{ACTIONS, FEATURES, HIDDEN, PROPRIO};
+
+/// Training threads unless told otherwise: one per core, at most one per critic head (the
+/// unit of parallel work).
+pub fn default_threads() -> usize {
+    std::thread::available_parallelism()
+        .map_or(1, |p| p.get())
+        .min(ENSEMBLE)
+}
+
+/// What `bench` measured.
+#[derive(Debug, Clone, Serialize)]
+pub struct BenchReport {
+    pub critic_updates_per_s: f64,
+    pub actor_updates_per_s: f64,
+    pub updates: u64,
+    pub seconds: f64,
+    pub threads: usize,
+    pub parameters_actor: usize,
+    pub parameters_critic: usize,
+    /// Matrix FLOPs of one full update (utd critic steps, actor and temperature).
+    pub flops_per_update: f64,
+    /// The update's matrix FLOPs per second, as achieved.
+    pub achieved_gflops: f64,
+    /// This machine's rate on 256 x 256 x 256 products, one per thread at once.
+    pub gemm_peak_gflops: f64,
+    /// Its rate on the update's typical product (a minibatch of 64 through a 256 x 256
+    /// layer), one per thread at once.
+    pub gemm_update_shape_gflops: f64,
+    /// achieved / peak.
+    pub fraction_of_peak: f64,
+}
+
+/// A batch of uniform random transitions.
+pub fn random_batch(n: usize, rng: &mut impl Rng) -> Batch {
+    let mut v = |len: usize, scale: f32| {
+        (0..len)
+            .map(|_| rng.random::<f32>() * scale)
+            .collect::<Vec<_>>()
+    };
+    Batch {
+        features: v(n * FEATURES, 2.0),
+        proprio: v(n * PROPRIO, 1.0),
+        actions: v(n * ACTIONS, 1.0),
+        rewards: v(n, 1.0),
+        next_features: v(n * FEATURES, 2.0),
+        next_proprio: v(n * PROPRIO, 1.0),
+        masks: vec![1.0; n],
+    }
+}
+
+/// Runs the bench on `threads` threads for `seconds` (after a warm-up).
+pub fn run(seconds: f64, threads: usize) -> Result<BenchReport> {
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .context("cannot start the training threads")?;
+    pool.install(|| {
+        let config = AgentConfig::default();
+        let mut agent = Agent::new(config.clone(), 0);
+        let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(1);
+        let batches: Vec<Batch> = (0..4)
+            .map(|_| random_batch(config.batch_size, &mut rng))
+            .collect();
+        for b in &batches {
+            agent.update(b)?;
+        }
+        let start = Instant::now();
+        let mut n = 0u64;
+        while start.elapsed().as_secs_f64() < seconds {
+            agent.update(&batches[n as usize % batches.len()])?;
+            n += 1;
+        }
+        let secs = start.elapsed().as_secs_f64();
+        let flops = agent::update_flops(&config);
+        let achieved = flops * n as f64 / secs / 1e9;
+        let rate_seconds = (seconds / 10.0).clamp(0.5, 3.0);
+        let peak = agent::gemm_rate(256, 256, 256, rate_seconds);
+        let shaped = agent::gemm_rate(64, HIDDEN, HIDDEN, rate_seconds);
+        let (parameters_actor, parameters_critic) = Agent::parameter_counts();
+        Ok(BenchReport {
+            critic_updates_per_s: (n * config.utd as u64) as f64 / secs,
+            actor_updates_per_s: n as f64 / secs,
+            updates: n,
+            seconds: secs,
+            threads,
+            parameters_actor,
+            parameters_critic,
+            flops_per_update: flops,
+            achieved_gflops: achieved,
+            gemm_peak_gflops: peak,
+            gemm_update_shape_gflops: shaped,
+            fraction_of_peak: achieved / peak,
+        })
+    })
+}
+
+impl BenchReport {
+    /// The report as lines of text.
+    pub fn text(&self) -> String {
+        let c = AgentConfig::default();
+        format!(
+            "RLPD (batch {}, UTD {}, {ENSEMBLE} critics) on {} threads: {:.1} actor updates/s, \
+             {:.1} critic updates/s\n\
+             one update: {:.2} GFLOP of matrix products; achieved {:.1} GFLOP/s\n\
+             this machine on {} threads: {:.1} GFLOP/s on 256x256x256 products, {:.1} on the \
+             update's 64x256x256; the update runs at {:.0}% of the former",
+            c.batch_size,
+            c.utd,
+            self.threads,
+            self.actor_updates_per_s,
+            self.critic_updates_per_s,
+            self.flops_per_update / 1e9,
+            self.achieved_gflops,
+            self.threads,
+            self.gemm_peak_gflops,
+            self.gemm_update_shape_gflops,
+            100.0 * self.fraction_of_peak,
+        )
+    }
+}
