@@ -403,39 +403,37 @@ impl ActorPass {
     /// Gradients of every actor parameter into `grad` from `self.d_out`.
     fn backward(&mut self, net: &[f32], features: &[f32], proprio: &[f32], grad: &mut [f32]) {
         let rows = self.rows();
-        {
-            let [proj, dw1, db1, dw2, db2, dw3, db3] = split_mut(
-                grad,
-                [
-                    0..projection::LEN,
-                    actor::W1.at(0),
-                    actor::B1.at(0),
-                    actor::W2.at(0),
-                    actor::B2.at(0),
-                    actor::W3.at(0),
-                    actor::B3.at(0),
-                ],
-            );
-            let h2 = Mat::new(&self.h2, rows, HIDDEN);
-            kernels::dense_weight_grad(h2, &self.d_out, dw3, db3);
-            let w3 = Mat::new(&net[actor::W3.at(0)], HIDDEN, ACTOR_OUT);
-            let d_out = Mat::new(&self.d_out, rows, ACTOR_OUT);
-            kernels::gemm(&mut self.dh2, HIDDEN, false, d_out, w3.t());
-            kernels::relu_backward(&mut self.dh2, &self.h2);
-            let h1 = Mat::new(&self.h1, rows, HIDDEN);
-            kernels::dense_weight_grad(h1, &self.dh2, dw2, db2);
-            let w2 = Mat::new(&net[actor::W2.at(0)], HIDDEN, HIDDEN);
-            let dh2 = Mat::new(&self.dh2, rows, HIDDEN);
-            kernels::gemm(&mut self.dh1, HIDDEN, false, dh2, w2.t());
-            kernels::relu_backward(&mut self.dh1, &self.h1);
-            let x = Mat::new(&self.projection.out, rows, 2 * PROJECTION);
-            kernels::dense_weight_grad(x, &self.dh1, dw1, db1);
-            let w1 = Mat::new(&net[actor::W1.at(0)], 2 * PROJECTION, HIDDEN);
-            let dh1 = Mat::new(&self.dh1, rows, HIDDEN);
-            kernels::gemm(&mut self.dx, 2 * PROJECTION, false, dh1, w1.t());
-            self.projection
-                .backward(net, features, proprio, &self.dx, proj);
-        }
+        let [proj, dw1, db1, dw2, db2, dw3, db3] = split_mut(
+            grad,
+            [
+                0..projection::LEN,
+                actor::W1.at(0),
+                actor::B1.at(0),
+                actor::W2.at(0),
+                actor::B2.at(0),
+                actor::W3.at(0),
+                actor::B3.at(0),
+            ],
+        );
+        let h2 = Mat::new(&self.h2, rows, HIDDEN);
+        kernels::dense_weight_grad(h2, &self.d_out, dw3, db3);
+        let w3 = Mat::new(&net[actor::W3.at(0)], HIDDEN, ACTOR_OUT);
+        let d_out = Mat::new(&self.d_out, rows, ACTOR_OUT);
+        kernels::gemm(&mut self.dh2, HIDDEN, false, d_out, w3.t());
+        kernels::relu_backward(&mut self.dh2, &self.h2);
+        let h1 = Mat::new(&self.h1, rows, HIDDEN);
+        kernels::dense_weight_grad(h1, &self.dh2, dw2, db2);
+        let w2 = Mat::new(&net[actor::W2.at(0)], HIDDEN, HIDDEN);
+        let dh2 = Mat::new(&self.dh2, rows, HIDDEN);
+        kernels::gemm(&mut self.dh1, HIDDEN, false, dh2, w2.t());
+        kernels::relu_backward(&mut self.dh1, &self.h1);
+        let x = Mat::new(&self.projection.out, rows, 2 * PROJECTION);
+        kernels::dense_weight_grad(x, &self.dh1, dw1, db1);
+        let w1 = Mat::new(&net[actor::W1.at(0)], 2 * PROJECTION, HIDDEN);
+        let dh1 = Mat::new(&self.dh1, rows, HIDDEN);
+        kernels::gemm(&mut self.dx, 2 * PROJECTION, false, dh1, w1.t());
+        self.projection
+            .backward(net, features, proprio, &self.dx, proj);
     }
 }
 
