@@ -5,8 +5,7 @@ use candle_core::{D, DType, Device, Result, Tensor, Var};
 
 use crate::fused::{Activation, dense, layer_norm_act};
 use fastrlap_onnx::nets::{
-    ACTIONS, ActorWeights, Dense, FEATURES, HIDDEN, LN_EPSILON, LOG_STD_MAX, LOG_STD_MIN,
-    LayerNorm as OnnxLayerNorm, PROJECTION, PROPRIO,
+    ACTIONS, FEATURES, HIDDEN, LN_EPSILON, LOG_STD_MAX, LOG_STD_MIN, PROJECTION, PROPRIO,
 };
 use rand::SeedableRng;
 use rand_distr::{Distribution, Normal};
@@ -27,10 +26,6 @@ impl Params {
 
     pub(crate) fn push(&mut self, name: String, v: Var) {
         self.0.push((name, v));
-    }
-
-    pub fn count(&self) -> usize {
-        self.0.iter().map(|(_, v)| v.elem_count()).sum()
     }
 }
 
@@ -87,21 +82,6 @@ impl Linear {
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         dense(x, self.w.as_tensor(), self.b.as_tensor())
     }
-
-    fn to_dense(&self) -> Result<Dense> {
-        let (inputs, outputs) = self.w.dims2()?;
-        Ok(Dense {
-            inputs,
-            outputs,
-            w: self.w.flatten_all()?.to_vec1()?,
-            b: self.b.to_vec1()?,
-        })
-    }
-}
-
-/// Layer normalisation over the last axis (fused on the CPU).
-pub fn layer_norm(x: &Tensor, gain: &Tensor, bias: &Tensor) -> Result<Tensor> {
-    crate::fused::layer_norm_act(x, gain, bias, Activation::Identity)
 }
 
 /// Layer normalisation over the last axis, from differentiable ops (devices without the
@@ -132,13 +112,6 @@ impl Norm {
     /// LayerNorm then `act`, as one op.
     pub fn forward(&self, x: &Tensor, act: Activation) -> Result<Tensor> {
         layer_norm_act(x, self.gain.as_tensor(), self.bias.as_tensor(), act)
-    }
-
-    fn to_onnx(&self) -> Result<OnnxLayerNorm> {
-        Ok(OnnxLayerNorm {
-            gain: self.gain.flatten_all()?.to_vec1()?,
-            bias: self.bias.flatten_all()?.to_vec1()?,
-        })
     }
 }
 
@@ -206,20 +179,6 @@ impl Actor {
             .narrow(1, ACTIONS, ACTIONS)?
             .clamp(LOG_STD_MIN, LOG_STD_MAX)?;
         Ok((mean, log_std))
-    }
-
-    /// The same network as plain weights, for the ONNX writer.
-    pub fn to_weights(&self) -> Result<ActorWeights> {
-        let pr = &self.projection;
-        Ok(ActorWeights {
-            feature_proj: pr.features.to_dense()?,
-            feature_norm: pr.features_norm.to_onnx()?,
-            proprio_proj: pr.proprio.to_dense()?,
-            proprio_norm: pr.proprio_norm.to_onnx()?,
-            hidden1: self.hidden1.to_dense()?,
-            hidden2: self.hidden2.to_dense()?,
-            head: self.head.to_dense()?,
-        })
     }
 }
 
