@@ -85,7 +85,8 @@ impl Rates {
     }
 }
 
-// Compiled for AVX-512 and AVX2 beside the baseline; the CPU's best runs.
+// Compiled for AVX-512 and AVX2 beside the baseline; the CPU's best runs (AVX-512 from Ice
+// Lake on: see agent/kernels.rs).
 #[multiversion(targets(
     "x86_64+avx512f+avx512vl+avx512bw+avx512dq+avx+avx2+fma",
     "x86_64+avx+avx2+fma"

@@ -6,6 +6,8 @@
 use fastrlap_onnx::nets::LN_EPSILON;
 // The element-wise kernels are compiled for AVX-512 and for AVX2 beside the baseline, and
 // the CPU's best is picked at run time: the build targets any x86-64 (or aarch64).
+// multiversion counts only Ice Lake's AVX-512 and newer (it adds VBMI, VNNI and more to
+// the target), so a Skylake-SP runs the AVX2 copies: its AVX-512 lowers the clock.
 use multiversion::multiversion;
 
 /// A matrix operand: `rows x cols` values of `data`, element (i, j) at `i * rs + j * cs`.
