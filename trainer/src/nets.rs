@@ -280,6 +280,8 @@ impl Critic {
 
     /// Q of every head with the weights held constant: gradients flow to the inputs (the
     /// action, for the actor's loss) but none is computed for the critic's parameters.
+    /// Only the parity test's candle update needs it.
+    #[cfg(test)]
     pub fn forward_frozen(
         &self,
         features: &Tensor,

@@ -290,25 +290,6 @@ fn norm_forward_with(
     }
 }
 
-/// `out = act(layer_norm(x w + b))`: a dense layer and its layer norm, keeping the
-/// pre-norm values `z` and the norm's cache for the backward pass.
-#[allow(clippy::too_many_arguments)]
-pub fn dense_norm(
-    x: Mat,
-    w: &[f32],
-    b: &[f32],
-    gain: &[f32],
-    bias: &[f32],
-    act: Activation,
-    z: &mut [f32],
-    cache: NormCache,
-    out: &mut [f32],
-    out_rs: usize,
-) {
-    dense(x, w, b, z, b.len());
-    norm_forward(z, gain, bias, act, cache, out, out_rs);
-}
-
 /// The layer norm's backward pass: from `dy` (at the activation's output, row stride
 /// `dy_rs`) and the forward's `y` (row stride `y_rs`) to `dz`, `dgain` and `dbias`.
 #[allow(clippy::too_many_arguments)]

@@ -25,7 +25,7 @@ use serde::{Deserialize, Serialize};
 use crate::adam::{AdamConfig, Rates};
 pub use kernels::gemm_rate;
 use kernels::{Activation, Mat, NormCache};
-use params::{ACTOR_OUT, CRITIC_IN, ENSEMBLE, Named, actor, critic, head, projection};
+use params::{ACTOR_OUT, CRITIC_IN, ENSEMBLE, Named, NormedDense, actor, critic, head, projection};
 
 /// Index of the previous action inside the proprioception (the squash centre).
 pub const PREV_ACTION: usize = 12;
@@ -194,73 +194,111 @@ fn split_mut<const N: usize>(
     })
 }
 
+/// One Dense -> LayerNorm -> activation layer over `rows` rows: what its backward pass
+/// keeps of the forward one, and the gradient at its pre-norm values.
+struct NormedPass {
+    layer: NormedDense,
+    act: Activation,
+    z: Vec<f32>,
+    xhat: Vec<f32>,
+    inv: Vec<f32>,
+    dz: Vec<f32>,
+}
+
+impl NormedPass {
+    fn new(layer: NormedDense, act: Activation, rows: usize) -> NormedPass {
+        let h = rows * layer.b.len;
+        NormedPass {
+            layer,
+            act,
+            z: vec![0.0; h],
+            xhat: vec![0.0; h],
+            inv: vec![0.0; rows],
+            dz: vec![0.0; h],
+        }
+    }
+
+    /// `out = act(layer_norm(x w + b))`, `out` with row stride `out_rs`; `net` is the block
+    /// the layer's segments index.
+    fn forward(&mut self, net: &[f32], x: Mat, out: &mut [f32], out_rs: usize) {
+        let l = self.layer;
+        kernels::dense(x, &net[l.w.at(0)], &net[l.b.at(0)], &mut self.z, l.b.len);
+        let cache = NormCache {
+            xhat: &mut self.xhat,
+            inv: &mut self.inv,
+        };
+        let (gain, bias) = (&net[l.gain.at(0)], &net[l.bias.at(0)]);
+        kernels::norm_forward(&self.z, gain, bias, self.act, cache, out, out_rs);
+    }
+
+    /// From `dy` at the activation's output (row stride `dy_rs`) and the forward's output
+    /// `y` (row stride `y_rs`) to `self.dz`, and the norm's gradients into `grad`.
+    fn backward(
+        &mut self,
+        net: &[f32],
+        dy: &[f32],
+        dy_rs: usize,
+        y: &[f32],
+        y_rs: usize,
+        grad: &mut [f32],
+    ) {
+        let l = self.layer;
+        let [dgain, dbias] = split_mut(grad, [l.gain.at(0), l.bias.at(0)]);
+        let (xhat, inv, gain) = (&self.xhat, &self.inv, &net[l.gain.at(0)]);
+        kernels::norm_backward(
+            dy,
+            dy_rs,
+            y,
+            y_rs,
+            xhat,
+            inv,
+            gain,
+            self.act,
+            &mut self.dz,
+            dgain,
+            dbias,
+        );
+    }
+
+    /// The dense layer's gradients into `grad`, from its input `x` and `self.dz`.
+    fn weight_grad(&self, x: Mat, grad: &mut [f32]) {
+        let [dw, db] = split_mut(grad, [self.layer.w.at(0), self.layer.b.at(0)]);
+        kernels::dense_weight_grad(x, &self.dz, dw, db);
+    }
+}
+
 /// Buffers of one projection (features and proprioception, each Dense -> LayerNorm ->
 /// tanh) over `rows` rows, and its output: a [rows, width] block whose first 100 columns
 /// the projection writes (a critic's pass puts the action after them).
 struct ProjectionPass {
-    z_f: Vec<f32>,
-    xhat_f: Vec<f32>,
-    inv_f: Vec<f32>,
-    z_p: Vec<f32>,
-    xhat_p: Vec<f32>,
-    inv_p: Vec<f32>,
+    features: NormedPass,
+    proprio: NormedPass,
     out: Vec<f32>,
     width: usize,
-    dz_f: Vec<f32>,
-    dz_p: Vec<f32>,
 }
 
 impl ProjectionPass {
     fn new(rows: usize, width: usize) -> ProjectionPass {
-        let h = rows * PROJECTION;
         ProjectionPass {
-            z_f: vec![0.0; h],
-            xhat_f: vec![0.0; h],
-            inv_f: vec![0.0; rows],
-            z_p: vec![0.0; h],
-            xhat_p: vec![0.0; h],
-            inv_p: vec![0.0; rows],
+            features: NormedPass::new(projection::FEATURES_LAYER, Activation::Tanh, rows),
+            proprio: NormedPass::new(projection::PROPRIO_LAYER, Activation::Tanh, rows),
             out: vec![0.0; rows * width],
             width,
-            dz_f: vec![0.0; h],
-            dz_p: vec![0.0; h],
         }
+    }
+
+    fn rows(&self) -> usize {
+        self.out.len() / self.width
     }
 
     /// `net` is the actor's or the critic's buffer (both start with their projection).
     fn forward(&mut self, net: &[f32], features: &[f32], proprio: &[f32]) {
-        use projection::*;
-        let rows = self.inv_f.len();
-        kernels::dense_norm(
-            Mat::new(features, rows, FEATURES),
-            &net[FEATURES_W.at(0)],
-            &net[FEATURES_B.at(0)],
-            &net[FEATURES_GAIN.at(0)],
-            &net[FEATURES_BIAS.at(0)],
-            Activation::Tanh,
-            &mut self.z_f,
-            NormCache {
-                xhat: &mut self.xhat_f,
-                inv: &mut self.inv_f,
-            },
-            &mut self.out,
-            self.width,
-        );
-        kernels::dense_norm(
-            Mat::new(proprio, rows, PROPRIO),
-            &net[PROPRIO_W.at(0)],
-            &net[PROPRIO_B.at(0)],
-            &net[PROPRIO_GAIN.at(0)],
-            &net[PROPRIO_BIAS.at(0)],
-            Activation::Tanh,
-            &mut self.z_p,
-            NormCache {
-                xhat: &mut self.xhat_p,
-                inv: &mut self.inv_p,
-            },
-            &mut self.out[PROJECTION..],
-            self.width,
-        );
+        let (rows, width) = (self.rows(), self.width);
+        let features = Mat::new(features, rows, FEATURES);
+        self.features.forward(net, features, &mut self.out, width);
+        let proprio = Mat::new(proprio, rows, PROPRIO);
+        self.proprio
+            .forward(net, proprio, &mut self.out[PROJECTION..], width);
     }
 
     /// Sets the columns after the projection (the action of a critic's input).
@@ -284,50 +322,16 @@ impl ProjectionPass {
         dy: &[f32],
         grad: &mut [f32],
     ) {
-        use projection::*;
-        let rows = self.inv_f.len();
-        let [dw_f, db_f, dg_f, dbias_f, dw_p, db_p, dg_p, dbias_p] = split_mut(
-            grad,
-            [
-                FEATURES_W.at(0),
-                FEATURES_B.at(0),
-                FEATURES_GAIN.at(0),
-                FEATURES_BIAS.at(0),
-                PROPRIO_W.at(0),
-                PROPRIO_B.at(0),
-                PROPRIO_GAIN.at(0),
-                PROPRIO_BIAS.at(0),
-            ],
-        );
+        let (rows, width) = (self.rows(), self.width);
         let stride = 2 * PROJECTION;
-        kernels::norm_backward(
-            dy,
-            stride,
-            &self.out,
-            self.width,
-            &self.xhat_f,
-            &self.inv_f,
-            &net[FEATURES_GAIN.at(0)],
-            Activation::Tanh,
-            &mut self.dz_f,
-            dg_f,
-            dbias_f,
-        );
-        kernels::dense_weight_grad(Mat::new(features, rows, FEATURES), &self.dz_f, dw_f, db_f);
-        kernels::norm_backward(
-            &dy[PROJECTION..],
-            stride,
-            &self.out[PROJECTION..],
-            self.width,
-            &self.xhat_p,
-            &self.inv_p,
-            &net[PROPRIO_GAIN.at(0)],
-            Activation::Tanh,
-            &mut self.dz_p,
-            dg_p,
-            dbias_p,
-        );
-        kernels::dense_weight_grad(Mat::new(proprio, rows, PROPRIO), &self.dz_p, dw_p, db_p);
+        self.features
+            .backward(net, dy, stride, &self.out, width, grad);
+        self.features
+            .weight_grad(Mat::new(features, rows, FEATURES), grad);
+        let (dy, y) = (&dy[PROJECTION..], &self.out[PROJECTION..]);
+        self.proprio.backward(net, dy, stride, y, width, grad);
+        self.proprio
+            .weight_grad(Mat::new(proprio, rows, PROPRIO), grad);
     }
 }
 
@@ -439,20 +443,14 @@ impl ActorPass {
 
 /// One critic head's buffers over `rows` rows.
 struct HeadPass {
-    z1: Vec<f32>,
-    xhat1: Vec<f32>,
-    inv1: Vec<f32>,
+    layer1: NormedPass,
     a1: Vec<f32>,
-    z2: Vec<f32>,
-    xhat2: Vec<f32>,
-    inv2: Vec<f32>,
+    layer2: NormedPass,
     a2: Vec<f32>,
     q: Vec<f32>,
     dq: Vec<f32>,
     da2: Vec<f32>,
-    dz2: Vec<f32>,
     da1: Vec<f32>,
-    dz1: Vec<f32>,
     /// The gradient at the input: [rows, 100] at the projection (critic steps) or
     /// [rows, 2] at the action (actor steps).
     dx: Vec<f32>,
@@ -462,20 +460,14 @@ impl HeadPass {
     fn new(rows: usize) -> HeadPass {
         let h = rows * HIDDEN;
         HeadPass {
-            z1: vec![0.0; h],
-            xhat1: vec![0.0; h],
-            inv1: vec![0.0; rows],
+            layer1: NormedPass::new(head::LAYER1, Activation::Relu, rows),
             a1: vec![0.0; h],
-            z2: vec![0.0; h],
-            xhat2: vec![0.0; h],
-            inv2: vec![0.0; rows],
+            layer2: NormedPass::new(head::LAYER2, Activation::Relu, rows),
             a2: vec![0.0; h],
             q: vec![0.0; rows],
             dq: vec![0.0; rows],
             da2: vec![0.0; h],
-            dz2: vec![0.0; h],
             da1: vec![0.0; h],
-            dz1: vec![0.0; h],
             dx: vec![0.0; rows * 2 * PROJECTION],
         }
     }
@@ -483,36 +475,10 @@ impl HeadPass {
     /// Q of this head (`h`, its block of the critic) for the [rows, 102] inputs `x`.
     fn forward(&mut self, h: &[f32], x: &[f32]) {
         let rows = self.q.len();
-        kernels::dense_norm(
-            Mat::new(x, rows, CRITIC_IN),
-            &h[head::W1.at(0)],
-            &h[head::B1.at(0)],
-            &h[head::GAIN1.at(0)],
-            &h[head::BIAS1.at(0)],
-            Activation::Relu,
-            &mut self.z1,
-            NormCache {
-                xhat: &mut self.xhat1,
-                inv: &mut self.inv1,
-            },
-            &mut self.a1,
-            HIDDEN,
-        );
-        kernels::dense_norm(
-            Mat::new(&self.a1, rows, HIDDEN),
-            &h[head::W2.at(0)],
-            &h[head::B2.at(0)],
-            &h[head::GAIN2.at(0)],
-            &h[head::BIAS2.at(0)],
-            Activation::Relu,
-            &mut self.z2,
-            NormCache {
-                xhat: &mut self.xhat2,
-                inv: &mut self.inv2,
-            },
-            &mut self.a2,
-            HIDDEN,
-        );
+        self.layer1
+            .forward(h, Mat::new(x, rows, CRITIC_IN), &mut self.a1, HIDDEN);
+        self.layer2
+            .forward(h, Mat::new(&self.a1, rows, HIDDEN), &mut self.a2, HIDDEN);
         kernels::dense(
             Mat::new(&self.a2, rows, HIDDEN),
             &h[head::W3.at(0)],
@@ -534,65 +500,24 @@ impl HeadPass {
         inputs: std::ops::Range<usize>,
     ) {
         let rows = self.q.len();
-        let w3 = &h[head::W3.at(0)];
-        kernels::outer(&mut self.da2, &self.dq, w3);
-        let [dw1, db1, dg1, dbias1, dw2, db2, dg2, dbias2, dw3, db3] = split_mut(
-            grad,
-            [
-                head::W1.at(0),
-                head::B1.at(0),
-                head::GAIN1.at(0),
-                head::BIAS1.at(0),
-                head::W2.at(0),
-                head::B2.at(0),
-                head::GAIN2.at(0),
-                head::BIAS2.at(0),
-                head::W3.at(0),
-                head::B3.at(0),
-            ],
-        );
+        kernels::outer(&mut self.da2, &self.dq, &h[head::W3.at(0)]);
         if weights {
+            let [dw3, db3] = split_mut(grad, [head::W3.at(0), head::B3.at(0)]);
             kernels::dense_weight_grad(Mat::new(&self.a2, rows, HIDDEN), &self.dq, dw3, db3);
         }
-        kernels::norm_backward(
-            &self.da2,
-            HIDDEN,
-            &self.a2,
-            HIDDEN,
-            &self.xhat2,
-            &self.inv2,
-            &h[head::GAIN2.at(0)],
-            Activation::Relu,
-            &mut self.dz2,
-            dg2,
-            dbias2,
-        );
+        self.layer2
+            .backward(h, &self.da2, HIDDEN, &self.a2, HIDDEN, grad);
         if weights {
-            kernels::dense_weight_grad(Mat::new(&self.a1, rows, HIDDEN), &self.dz2, dw2, db2);
+            self.layer2
+                .weight_grad(Mat::new(&self.a1, rows, HIDDEN), grad);
         }
         let w2 = Mat::new(&h[head::W2.at(0)], HIDDEN, HIDDEN);
-        kernels::gemm(
-            &mut self.da1,
-            HIDDEN,
-            false,
-            Mat::new(&self.dz2, rows, HIDDEN),
-            w2.t(),
-        );
-        kernels::norm_backward(
-            &self.da1,
-            HIDDEN,
-            &self.a1,
-            HIDDEN,
-            &self.xhat1,
-            &self.inv1,
-            &h[head::GAIN1.at(0)],
-            Activation::Relu,
-            &mut self.dz1,
-            dg1,
-            dbias1,
-        );
+        let dz2 = Mat::new(&self.layer2.dz, rows, HIDDEN);
+        kernels::gemm(&mut self.da1, HIDDEN, false, dz2, w2.t());
+        self.layer1
+            .backward(h, &self.da1, HIDDEN, &self.a1, HIDDEN, grad);
         if weights {
-            kernels::dense_weight_grad(Mat::new(x, rows, CRITIC_IN), &self.dz1, dw1, db1);
+            self.layer1.weight_grad(Mat::new(x, rows, CRITIC_IN), grad);
         }
         // The input's gradient: dz1 times the rows `inputs` of w1, transposed.
         let w1 = &h[head::W1.at(0)][inputs.start * HIDDEN..inputs.end * HIDDEN];
@@ -601,7 +526,7 @@ impl HeadPass {
             &mut self.dx[..rows * width],
             width,
             false,
-            Mat::new(&self.dz1, rows, HIDDEN),
+            Mat::new(&self.layer1.dz, rows, HIDDEN),
             Mat::new(w1, width, HIDDEN).t(),
         );
     }

@@ -46,6 +46,15 @@ impl Seg {
     }
 }
 
+/// A dense layer followed by a layer norm: where its weight, bias, gain and norm bias lie.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct NormedDense {
+    pub w: Seg,
+    pub b: Seg,
+    pub gain: Seg,
+    pub bias: Seg,
+}
+
 /// One input projection (image features and proprioception, each Dense -> LayerNorm ->
 /// tanh), at the start of the actor's and of the critic's buffer.
 pub mod projection {
@@ -59,6 +68,18 @@ pub mod projection {
     pub const PROPRIO_GAIN: Seg = PROPRIO_B.then(PROJECTION);
     pub const PROPRIO_BIAS: Seg = PROPRIO_GAIN.then(PROJECTION);
     pub const LEN: usize = PROPRIO_BIAS.end();
+    pub const FEATURES_LAYER: NormedDense = NormedDense {
+        w: FEATURES_W,
+        b: FEATURES_B,
+        gain: FEATURES_GAIN,
+        bias: FEATURES_BIAS,
+    };
+    pub const PROPRIO_LAYER: NormedDense = NormedDense {
+        w: PROPRIO_W,
+        b: PROPRIO_B,
+        gain: PROPRIO_GAIN,
+        bias: PROPRIO_BIAS,
+    };
 }
 
 /// The actor after its projection: 100 -> 256 -> 256 -> 4.
@@ -91,6 +112,18 @@ pub mod head {
     pub const W3: Seg = BIAS2.then(HIDDEN);
     pub const B3: Seg = W3.then(1);
     pub const LEN: usize = B3.end();
+    pub const LAYER1: NormedDense = NormedDense {
+        w: W1,
+        b: B1,
+        gain: GAIN1,
+        bias: BIAS1,
+    };
+    pub const LAYER2: NormedDense = NormedDense {
+        w: W2,
+        b: B2,
+        gain: GAIN2,
+        bias: BIAS2,
+    };
 }
 
 /// The critic's buffer: its projection, then the heads one after another.
