@@ -145,6 +145,41 @@ impl Oracle {
         })
     }
 
+    /// Takes the networks, targets, temperature and optimiser state of `agent`, through
+    /// the tensors a checkpoint holds.
+    pub fn sync_from(&mut self, agent: &super::Agent) -> Result<()> {
+        let all: std::collections::HashMap<String, (Vec<usize>, Vec<f32>)> = agent
+            .tensors()
+            .into_iter()
+            .map(|(name, shape, values)| (name, (shape, values)))
+            .collect();
+        let get = |name: &str| -> Result<Tensor> {
+            let Some((shape, values)) = all.get(name) else {
+                candle_core::bail!("the agent has no tensor {name}");
+            };
+            Tensor::from_vec(values.clone(), shape.as_slice(), &Device::Cpu)
+        };
+        for (prefix, net) in [
+            ("", &self.actor.params),
+            ("", &self.critic.params),
+            ("target.", &self.target.params),
+        ] {
+            for (name, var) in &net.0 {
+                var.set(&get(&format!("{prefix}{name}"))?)?;
+            }
+        }
+        self.log_temperature.set(&get("temperature")?)?;
+        let (actor, critic, temperature) = agent.optimizer_steps();
+        self.actor_opt
+            .restore(&|n| get(&format!("actor_opt.{n}")), actor)?;
+        self.critic_opt
+            .restore(&|n| get(&format!("critic_opt.{n}")), critic)?;
+        self.temperature_opt
+            .restore(&|n| get(&format!("temperature_opt.{n}")), temperature)?;
+        self.updates = agent.updates;
+        Ok(())
+    }
+
     fn noise(&mut self, rows: usize) -> Result<Tensor> {
         let v: Vec<f32> = (0..rows * ACTIONS)
             .map(|_| StandardNormal.sample(&mut self.rng))
@@ -423,6 +458,27 @@ mod parity {
             scalar("q", a.q, o.q);
             scalar("temperature", a.temperature, o.temperature);
         }
+        same_state(&ours, &oracle);
+    }
+
+    /// An update from a state deep into training (moments grown, Adam's bias corrections
+    /// near one, the temperature moved), which the updates from the first draws above do
+    /// not reach: the oracle takes that state through the checkpoint's tensors.
+    #[test]
+    fn an_update_from_a_trained_state_matches_autograd() {
+        let mut ours = Agent::new(config(), 7);
+        for k in 0..200 {
+            ours.update(&batch(192, 100 + k)).unwrap();
+        }
+        let mut oracle = Oracle::new(config(), 7).unwrap();
+        oracle.sync_from(&ours).unwrap();
+        same_state(&ours, &oracle);
+        let b = batch(192, 99);
+        let a = ours.update(&b).unwrap();
+        let o = oracle.update(&b).unwrap();
+        scalar("critic loss", a.critic_loss, o.critic_loss);
+        scalar("actor loss", a.actor_loss, o.actor_loss);
+        scalar("entropy", a.entropy, o.entropy);
         same_state(&ours, &oracle);
     }
 }
