@@ -604,12 +604,20 @@ pub fn run(bus: &Bus, config: &Config, options: Options) -> Result<Summary> {
     let started_s = service.vehicle.time_s();
     let mut last_report = (Instant::now(), 0u64);
     let mut stamp = service.publish_observation()?;
+    let mut frame_sent = Instant::now();
     let backend = service.vehicle.backend();
     service
         .health
         .ready(&format!("{backend} at {} Hz", service.settings.rate_hz));
     loop {
-        let deadline = wall_period.map(|p| start + p.mul_f64((stamp.seq + 1) as f64));
+        // In lockstep a latched e-stop paces the frames in real time: the car stands as long
+        // as a person holds it, and the pause does not use up the run's simulated minutes
+        // (unpaced, the stopped loop runs hundreds of frames a second).
+        let deadline = match (wall_period, service.estop.latched()) {
+            (Some(p), _) => Some(start + p.mul_f64((stamp.seq + 1) as f64)),
+            (None, Some(_)) => Some(frame_sent + period),
+            (None, None) => None,
+        };
         let mut go = service.wait(&inputs, &waitset, stamp.seq, deadline)?;
         // While the e-stop holds the controller records no steps: nothing for the trainer
         // to catch up with, and those frames never will be steps.
@@ -639,6 +647,7 @@ pub fn run(bus: &Bus, config: &Config, options: Options) -> Result<Summary> {
             service.telemetry(TelemetryKind::Collision, n as i64, peak, "ground truth")?;
         }
         stamp = service.publish_observation()?;
+        frame_sent = Instant::now();
         service.health.progress(1);
 
         let vehicle = &service.vehicle;
