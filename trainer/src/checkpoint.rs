@@ -24,7 +24,8 @@ pub struct Counters {
     pub config: AgentConfig,
 }
 
-fn tensors(agent: &Agent) -> Result<HashMap<String, Tensor>> {
+/// Every tensor a checkpoint holds, by name.
+pub(crate) fn tensors(agent: &Agent) -> candle_core::Result<HashMap<String, Tensor>> {
     agent
         .tensors()
         .into_iter()

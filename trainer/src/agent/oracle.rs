@@ -148,16 +148,12 @@ impl Oracle {
     /// Takes the networks, targets, temperature and optimiser state of `agent`, through
     /// the tensors a checkpoint holds.
     pub fn sync_from(&mut self, agent: &super::Agent) -> Result<()> {
-        let all: std::collections::HashMap<String, (Vec<usize>, Vec<f32>)> = agent
-            .tensors()
-            .into_iter()
-            .map(|(name, shape, values)| (name, (shape, values)))
-            .collect();
+        let all = crate::checkpoint::tensors(agent)?;
         let get = |name: &str| -> Result<Tensor> {
-            let Some((shape, values)) = all.get(name) else {
+            let Some(t) = all.get(name) else {
                 candle_core::bail!("the agent has no tensor {name}");
             };
-            Tensor::from_vec(values.clone(), shape.as_slice(), &Device::Cpu)
+            Ok(t.clone())
         };
         for (prefix, net) in [
             ("", &self.actor.params),
