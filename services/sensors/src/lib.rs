@@ -604,7 +604,6 @@ pub fn run(bus: &Bus, config: &Config, options: Options) -> Result<Summary> {
     let started_s = service.vehicle.time_s();
     let mut last_report = (Instant::now(), 0u64);
     let mut stamp = service.publish_observation()?;
-    let mut frame_sent = Instant::now();
     let backend = service.vehicle.backend();
     service
         .health
@@ -615,7 +614,7 @@ pub fn run(bus: &Bus, config: &Config, options: Options) -> Result<Summary> {
         // (unpaced, the stopped loop runs hundreds of frames a second).
         let deadline = match (wall_period, service.estop.latched()) {
             (Some(p), _) => Some(start + p.mul_f64((stamp.seq + 1) as f64)),
-            (None, Some(_)) => Some(frame_sent + period),
+            (None, Some(_)) => Some(Instant::now() + period),
             (None, None) => None,
         };
         let mut go = service.wait(&inputs, &waitset, stamp.seq, deadline)?;
@@ -647,7 +646,6 @@ pub fn run(bus: &Bus, config: &Config, options: Options) -> Result<Summary> {
             service.telemetry(TelemetryKind::Collision, n as i64, peak, "ground truth")?;
         }
         stamp = service.publish_observation()?;
-        frame_sent = Instant::now();
         service.health.progress(1);
 
         let vehicle = &service.vehicle;
