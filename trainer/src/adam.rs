@@ -1,12 +1,11 @@
 //! Adam, fused and in place: two passes over each parameter (moments, then the step)
 //! instead of the dozen tensor operations candle's optimiser runs per variable.
 
-use candle_core::backprop::GradStore;
-use candle_core::{CpuStorage, InplaceOp2, Layout, Result, Tensor, Var, bail};
-use multiversion::multiversion;
-
+use crate::isa::{Kernels, dispatched};
 use crate::nets::Params;
 use crate::storage::{f32_values, f32_values_mut};
+use candle_core::backprop::GradStore;
+use candle_core::{CpuStorage, InplaceOp2, Layout, Result, Tensor, Var, bail};
 
 /// Adam's hyper-parameters.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -67,13 +66,15 @@ impl Rates {
     }
 
     /// One step of `p` with gradient `g`, moments `m` and `v` in place.
-    pub(crate) fn step(&self, p: &mut [f32], m: &mut [f32], v: &mut [f32], g: &[f32]) {
-        step(self, p, m, v, g);
+    pub(crate) fn step(&self, k: Kernels, p: &mut [f32], m: &mut [f32], v: &mut [f32], g: &[f32]) {
+        step(k, self, p, m, v, g);
     }
 
     /// [`Rates::step`], then `target <- target + tau (p - target)` in the same pass.
+    #[allow(clippy::too_many_arguments)]
     pub(crate) fn step_and_blend(
         &self,
+        k: Kernels,
         p: &mut [f32],
         m: &mut [f32],
         v: &mut [f32],
@@ -81,40 +82,35 @@ impl Rates {
         target: &mut [f32],
         tau: f32,
     ) {
-        step_and_blend(self, p, m, v, g, target, tau);
+        step_and_blend(k, self, p, m, v, g, target, tau);
     }
 }
 
-// Compiled for AVX-512 and AVX2 beside the baseline; the CPU's best runs (AVX-512 from Ice
-// Lake on: see agent/kernels.rs).
-#[multiversion(targets(
-    "x86_64+avx512f+avx512vl+avx512bw+avx512dq+avx+avx2+fma",
-    "x86_64+avx+avx2+fma"
-))]
-fn step(r: &Rates, p: &mut [f32], m: &mut [f32], v: &mut [f32], g: &[f32]) {
-    for (((p, m), v), g) in p.iter_mut().zip(m).zip(v).zip(g) {
-        r.moments(m, v, *g);
-        *p -= r.delta(*m, *v);
+// Compiled for each instruction set of `crate::isa`; the caller's `Kernels` picks the copy.
+dispatched! {
+    fn step(r: &Rates, p: &mut [f32], m: &mut [f32], v: &mut [f32], g: &[f32]) {
+        for (((p, m), v), g) in p.iter_mut().zip(m).zip(v).zip(g) {
+            r.moments(m, v, *g);
+            *p -= r.delta(*m, *v);
+        }
     }
 }
 
-#[multiversion(targets(
-    "x86_64+avx512f+avx512vl+avx512bw+avx512dq+avx+avx2+fma",
-    "x86_64+avx+avx2+fma"
-))]
-fn step_and_blend(
-    r: &Rates,
-    p: &mut [f32],
-    m: &mut [f32],
-    v: &mut [f32],
-    g: &[f32],
-    target: &mut [f32],
-    tau: f32,
-) {
-    for ((((p, m), v), g), t) in p.iter_mut().zip(m).zip(v).zip(g).zip(target) {
-        r.moments(m, v, *g);
-        *p -= r.delta(*m, *v);
-        *t += tau * (*p - *t);
+dispatched! {
+    fn step_and_blend(
+        r: &Rates,
+        p: &mut [f32],
+        m: &mut [f32],
+        v: &mut [f32],
+        g: &[f32],
+        target: &mut [f32],
+        tau: f32,
+    ) {
+        for ((((p, m), v), g), t) in p.iter_mut().zip(m).zip(v).zip(g).zip(target) {
+            r.moments(m, v, *g);
+            *p -= r.delta(*m, *v);
+            *t += tau * (*p - *t);
+        }
     }
 }
 

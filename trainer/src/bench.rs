@@ -28,6 +28,8 @@ pub struct BenchReport {
     pub updates: u64,
     pub seconds: f64,
     pub threads: usize,
+    /// The copy of the element-wise kernels that ran (`FASTRLAP_KERNELS` picks one).
+    pub kernels: &'static str,
     pub parameters_actor: usize,
     pub parameters_critic: usize,
     /// Matrix FLOPs of one full update (utd critic steps, actor and temperature).
@@ -96,6 +98,7 @@ pub fn run(seconds: f64, threads: usize) -> Result<BenchReport> {
             updates: n,
             seconds: secs,
             threads,
+            kernels: agent.kernels().isa().name(),
             parameters_actor,
             parameters_critic,
             flops_per_update: flops,
@@ -112,14 +115,15 @@ impl BenchReport {
     pub fn text(&self) -> String {
         let c = AgentConfig::default();
         format!(
-            "RLPD (batch {}, UTD {}, {ENSEMBLE} critics) on {} threads: {:.1} actor updates/s, \
-             {:.1} critic updates/s\n\
+            "RLPD (batch {}, UTD {}, {ENSEMBLE} critics) on {} threads, {} kernels: {:.1} actor \
+             updates/s, {:.1} critic updates/s\n\
              one update: {:.2} GFLOP of matrix products; achieved {:.1} GFLOP/s\n\
              this machine on {} threads: {:.1} GFLOP/s on 256x256x256 products, {:.1} on the \
              update's 64x256x256; the update runs at {:.0}% of the former",
             c.batch_size,
             c.utd,
             self.threads,
+            self.kernels,
             self.actor_updates_per_s,
             self.critic_updates_per_s,
             self.flops_per_update / 1e9,

@@ -36,7 +36,8 @@ struct Cli {
 enum Command {
     /// Updates per second at the release's configuration (batch 512, UTD 8, 10 critics) on
     /// random data, with the matrix FLOPs of an update and the rate this machine multiplies
-    /// matrices at.
+    /// matrices at. FASTRLAP_KERNELS=baseline|avx2|avx512 runs another copy of the
+    /// element-wise kernels than the CPU's best.
     Bench {
         /// Seconds to measure (after a warm-up).
         #[arg(long, default_value_t = 20.0)]
@@ -282,7 +283,8 @@ fn main() {
     fastrlap_trainer::single_threaded_elementwise();
     fastrlap_core::logging::init();
     let cli = Cli::parse();
-    let result = match cli.command {
+    // A bad FASTRLAP_KERNELS is refused here, before an agent would fall back silently.
+    let result = fastrlap_trainer::isa::Kernels::from_env().and_then(|_| match cli.command {
         Command::Bench {
             seconds,
             json,
@@ -298,6 +300,6 @@ fn main() {
             seed,
             out,
         }) => generate_dataset(worlds, hours, seed, out),
-    };
+    });
     fastrlap_core::logging::exit_on_error("fastrlap-trainer", result);
 }

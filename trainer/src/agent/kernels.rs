@@ -4,11 +4,10 @@
 #![allow(unsafe_code)]
 
 use fastrlap_onnx::nets::LN_EPSILON;
-// The element-wise kernels are compiled for AVX-512 and for AVX2 beside the baseline, and
-// the CPU's best is picked at run time: the build targets any x86-64 (or aarch64).
-// multiversion counts only Ice Lake's AVX-512 and newer (it adds VBMI, VNNI and more to
-// the target), so a Skylake-SP runs the AVX2 copies: its AVX-512 lowers the clock.
-use multiversion::multiversion;
+
+// The element-wise kernels are compiled for each instruction set of `crate::isa`, and the
+// caller's `Kernels` says which copy runs.
+use crate::isa::{Kernels, dispatched};
 
 /// A matrix operand: `rows x cols` values of `data`, element (i, j) at `i * rs + j * cs`.
 #[derive(Debug, Clone, Copy)]
@@ -117,46 +116,40 @@ pub fn dense(x: Mat, w: &[f32], b: &[f32], out: &mut [f32], out_rs: usize) {
 }
 
 /// Gradients of `x w + b` from `dz` [rows, out]: `dw = x^T dz` and `db` = column sums.
-pub fn dense_weight_grad(x: Mat, dz: &[f32], dw: &mut [f32], db: &mut [f32]) {
+pub fn dense_weight_grad(k: Kernels, x: Mat, dz: &[f32], dw: &mut [f32], db: &mut [f32]) {
     let n = db.len();
     gemm(dw, n, false, x.t(), Mat::new(dz, x.rows, n));
-    column_sums(dz, n, db);
+    column_sums(k, dz, n, db);
 }
 
-/// `sums[j] = sum over rows of m[r, j]` for `m` row-major with `sums.len()` columns.
-#[multiversion(targets(
-    "x86_64+avx512f+avx512vl+avx512bw+avx512dq+avx+avx2+fma",
-    "x86_64+avx+avx2+fma"
-))]
-pub fn column_sums(m: &[f32], cols: usize, sums: &mut [f32]) {
-    sums.fill(0.0);
-    for row in m.chunks_exact(cols) {
-        for (s, v) in sums.iter_mut().zip(row) {
-            *s += v;
+dispatched! {
+    /// `sums[j] = sum over rows of m[r, j]` for `m` row-major with `sums.len()` columns.
+    pub fn column_sums(m: &[f32], cols: usize, sums: &mut [f32]) {
+        sums.fill(0.0);
+        for row in m.chunks_exact(cols) {
+            for (s, v) in sums.iter_mut().zip(row) {
+                *s += v;
+            }
         }
     }
 }
 
-/// `acc += x`, element-wise.
-#[multiversion(targets(
-    "x86_64+avx512f+avx512vl+avx512bw+avx512dq+avx+avx2+fma",
-    "x86_64+avx+avx2+fma"
-))]
-pub fn add(acc: &mut [f32], x: &[f32]) {
-    for (a, x) in acc.iter_mut().zip(x) {
-        *a += x;
+dispatched! {
+    /// `acc += x`, element-wise.
+    pub fn add(acc: &mut [f32], x: &[f32]) {
+        for (a, x) in acc.iter_mut().zip(x) {
+            *a += x;
+        }
     }
 }
 
-/// `out[r, :] = d[r] * w` (the gradient through a layer with one output).
-#[multiversion(targets(
-    "x86_64+avx512f+avx512vl+avx512bw+avx512dq+avx+avx2+fma",
-    "x86_64+avx+avx2+fma"
-))]
-pub fn outer(out: &mut [f32], d: &[f32], w: &[f32]) {
-    for (row, d) in out.chunks_exact_mut(w.len()).zip(d) {
-        for (o, w) in row.iter_mut().zip(w) {
-            *o = d * w;
+dispatched! {
+    /// `out[r, :] = d[r] * w` (the gradient through a layer with one output).
+    pub fn outer(out: &mut [f32], d: &[f32], w: &[f32]) {
+        for (row, d) in out.chunks_exact_mut(w.len()).zip(d) {
+            for (o, w) in row.iter_mut().zip(w) {
+                *o = d * w;
+            }
         }
     }
 }
@@ -168,26 +161,22 @@ pub enum Activation {
     Tanh,
 }
 
-/// ReLU in place.
-#[multiversion(targets(
-    "x86_64+avx512f+avx512vl+avx512bw+avx512dq+avx+avx2+fma",
-    "x86_64+avx+avx2+fma"
-))]
-pub fn relu(x: &mut [f32]) {
-    for v in x {
-        *v = v.max(0.0);
+dispatched! {
+    /// ReLU in place.
+    pub fn relu(x: &mut [f32]) {
+        for v in x {
+            *v = v.max(0.0);
+        }
     }
 }
 
-/// `d *= relu'(y)` for `y` a ReLU's output.
-#[multiversion(targets(
-    "x86_64+avx512f+avx512vl+avx512bw+avx512dq+avx+avx2+fma",
-    "x86_64+avx+avx2+fma"
-))]
-pub fn relu_backward(d: &mut [f32], y: &[f32]) {
-    for (d, y) in d.iter_mut().zip(y) {
-        if *y <= 0.0 {
-            *d = 0.0;
+dispatched! {
+    /// `d *= relu'(y)` for `y` a ReLU's output.
+    pub fn relu_backward(d: &mut [f32], y: &[f32]) {
+        for (d, y) in d.iter_mut().zip(y) {
+            if *y <= 0.0 {
+                *d = 0.0;
+            }
         }
     }
 }
@@ -230,36 +219,23 @@ pub struct NormCache<'a> {
     pub inv: &'a mut [f32],
 }
 
-/// `y = act((z - mean) / std * gain + bias)` over rows of `gain.len()`; `y` has row stride
-/// `y_rs` (a column block of a concatenation).
-pub fn norm_forward(
-    z: &[f32],
-    gain: &[f32],
-    bias: &[f32],
-    act: Activation,
-    cache: NormCache,
-    y: &mut [f32],
-    y_rs: usize,
-) {
-    match act {
-        Activation::Relu => norm_forward_relu(z, gain, bias, cache, y, y_rs),
-        Activation::Tanh => norm_forward_with(z, gain, bias, cache, y, y_rs, f32::tanh),
+dispatched! {
+    /// `y = act((z - mean) / std * gain + bias)` over rows of `gain.len()`; `y` has row stride
+    /// `y_rs` (a column block of a concatenation).
+    pub fn norm_forward(
+        z: &[f32],
+        gain: &[f32],
+        bias: &[f32],
+        act: Activation,
+        cache: NormCache,
+        y: &mut [f32],
+        y_rs: usize,
+    ) {
+        match act {
+            Activation::Relu => norm_forward_with(z, gain, bias, cache, y, y_rs, |v| v.max(0.0)),
+            Activation::Tanh => norm_forward_with(z, gain, bias, cache, y, y_rs, f32::tanh),
+        }
     }
-}
-
-#[multiversion(targets(
-    "x86_64+avx512f+avx512vl+avx512bw+avx512dq+avx+avx2+fma",
-    "x86_64+avx+avx2+fma"
-))]
-fn norm_forward_relu(
-    z: &[f32],
-    gain: &[f32],
-    bias: &[f32],
-    cache: NormCache,
-    y: &mut [f32],
-    y_rs: usize,
-) {
-    norm_forward_with(z, gain, bias, cache, y, y_rs, |v| v.max(0.0));
 }
 
 #[inline(always)]
@@ -290,57 +266,55 @@ fn norm_forward_with(
     }
 }
 
-/// The layer norm's backward pass: from `dy` (at the activation's output, row stride
-/// `dy_rs`) and the forward's `y` (row stride `y_rs`) to `dz`, `dgain` and `dbias`.
-#[allow(clippy::too_many_arguments)]
-#[multiversion(targets(
-    "x86_64+avx512f+avx512vl+avx512bw+avx512dq+avx+avx2+fma",
-    "x86_64+avx+avx2+fma"
-))]
-pub fn norm_backward(
-    dy: &[f32],
-    dy_rs: usize,
-    y: &[f32],
-    y_rs: usize,
-    xhat: &[f32],
-    inv: &[f32],
-    gain: &[f32],
-    act: Activation,
-    dz: &mut [f32],
-    dgain: &mut [f32],
-    dbias: &mut [f32],
-) {
-    let n = gain.len();
-    dgain.fill(0.0);
-    dbias.fill(0.0);
-    let rows = dz.chunks_exact_mut(n).zip(xhat.chunks_exact(n));
-    for (r, ((dzr, xr), inv)) in rows.zip(inv).enumerate() {
-        let dyr = &dy[r * dy_rs..r * dy_rs + n];
-        let yr = &y[r * y_rs..r * y_rs + n];
-        // dzr holds d xhat until the last pass.
-        let terms = dzr.iter_mut().zip(dyr).zip(yr).zip(xr);
-        for ((((dx, dy), y), x), (g, (dg, db))) in
-            terms.zip(gain.iter().zip(dgain.iter_mut().zip(dbias.iter_mut())))
-        {
-            let slope = match act {
-                Activation::Relu => {
-                    if *y > 0.0 {
-                        1.0
-                    } else {
-                        0.0
+dispatched! {
+    /// The layer norm's backward pass: from `dy` (at the activation's output, row stride
+    /// `dy_rs`) and the forward's `y` (row stride `y_rs`) to `dz`, `dgain` and `dbias`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn norm_backward(
+        dy: &[f32],
+        dy_rs: usize,
+        y: &[f32],
+        y_rs: usize,
+        xhat: &[f32],
+        inv: &[f32],
+        gain: &[f32],
+        act: Activation,
+        dz: &mut [f32],
+        dgain: &mut [f32],
+        dbias: &mut [f32],
+    ) {
+        let n = gain.len();
+        dgain.fill(0.0);
+        dbias.fill(0.0);
+        let rows = dz.chunks_exact_mut(n).zip(xhat.chunks_exact(n));
+        for (r, ((dzr, xr), inv)) in rows.zip(inv).enumerate() {
+            let dyr = &dy[r * dy_rs..r * dy_rs + n];
+            let yr = &y[r * y_rs..r * y_rs + n];
+            // dzr holds d xhat until the last pass.
+            let terms = dzr.iter_mut().zip(dyr).zip(yr).zip(xr);
+            for ((((dx, dy), y), x), (g, (dg, db))) in
+                terms.zip(gain.iter().zip(dgain.iter_mut().zip(dbias.iter_mut())))
+            {
+                let slope = match act {
+                    Activation::Relu => {
+                        if *y > 0.0 {
+                            1.0
+                        } else {
+                            0.0
+                        }
                     }
-                }
-                Activation::Tanh => 1.0 - y * y,
-            };
-            let d = dy * slope;
-            *dg += d * x;
-            *db += d;
-            *dx = d * g;
-        }
-        let m1 = sum(dzr) / n as f32;
-        let m2 = dot(dzr, xr) / n as f32;
-        for (d, x) in dzr.iter_mut().zip(xr) {
-            *d = inv * (*d - m1 - x * m2);
+                    Activation::Tanh => 1.0 - y * y,
+                };
+                let d = dy * slope;
+                *dg += d * x;
+                *db += d;
+                *dx = d * g;
+            }
+            let m1 = sum(dzr) / n as f32;
+            let m2 = dot(dzr, xr) / n as f32;
+            for (d, x) in dzr.iter_mut().zip(xr) {
+                *d = inv * (*d - m1 - x * m2);
+            }
         }
     }
 }

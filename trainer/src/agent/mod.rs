@@ -23,6 +23,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::adam::{AdamConfig, Rates};
+use crate::isa::Kernels;
 pub use kernels::gemm_rate;
 use kernels::{Activation, Mat, NormCache};
 use params::{ACTOR_OUT, CRITIC_IN, ENSEMBLE, Named, NormedDense, actor, critic, head, projection};
@@ -197,6 +198,7 @@ fn split_mut<const N: usize>(
 /// One Dense -> LayerNorm -> activation layer over `rows` rows: what its backward pass
 /// keeps of the forward one, and the gradient at its pre-norm values.
 struct NormedPass {
+    k: Kernels,
     layer: NormedDense,
     act: Activation,
     z: Vec<f32>,
@@ -206,9 +208,10 @@ struct NormedPass {
 }
 
 impl NormedPass {
-    fn new(layer: NormedDense, act: Activation, rows: usize) -> NormedPass {
+    fn new(k: Kernels, layer: NormedDense, act: Activation, rows: usize) -> NormedPass {
         let h = rows * layer.b.len;
         NormedPass {
+            k,
             layer,
             act,
             z: vec![0.0; h],
@@ -228,7 +231,7 @@ impl NormedPass {
             inv: &mut self.inv,
         };
         let (gain, bias) = (&net[l.gain.at(0)], &net[l.bias.at(0)]);
-        kernels::norm_forward(&self.z, gain, bias, self.act, cache, out, out_rs);
+        kernels::norm_forward(self.k, &self.z, gain, bias, self.act, cache, out, out_rs);
     }
 
     /// From `dy` at the activation's output (row stride `dy_rs`) and the forward's output
@@ -246,6 +249,7 @@ impl NormedPass {
         let [dgain, dbias] = split_mut(grad, [l.gain.at(0), l.bias.at(0)]);
         let (xhat, inv, gain) = (&self.xhat, &self.inv, &net[l.gain.at(0)]);
         kernels::norm_backward(
+            self.k,
             dy,
             dy_rs,
             y,
@@ -263,7 +267,7 @@ impl NormedPass {
     /// The dense layer's gradients into `grad`, from its input `x` and `self.dz`.
     fn weight_grad(&self, x: Mat, grad: &mut [f32]) {
         let [dw, db] = split_mut(grad, [self.layer.w.at(0), self.layer.b.at(0)]);
-        kernels::dense_weight_grad(x, &self.dz, dw, db);
+        kernels::dense_weight_grad(self.k, x, &self.dz, dw, db);
     }
 }
 
@@ -278,10 +282,10 @@ struct ProjectionPass {
 }
 
 impl ProjectionPass {
-    fn new(rows: usize, width: usize) -> ProjectionPass {
+    fn new(k: Kernels, rows: usize, width: usize) -> ProjectionPass {
         ProjectionPass {
-            features: NormedPass::new(projection::FEATURES_LAYER, Activation::Tanh, rows),
-            proprio: NormedPass::new(projection::PROPRIO_LAYER, Activation::Tanh, rows),
+            features: NormedPass::new(k, projection::FEATURES_LAYER, Activation::Tanh, rows),
+            proprio: NormedPass::new(k, projection::PROPRIO_LAYER, Activation::Tanh, rows),
             out: vec![0.0; rows * width],
             width,
         }
@@ -337,6 +341,7 @@ impl ProjectionPass {
 
 /// The actor's buffers over `rows` rows.
 struct ActorPass {
+    k: Kernels,
     projection: ProjectionPass,
     h1: Vec<f32>,
     h2: Vec<f32>,
@@ -349,10 +354,11 @@ struct ActorPass {
 }
 
 impl ActorPass {
-    fn new(rows: usize) -> ActorPass {
+    fn new(k: Kernels, rows: usize) -> ActorPass {
         let h = rows * HIDDEN;
         ActorPass {
-            projection: ProjectionPass::new(rows, 2 * PROJECTION),
+            k,
+            projection: ProjectionPass::new(k, rows, 2 * PROJECTION),
             h1: vec![0.0; h],
             h2: vec![0.0; h],
             out: vec![0.0; rows * ACTOR_OUT],
@@ -378,7 +384,7 @@ impl ActorPass {
             &mut self.h1,
             HIDDEN,
         );
-        kernels::relu(&mut self.h1);
+        kernels::relu(self.k, &mut self.h1);
         let h1 = Mat::new(&self.h1, rows, HIDDEN);
         kernels::dense(
             h1,
@@ -387,7 +393,7 @@ impl ActorPass {
             &mut self.h2,
             HIDDEN,
         );
-        kernels::relu(&mut self.h2);
+        kernels::relu(self.k, &mut self.h2);
         let h2 = Mat::new(&self.h2, rows, HIDDEN);
         kernels::dense(
             h2,
@@ -420,19 +426,19 @@ impl ActorPass {
             ],
         );
         let h2 = Mat::new(&self.h2, rows, HIDDEN);
-        kernels::dense_weight_grad(h2, &self.d_out, dw3, db3);
+        kernels::dense_weight_grad(self.k, h2, &self.d_out, dw3, db3);
         let w3 = Mat::new(&net[actor::W3.at(0)], HIDDEN, ACTOR_OUT);
         let d_out = Mat::new(&self.d_out, rows, ACTOR_OUT);
         kernels::gemm(&mut self.dh2, HIDDEN, false, d_out, w3.t());
-        kernels::relu_backward(&mut self.dh2, &self.h2);
+        kernels::relu_backward(self.k, &mut self.dh2, &self.h2);
         let h1 = Mat::new(&self.h1, rows, HIDDEN);
-        kernels::dense_weight_grad(h1, &self.dh2, dw2, db2);
+        kernels::dense_weight_grad(self.k, h1, &self.dh2, dw2, db2);
         let w2 = Mat::new(&net[actor::W2.at(0)], HIDDEN, HIDDEN);
         let dh2 = Mat::new(&self.dh2, rows, HIDDEN);
         kernels::gemm(&mut self.dh1, HIDDEN, false, dh2, w2.t());
-        kernels::relu_backward(&mut self.dh1, &self.h1);
+        kernels::relu_backward(self.k, &mut self.dh1, &self.h1);
         let x = Mat::new(&self.projection.out, rows, 2 * PROJECTION);
-        kernels::dense_weight_grad(x, &self.dh1, dw1, db1);
+        kernels::dense_weight_grad(self.k, x, &self.dh1, dw1, db1);
         let w1 = Mat::new(&net[actor::W1.at(0)], 2 * PROJECTION, HIDDEN);
         let dh1 = Mat::new(&self.dh1, rows, HIDDEN);
         kernels::gemm(&mut self.dx, 2 * PROJECTION, false, dh1, w1.t());
@@ -443,6 +449,7 @@ impl ActorPass {
 
 /// One critic head's buffers over `rows` rows.
 struct HeadPass {
+    k: Kernels,
     layer1: NormedPass,
     a1: Vec<f32>,
     layer2: NormedPass,
@@ -457,12 +464,13 @@ struct HeadPass {
 }
 
 impl HeadPass {
-    fn new(rows: usize) -> HeadPass {
+    fn new(k: Kernels, rows: usize) -> HeadPass {
         let h = rows * HIDDEN;
         HeadPass {
-            layer1: NormedPass::new(head::LAYER1, Activation::Relu, rows),
+            k,
+            layer1: NormedPass::new(k, head::LAYER1, Activation::Relu, rows),
             a1: vec![0.0; h],
-            layer2: NormedPass::new(head::LAYER2, Activation::Relu, rows),
+            layer2: NormedPass::new(k, head::LAYER2, Activation::Relu, rows),
             a2: vec![0.0; h],
             q: vec![0.0; rows],
             dq: vec![0.0; rows],
@@ -500,10 +508,11 @@ impl HeadPass {
         inputs: std::ops::Range<usize>,
     ) {
         let rows = self.q.len();
-        kernels::outer(&mut self.da2, &self.dq, &h[head::W3.at(0)]);
+        kernels::outer(self.k, &mut self.da2, &self.dq, &h[head::W3.at(0)]);
         if weights {
             let [dw3, db3] = split_mut(grad, [head::W3.at(0), head::B3.at(0)]);
-            kernels::dense_weight_grad(Mat::new(&self.a2, rows, HIDDEN), &self.dq, dw3, db3);
+            let a2 = Mat::new(&self.a2, rows, HIDDEN);
+            kernels::dense_weight_grad(self.k, a2, &self.dq, dw3, db3);
         }
         self.layer2
             .backward(h, &self.da2, HIDDEN, &self.a2, HIDDEN, grad);
@@ -550,18 +559,18 @@ struct Workspace {
 }
 
 impl Workspace {
-    fn new(rows: usize) -> Workspace {
+    fn new(k: Kernels, rows: usize) -> Workspace {
         Workspace {
             rows,
             eps: vec![0.0; rows * ACTIONS],
             action: vec![0.0; rows * ACTIONS],
             log_prob: vec![0.0; rows],
             y: vec![0.0; rows],
-            actor: ActorPass::new(rows),
-            critic: ProjectionPass::new(rows, CRITIC_IN),
-            target: ProjectionPass::new(rows, CRITIC_IN),
-            heads: (0..ENSEMBLE).map(|_| HeadPass::new(rows)).collect(),
-            target_heads: (0..2).map(|_| HeadPass::new(rows)).collect(),
+            actor: ActorPass::new(k, rows),
+            critic: ProjectionPass::new(k, rows, CRITIC_IN),
+            target: ProjectionPass::new(k, rows, CRITIC_IN),
+            heads: (0..ENSEMBLE).map(|_| HeadPass::new(k, rows)).collect(),
+            target_heads: (0..2).map(|_| HeadPass::new(k, rows)).collect(),
             d_input: vec![0.0; rows * 2 * PROJECTION],
             frozen_grad: vec![0.0; ENSEMBLE * head::LEN],
         }
@@ -605,6 +614,8 @@ pub struct Agent {
     /// Full updates (utd critic steps + actor + temperature) done.
     pub updates: u64,
     pub seed: u64,
+    /// The copy of the element-wise kernels the update runs.
+    kernels: Kernels,
     actor: Vec<f32>,
     critic: Vec<f32>,
     target: Vec<f32>,
@@ -629,6 +640,7 @@ impl Agent {
             config,
             updates: 0,
             seed,
+            kernels: Kernels::chosen(),
             target: critic.clone(),
             actor_opt: Moments::new(actor::LEN),
             critic_opt: Moments::new(critic::LEN),
@@ -641,6 +653,18 @@ impl Agent {
             work: None,
             single: None,
         }
+    }
+
+    /// Runs the update on `kernels` from now on (every copy computes the same bits; the
+    /// choice is one of speed, and the tests run each).
+    pub fn set_kernels(&mut self, kernels: Kernels) {
+        self.kernels = kernels;
+        self.work = None;
+        self.single = None;
+    }
+
+    pub fn kernels(&self) -> Kernels {
+        self.kernels
     }
 
     pub fn temperature(&self) -> f32 {
@@ -677,7 +701,7 @@ impl Agent {
             );
         }
         if self.work.as_ref().is_none_or(|w| w.rows != mini) {
-            self.work = Some(Workspace::new(mini));
+            self.work = Some(Workspace::new(self.kernels, mini));
         }
         self.rng = update_rng(self.seed, self.updates);
         let mut info = UpdateInfo::default();
@@ -706,6 +730,7 @@ impl Agent {
             self.config.tau as f32,
             self.config.action_range,
         );
+        let k = self.kernels;
         let Agent {
             actor,
             critic,
@@ -790,17 +815,17 @@ impl Agent {
                     *dq = diff * scale;
                 }
                 pass.backward(p, x, g, true, 0..2 * PROJECTION);
-                rates.step_and_blend(p, m, v, g, t, tau);
+                rates.step_and_blend(k, p, m, v, g, t, tau);
                 (squares, q_sum)
             })
             .reduce(|| (0.0, 0.0), |a, b| (a.0 + b.0, a.1 + b.1));
 
         d_input.fill(0.0);
         for pass in heads.iter() {
-            kernels::add(d_input, &pass.dx);
+            kernels::add(k, d_input, &pass.dx);
         }
         critic_in.backward(proj_p, b.features, b.proprio, d_input, proj_g);
-        rates.step_and_blend(proj_p, proj_m, proj_v, proj_g, proj_t, tau);
+        rates.step_and_blend(k, proj_p, proj_m, proj_v, proj_g, proj_t, tau);
         let n = (ENSEMBLE * b.n) as f32;
         (squares / n, q_sum / n)
     }
@@ -811,6 +836,7 @@ impl Agent {
         let adam = self.adam();
         let d = self.config.action_range;
         let temperature = self.temperature();
+        let k = self.kernels;
         let Agent {
             actor,
             critic,
@@ -877,7 +903,7 @@ impl Agent {
         }
         actor_pass.backward(actor, b.features, b.proprio, actor_grad);
         let rates = actor_opt.next(&adam);
-        rates.step(actor, &mut actor_opt.m, &mut actor_opt.v, actor_grad);
+        rates.step(k, actor, &mut actor_opt.m, &mut actor_opt.v, actor_grad);
 
         let log_prob_sum: f32 = log_prob.iter().sum();
         let loss = (temperature * log_prob_sum - q_sum / ENSEMBLE as f32) / n;
@@ -892,6 +918,7 @@ impl Agent {
         let rates = self.temperature_opt.next(&self.adam());
         let mut p = [self.log_temperature];
         rates.step(
+            self.kernels,
             &mut p,
             &mut self.temperature_opt.m,
             &mut self.temperature_opt.v,
@@ -910,7 +937,8 @@ impl Agent {
                 proprio.len()
             );
         }
-        let pass = self.single.get_or_insert_with(|| ActorPass::new(1));
+        let k = self.kernels;
+        let pass = self.single.get_or_insert_with(|| ActorPass::new(k, 1));
         pass.forward(&self.actor, features, proprio);
         let (m0, l0) = pass.gaussian(0, 0);
         let (m1, l1) = pass.gaussian(0, 1);

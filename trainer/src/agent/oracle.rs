@@ -404,7 +404,7 @@ mod parity {
         let mut oracle = Oracle::new(config(), 4).unwrap();
         let b = batch(192, 5);
         let mini = 64;
-        ours.work = Some(Workspace::new(mini));
+        ours.work = Some(Workspace::new(ours.kernels, mini));
         ours.rng = update_rng(4, 0);
         oracle.rng = update_rng(4, 0);
         let critic = params::critic_tensors();
