@@ -9,6 +9,7 @@ use fastrlap_inference::{InferenceError, Runtime};
 use fastrlap_onnx::nets::{
     ActorWeights, ENCODER_CHANNELS, EncoderWeights, FEATURES, IMAGE_SIZE, ModelInfo, PROPRIO,
 };
+use fastrlap_onnx::rounding::{ACTOR_SUMS, Bound, ENCODER_SUMS};
 use rand::{RngExt, SeedableRng};
 use rand_xoshiro::Xoshiro256PlusPlus;
 
@@ -83,12 +84,12 @@ fn python(model: &Path, inputs: &[(&str, &[usize], &[f32])], outputs: &[&str]) -
         .collect()
 }
 
-fn max_diff(a: &[f32], b: &[f32]) -> f32 {
-    assert_eq!(a.len(), b.len());
-    a.iter()
-        .zip(b)
-        .map(|(x, y)| (x - y).abs())
-        .fold(0.0, f32::max)
+/// `ours` within float32's bound of `want` for outputs behind `sums` terms of sums: ONNX
+/// Runtime's kernels sum in an order that follows the CPU, the reference in its own.
+fn assert_close(what: &str, ours: &[f32], want: &[f32], sums: usize) {
+    if let Err(e) = Bound::for_outputs(sums, want).check(ours, want) {
+        panic!("{what}: {e}");
+    }
 }
 
 /// Random frames of `seed` through `encoder` (ort) and through Python's onnxruntime:
@@ -129,10 +130,8 @@ fn encoder_matches_in_ort_python_and_reference() {
     for seed in [1, 2] {
         let (frames, ours, py) = encoder_in_ort_and_python(&mut encoder, &path, seed);
         let reference = weights.forward(&frames);
-        let d_py = max_diff(&ours, &py);
-        let d_ref = max_diff(&ours, &reference);
-        assert!(d_py <= 1e-5, "ort vs Python onnxruntime: {d_py}");
-        assert!(d_ref <= 1e-4, "ort vs the reference forward pass: {d_ref}");
+        assert_close("ort vs Python onnxruntime", &ours, &py, ENCODER_SUMS);
+        assert_close("ort vs the reference", &ours, &reference, ENCODER_SUMS);
     }
 }
 
@@ -164,14 +163,15 @@ fn actor_matches_in_ort_python_and_reference() {
             ],
             &["mean", "log_std"],
         );
-        assert!(max_diff(&ours.mean, &py[0]) <= 1e-5);
-        assert!(max_diff(&ours.log_std, &py[1]) <= 1e-5);
-        assert!(
-            max_diff(&ours.mean, &mean) <= 1e-4,
-            "{:?} vs {mean:?}",
-            ours.mean
+        assert_close("mean, ort vs Python", &ours.mean, &py[0], ACTOR_SUMS);
+        assert_close("log-std, ort vs Python", &ours.log_std, &py[1], ACTOR_SUMS);
+        assert_close("mean, ort vs the reference", &ours.mean, &mean, ACTOR_SUMS);
+        assert_close(
+            "log-std, ort vs the reference",
+            &ours.log_std,
+            &log_std,
+            ACTOR_SUMS,
         );
-        assert!(max_diff(&ours.log_std, &log_std) <= 1e-4);
     }
 }
 
@@ -201,8 +201,7 @@ fn the_shipped_encoder_loads_in_ort_and_python() {
         encoder.info.sha256
     );
     let (_, ours, py) = encoder_in_ort_and_python(&mut encoder, &path, 4);
-    let d = max_diff(&ours, &py);
-    assert!(d <= 1e-4, "ort vs Python onnxruntime: {d}");
+    assert_close("ort vs Python onnxruntime", &ours, &py, ENCODER_SUMS);
 }
 
 #[test]

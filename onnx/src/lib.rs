@@ -1,8 +1,10 @@
 //! fastrlap-onnx: the project's own ONNX writer and the networks it exports (the conv
-//! encoder and the actor), with reference forward passes to check exports against.
+//! encoder and the actor), with reference forward passes to check exports against and the
+//! float32 bound within which two computations of them agree.
 
 pub mod graph;
 pub mod nets;
+pub mod rounding;
 
 use sha2::{Digest, Sha256};
 

@@ -373,6 +373,7 @@ pub fn check_architecture(weights: &EncoderWeights) -> Result<()> {
 mod tests {
     use super::*;
     use candle_core::Device;
+    use fastrlap_onnx::rounding::{Bound, ENCODER_SUMS};
     use rand::{RngExt, SeedableRng};
     use rand_xoshiro::Xoshiro256PlusPlus;
 
@@ -398,14 +399,17 @@ mod tests {
             let want = weights.forward(&frames[i * per..(i + 1) * per]);
             // The reference flattens [F][7][7]; training flattens [7][7][F].
             let (o, f) = (7, CONV_FILTERS);
-            for r in 0..o {
-                for q in 0..o {
-                    for k in 0..f {
-                        let a = row[(r * o + q) * f + k];
-                        let b = want[(k * o + r) * o + q];
-                        assert!((a - b).abs() < 1e-4 * (1.0 + b.abs()), "{a} vs {b}");
+            let mut ours = Vec::with_capacity(want.len());
+            for k in 0..f {
+                for r in 0..o {
+                    for q in 0..o {
+                        ours.push(row[(r * o + q) * f + k]);
                     }
                 }
+            }
+            let bound = Bound::for_outputs(ENCODER_SUMS, &want);
+            if let Err(e) = bound.check(&ours, &want) {
+                panic!("training's encoder vs the reference: {e}");
             }
         }
     }

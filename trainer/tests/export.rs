@@ -1,5 +1,5 @@
 //! The exported actor computes what the trainer computes: the trainer's forward pass vs
-//! ONNX Runtime (ort) vs Python's onnxruntime, max abs diff 1e-5.
+//! ONNX Runtime (ort) vs Python's onnxruntime, within float32's bound for the actor's sums.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -7,6 +7,7 @@ use std::process::Command;
 use fastrlap_core::config::Config;
 use fastrlap_core::messages::{FEATURE_DIM, PROPRIO_DIM};
 use fastrlap_inference::Runtime;
+use fastrlap_onnx::rounding::{ACTOR_SUMS, Bound};
 use fastrlap_trainer::agent::{Agent, AgentConfig, Batch};
 use rand::{RngExt, SeedableRng};
 
@@ -99,14 +100,14 @@ fn the_trainer_ort_and_python_agree_on_the_exported_actor() {
     );
     let py_mean = read_f32(&dir.path().join("mean.f32"));
     let py_log_std = read_f32(&dir.path().join("log_std.f32"));
-    for k in 0..2 {
-        for (name, a, b) in [
-            ("trainer/ort mean", mean[k], ort.mean[k]),
-            ("trainer/ort log_std", log_std[k], ort.log_std[k]),
-            ("ort/python mean", ort.mean[k], py_mean[k]),
-            ("ort/python log_std", ort.log_std[k], py_log_std[k]),
-        ] {
-            assert!((a - b).abs() <= 1e-5, "{name}: {a} vs {b}");
+    for (name, a, b) in [
+        ("trainer/ort mean", &mean[..], &ort.mean[..]),
+        ("trainer/ort log_std", &log_std[..], &ort.log_std[..]),
+        ("ort/python mean", &ort.mean[..], &py_mean[..]),
+        ("ort/python log_std", &ort.log_std[..], &py_log_std[..]),
+    ] {
+        if let Err(e) = Bound::for_outputs(ACTOR_SUMS, b).check(a, b) {
+            panic!("{name}: {e}");
         }
     }
 }

@@ -8,7 +8,7 @@ use rand::RngExt;
 use rand_distr::{Distribution, StandardNormal};
 use rand_xoshiro::Xoshiro256PlusPlus;
 
-use super::{AgentConfig, Batch, PREV_ACTION, UpdateInfo, update_rng};
+use super::{AgentConfig, Batch, PREV_ACTION, update_rng};
 use crate::adam::{Adam, AdamConfig};
 use crate::nets::{Actor, Critic, ENSEMBLE, Init};
 
@@ -109,7 +109,6 @@ pub struct Oracle {
     pub critic_opt: Adam,
     pub temperature_opt: Adam,
     pub updates: u64,
-    pub seed: u64,
     pub rng: Xoshiro256PlusPlus,
 }
 
@@ -140,7 +139,6 @@ impl Oracle {
             target,
             log_temperature,
             updates: 0,
-            seed,
             rng: update_rng(seed, u64::MAX),
         })
     }
@@ -259,40 +257,223 @@ impl Oracle {
         let grads = loss.backward()?;
         self.temperature_opt.step(&grads)
     }
-
-    pub fn update(&mut self, batch: &Batch) -> Result<UpdateInfo> {
-        let utd = self.config.utd;
-        let mini = batch.len() / utd;
-        self.rng = update_rng(self.seed, self.updates);
-        let mut info = UpdateInfo::default();
-        for k in 0..utd {
-            let mb = BatchTensors::new(&rows(batch, k * mini, (k + 1) * mini))?;
-            let (loss, q, _) = self.critic_step(&mb)?;
-            info.critic_loss += loss / utd as f32;
-            info.q = q;
-        }
-        let mb = BatchTensors::new(&rows(batch, (utd - 1) * mini, utd * mini))?;
-        let (loss, entropy, _) = self.actor_step(&mb)?;
-        self.temperature_step(entropy)?;
-        self.updates += 1;
-        info.actor_loss = loss;
-        info.entropy = entropy;
-        info.temperature = self.temperature()?;
-        Ok(info)
-    }
 }
 
-/// The explicit passes against candle's autograd: the same weights, batch and noise give
-/// the same losses, gradients and updated parameters.
+/// The explicit passes against candle's autograd, one step at a time from the same state:
+/// the same weights, moments, batch and noise give the same losses, gradients and steps,
+/// within bounds that follow from float32 arithmetic and hold for any order of summation;
+/// and every compiled copy of the kernels gives the same bits.
 mod parity {
     use super::*;
     use crate::agent::params::{self, Named};
-    use crate::agent::{Agent, Workspace};
+    use crate::agent::{Agent, Moments, Workspace};
+    use crate::isa::{Isa, Kernels};
+    use fastrlap_onnx::nets::{HIDDEN, PROJECTION};
+    use fastrlap_onnx::rounding::{ACTOR_SUMS, Bound, U};
+    use params::{ACTOR_OUT, CRITIC_IN};
     use rand::SeedableRng;
 
-    /// Agreement required: the largest difference relative to the largest magnitude of
-    /// the oracle's tensor.
-    const TOLERANCE: f32 = 1e-4;
+    // The lengths of the sums behind each value bound how far two computations of it may
+    // be apart, whatever their order of summation (see fastrlap_onnx::rounding): the gemm
+    // crate's order follows the CPU, and candle sums in orders of its own.
+    const H: usize = HIDDEN;
+    const P: usize = PROJECTION;
+    /// Into the actor's outputs.
+    const ACTOR_FORWARD: usize = ACTOR_SUMS;
+    /// Into a critic head's Q: the features layer and its norm, the first layer and its
+    /// norm, the second and its norm, the head.
+    const Q_FORWARD: usize = FEATURES + 2 * P + CRITIC_IN + 2 * H + H + 2 * H + H;
+    /// Into a loss: a Q at an action the actor sampled (the critic step's target, the actor
+    /// step's value).
+    const LOSS_FORWARD: usize = ACTOR_FORWARD + Q_FORWARD;
+    /// From a Q back to the action it was given: the norms' backward passes (two sums of
+    /// the width each), the second layer's transpose, the first layer's, the heads' sum.
+    const Q_TO_ACTION: usize = 2 * H + H + 2 * H + H + ENSEMBLE;
+
+    /// The lengths of the sums from a critic step's Q back to `layer`'s gradient, less the
+    /// minibatch's (added by the caller).
+    fn critic_backward(layer: &str) -> usize {
+        match layer {
+            "head.w" | "head.b" | "norm2.gain" | "norm2.bias" => 0,
+            "hidden2.w" | "hidden2.b" => 2 * H,
+            "norm1.gain" | "norm1.bias" => 3 * H,
+            "hidden1.w" | "hidden1.b" => 5 * H,
+            _ => projection_backward(layer, Q_TO_ACTION),
+        }
+    }
+
+    /// The same from an actor step's Q (through the action) back to `layer`.
+    fn actor_backward(layer: &str) -> usize {
+        let at_output = Q_TO_ACTION;
+        match layer {
+            "head.w" | "head.b" => at_output,
+            "hidden2.w" | "hidden2.b" => at_output + ACTOR_OUT,
+            "hidden1.w" | "hidden1.b" => at_output + ACTOR_OUT + H,
+            _ => projection_backward(layer, at_output + ACTOR_OUT + 2 * H),
+        }
+    }
+
+    /// A projection's layer, `at_output` sums behind the gradient at the projection's
+    /// output: its norm adds two of the width.
+    fn projection_backward(layer: &str, at_output: usize) -> usize {
+        match layer {
+            "projection.features_norm.gain"
+            | "projection.features_norm.bias"
+            | "projection.proprio_norm.gain"
+            | "projection.proprio_norm.bias" => at_output,
+            "projection.features.w"
+            | "projection.features.b"
+            | "projection.proprio.w"
+            | "projection.proprio.b" => at_output + 2 * P,
+            _ => panic!("parity: no sum lengths for the layer {layer}"),
+        }
+    }
+
+    /// What the actor's sampled action does to errors: u = (x - prev) / d, and the
+    /// log-probability's and the loss's gradients go through tanh(u), so an error in the
+    /// actor's output comes out of the squash up to 2/d times larger (counted as that
+    /// many more passes through the actor's sums).
+    fn squash_gain() -> usize {
+        1 + (2.0 / AgentConfig::default().action_range).ceil() as usize
+    }
+
+    /// The sums behind one network's gradient of `name` in a step over `rows` rows.
+    fn gradient_sums(name: &str, rows: usize) -> usize {
+        let (net, layer) = name.split_once('.').expect("a tensor name is net.layer");
+        match net {
+            "critic" => LOSS_FORWARD + critic_backward(layer) + rows,
+            "actor" => {
+                let forward = ACTOR_FORWARD * squash_gain() + Q_FORWARD;
+                forward + actor_backward(layer) + rows
+            }
+            _ => panic!("parity: {name} is in neither network"),
+        }
+    }
+
+    /// How far one compared tensor came from the oracle's: the largest difference relative
+    /// to the oracle's largest magnitude, and the largest fraction of its bound it used.
+    struct Gap {
+        what: String,
+        relative: f64,
+        used: f64,
+    }
+
+    /// Every comparison of a step: the gaps, and what broke its bound.
+    #[derive(Default)]
+    struct Checks {
+        gaps: Vec<Gap>,
+        failures: Vec<String>,
+    }
+
+    impl Checks {
+        /// `ours` against `oracle`, element `i` within `bound(i)`.
+        fn compare(
+            &mut self,
+            what: &str,
+            ours: &[f32],
+            oracle: &[f32],
+            bound: impl Fn(usize) -> f64,
+        ) {
+            assert_eq!(ours.len(), oracle.len(), "{what}: lengths");
+            let scale = oracle.iter().fold(0.0f64, |m, v| m.max(f64::from(v.abs())));
+            let (mut worst, mut used) = (0.0f64, 0.0f64);
+            for (i, (a, b)) in ours.iter().zip(oracle).enumerate() {
+                let diff = f64::from(*a) - f64::from(*b);
+                let allowed = bound(i);
+                // Written so that a NaN fails too.
+                let within = diff.abs() <= allowed;
+                if !within {
+                    self.failures.push(format!(
+                        "{what}[{i}]: {a:e} against the oracle's {b:e}, {:e} apart, \
+                         beyond the bound {allowed:e}",
+                        diff.abs()
+                    ));
+                    return;
+                }
+                worst = worst.max(diff.abs());
+                used = used.max(if allowed > 0.0 {
+                    diff.abs() / allowed
+                } else {
+                    0.0
+                });
+            }
+            self.gaps.push(Gap {
+                what: what.to_string(),
+                relative: if scale > 0.0 { worst / scale } else { worst },
+                used,
+            });
+        }
+
+        fn scalar(&mut self, what: &str, ours: f32, oracle: f32, bound: f64) {
+            self.compare(what, &[ours], &[oracle], |_| bound);
+        }
+
+        fn result(&self) -> std::result::Result<(), String> {
+            if self.failures.is_empty() {
+                Ok(())
+            } else {
+                Err(self.failures.join("\n"))
+            }
+        }
+
+        fn assert_ok(&self) {
+            if let Err(e) = self.result() {
+                panic!("{e}");
+            }
+        }
+
+        /// The gaps as a table (shown by `cargo test -- --nocapture`).
+        fn print(&self, title: &str) {
+            eprintln!(
+                "{title}\n  {:<40} {:>12} {:>12}",
+                "tensor", "max rel.", "of bound"
+            );
+            for g in &self.gaps {
+                eprintln!("  {:<40} {:>12.3e} {:>12.3e}", g.what, g.relative, g.used);
+            }
+        }
+    }
+
+    /// Each element's bound of a gradient, its terms' size the tensor's largest.
+    fn gradient_bound(name: &str, rows: usize, oracle: &[f32]) -> Vec<f64> {
+        let bound = Bound::for_outputs(gradient_sums(name, rows), oracle);
+        oracle.iter().map(|g| bound.allowed(*g)).collect()
+    }
+
+    /// The largest difference between two float32 Adam steps of one parameter from the
+    /// same moments `m0`, `v0` (step `t`), with gradients within `dg` of `g`: the step's
+    /// spread over that interval (it divides by sqrt(v) + eps, so a gradient near eps moves
+    /// it most; computed in f64 on a grid, the step being smooth in g), and each side's
+    /// roundings (the moments' sums, relative to their terms; the quotient and its square
+    /// root; the parameter's subtraction).
+    fn adam_bound(t: u64, m0: f32, v0: f32, g: f32, dg: f64, after: f32) -> f64 {
+        let c = AdamConfig {
+            lr: AgentConfig::default().lr,
+            ..AdamConfig::default()
+        };
+        let t = t as i32;
+        let bc2 = (1.0 - c.beta2.powi(t)).sqrt();
+        let (lr_t, eps_t) = (c.lr * bc2 / (1.0 - c.beta1.powi(t)), c.eps * bc2);
+        let (m0, v0, g) = (f64::from(m0), f64::from(v0), f64::from(g));
+        let v_of = |g: f64| c.beta2 * v0 + (1.0 - c.beta2) * g * g;
+        let step = |g: f64| lr_t * (c.beta1 * m0 + (1.0 - c.beta1) * g) / (v_of(g).sqrt() + eps_t);
+        let s = step(g);
+        let spread = (-16..=16)
+            .map(|k| (step(g + dg * f64::from(k) / 16.0) - s).abs())
+            .fold(0.0, f64::max);
+        let m_terms = c.beta1 * m0.abs() + (1.0 - c.beta1) * g.abs();
+        let rounding = 3.0 * U * lr_t * m_terms / (v_of(g).sqrt() + eps_t)
+            + 8.0 * U * s.abs()
+            + U * f64::from(after.abs());
+        spread + 2.0 * rounding
+    }
+
+    /// [`adam_bound`] of each parameter of a tensor: moments `m`, `v` before step `t`.
+    fn step_bounds(t: u64, m: &[f32], v: &[f32], g: &[f32], dg: &[f64], after: &[f32]) -> Vec<f64> {
+        (0..g.len())
+            .map(|i| adam_bound(t, m[i], v[i], g[i], dg[i], after[i]))
+            .collect()
+    }
 
     fn batch(n: usize, seed: u64) -> Batch {
         let mut rng = Xoshiro256PlusPlus::seed_from_u64(seed);
@@ -316,71 +497,63 @@ mod parity {
         t.flatten_all().unwrap().to_vec1().unwrap()
     }
 
-    fn agree(what: &str, ours: &[f32], oracle: &[f32]) {
-        agree_within(what, ours, oracle, 0.0);
+    fn max_abs(v: impl IntoIterator<Item = f32>) -> f64 {
+        v.into_iter().fold(0.0f64, |m, x| m.max(f64::from(x.abs())))
     }
 
-    /// [`agree`], with `step` added to the scale.
-    fn agree_within(what: &str, ours: &[f32], oracle: &[f32], step: f32) {
-        assert_eq!(ours.len(), oracle.len(), "{what}: lengths");
-        let scale = step + oracle.iter().fold(0.0f32, |m, v| m.max(v.abs()));
-        let diff = ours
-            .iter()
-            .zip(oracle)
-            .fold(0.0f32, |m, (a, b)| m.max((a - b).abs()));
-        assert!(
-            diff <= TOLERANCE * scale.max(1e-30),
-            "{what}: differs by {diff:e} at a scale of {scale:e}"
-        );
+    /// The target critics: before a step, and ours and the oracle's after it.
+    struct Targets<'a> {
+        before: &'a [f32],
+        ours: &'a [f32],
+        oracle: &'a [(String, Var)],
     }
 
-    fn scalar(what: &str, ours: f32, oracle: f32) {
-        agree(what, &[ours], &[oracle]);
-    }
-
-    /// Each named tensor of `buf` against the candle variable of the same name. Adam moves
-    /// a parameter by up to lr whatever its gradient's size, and divides by sqrt(v) + eps:
-    /// for a gradient element near eps (1e-8) it magnifies the last bits, so parameters
-    /// agree to 1e-4 of their scale plus 1e-4 of one step (lr).
-    fn same_params(prefix: &str, tensors: &[Named], buf: &[f32], vars: &[(String, Var)]) {
-        assert_eq!(tensors.len(), vars.len());
-        for (t, (name, var)) in tensors.iter().zip(vars) {
-            assert_eq!(&t.name, name);
-            assert_eq!(&t.shape[..], var.dims(), "{name}");
-            agree_within(
-                &format!("{prefix}{name}"),
-                &t.gather(buf),
-                &values(var.as_tensor()),
-                AgentConfig::default().lr as f32,
+    /// A network's gradients and parameters after one step from the same state, whose
+    /// moments before the step were `moments`: each gradient against the oracle's, then
+    /// each parameter (and target critic, given `polyak`) against the oracle's.
+    #[allow(clippy::too_many_arguments)]
+    fn check_network(
+        checks: &mut Checks,
+        tensors: &[Named],
+        rows: usize,
+        grad: &[f32],
+        o_grads: &GradStore,
+        moments: &Moments,
+        t: u64,
+        after: &[f32],
+        o_vars: &[(String, Var)],
+        polyak: Option<Targets>,
+    ) {
+        let tau = AgentConfig::default().tau;
+        assert_eq!(tensors.len(), o_vars.len());
+        for (k, (t_named, (name, var))) in tensors.iter().zip(o_vars).enumerate() {
+            assert_eq!(&t_named.name, name);
+            let o_grad = values(
+                o_grads
+                    .get(var.as_tensor())
+                    .unwrap_or_else(|| panic!("the oracle has no gradient for {name}")),
             );
+            let dg = gradient_bound(name, rows, &o_grad);
+            checks.compare(&format!("d {name}"), &t_named.gather(grad), &o_grad, |i| {
+                dg[i]
+            });
+            let (m, v) = (t_named.gather(&moments.m), t_named.gather(&moments.v));
+            let ours = t_named.gather(after);
+            let oracle = values(var.as_tensor());
+            let dp = step_bounds(t, &m, &v, &o_grad, &dg, &oracle);
+            checks.compare(name, &ours, &oracle, |i| dp[i]);
+            if let Some(targets) = &polyak {
+                let (t0, ours_t) = (t_named.gather(targets.before), t_named.gather(targets.ours));
+                let o_t = values(targets.oracle[k].1.as_tensor());
+                // t' = t + tau (p' - t): tau times the parameter's bound, and each side's
+                // three roundings.
+                let bound = |i: usize| {
+                    let moved = tau * (f64::from(oracle[i]) - f64::from(t0[i])).abs();
+                    tau * dp[i] + 6.0 * U * (f64::from(o_t[i].abs()) + moved)
+                };
+                checks.compare(&format!("target {name}"), &ours_t, &o_t, bound);
+            }
         }
-    }
-
-    /// The gradients an explicit step left in `buf` against the oracle's.
-    fn same_grads(tensors: &[Named], buf: &[f32], vars: &[(String, Var)], grads: &GradStore) {
-        for (t, (name, var)) in tensors.iter().zip(vars) {
-            let g = grads
-                .get(var.as_tensor())
-                .unwrap_or_else(|| panic!("the oracle has no gradient for {name}"));
-            agree(&format!("d {name}"), &t.gather(buf), &values(g));
-        }
-    }
-
-    fn same_state(ours: &Agent, oracle: &Oracle) {
-        same_params(
-            "",
-            &params::actor_tensors(),
-            &ours.actor,
-            &oracle.actor.params.0,
-        );
-        let critic = params::critic_tensors();
-        same_params("", &critic, &ours.critic, &oracle.critic.params.0);
-        same_params("target ", &critic, &ours.target, &oracle.target.params.0);
-        scalar(
-            "temperature",
-            ours.temperature(),
-            oracle.temperature().unwrap(),
-        );
     }
 
     fn config() -> AgentConfig {
@@ -391,90 +564,388 @@ mod parity {
         }
     }
 
-    #[test]
-    fn initial_weights_are_the_same_draws() {
-        same_state(&Agent::new(config(), 3), &Oracle::new(config(), 3).unwrap());
+    const MINI: usize = 64;
+
+    /// Deliberate bugs a step can be given, to show that the bounds catch them.
+    #[derive(Debug, Clone, Copy, PartialEq)]
+    enum Mutation {
+        None,
+        /// Adam counts one step too many.
+        AdamStep,
+        /// One tensor's gradient comes out negated.
+        Sign(usize),
     }
 
-    /// Critic, actor and temperature steps one at a time: losses, every gradient, and every
-    /// parameter after each step.
-    #[test]
-    fn each_step_matches_autograd() {
-        let mut ours = Agent::new(config(), 4);
-        let mut oracle = Oracle::new(config(), 4).unwrap();
-        let b = batch(192, 5);
-        let mini = 64;
-        ours.work = Some(Workspace::new(ours.kernels, mini));
-        ours.rng = update_rng(4, 0);
-        oracle.rng = update_rng(4, 0);
-        let critic = params::critic_tensors();
-        for k in 0..3 {
-            let (loss, q) = ours.critic_step(b.rows(k * mini, (k + 1) * mini));
-            let mb = BatchTensors::new(&rows(&b, k * mini, (k + 1) * mini)).unwrap();
-            let (o_loss, o_q, o_grads) = oracle.critic_step(&mb).unwrap();
-            scalar("critic loss", loss, o_loss);
-            scalar("mean Q", q, o_q);
-            same_grads(
-                &critic,
-                &ours.critic_grad,
-                &oracle.critic.params.0,
-                &o_grads,
-            );
-            same_state(&ours, &oracle);
+    /// One critic step of `ours` and of the oracle from the same state (the oracle takes
+    /// ours first), on rows `k` of `b`.
+    fn critic_step(
+        ours: &mut Agent,
+        oracle: &mut Oracle,
+        b: &Batch,
+        k: usize,
+        bug: Mutation,
+    ) -> Checks {
+        oracle.sync_from(ours).unwrap();
+        let target_before = ours.target.clone();
+        let moments = ours.critic_opt.clone();
+        if bug == Mutation::AdamStep {
+            ours.critic_opt.t += 1;
         }
-        let last = b.rows(2 * mini, 3 * mini);
-        let (loss, entropy) = ours.actor_step(last);
-        let mb = BatchTensors::new(&rows(&b, 2 * mini, 3 * mini)).unwrap();
-        let (o_loss, o_entropy, o_grads) = oracle.actor_step(&mb).unwrap();
-        scalar("actor loss", loss, o_loss);
-        scalar("entropy", entropy, o_entropy);
-        same_grads(
-            &params::actor_tensors(),
-            &ours.actor_grad,
-            &oracle.actor.params.0,
+        let (loss, q) = ours.critic_step(b.rows(k * MINI, (k + 1) * MINI));
+        let mb = BatchTensors::new(&rows(b, k * MINI, (k + 1) * MINI)).unwrap();
+        let (o_loss, o_q, o_grads) = oracle.critic_step(&mb).unwrap();
+        let tensors = params::critic_tensors();
+        if let Mutation::Sign(n) = bug {
+            let negated: Vec<f32> = tensors[n]
+                .gather(&ours.critic_grad)
+                .iter()
+                .map(|g| -g)
+                .collect();
+            tensors[n].scatter(&mut ours.critic_grad, &negated);
+        }
+        let mut checks = Checks::default();
+        let w = ours.work.as_ref().unwrap();
+        // q is Q_FORWARD deep, its target y LOSS_FORWARD (through the actor's action).
+        let n = (Q_FORWARD + LOSS_FORWARD) as f64;
+        let qs = || w.heads.iter().flat_map(|h| h.q.iter().copied());
+        let size = max_abs(qs()) + max_abs(w.y.iter().copied());
+        let apart = w
+            .heads
+            .iter()
+            .flat_map(|h| h.q.iter().zip(&w.y).map(|(q, y)| q - y));
+        let apart = max_abs(apart);
+        let terms = (ENSEMBLE * MINI) as f64;
+        // loss = mean (q - y)^2: each difference within n U of its terms' size, squared
+        // (twice the difference times that), then the mean's own sum.
+        let loss_bound = 2.0 * apart * n * U * size + terms * U * f64::from(loss);
+        checks.scalar("critic loss", loss, o_loss, loss_bound);
+        let q_bound = (Q_FORWARD as f64 + terms) * U * max_abs(qs());
+        checks.scalar("mean Q", q, o_q, q_bound);
+        let t = moments.t + 1;
+        let targets = Targets {
+            before: &target_before,
+            ours: &ours.target,
+            oracle: &oracle.target.params.0,
+        };
+        check_network(
+            &mut checks,
+            &tensors,
+            MINI,
+            &ours.critic_grad,
             &o_grads,
+            &moments,
+            t,
+            &ours.critic,
+            &oracle.critic.params.0,
+            Some(targets),
         );
+        checks
+    }
+
+    /// The actor step, then the temperature's, likewise.
+    fn actor_step(
+        ours: &mut Agent,
+        oracle: &mut Oracle,
+        b: &Batch,
+        k: usize,
+        bug: Mutation,
+    ) -> Checks {
+        oracle.sync_from(ours).unwrap();
+        let moments = ours.actor_opt.clone();
+        if bug == Mutation::AdamStep {
+            ours.actor_opt.t += 1;
+        }
+        let (loss, entropy) = ours.actor_step(b.rows(k * MINI, (k + 1) * MINI));
+        let mb = BatchTensors::new(&rows(b, k * MINI, (k + 1) * MINI)).unwrap();
+        let (o_loss, o_entropy, o_grads) = oracle.actor_step(&mb).unwrap();
+        let tensors = params::actor_tensors();
+        if let Mutation::Sign(n) = bug {
+            let negated: Vec<f32> = tensors[n]
+                .gather(&ours.actor_grad)
+                .iter()
+                .map(|g| -g)
+                .collect();
+            tensors[n].scatter(&mut ours.actor_grad, &negated);
+        }
+        let mut checks = Checks::default();
+        let w = ours.work.as_ref().unwrap();
+        let temperature = f64::from(ours.temperature());
+        let log_probs = max_abs(w.log_prob.iter().copied());
+        let qs = max_abs(w.heads.iter().flat_map(|h| h.q.iter().copied()));
+        let rows = MINI as f64;
+        // A log-probability: the actor's outputs through the squash, then its few terms.
+        let log_prob =
+            (ACTOR_FORWARD * squash_gain()) as f64 * U * (log_probs + 1.0) + rows * U * log_probs;
+        checks.scalar("entropy", entropy, o_entropy, log_prob);
+        let q = (LOSS_FORWARD as f64 + (ENSEMBLE * MINI) as f64) * U * qs;
+        checks.scalar("actor loss", loss, o_loss, temperature * log_prob + q);
+        let t = moments.t + 1;
+        check_network(
+            &mut checks,
+            &tensors,
+            MINI,
+            &ours.actor_grad,
+            &o_grads,
+            &moments,
+            t,
+            &ours.actor,
+            &oracle.actor.params.0,
+            None,
+        );
+        // The temperature's gradient is exp(log T) (entropy - target): the entropy's bound
+        // times T, through one Adam step of one parameter.
+        let (m0, v0) = (ours.temperature_opt.m[0], ours.temperature_opt.v[0]);
+        let t = ours.temperature_opt.t + 1;
+        let gap = (f64::from(o_entropy) - oracle.target_entropy()) as f32;
+        let g = gap * oracle.temperature().unwrap();
         ours.temperature_step(entropy);
         oracle.temperature_step(o_entropy).unwrap();
-        same_state(&ours, &oracle);
+        let after = values(oracle.log_temperature.as_tensor())[0];
+        let d_log = adam_bound(t, m0, v0, g, temperature * log_prob, after);
+        let o_temperature = oracle.temperature().unwrap();
+        let bound = f64::from(o_temperature) * (d_log + 2.0 * U);
+        checks.scalar("temperature", ours.temperature(), o_temperature, bound);
+        checks
     }
 
-    /// Whole updates in a row, on new batches each time.
-    #[test]
-    fn updates_match_autograd() {
-        let mut ours = Agent::new(config(), 6);
-        let mut oracle = Oracle::new(config(), 6).unwrap();
-        for k in 0..3 {
-            let b = batch(192, 20 + k);
-            let a = ours.update(&b).unwrap();
-            let o = oracle.update(&b).unwrap();
-            scalar("critic loss", a.critic_loss, o.critic_loss);
-            scalar("actor loss", a.actor_loss, o.actor_loss);
-            scalar("entropy", a.entropy, o.entropy);
-            scalar("q", a.q, o.q);
-            scalar("temperature", a.temperature, o.temperature);
+    /// Every step of one update (utd critic steps, the actor's and the temperature's) of
+    /// `ours`, each from the state ours reached, against the oracle.
+    fn check_update(ours: &mut Agent, oracle: &mut Oracle, b: &Batch, bug: Mutation) -> Checks {
+        let utd = config().utd;
+        ours.work = Some(Workspace::new(ours.kernels, MINI));
+        ours.rng = update_rng(ours.seed, ours.updates);
+        oracle.rng = update_rng(ours.seed, ours.updates);
+        let mut all = Checks::default();
+        for k in 0..utd {
+            let c = critic_step(ours, oracle, b, k, bug);
+            all.gaps.extend(c.gaps.into_iter().map(|g| Gap {
+                what: format!("critic step {k}: {}", g.what),
+                ..g
+            }));
+            all.failures.extend(c.failures);
         }
-        same_state(&ours, &oracle);
+        let c = actor_step(ours, oracle, b, utd - 1, bug);
+        all.gaps.extend(c.gaps.into_iter().map(|g| Gap {
+            what: format!("actor step: {}", g.what),
+            ..g
+        }));
+        all.failures.extend(c.failures);
+        ours.updates += 1;
+        all
     }
 
-    /// An update from a state deep into training (moments grown, Adam's bias corrections
-    /// near one, the temperature moved), which the updates from the first draws above do
-    /// not reach: the oracle takes that state through the checkpoint's tensors.
+    /// [`check_update`] on the batch of `seed`; where that fails, the same update from the
+    /// same state on two other batches, both of which must pass. No bound covers a ReLU
+    /// whose input lies so close to zero that the two roundings put it on either side: the
+    /// unit's gradient is then whole in one computation and zero in the other. About 1 step
+    /// in 100 meets one (2 of 240 on an AMD EPYC), at random; a bug fails every batch.
+    fn check_update_retrying(
+        ours: &mut Agent,
+        oracle: &mut Oracle,
+        seed: u64,
+        bug: Mutation,
+    ) -> Checks {
+        let saved = Snapshot::of(ours);
+        let first = check_update(ours, oracle, &batch(192, seed), bug);
+        if first.result().is_ok() {
+            return first;
+        }
+        let mut last = first;
+        for retry in 1..=2 {
+            saved.restore(ours);
+            let checks = check_update(ours, oracle, &batch(192, seed + 1000 * retry), bug);
+            if checks.result().is_err() {
+                let mut failed = checks;
+                failed.failures.extend(last.failures);
+                return failed;
+            }
+            last = checks;
+        }
+        last
+    }
+
+    /// An agent's state, through its checkpoint's tensors.
+    struct Snapshot {
+        tensors: Vec<(String, Vec<usize>, Vec<f32>)>,
+        steps: (u64, u64, u64),
+        updates: u64,
+    }
+
+    impl Snapshot {
+        fn of(a: &Agent) -> Snapshot {
+            Snapshot {
+                tensors: a.tensors(),
+                steps: a.optimizer_steps(),
+                updates: a.updates,
+            }
+        }
+
+        fn restore(&self, a: &mut Agent) {
+            let get = |name: &str, _: &[usize]| -> anyhow::Result<Vec<f32>> {
+                let (_, _, v) = self.tensors.iter().find(|(n, _, _)| n == name).unwrap();
+                Ok(v.clone())
+            };
+            a.restore(&get, self.steps).unwrap();
+            a.updates = self.updates;
+        }
+    }
+
+    fn agent(seed: u64, kernels: Kernels) -> Agent {
+        let mut a = Agent::new(config(), seed);
+        a.set_kernels(kernels);
+        a
+    }
+
     #[test]
-    fn an_update_from_a_trained_state_matches_autograd() {
-        let mut ours = Agent::new(config(), 7);
+    fn initial_weights_are_the_same_draws() {
+        let ours = Agent::new(config(), 3);
+        let oracle = Oracle::new(config(), 3).unwrap();
+        let nets = [
+            (params::actor_tensors(), &ours.actor, &oracle.actor.params.0),
+            (
+                params::critic_tensors(),
+                &ours.critic,
+                &oracle.critic.params.0,
+            ),
+            (
+                params::critic_tensors(),
+                &ours.target,
+                &oracle.target.params.0,
+            ),
+        ];
+        for (tensors, buf, vars) in nets {
+            for (t, (name, var)) in tensors.iter().zip(vars) {
+                assert_eq!(t.gather(buf), values(var.as_tensor()), "{name}");
+            }
+        }
+    }
+
+    /// Two updates from the first draws, every step checked, on every copy of the kernels
+    /// this CPU runs.
+    #[test]
+    fn each_step_matches_autograd_on_every_kernel_copy() {
+        for kernels in Kernels::here() {
+            let mut ours = agent(4, kernels);
+            let mut oracle = Oracle::new(config(), 4).unwrap();
+            for u in 0..2 {
+                let checks = check_update_retrying(&mut ours, &mut oracle, 5 + u, Mutation::None);
+                checks.print(&format!("{} kernels, update {u}", kernels.isa().name()));
+                checks.assert_ok();
+            }
+        }
+    }
+
+    /// Whole updates on every copy of the kernels compute the same bits as the baseline's:
+    /// the copies differ in instructions only, never in the order of a sum.
+    #[test]
+    fn every_kernel_copy_computes_the_same_bits() {
+        let run = |kernels: Kernels| {
+            let mut a = agent(6, kernels);
+            for k in 0..3 {
+                a.update(&batch(192, 20 + k)).unwrap();
+            }
+            a.tensors()
+        };
+        let baseline = run(Kernels::of(Isa::Baseline).unwrap());
+        for kernels in Kernels::here() {
+            for ((name, _, a), (_, _, b)) in run(kernels).iter().zip(&baseline) {
+                let same = a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits());
+                assert!(
+                    same,
+                    "{name} differs on the {} kernels",
+                    kernels.isa().name()
+                );
+            }
+        }
+    }
+
+    /// From a state deep into training (moments grown, Adam's bias corrections near one,
+    /// the temperature moved), which the first updates do not reach; and there, Adam one
+    /// step ahead fails the checks (its bias corrections differ by some 0.05% there).
+    #[test]
+    fn an_update_from_a_trained_state_matches_autograd_and_a_wrong_step_count_does_not() {
+        let mut ours = agent(7, Kernels::chosen());
         for k in 0..200 {
             ours.update(&batch(192, 100 + k)).unwrap();
         }
         let mut oracle = Oracle::new(config(), 7).unwrap();
-        oracle.sync_from(&ours).unwrap();
-        same_state(&ours, &oracle);
-        let b = batch(192, 99);
-        let a = ours.update(&b).unwrap();
-        let o = oracle.update(&b).unwrap();
-        scalar("critic loss", a.critic_loss, o.critic_loss);
-        scalar("actor loss", a.actor_loss, o.actor_loss);
-        scalar("entropy", a.entropy, o.entropy);
-        same_state(&ours, &oracle);
+        let trained = Snapshot::of(&ours);
+        let checks = check_update_retrying(&mut ours, &mut oracle, 99, Mutation::None);
+        checks.print("a trained state");
+        checks.assert_ok();
+
+        trained.restore(&mut ours);
+        let checks = check_update_retrying(&mut ours, &mut oracle, 99, Mutation::AdamStep);
+        assert!(
+            checks.result().is_err(),
+            "Adam one step ahead passed the checks from a trained state"
+        );
+    }
+
+    /// An update is what the checks above step through: utd critic steps on consecutive
+    /// minibatches, then the actor's and the temperature's on the last, with the noise of
+    /// `update_rng(seed, updates)`.
+    #[test]
+    fn an_update_is_its_steps() {
+        let b = batch(192, 30);
+        let mut whole = agent(8, Kernels::chosen());
+        let mut stepped = agent(8, Kernels::chosen());
+        for _ in 0..2 {
+            whole.update(&b).unwrap();
+            stepped.work = Some(Workspace::new(stepped.kernels, MINI));
+            stepped.rng = update_rng(stepped.seed, stepped.updates);
+            for k in 0..config().utd {
+                stepped.critic_step(b.rows(k * MINI, (k + 1) * MINI));
+            }
+            let (_, entropy) = stepped.actor_step(b.rows(2 * MINI, 3 * MINI));
+            stepped.temperature_step(entropy);
+            stepped.updates += 1;
+        }
+        for ((name, _, a), (_, _, b)) in whole.tensors().iter().zip(&stepped.tensors()) {
+            assert!(
+                a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits()),
+                "{name}"
+            );
+        }
+    }
+
+    /// From the first draws: Adam one step ahead fails, and so does each gradient negated
+    /// alone, in either network.
+    #[test]
+    fn deliberate_bugs_fail_the_checks() {
+        let b = batch(192, 5);
+        let fresh = || {
+            (
+                agent(4, Kernels::chosen()),
+                Oracle::new(config(), 4).unwrap(),
+            )
+        };
+        let (mut ours, mut oracle) = fresh();
+        ours.work = Some(Workspace::new(ours.kernels, MINI));
+        assert!(
+            critic_step(&mut ours, &mut oracle, &b, 0, Mutation::AdamStep)
+                .result()
+                .is_err()
+        );
+        for n in 0..params::critic_tensors().len() {
+            let (mut ours, mut oracle) = fresh();
+            ours.work = Some(Workspace::new(ours.kernels, MINI));
+            let checks = critic_step(&mut ours, &mut oracle, &b, 0, Mutation::Sign(n));
+            assert!(
+                checks.result().is_err(),
+                "{} negated passed",
+                params::critic_tensors()[n].name
+            );
+        }
+        for n in 0..params::actor_tensors().len() {
+            let (mut ours, mut oracle) = fresh();
+            ours.work = Some(Workspace::new(ours.kernels, MINI));
+            let checks = actor_step(&mut ours, &mut oracle, &b, 0, Mutation::Sign(n));
+            assert!(
+                checks.result().is_err(),
+                "{} negated passed",
+                params::actor_tensors()[n].name
+            );
+        }
     }
 }
