@@ -997,7 +997,7 @@ mod tests {
 
     #[test]
     fn the_shipped_file_spells_out_the_defaults() {
-        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../config/fastrlap.toml");
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/fastrlap.toml");
         let mut shipped = Config::load(Some(&path)).expect("shipped config");
         let sim = shipped.cars.get_mut("sim").expect("car sim");
         // The file names the simulator's own defaults explicitly.
@@ -1010,7 +1010,7 @@ mod tests {
         // Paths in the file are relative to config/; the built-in ones to the project root.
         assert_eq!(
             shipped.resolve(&shipped.encoder.model),
-            Path::new(env!("CARGO_MANIFEST_DIR")).join("../config/../models/encoder.onnx")
+            Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/../models/encoder.onnx")
         );
         assert_eq!(builtin.encoder.model, Path::new("models/encoder.onnx"));
         assert_eq!(
@@ -1052,7 +1052,7 @@ mod tests {
     /// The commented car example in the shipped file, uncommented, is what the defaults say.
     #[test]
     fn the_shipped_car_example_spells_out_the_car_defaults() {
-        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../config/fastrlap.toml");
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/fastrlap.toml");
         let text = std::fs::read_to_string(&path).unwrap();
         let example: String = text
             .lines()

@@ -100,7 +100,7 @@ fn the_good_track_loads() {
 
 #[test]
 fn shipped_tracks_load() {
-    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../tracks");
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tracks");
     let mut n = 0;
     for entry in std::fs::read_dir(&dir).expect("tracks folder") {
         let path = entry.expect("entry").path();

@@ -10,7 +10,7 @@ const TRACKS: [&str; 4] = ["indoor-c", "indoor-b", "outdoor-d", "sim-f"];
 
 /// Lap times and collisions of `laps` laps.
 fn drive(name: &str, kind: DriverKind, laps: usize, seed: u64) -> (Vec<f64>, u32) {
-    let path = format!("{}/../tracks/{name}.toml", env!("CARGO_MANIFEST_DIR"));
+    let path = format!("{}/../../tracks/{name}.toml", env!("CARGO_MANIFEST_DIR"));
     let track = Track::load(&path).expect("shipped track");
     let params = SimParams::default();
     let scene = Arc::new(Scene::new(track, &params.camera));

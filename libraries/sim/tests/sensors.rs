@@ -9,7 +9,7 @@ use fastrlap_sim::geometry::{Vec2, wrap_angle};
 use fastrlap_sim::{CarInput, DriverKind, Scene, ScriptedDriver, Sim, SimParams, Track};
 
 fn sim_on(name: &str, seed: u64) -> Sim {
-    let path = format!("{}/../tracks/{name}.toml", env!("CARGO_MANIFEST_DIR"));
+    let path = format!("{}/../../tracks/{name}.toml", env!("CARGO_MANIFEST_DIR"));
     let track = Track::load(&path).expect("shipped track");
     let params = SimParams::default();
     let scene = Arc::new(Scene::new(track, &params.camera));
@@ -86,7 +86,7 @@ fn the_pose_estimate_starts_at_the_origin_and_drifts_boundedly() {
 
 #[test]
 fn the_shipped_config_lists_the_defaults() {
-    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../config/sim.toml");
+    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../../config/sim.toml");
     let text = std::fs::read_to_string(path).expect("config/sim.toml");
     let params: SimParams = toml::from_str(&text).expect("valid config");
     assert_eq!(params, SimParams::default());

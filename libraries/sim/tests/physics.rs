@@ -302,7 +302,7 @@ fn the_sim_reports_the_collision_and_the_imu_spike() {
 fn driving_a_lap_backwards_adds_no_laps() {
     let track = Track::load(concat!(
         env!("CARGO_MANIFEST_DIR"),
-        "/../tracks/indoor-c.toml"
+        "/../../tracks/indoor-c.toml"
     ))
     .expect("shipped track");
     // The same course with the route reversed: the demo driver then goes round backwards.
