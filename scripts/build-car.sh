@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Builds exactly the onboard set, natively, on the car's computer (a Jetson): the five
+# Builds exactly the onboard set, natively, on the car's computer (a Jetson): the six
 # services and `fastrlap` without the trainer (no candle). Nothing here cross-compiles.
 #
 # On JetPack (Ubuntu, aarch64), once:

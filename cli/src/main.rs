@@ -1,5 +1,6 @@
-//! `fastrlap`: runs the simulated car from the command line: scripted laps, track checks,
-//! camera frames, top-down maps and benchmarks.
+//! `fastrlap`: the command a person runs: the whole system practising in simulation, the
+//! demo lap, teleop, a car's bring-up, units, status and e-stop, experiments, reports,
+//! track tools and benchmarks.
 
 mod bench;
 mod bench_bus;
@@ -37,9 +38,15 @@ use fastrlap_sim::{DriverKind, Track};
     version,
     about = "FastRLAP in Rust: a car that learns to race from its own camera",
     long_about = "FastRLAP in Rust: a car that learns to race from its own camera.\n\n\
-        drive, check-track, render and map run the embedded simulator in-process; demo and \
-        expert run the onboard services as separate processes on the iceoryx2 bus and record \
-        them; bench measures. Logs go to stderr (RUST_LOG=debug for more)."
+        practice runs the whole system practising on the embedded simulator: every onboard \
+        service a separate process on the iceoryx2 bus under a supervisor, the trainer beside \
+        them. demo and expert record a lap through the same services; teleop drives by \
+        gamepad or keyboard. On a car: car brings it up (probe its devices, drive its \
+        wheels), deploy writes its systemd units, status reads its services' health, estop \
+        latches its e-stop. experiment and report run and compare the method in-process; \
+        drive, check-track, render and map work on tracks; model, checkpoints and run \
+        handle models and recordings; bench measures. Logs go to stderr (RUST_LOG=debug for \
+        more)."
 )]
 struct Cli {
     #[command(subcommand)]

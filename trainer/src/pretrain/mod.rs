@@ -313,14 +313,28 @@ fn export(
     std::fs::rename(&tmp, &path).with_context(|| format!("cannot write {}", path.display()))?;
     std::fs::write(
         opts.out.join("encoder.md"),
-        model_card(&bytes, state, manifest, opts),
+        model_card(&bytes, weights.parameters(), state, manifest, opts),
     )?;
     tracing::info!(model = %path.display(), "encoder exported");
     Ok(())
 }
 
+/// `n` with a comma between each group of three digits, as the model cards write counts.
+fn thousands(n: usize) -> String {
+    let digits = n.to_string();
+    let mut out = String::new();
+    for (i, c) in digits.chars().enumerate() {
+        if i > 0 && (digits.len() - i).is_multiple_of(3) {
+            out.push(',');
+        }
+        out.push(c);
+    }
+    out
+}
+
 fn model_card(
     bytes: &[u8],
+    weights: usize,
     state: &RunState,
     manifest: &Manifest,
     opts: &PretrainOptions,
@@ -337,7 +351,7 @@ fn model_card(
     The frozen conv encoder the car runs (`fastrlap-encoder`).\n\n\
     - **What it is**: 4 x (Conv 3x3, stride 2, 32 filters, VALID padding, ReLU), flattened:\n  \
     frames `[N, 9, 128, 128]` float32 (the last three RGB frames, oldest first, divided by 255)\n  \
-    -> features `[N, 1568]`. 30,464 weights. ONNX IR 8, opset 17; metadata\n  \
+    -> features `[N, 1568]`. {weights} weights. ONNX IR 8, opset 17; metadata\n  \
     `fastrlap.kind = encoder`, `fastrlap.version = {version}`.\n\
     - **How it was made**: `fastrlap-trainer pretrain --data {data} --steps {steps}` \
     (goal-conditioned IQL: expectile {expectile}, inverse temperature {temperature}, gamma {gamma}, \
@@ -353,6 +367,7 @@ fn model_card(
     {a1:.3}; mean V {m0:.2} -> {m1:.2}.\n\
     - **SHA-256**: {hex}\n",
         version = opts.version,
+        weights = thousands(weights),
         data = opts.data.display(),
         steps = state.step,
         expectile = c.expectile,
@@ -397,6 +412,14 @@ fn model_card(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn counts_are_grouped_in_threes() {
+        assert_eq!(thousands(7), "7");
+        assert_eq!(thousands(999), "999");
+        assert_eq!(thousands(30_368), "30,368");
+        assert_eq!(thousands(1_013_810), "1,013,810");
+    }
 
     #[test]
     fn expectile_loss_matches_a_hand_computation() {
