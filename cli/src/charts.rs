@@ -4,7 +4,7 @@
 use std::path::Path;
 
 use anyhow::Result;
-pub use fastrlap_plot::{Chart, blue, green, red, text};
+pub use fastrlap_plot::{Chart, blue, green, legend_box, red};
 
 use tiny_skia::Color;
 

@@ -11,7 +11,7 @@ pub(super) fn paths_picture(
     driven: &[Vec2],
     out: &Path,
 ) -> Result<()> {
-    use crate::charts::{blue, green, red, text};
+    use crate::charts::{blue, green, legend_box, red};
     let mut canvas = crate::picture::MapCanvas::new(world, 900)?;
     canvas.draw_track(world);
     let mut picks: Vec<(usize, &str, tiny_skia::Color)> = Vec::new();
@@ -31,28 +31,16 @@ pub(super) fn paths_picture(
             picks.push((best, "best lap", red()));
         }
     }
-    for (row, (i, label, color)) in picks.iter().enumerate() {
+    let mut legend = Vec::new();
+    for (i, label, color) in &picks {
         canvas.stroke(&paths[*i], false, *color, 3.0);
         let line = format!("{label} ({}): {:.1} s", i + 1, m.laps[*i].lap_s);
-        text(
-            &mut canvas.pixmap,
-            12.0,
-            12.0 + row as f32 * 22.0,
-            &line,
-            2.0,
-            *color,
-        );
+        legend.push((line, *color));
     }
     if picks.is_empty() {
         canvas.stroke(driven, false, blue(), 3.0);
-        text(
-            &mut canvas.pixmap,
-            12.0,
-            12.0,
-            "no lap completed: the path driven",
-            2.0,
-            blue(),
-        );
+        legend.push(("no lap completed: the path driven".to_string(), blue()));
     }
+    legend_box(&mut canvas.pixmap, 4.0, 4.0, &legend);
     canvas.save(out)
 }

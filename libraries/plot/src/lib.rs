@@ -87,6 +87,27 @@ pub fn text_width(text: &str, scale: f32) -> f32 {
     text.chars().count() as f32 * 6.0 * scale
 }
 
+/// Lines of text, each in its colour, on a white box whose top-left is (x, y): a legend
+/// that reads on any background (a red line's label on a red floor included).
+pub fn legend_box(pm: &mut Pixmap, x: f32, y: f32, lines: &[(String, Color)]) {
+    const SCALE: f32 = 2.0;
+    const ROW: f32 = 22.0;
+    const PAD: f32 = 8.0;
+    let width = lines
+        .iter()
+        .map(|(l, _)| text_width(l, SCALE))
+        .fold(0.0, f32::max);
+    let height = (lines.len() as f32 - 1.0).max(0.0) * ROW + 7.0 * SCALE;
+    let mut paint = Paint::default();
+    paint.set_color(Color::from_rgba8(255, 255, 255, 235));
+    if let Some(r) = Rect::from_xywh(x, y, width + 2.0 * PAD, height + 2.0 * PAD) {
+        pm.fill_rect(r, &paint, Transform::identity(), None);
+    }
+    for (row, (line, color)) in lines.iter().enumerate() {
+        text(pm, x + PAD, y + PAD + row as f32 * ROW, line, SCALE, *color);
+    }
+}
+
 /// A plot area with axes mapping data to pixels.
 pub struct Chart {
     pub pm: Pixmap,
@@ -278,4 +299,28 @@ pub fn green() -> Color {
 }
 pub fn red() -> Color {
     Color::from_rgba8(200, 40, 40, 255)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A red label on a red floor: the box behind it is white, the label's pixels red.
+    #[test]
+    fn a_legend_reads_on_its_own_colour() {
+        let mut pm = Pixmap::new(300, 100).unwrap();
+        pm.fill(red());
+        legend_box(&mut pm, 4.0, 4.0, &[("best lap (7): 7.9 s".into(), red())]);
+        let at = |x, y| pm.pixel(x, y).unwrap();
+        let margin = at(6, 6);
+        assert!(margin.red() > 240 && margin.green() > 200 && margin.blue() > 200);
+        // The first glyph's top row ("b": its leftmost column) starts at the padding.
+        let ink = at(12, 12);
+        assert!(ink.red() > 150 && ink.green() < 100, "{ink:?}");
+        let outside = at(290, 90);
+        assert!(
+            outside.green() < 100,
+            "the rest of the picture keeps its colour"
+        );
+    }
 }
