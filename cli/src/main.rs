@@ -190,3 +190,25 @@ fn check_track(file: &std::path::Path) -> Result<()> {
     );
     Ok(())
 }
+
+/// docs/commands.md is `fastrlap --help` of every command, generated: this test writes it
+/// anew and fails where the committed file was stale, so that the change shows in review.
+#[cfg(all(test, feature = "trainer"))]
+mod command_reference {
+    #[test]
+    fn docs_commands_md_is_the_help_of_every_command() {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../docs/commands.md");
+        let options = clap_markdown::MarkdownOptions::new()
+            .title("The fastrlap command".to_string())
+            .show_footer(false);
+        let fresh = clap_markdown::help_markdown_custom::<super::Cli>(&options);
+        let committed = std::fs::read_to_string(&path).unwrap_or_default();
+        if committed != fresh {
+            std::fs::write(&path, &fresh).expect("docs/commands.md is writable");
+            panic!(
+                "docs/commands.md was stale and is now written anew from the clap definitions: \
+                 commit it"
+            );
+        }
+    }
+}
