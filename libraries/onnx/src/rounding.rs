@@ -53,28 +53,33 @@ impl Bound {
         self.atol + self.rtol * f64::from(want.abs())
     }
 
-    /// Every element of `ours` within the bound of `want`'s: the largest fraction of the
-    /// bound used, or the first element beyond it (a NaN is beyond any bound).
+    /// Every element of `ours` within the bound of `want`'s: see [`within`].
     pub fn check(&self, ours: &[f32], want: &[f32]) -> Result<f64, String> {
-        if ours.len() != want.len() {
-            return Err(format!("{} values against {}", ours.len(), want.len()));
-        }
-        let mut used = 0.0f64;
-        for (i, (a, b)) in ours.iter().zip(want).enumerate() {
-            let diff = (f64::from(*a) - f64::from(*b)).abs();
-            let allowed = self.allowed(*b);
-            let within = diff <= allowed;
-            if !within {
-                return Err(format!(
-                    "[{i}]: {a:e} against {b:e}, {diff:e} apart, beyond the bound {allowed:e}"
-                ));
-            }
-            if allowed > 0.0 {
-                used = used.max(diff / allowed);
-            }
-        }
-        Ok(used)
+        within(ours, want, |i| self.allowed(want[i]))
     }
+}
+
+/// Every element `i` of `ours` within `allowed(i)` of `want`'s: the largest fraction of its
+/// bound an element used, or the first element beyond it (a NaN is beyond any bound).
+pub fn within(ours: &[f32], want: &[f32], allowed: impl Fn(usize) -> f64) -> Result<f64, String> {
+    if ours.len() != want.len() {
+        return Err(format!("{} values against {}", ours.len(), want.len()));
+    }
+    let mut used = 0.0f64;
+    for (i, (a, b)) in ours.iter().zip(want).enumerate() {
+        let diff = (f64::from(*a) - f64::from(*b)).abs();
+        let allowed = allowed(i);
+        let within = diff <= allowed;
+        if !within {
+            return Err(format!(
+                "[{i}]: {a:e} against {b:e}, {diff:e} apart, beyond the bound {allowed:e}"
+            ));
+        }
+        if allowed > 0.0 {
+            used = used.max(diff / allowed);
+        }
+    }
+    Ok(used)
 }
 
 #[cfg(test)]

@@ -269,7 +269,7 @@ mod parity {
     use crate::agent::{Agent, Moments, Workspace};
     use crate::isa::{Isa, Kernels};
     use fastrlap_onnx::nets::{HIDDEN, PROJECTION};
-    use fastrlap_onnx::rounding::{ACTOR_SUMS, Bound, U};
+    use fastrlap_onnx::rounding::{ACTOR_SUMS, Bound, U, within};
     use params::{ACTOR_OUT, CRITIC_IN};
     use rand::SeedableRng;
 
@@ -375,33 +375,31 @@ mod parity {
             bound: impl Fn(usize) -> f64,
         ) {
             assert_eq!(ours.len(), oracle.len(), "{what}: lengths");
-            let scale = oracle.iter().fold(0.0f64, |m, v| m.max(f64::from(v.abs())));
-            let (mut worst, mut used) = (0.0f64, 0.0f64);
-            for (i, (a, b)) in ours.iter().zip(oracle).enumerate() {
-                let diff = f64::from(*a) - f64::from(*b);
-                let allowed = bound(i);
-                // Written so that a NaN fails too.
-                let within = diff.abs() <= allowed;
-                if !within {
-                    self.failures.push(format!(
-                        "{what}[{i}]: {a:e} against the oracle's {b:e}, {:e} apart, \
-                         beyond the bound {allowed:e}",
-                        diff.abs()
-                    ));
+            let used = match within(ours, oracle, bound) {
+                Ok(used) => used,
+                Err(e) => {
+                    self.failures
+                        .push(format!("{what}{e} (ours, the oracle's)"));
                     return;
                 }
-                worst = worst.max(diff.abs());
-                used = used.max(if allowed > 0.0 {
-                    diff.abs() / allowed
-                } else {
-                    0.0
-                });
-            }
+            };
+            let scale = max_abs(oracle.iter().copied());
+            let worst = max_abs(ours.iter().zip(oracle).map(|(a, b)| a - b));
             self.gaps.push(Gap {
                 what: what.to_string(),
                 relative: if scale > 0.0 { worst / scale } else { worst },
                 used,
             });
+        }
+
+        /// `other`'s gaps and failures, its gaps' names after `prefix`.
+        fn absorb(&mut self, prefix: &str, other: Checks) {
+            let renamed = other.gaps.into_iter().map(|g| Gap {
+                what: format!("{prefix}: {}", g.what),
+                ..g
+            });
+            self.gaps.extend(renamed);
+            self.failures.extend(other.failures);
         }
 
         fn scalar(&mut self, what: &str, ours: f32, oracle: f32, bound: f64) {
@@ -576,6 +574,12 @@ mod parity {
         Sign(usize),
     }
 
+    /// [`Mutation::Sign`]: `tensor`'s gradient in `grad` negated.
+    fn negate(tensor: &Named, grad: &mut [f32]) {
+        let negated: Vec<f32> = tensor.gather(grad).iter().map(|g| -g).collect();
+        tensor.scatter(grad, &negated);
+    }
+
     /// One critic step of `ours` and of the oracle from the same state (the oracle takes
     /// ours first), on rows `k` of `b`.
     fn critic_step(
@@ -596,12 +600,7 @@ mod parity {
         let (o_loss, o_q, o_grads) = oracle.critic_step(&mb).unwrap();
         let tensors = params::critic_tensors();
         if let Mutation::Sign(n) = bug {
-            let negated: Vec<f32> = tensors[n]
-                .gather(&ours.critic_grad)
-                .iter()
-                .map(|g| -g)
-                .collect();
-            tensors[n].scatter(&mut ours.critic_grad, &negated);
+            negate(&tensors[n], &mut ours.critic_grad);
         }
         let mut checks = Checks::default();
         let w = ours.work.as_ref().unwrap();
@@ -660,12 +659,7 @@ mod parity {
         let (o_loss, o_entropy, o_grads) = oracle.actor_step(&mb).unwrap();
         let tensors = params::actor_tensors();
         if let Mutation::Sign(n) = bug {
-            let negated: Vec<f32> = tensors[n]
-                .gather(&ours.actor_grad)
-                .iter()
-                .map(|g| -g)
-                .collect();
-            tensors[n].scatter(&mut ours.actor_grad, &negated);
+            negate(&tensors[n], &mut ours.actor_grad);
         }
         let mut checks = Checks::default();
         let w = ours.work.as_ref().unwrap();
@@ -717,19 +711,12 @@ mod parity {
         oracle.rng = update_rng(ours.seed, ours.updates);
         let mut all = Checks::default();
         for k in 0..utd {
-            let c = critic_step(ours, oracle, b, k, bug);
-            all.gaps.extend(c.gaps.into_iter().map(|g| Gap {
-                what: format!("critic step {k}: {}", g.what),
-                ..g
-            }));
-            all.failures.extend(c.failures);
+            all.absorb(
+                &format!("critic step {k}"),
+                critic_step(ours, oracle, b, k, bug),
+            );
         }
-        let c = actor_step(ours, oracle, b, utd - 1, bug);
-        all.gaps.extend(c.gaps.into_iter().map(|g| Gap {
-            what: format!("actor step: {}", g.what),
-            ..g
-        }));
-        all.failures.extend(c.failures);
+        all.absorb("actor step", actor_step(ours, oracle, b, utd - 1, bug));
         ours.updates += 1;
         all
     }
@@ -787,6 +774,19 @@ mod parity {
             };
             a.restore(&get, self.steps).unwrap();
             a.updates = self.updates;
+        }
+    }
+
+    /// Two agents' checkpoint tensors, bit for bit.
+    fn assert_same_bits(
+        ours: &[(String, Vec<usize>, Vec<f32>)],
+        want: &[(String, Vec<usize>, Vec<f32>)],
+        what: &str,
+    ) {
+        assert_eq!(ours.len(), want.len());
+        for ((name, _, a), (_, _, b)) in ours.iter().zip(want) {
+            let same = a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits());
+            assert!(same, "{name} differs on {what}");
         }
     }
 
@@ -848,14 +848,8 @@ mod parity {
         };
         let baseline = run(Kernels::of(Isa::Baseline).unwrap());
         for kernels in Kernels::here() {
-            for ((name, _, a), (_, _, b)) in run(kernels).iter().zip(&baseline) {
-                let same = a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits());
-                assert!(
-                    same,
-                    "{name} differs on the {} kernels",
-                    kernels.isa().name()
-                );
-            }
+            let copy = format!("the {} kernels", kernels.isa().name());
+            assert_same_bits(&run(kernels), &baseline, &copy);
         }
     }
 
@@ -901,12 +895,7 @@ mod parity {
             stepped.temperature_step(entropy);
             stepped.updates += 1;
         }
-        for ((name, _, a), (_, _, b)) in whole.tensors().iter().zip(&stepped.tensors()) {
-            assert!(
-                a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits()),
-                "{name}"
-            );
-        }
+        assert_same_bits(&whole.tensors(), &stepped.tensors(), "the stepped agent");
     }
 
     /// From the first draws: Adam one step ahead fails, and so does each gradient negated
