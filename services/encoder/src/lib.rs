@@ -119,15 +119,22 @@ pub fn run(bus: &Bus, mut encoder: Encoder, options: &Options) -> Result<()> {
     let (mut count, mut busy) = (0u64, Duration::ZERO);
     while next_wake(bus, &waitset, &features, &mut last_offer, &mut health)? {
         frames.clear_events()?;
+        // Every frame joins the stack, but only the newest is encoded: an encoder slower
+        // than the camera (a throttled Jetson) skips frames instead of falling behind, and
+        // comes back to its heartbeat and watchdog after each inference.
+        let mut newest = None;
         while let Some(sample) = frames.receive()? {
-            let started = Instant::now();
             let frame = sample.payload();
             stack.push(&frame.rgb, frame.stamp);
+            newest = Some((frame.stamp, frame.sensor_time_ns));
+        }
+        if let Some((stamp, sensor_time_ns)) = newest {
+            let started = Instant::now();
             stack.write_input(encoder.input_mut());
             let values = encoder.run().context("encoder inference")?;
             features.publish(|f, _| {
-                f.stamp = frame.stamp;
-                f.sensor_time_ns = frame.sensor_time_ns;
+                f.stamp = stamp;
+                f.sensor_time_ns = sensor_time_ns;
                 f.encoder_version = info.version;
                 f.values.copy_from_slice(&values[..FEATURE_DIM]);
             })?;
