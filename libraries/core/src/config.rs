@@ -54,6 +54,10 @@ pub struct CarConfig {
     /// simulator's defaults if absent.
     #[serde(default)]
     pub sim_config: Option<PathBuf>,
+    /// The simulator's track when the sensors get no `--track` (a unit's), relative to the
+    /// config file.
+    #[serde(default)]
+    pub track: Option<PathBuf>,
     /// Speed target at throttle action -1 and +1, m/s (paper, indoors: 0.5 and 3.5).
     #[serde(default = "default_min_speed")]
     pub min_speed: f32,
@@ -735,6 +739,7 @@ impl Default for Config {
         let sim = CarConfig {
             backend: Backend::Sim,
             sim_config: None,
+            track: None,
             min_speed: default_min_speed(),
             max_speed: default_max_speed(),
             max_steering: default_max_steering(),

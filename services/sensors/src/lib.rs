@@ -7,7 +7,7 @@ use std::collections::VecDeque;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
-use anyhow::{Context, Result, bail};
+use anyhow::{Result, bail};
 use clap::Parser;
 use fastrlap_core::bus::{
     Bus, BusPublisher, BusSubscriber, Delivery, Ipc, WaitSet, Wake, attach, wait,
@@ -161,14 +161,19 @@ fn ns(seconds: f64) -> u64 {
 fn vehicle(config: &Config, car: &CarConfig, options: &Options) -> Result<Box<dyn Vehicle>> {
     Ok(match car.backend {
         Backend::Sim => {
-            let track = options
-                .track
-                .as_deref()
-                .with_context(|| format!("car {:?} is simulated: give its --track", options.car))?;
+            let track = match (&options.track, &car.track) {
+                (Some(track), _) => track.clone(),
+                (None, Some(track)) => config.resolve(track),
+                (None, None) => bail!(
+                    "car {:?} is simulated: give its --track, or track in [cars.{}]",
+                    options.car,
+                    options.car
+                ),
+            };
             Box::new(SimVehicle::new(
                 config,
                 car,
-                track,
+                &track,
                 options.seed,
                 options.driver,
             )?)
