@@ -1,17 +1,83 @@
 #!/usr/bin/env bash
-# Builds exactly the onboard set, natively, on the car's computer (a Jetson): the six
-# services and `fastrlap` without the trainer (no candle). Nothing here cross-compiles.
-#
-# On JetPack (Ubuntu, aarch64), once:
-#   curl https://sh.rustup.rs -sSf | sh        # Rust (rust-version in Cargo.toml or newer)
-#   sudo apt-get install build-essential pkg-config
-#   NVIDIA's ONNX Runtime with CUDA/TensorRT: the onnxruntime-gpu wheel for your JetPack
-#   from NVIDIA's Jetson Zoo carries onnxruntime/capi/libonnxruntime.so.1.x (1.17 or newer);
-#   pass that file to scripts/install-car.sh --ort-library.
-# Then: scripts/build-car.sh && sudo scripts/install-car.sh --car NAME --ort-library FILE
+# Builds the onboard set (the six services and `fastrlap` without the trainer) and its
+# Debian package, target/debian/fastrlap-car_VERSION_ARCH.deb:
+#   scripts/build-car.sh                    for this machine: natively on a Jetson, amd64 on a PC
+#   scripts/build-car.sh --target aarch64   for a Jetson, from an x86-64 Debian: glibc 2.31 at
+#                                           most (JetPack 5 and 6), through Debian's rustc and zig
+#   --profile P                             a cargo profile other than release (the tests: ci)
+# It installs what it needs first (scripts/setup-car.sh). Then, on the car:
+#   sudo apt install ./fastrlap-car_*.deb
+# and name NVIDIA's ONNX Runtime in /etc/fastrlap/fastrlap.toml (README, "Bringing up a car").
 set -euo pipefail
 cd "$(dirname "$0")/.."
-services=(-p fastrlap-sensors -p fastrlap-encoder -p fastrlap-controller -p fastrlap-uplink -p fastrlap-recorder -p fastrlap-bridge)
-cargo build --release --locked "${services[@]}" --bins
-cargo build --release --locked -p fastrlap --no-default-features --bin fastrlap
-echo "build-car: onboard set in ${CARGO_TARGET_DIR:-target}/release" >&2
+
+target=native
+profile=release
+usage() {
+  sed -n '2,12p' "$0" | sed 's/^# \{0,1\}//'
+}
+while [ $# -gt 0 ]; do
+  case "$1" in
+    --target) target="$2"; shift 2 ;;
+    --profile) profile="$2"; shift 2 ;;
+    -h|--help) usage; exit 0 ;;
+    *) echo "build-car: unknown argument $1" >&2; usage >&2; exit 2 ;;
+  esac
+done
+case "$target" in
+  native|aarch64) ;;
+  *) echo "build-car: --target is native or aarch64, not $target" >&2; exit 2 ;;
+esac
+
+scripts/setup-car.sh --target "$target"
+
+packages=(-p fastrlap-sensors -p fastrlap-encoder -p fastrlap-controller -p fastrlap-uplink
+  -p fastrlap-recorder -p fastrlap-bridge -p fastrlap)
+target_dir="${CARGO_TARGET_DIR:-target}"
+if [ "$target" = aarch64 ]; then
+  triple=aarch64-unknown-linux-gnu
+  # Debian's compiler has the aarch64 standard library; zig links against glibc 2.31.
+  # The linker strips (this machine's strip cannot read aarch64 files).
+  RUSTC=/usr/bin/rustc CARGO_ZIGBUILD_PYTHON_PATH="$PWD/.venv-zig/bin/python" \
+    cargo zigbuild --locked --profile "$profile" --target "$triple.2.31" \
+    --config "profile.$profile.strip=\"symbols\"" \
+    --no-default-features "${packages[@]}" --bins
+  out="$target_dir/$triple/$profile"
+  # The aarch64 `fastrlap` writes the package's files, under emulation.
+  run=(qemu-aarch64-static -L /usr/aarch64-linux-gnu)
+  cargo_deb_target=(--target "$triple" --variant aarch64 --no-strip)
+else
+  cargo build --locked --profile "$profile" --no-default-features "${packages[@]}" --bins
+  out="$target_dir/$profile"
+  run=()
+  cargo_deb_target=()
+fi
+
+# What the package installs besides the binaries, where cargo-deb looks for them
+# (target/release/fastrlap-car/ in cli/Cargo.toml's assets).
+stage="$out/fastrlap-car"
+rm -rf "$stage"
+mkdir -p "$stage/units" "$stage/etc" "$stage/models" "$stage/tracks"
+"${run[@]}" "$out/fastrlap" deploy systemd --out "$stage/units" >/dev/null
+"${run[@]}" "$out/fastrlap" model random-actor --seed 0 --out "$stage/models/actor-initial.onnx" >/dev/null
+cp models/encoder.onnx "$stage/models/encoder.onnx"
+cp config/sim.toml "$stage/etc/sim.toml"
+cp tracks/*.toml "$stage/tracks/"
+# The shipped config with the package's paths: the install's, the services' state and
+# cache folders, and NVIDIA's ONNX Runtime where the README says to put it.
+sed -e 's|^library = "[^"]*"\(.*\)$|library = "/usr/local/lib/libonnxruntime.so"   # NVIDIA'"'"'s build for your JetPack, or the onnxruntime wheel'"'"'s: link it here|' \
+  -e 's|^# track = "[^"]*"|track = "/usr/share/fastrlap/tracks/outdoor-d.toml"|' \
+  -e 's|^# engine_cache = "[^"]*"|engine_cache = "/var/cache/fastrlap/tensorrt"|' \
+  -e 's|^model = "../models/encoder.onnx"|model = "/usr/share/fastrlap/models/encoder.onnx"|' \
+  -e 's|^spool_dir = "[^"]*"|spool_dir = "/var/lib/fastrlap/spool"|' \
+  -e 's|^models_dir = "[^"]*"|models_dir = "/var/lib/fastrlap/models"|' \
+  -e 's|^public_key = "[^"]*"|public_key = "actor.pub"|' \
+  config/fastrlap.toml > "$stage/etc/fastrlap.toml"
+for key in 'track = "/usr/share/' 'library = "/usr/local/lib/' 'engine_cache = "/var/cache/' 'model = "/usr/share/' \
+  'spool_dir = "/var/lib/' 'models_dir = "/var/lib/' 'public_key = "actor.pub"'; do
+  grep -q "^$key" "$stage/etc/fastrlap.toml" ||
+    { echo "build-car: config/fastrlap.toml changed: cannot set $key for the package" >&2; exit 1; }
+done
+
+cargo deb --no-build --locked -p fastrlap --profile "$profile" "${cargo_deb_target[@]}" \
+  --output "$target_dir/debian/"

@@ -1,6 +1,8 @@
 #!/usr/bin/env bash
-# Every check the project has: formatting, lints, and all tests (unit, integration, and
-# end-to-end with real processes). CI runs exactly this.
+# Every check the project has: formatting, lints, the car's packages (amd64, and arm64
+# cross-built), and all tests (unit, integration, and end-to-end with real processes, the
+# aarch64 services under qemu among them). CI runs exactly this. The VM test of the
+# package under systemd is scripts/test-vm.sh.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 scripts/setup.sh
@@ -18,6 +20,10 @@ if cargo clippy --version >/dev/null 2>&1; then
 else
   echo "note: clippy is not installed; skipping the lint check" >&2
 fi
+# The car's packages, which the deploy and aarch64 tests check: amd64 from this build
+# (before the workspace's, whose `fastrlap` has the trainer), and arm64 cross-built.
+scripts/build-car.sh --profile ci
+scripts/build-car.sh --target aarch64 --profile ci
 # The end-to-end tests start the service binaries, which `cargo test` alone does not build.
 cargo build --workspace --profile ci --bins
 # --tests: unit and integration tests; the project has no doc tests, and rustdoc would

@@ -7,6 +7,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 use clap::{Args, Subcommand};
+use fastrlap_bridge::BridgeArgs;
 use fastrlap_controller::ControllerArgs;
 use fastrlap_core::bus::validate_car_name;
 use fastrlap_core::config::Config;
@@ -20,27 +21,27 @@ use fastrlap_uplink::UplinkArgs;
 #[derive(Subcommand)]
 pub enum DeployCommand {
     /// Write the systemd units of the onboard services (and the trainer's) for an install
-    /// made by scripts/install-car.sh.
+    /// of the fastrlap-car package (scripts/build-car.sh writes its units so).
     Systemd(SystemdArgs),
 }
 
 #[derive(Args)]
 pub struct SystemdArgs {
-    /// The car the units will run (`systemctl enable fastrlap@NAME.target`); its
-    /// [cars.NAME] table is checked when the config file is at hand.
+    /// A car the units will run (`systemctl enable fastrlap@NAME.target`): its [cars.NAME]
+    /// table is checked when the config file is at hand. The units are templates for any.
     #[arg(long)]
-    car: String,
+    car: Option<String>,
     /// Folder to write the unit files to (e.g. /etc/systemd/system).
     #[arg(long)]
     out: PathBuf,
-    /// Where the install put bin/, lib/ and share/fastrlap/.
-    #[arg(long, default_value = "/opt/fastrlap")]
+    /// Where the install put bin/ and share/fastrlap/ (the fastrlap-car package: /usr).
+    #[arg(long, default_value = "/usr")]
     prefix: PathBuf,
     /// The configuration the services read.
     #[arg(long, default_value = "/etc/fastrlap/fastrlap.toml")]
     config: PathBuf,
-    /// The ONNX Runtime library the units name in ORT_DYLIB_PATH [default:
-    /// PREFIX/lib/libonnxruntime.so.1.31.1].
+    /// An ONNX Runtime library for the units' ORT_DYLIB_PATH, used where the config names
+    /// none in [onnxruntime] library (without it, the config must).
     #[arg(long)]
     ort_library: Option<PathBuf>,
     /// Folder of the services' state: checkpoints, spool, actors, recordings.
@@ -86,7 +87,7 @@ fn utf8(s: &std::ffi::OsStr) -> Result<&str> {
 
 /// What differs between the services' units.
 struct Unit {
-    service: OnboardService,
+    name: &'static str,
     description: &'static str,
     exec: String,
     after: Vec<String>,
@@ -96,12 +97,69 @@ struct Unit {
     realtime: bool,
     /// Needs the ONNX Runtime library.
     onnx: bool,
+    /// Speaks IP (zenoh, the Foxglove server); the others only reach the bus and systemd.
     network: bool,
-    watchdog_s: u32,
+    /// Opens the car's devices: serial ports, the camera, the gamepad.
+    devices: bool,
+    /// Sends WATCHDOG=1 from its loop; None: READY=1 only.
+    watchdog_s: Option<u32>,
+    /// Started by the target; otherwise `systemctl enable` attaches it.
+    in_target: bool,
+}
+
+/// The sandbox of a service: the file system read-only but for its state, cache and the
+/// bus; no privileges, capabilities, namespaces or kernel knobs; only the system calls and
+/// address families its job needs. `systemd-analyze security` rates what is left.
+fn sandbox(unit: &Unit) -> String {
+    let mut u = String::from(
+        "NoNewPrivileges=yes\nCapabilityBoundingSet=\nAmbientCapabilities=\n\
+         ProtectSystem=strict\nProtectHome=yes\n\
+         ProtectKernelTunables=yes\nProtectKernelModules=yes\nProtectKernelLogs=yes\n\
+         ProtectControlGroups=yes\nProtectClock=yes\nProtectHostname=yes\n\
+         ProtectProc=invisible\nRestrictNamespaces=yes\nRestrictSUIDSGID=yes\n\
+         LockPersonality=yes\nSystemCallArchitectures=native\n\
+         SystemCallFilter=@system-service\nSystemCallErrorNumber=EPERM\nUMask=0027\n",
+    );
+    // Not PrivateTmp=: iceoryx2 keeps the bus's sockets and records in /tmp/iceoryx2, which
+    // every service must share (systemd-tmpfiles makes it for the fastrlap user); its
+    // shared memory is in /dev/shm, which PrivateDevices= keeps.
+    u += "ReadWritePaths=/tmp/iceoryx2\n";
+    // RemoveIPC= would delete every service's shared memory when one of them stops.
+    u += "RemoveIPC=no\n";
+    if unit.devices {
+        u += "DevicePolicy=closed\nDeviceAllow=char-ttyACM rw\nDeviceAllow=char-ttyUSB rw\n\
+              DeviceAllow=char-ttyTHS rw\nDeviceAllow=char-video4linux rw\nDeviceAllow=char-input r\n\
+              SupplementaryGroups=dialout video input\n";
+    } else {
+        u += "PrivateDevices=yes\n";
+    }
+    if unit.network {
+        // AF_NETLINK: zenoh lists the interfaces.
+        u += "RestrictAddressFamilies=AF_UNIX AF_INET AF_INET6 AF_NETLINK\n";
+    } else {
+        // The bus and systemd's sockets are files: a private network namespace keeps them.
+        u += "RestrictAddressFamilies=AF_UNIX\nPrivateNetwork=yes\nIPAddressDeny=any\n";
+    }
+    if unit.onnx {
+        // CUDA and TensorRT compile kernels into executable memory, and ONNX Runtime reads
+        // /proc/cpuinfo for the CPU's features: neither MemoryDenyWriteExecute= nor
+        // ProcSubset=pid. TensorRT's engines are cached here.
+        u += "CacheDirectory=fastrlap fastrlap/tensorrt\n";
+    } else {
+        u += "MemoryDenyWriteExecute=yes\nProcSubset=pid\n";
+    }
+    if unit.realtime {
+        // What [realtime] may ask for without root: SCHED_FIFO up to 99, nice down to -20,
+        // mlockall. CPU affinity needs nothing.
+        u += "LimitRTPRIO=99\nLimitNICE=-20\nLimitMEMLOCK=infinity\n";
+    } else {
+        u += "RestrictRealtime=yes\n";
+    }
+    u
 }
 
 fn render(unit: &Unit, layout: &Layout) -> Result<String> {
-    let name = unit.service.name();
+    let name = unit.name;
     let mut u = String::new();
     u += &format!(
         "# Written by `fastrlap deploy systemd`; %i is the car's name.\n[Unit]\nDescription=fastrlap {name} of car %i: {}\nPartOf=fastrlap@%i.target\n",
@@ -123,21 +181,23 @@ fn render(unit: &Unit, layout: &Layout) -> Result<String> {
     u += "StartLimitIntervalSec=60\nStartLimitBurst=10\n\n[Service]\n";
     // READY=1 once on the bus with its inputs open; WATCHDOG=1 from its loop while it works.
     u += "Type=notify\nNotifyAccess=main\n";
-    u += &format!("WatchdogSec={}s\n", unit.watchdog_s);
+    if let Some(s) = unit.watchdog_s {
+        // SIGKILL, not the default SIGABRT: a stopped or wedged process cannot dump core,
+        // and the car would wait TimeoutAbortSec= more before the restart.
+        u += &format!("WatchdogSec={s}s\nWatchdogSignal=SIGKILL\n");
+    }
     u += &format!("ExecStart={}\n", unit.exec);
     u += "Restart=on-failure\nRestartSec=1s\nTimeoutStopSec=10s\n";
     u += "User=fastrlap\nGroup=fastrlap\n";
-    // Serial devices (VESC, IMU, GPS), the camera, the gamepad.
-    u += "SupplementaryGroups=dialout video input\n";
     // /var/lib/fastrlap/<car>: checkpoints, spool, actors, recordings.
     u += &format!(
         "StateDirectory={state} {state}/%i {state}/%i/recordings\n",
         state = layout.state_name
     );
     u += "Environment=RUST_LOG=info\n";
-    if unit.onnx {
+    if let (true, Some(lib)) = (unit.onnx, &layout.ort_library) {
         // Used when the config names no [onnxruntime] library.
-        let lib = utf8(layout.ort_library.as_os_str())?;
+        let lib = utf8(lib.as_os_str())?;
         u += &format!(
             "Environment=\"ORT_DYLIB_PATH={}\"\n",
             lib.replace('%', "%%")
@@ -145,33 +205,29 @@ fn render(unit: &Unit, layout: &Layout) -> Result<String> {
                 .replace('"', "\\\"")
         );
     }
-    if unit.realtime {
-        // What [realtime] may ask for without root: SCHED_FIFO up to 99, nice down to -20,
-        // mlockall. CPU affinity needs nothing.
-        u += "LimitRTPRIO=99\nLimitNICE=-20\nLimitMEMLOCK=infinity\n";
-    }
+    u += &sandbox(unit);
     u += "\n[Install]\nWantedBy=fastrlap@%i.target\n";
     Ok(u)
 }
 
 struct Layout {
     bin: PathBuf,
-    ort_library: PathBuf,
+    ort_library: Option<PathBuf>,
     /// StateDirectory= takes a name below /var/lib.
     state_name: String,
 }
 
 fn systemd(args: SystemdArgs) -> Result<()> {
-    validate_car_name(&args.car)?;
-    if args.config.is_file() {
-        let config = Config::load(Some(&args.config))?;
-        config.car(&args.car)?;
-    } else {
-        tracing::warn!(
-            config = %args.config.display(),
-            "the config is not here to check [cars.{}] against (it is checked when the services start)",
-            args.car
-        );
+    if let Some(car) = &args.car {
+        validate_car_name(car)?;
+        if args.config.is_file() {
+            Config::load(Some(&args.config))?.car(car)?;
+        } else {
+            tracing::warn!(
+                config = %args.config.display(),
+                "the config is not here to check [cars.{car}] against (it is checked when the services start)",
+            );
+        }
     }
     let state_name = args
         .state
@@ -188,12 +244,7 @@ fn systemd(args: SystemdArgs) -> Result<()> {
         .to_string();
     let layout = Layout {
         bin: args.prefix.join("bin"),
-        ort_library: args.ort_library.clone().unwrap_or_else(|| {
-            args.prefix.join(format!(
-                "lib/libonnxruntime.so.{}",
-                fastrlap_inference::ORT_VERSION
-            ))
-        }),
+        ort_library: args.ort_library.clone(),
         state_name,
     };
     let config = Some(args.config.clone());
@@ -245,76 +296,108 @@ fn systemd(args: SystemdArgs) -> Result<()> {
         out: car_state.join("recordings"),
         ready_file: None,
     };
+    let bridge = BridgeArgs {
+        car: CAR.into(),
+        listen: fastrlap_bridge::DEFAULT_LISTEN.into(),
+        checkpoints: None,
+        client_queue: 64,
+        ready_file: None,
+    };
     let unit_name = |s: OnboardService| format!("fastrlap-{}@%i.service", s.name());
+    let onboard = |service: OnboardService, description, exec, after: Vec<String>| Unit {
+        name: service.name(),
+        description,
+        exec,
+        after,
+        asserts: Vec::new(),
+        realtime: false,
+        onnx: false,
+        network: false,
+        devices: false,
+        watchdog_s: Some(5),
+        in_target: true,
+    };
     let units = [
         Unit {
-            service: OnboardService::Sensors,
-            description: "camera, VESC, IMU and GPS on the bus at the control rate",
-            exec: exec(SensorsArgs::BINARY, sensors.to_args())?,
-            after: Vec::new(),
-            asserts: Vec::new(),
             realtime: true,
-            onnx: false,
-            network: false,
-            watchdog_s: 2,
+            devices: true,
+            watchdog_s: Some(2),
+            ..onboard(
+                OnboardService::Sensors,
+                "camera, VESC, IMU and GPS on the bus at the control rate",
+                exec(SensorsArgs::BINARY, sensors.to_args())?,
+                Vec::new(),
+            )
         },
         Unit {
-            service: OnboardService::Encoder,
-            description: "camera frames to features (ONNX)",
-            exec: exec(EncoderArgs::BINARY, encoder.to_args())?,
-            after: vec![unit_name(OnboardService::Sensors)],
-            asserts: Vec::new(),
             realtime: true,
             onnx: true,
-            network: false,
-            watchdog_s: 3,
+            watchdog_s: Some(3),
+            ..onboard(
+                OnboardService::Encoder,
+                "camera frames to features (ONNX)",
+                exec(EncoderArgs::BINARY, encoder.to_args())?,
+                vec![unit_name(OnboardService::Sensors)],
+            )
         },
         Unit {
-            service: OnboardService::Controller,
-            description: "the practising state machine and the actor (ONNX)",
-            exec: exec(ControllerArgs::BINARY, controller.to_args())?,
-            after: vec![
-                unit_name(OnboardService::Sensors),
-                unit_name(OnboardService::Encoder),
-            ],
             asserts: vec![actor, checkpoints],
             realtime: true,
             onnx: true,
-            network: false,
-            watchdog_s: 3,
+            watchdog_s: Some(3),
+            ..onboard(
+                OnboardService::Controller,
+                "the practising state machine and the actor (ONNX)",
+                exec(ControllerArgs::BINARY, controller.to_args())?,
+                vec![
+                    unit_name(OnboardService::Sensors),
+                    unit_name(OnboardService::Encoder),
+                ],
+            )
         },
         Unit {
-            service: OnboardService::Uplink,
-            description: "steps to the trainer, actors back (zenoh)",
-            exec: exec(UplinkArgs::BINARY, uplink.to_args())?,
-            after: vec![unit_name(OnboardService::Controller)],
+            network: true,
+            ..onboard(
+                OnboardService::Uplink,
+                "steps to the trainer, actors back (zenoh)",
+                exec(UplinkArgs::BINARY, uplink.to_args())?,
+                vec![unit_name(OnboardService::Controller)],
+            )
+        },
+        onboard(
+            OnboardService::Recorder,
+            "the bus to MCAP",
+            exec(RecorderArgs::BINARY, recorder.to_args())?,
+            vec![unit_name(OnboardService::Sensors)],
+        ),
+        // The live view serves the network without authentication: only where enabled.
+        Unit {
+            name: "bridge",
+            description: "the live view for Foxglove (WebSocket)",
+            exec: exec(BridgeArgs::BINARY, bridge.to_args())?,
+            after: vec![unit_name(OnboardService::Sensors)],
             asserts: Vec::new(),
             realtime: false,
             onnx: false,
             network: true,
-            watchdog_s: 5,
-        },
-        Unit {
-            service: OnboardService::Recorder,
-            description: "the bus to MCAP",
-            exec: exec(RecorderArgs::BINARY, recorder.to_args())?,
-            after: vec![unit_name(OnboardService::Sensors)],
-            asserts: Vec::new(),
-            realtime: false,
-            onnx: false,
-            network: false,
-            watchdog_s: 5,
+            devices: false,
+            watchdog_s: None,
+            in_target: false,
         },
     ];
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("cannot create {}", args.out.display()))?;
     let mut written = Vec::new();
     for unit in &units {
-        let file = format!("fastrlap-{}@.service", unit.service.name());
+        let file = format!("fastrlap-{}@.service", unit.name);
         write(&args.out.join(&file), &render(unit, &layout)?)?;
         written.push(file);
     }
-    let wants: Vec<String> = units.iter().map(|u| unit_name(u.service)).collect();
+    let wants: Vec<String> = units
+        .iter()
+        .filter(|u| u.in_target)
+        .map(|u| format!("fastrlap-{}@%i.service", u.name))
+        .collect();
     write(
         &args.out.join("fastrlap@.target"),
         &format!(
@@ -334,10 +417,11 @@ fn systemd(args: SystemdArgs) -> Result<()> {
         written.push("fastrlap-trainer@.service".into());
     }
     println!(
-        "{}: {}\nenable with: systemctl daemon-reload && systemctl enable --now fastrlap@{}.target",
+        "{}: {}\nenable with: systemctl daemon-reload && systemctl enable --now fastrlap@{car}.target\n\
+         (the live view: systemctl enable --now fastrlap-bridge@{car}.service)",
         args.out.display(),
         written.join(", "),
-        args.car
+        car = args.car.as_deref().unwrap_or("CAR"),
     );
     Ok(())
 }
@@ -355,14 +439,27 @@ fn trainer_unit(args: &SystemdArgs, layout: &Layout) -> Result<String> {
         ..ServeArgs::for_car(Some(args.config.clone()), CAR.into())
     };
     let exec = exec_line(&layout.bin.join(ServeArgs::BINARY), &serve.to_args())?;
+    let sandbox = sandbox(&Unit {
+        name: "trainer",
+        description: "",
+        exec: String::new(),
+        after: Vec::new(),
+        asserts: Vec::new(),
+        realtime: false,
+        onnx: false,
+        network: true,
+        devices: false,
+        watchdog_s: None,
+        in_target: false,
+    });
     Ok(format!(
         "# Written by `fastrlap deploy systemd`; %i is the car it trains.\n[Unit]\n\
          Description=fastrlap trainer for car %i (RLPD, on the workstation)\n\
          After=network-online.target\nWants=network-online.target\n\
          AssertPathExists={}\n\n[Service]\nType=exec\nExecStart={exec}\n\
          Restart=on-failure\nRestartSec=5s\nUser=fastrlap\nGroup=fastrlap\n\
-         StateDirectory=fastrlap-trainer fastrlap-trainer/%i\nEnvironment=RUST_LOG=info\n\n\
-         [Install]\nWantedBy=multi-user.target\n",
+         StateDirectory=fastrlap-trainer fastrlap-trainer/%i\nEnvironment=RUST_LOG=info\n\
+         {sandbox}\n[Install]\nWantedBy=multi-user.target\n",
         utf8(demo.as_os_str())?.replace(CAR, "%i")
     ))
 }

@@ -69,7 +69,7 @@ pub fn library_path(ort: &OnnxRuntimeConfig, config: &Config) -> Result<PathBuf,
             PathBuf::from(format!(".ort/libonnxruntime.so.{ORT_VERSION}")),
             "the project's .ort folder",
         )),
-        // An install (scripts/install-car.sh): PREFIX/bin/<service>, PREFIX/lib/<library>.
+        // An install with the library beside it: PREFIX/bin/<service>, PREFIX/lib/<library>.
         std::env::current_exe()
             .ok()
             .and_then(|exe| Some(exe.parent()?.parent()?.join("lib")))

@@ -1,0 +1,147 @@
+#!/bin/sh
+# Runs inside the test VM at each boot (vmtest.service, from the payload disk that
+# scripts/test-vm.sh attaches): installs the car's package, starts fastrlap@sim.target and
+# checks it under systemd. Every finding is a line "VMTEST ..." on the second serial port
+# (ttyS1); the last is "VMTEST END pass" or "VMTEST END fail".
+exec >/dev/ttyS1 2>&1
+P=/payload
+car=sim
+units="sensors encoder controller uplink recorder"
+phase_file=/var/lib/vmtest/phase
+
+say() { echo "VMTEST $*"; }
+now() { cut -d' ' -f1 /proc/uptime; }
+since() { echo "$(now) $1" | awk '{ printf "%.1f", $1 - $2 }'; }
+finish() {
+  say "END $1"
+  sync
+  systemctl poweroff
+  exit 0
+}
+fail() {
+  say "FAIL $*"
+  # Where each service sees the bus: its mounts of /tmp and /dev/shm, and what is there.
+  for u in $units; do
+    pid="$(systemctl show -p MainPID --value "fastrlap-$u@$car.service")"
+    [ "$pid" != 0 ] || continue
+    echo "VMLOG $u pid $pid: ns $(readlink /proc/"$pid"/ns/mnt /proc/"$pid"/ns/net /proc/"$pid"/ns/ipc | tr '\n' ' ')"
+    grep -E ' /tmp| /dev/shm| /dev ' /proc/"$pid"/mountinfo | sed "s/^/VMLOG $u mount: /"
+    echo "VMLOG $u sees $(ls /proc/"$pid"/root/tmp/iceoryx2/services 2>&1 | wc -l) service files, $(ls /proc/"$pid"/root/dev/shm 2>&1 | wc -l) in /dev/shm"
+  done
+  systemctl --no-pager status 'fastrlap-*' 2>&1 | sed 's/^/VMLOG /' | head -80
+  journalctl -b --no-pager -n 120 -u 'fastrlap-*' | sed 's/^/VMLOG /'
+  finish fail
+}
+ok() { say "OK $*"; }
+
+# Every unit of the target active, that is, each sent READY=1 (Type=notify). $1: seconds.
+all_active() {
+  i=0
+  while [ "$i" -lt $(($1 * 5)) ]; do
+    n=0
+    for u in $units; do
+      [ "$(systemctl is-active "fastrlap-$u@$car.service")" = active ] && n=$((n + 1))
+    done
+    [ "$n" = 5 ] && return 0
+    sleep 0.2
+    i=$((i + 1))
+  done
+  return 1
+}
+
+# `fastrlap status --json` as the service user: every service alive, and the controller
+# answers the frames (its command rate near the sensors' frame rate). $1: tries.
+drives() {
+  i=0
+  while [ "$i" -lt "$1" ]; do
+    s="$(runuser -u fastrlap -- fastrlap status --car "$car" --json 2>/dev/null)"
+    if [ -n "$s" ] && echo "$s" | jq -e '
+        .all_alive
+        and ([.services[] | select(.service == "sensors") | .rate_hz][0] > 0.7)
+        and ([.services[] | select(.service == "controller") | .rate_hz][0]
+             >= 0.8 * [.services[] | select(.service == "sensors") | .rate_hz][0])' >/dev/null; then
+      echo "$s" | jq -c '[.services[] | {service, alive, rate_hz, status}]' | sed 's/^/VMLOG status: /'
+      return 0
+    fi
+    sleep 1
+    i=$((i + 1))
+  done
+  echo "$s" | sed 's/^/VMLOG status: /'
+  return 1
+}
+
+main_pid() { systemctl show -p MainPID --value "fastrlap-$1@$car.service"; }
+
+mkdir -p /var/lib/vmtest
+phase="$(cat "$phase_file" 2>/dev/null || echo 1)"
+say "BOOT phase $phase at $(now) s of uptime"
+
+if [ "$phase" = 1 ]; then
+  t="$(now)"
+  dpkg -i "$P"/fastrlap-car_*_amd64.deb >/tmp/dpkg.log 2>&1 || { sed 's/^/VMLOG /' /tmp/dpkg.log; fail "dpkg -i"; }
+  ok "dpkg -i in $(since "$t") s: $(dpkg-query -W -f '${Package} ${Version} ${Architecture}' fastrlap-car)"
+  getent passwd fastrlap >/dev/null || fail "systemd-sysusers made no fastrlap user"
+  [ -d /tmp/iceoryx2 ] || fail "systemd-tmpfiles made no /tmp/iceoryx2"
+  ok "the fastrlap user and /tmp/iceoryx2 exist"
+
+  # What a person adds on a car: the runtime library, the trainer's public key, the
+  # checkpoints; here, the goal-seeking actor in place of the untrained one.
+  cp "$P/libonnxruntime.so" /usr/local/lib/libonnxruntime.so
+  cp "$P/actor.pub" /etc/fastrlap/actor.pub
+  cp "$P/goal-seeking.onnx" /usr/share/fastrlap/models/actor-initial.onnx
+  # Under TCG the encoder takes about 0.4 s a frame: this car runs at 1 Hz (the CPU is shared with builds), its features
+  # allowed that age.
+  sed -i -e 's/^rate_hz = .*/rate_hz = 1.0/' -e 's/^watchdog_ms = .*/watchdog_ms = 2500/' \
+    -e 's/^command_timeout_ms = .*/command_timeout_ms = 2500/' /etc/fastrlap/fastrlap.toml
+  install -d -o fastrlap -g fastrlap /var/lib/fastrlap /var/lib/fastrlap/$car
+  install -o fastrlap -g fastrlap -m 0644 "$P/checkpoints.toml" /var/lib/fastrlap/$car/checkpoints.toml
+
+  t="$(now)"
+  timeout 300 systemctl start "fastrlap@$car.target" || fail "systemctl start fastrlap@$car.target"
+  all_active 120 || fail "not every unit became active"
+  ok "every unit active (READY=1) $(since "$t") s after systemctl start"
+  drives 30 || fail "the loop does not drive"
+  ok "the car drives: every service alive, commands answer frames"
+
+  # Hardened units on one bus: the encoder publishes what the controller reads.
+  for u in $units; do
+    systemctl show -p ProtectSystem,NoNewPrivileges,PrivateDevices,RestrictAddressFamilies --value \
+      "fastrlap-$u@$car.service" | tr '\n' ' ' | sed "s/^/VMLOG $u sandbox: /"
+    echo
+  done
+  ok "the hardened units share the bus"
+
+  pid="$(main_pid encoder)"
+  restarts="$(systemctl show -p NRestarts --value "fastrlap-encoder@$car.service")"
+  t="$(now)"
+  kill -STOP "$pid"
+  i=0
+  while [ "$(main_pid encoder)" = "$pid" ] || [ "$(systemctl is-active "fastrlap-encoder@$car.service")" != active ]; do
+    sleep 0.2
+    i=$((i + 1))
+    [ "$i" -lt 150 ] || fail "the stopped encoder (pid $pid) was not restarted within 30 s"
+  done
+  ok "kill -STOP of the encoder (pid $pid): restarted as pid $(main_pid encoder) and active $(since "$t") s later (WatchdogSec=3s, RestartSec=1s; restarts $restarts -> $(systemctl show -p NRestarts --value "fastrlap-encoder@$car.service"))"
+  journalctl -b --no-pager -u "fastrlap-encoder@$car.service" | grep -i watchdog | sed 's/^/VMLOG /'
+  drives 30 || fail "the loop does not drive after the encoder's restart"
+  ok "the loop drives again"
+
+  lines="$(journalctl -b --no-pager -o cat "_SYSTEMD_UNIT=fastrlap-encoder@$car.service" | wc -l)"
+  [ "$lines" -gt 0 ] || fail "journalctl holds no line of the encoder itself"
+  journalctl -b --no-pager -o cat "_SYSTEMD_UNIT=fastrlap-encoder@$car.service" | head -3 | sed 's/^/VMLOG encoder: /'
+  ok "journalctl -u fastrlap-encoder@$car holds $lines lines of the service's own"
+
+  systemctl enable "fastrlap@$car.target" >/dev/null 2>&1 || fail "systemctl enable"
+  echo 2 >"$phase_file"
+  sync
+  say "REBOOT"
+  systemctl reboot
+  exit 0
+fi
+
+t="$(now)"
+all_active 180 || fail "after the reboot, the enabled target did not come back"
+ok "after the reboot every unit came back by itself (active $(now) s after boot)"
+drives 30 || fail "the loop does not drive after the reboot"
+ok "the car drives after the reboot"
+finish pass
