@@ -35,25 +35,25 @@ fail() {
 ok() { say "OK $*"; }
 
 # Every unit of the target active, that is, each sent READY=1 (Type=notify). $1: seconds.
+uptime_s() { cut -d. -f1 /proc/uptime; }
 all_active() {
-  i=0
-  while [ "$i" -lt $(($1 * 5)) ]; do
+  end=$(($(uptime_s) + $1))
+  while [ "$(uptime_s)" -lt "$end" ]; do
     n=0
     for u in $units; do
       [ "$(systemctl is-active "fastrlap-$u@$car.service")" = active ] && n=$((n + 1))
     done
     [ "$n" = 5 ] && return 0
     sleep 0.2
-    i=$((i + 1))
   done
   return 1
 }
 
 # `fastrlap status --json` as the service user: every service alive, and the controller
-# answers the frames (its command rate near the sensors' frame rate). $1: tries.
+# answers the frames (its command rate near the sensors' frame rate). $1: seconds.
 drives() {
-  i=0
-  while [ "$i" -lt "$1" ]; do
+  end=$(($(uptime_s) + $1))
+  while [ "$(uptime_s)" -lt "$end" ]; do
     s="$(runuser -u fastrlap -- fastrlap status --car "$car" --json 2>/dev/null)"
     if [ -n "$s" ] && echo "$s" | jq -e '
         .all_alive
@@ -64,7 +64,6 @@ drives() {
       return 0
     fi
     sleep 1
-    i=$((i + 1))
   done
   echo "$s" | sed 's/^/VMLOG status: /'
   return 1
@@ -73,6 +72,12 @@ drives() {
 main_pid() { systemctl show -p MainPID --value "fastrlap-$1@$car.service"; }
 
 mkdir -p /var/lib/vmtest
+# What the machine is waiting for, every 30 s, should a step hang.
+(
+  while sleep 30; do
+    echo "VMLOG at $(now) s: load $(cut -d' ' -f1-3 /proc/loadavg), jobs: $(systemctl list-jobs --no-legend 2>&1 | tr -s ' ' | tr '\n' ';')"
+  done
+) &
 phase="$(cat "$phase_file" 2>/dev/null || echo 1)"
 say "BOOT phase $phase at $(now) s of uptime"
 
@@ -93,6 +98,12 @@ if [ "$phase" = 1 ]; then
   # allowed that age.
   sed -i -e 's/^rate_hz = .*/rate_hz = 1.0/' -e 's/^watchdog_ms = .*/watchdog_ms = 2500/' \
     -e 's/^command_timeout_ms = .*/command_timeout_ms = 2500/' /etc/fastrlap/fastrlap.toml
+  # ...and each loop's watchdog that much slower: 10 s, not 2 to 5 (drop-ins).
+  for u in sensors encoder controller uplink recorder; do
+    mkdir -p "/etc/systemd/system/fastrlap-$u@.service.d"
+    printf '[Service]\nWatchdogSec=10s\n' >"/etc/systemd/system/fastrlap-$u@.service.d/tcg.conf"
+  done
+  systemctl daemon-reload
   install -d -o fastrlap -g fastrlap /var/lib/fastrlap /var/lib/fastrlap/$car
   install -o fastrlap -g fastrlap -m 0644 "$P/checkpoints.toml" /var/lib/fastrlap/$car/checkpoints.toml
 
@@ -100,7 +111,7 @@ if [ "$phase" = 1 ]; then
   timeout 300 systemctl start "fastrlap@$car.target" || fail "systemctl start fastrlap@$car.target"
   all_active 120 || fail "not every unit became active"
   ok "every unit active (READY=1) $(since "$t") s after systemctl start"
-  drives 30 || fail "the loop does not drive"
+  drives 60 || fail "the loop does not drive"
   ok "the car drives: every service alive, commands answer frames"
 
   # Hardened units on one bus: the encoder publishes what the controller reads.
@@ -115,15 +126,14 @@ if [ "$phase" = 1 ]; then
   restarts="$(systemctl show -p NRestarts --value "fastrlap-encoder@$car.service")"
   t="$(now)"
   kill -STOP "$pid"
-  i=0
+  end=$(($(uptime_s) + 60))
   while [ "$(main_pid encoder)" = "$pid" ] || [ "$(systemctl is-active "fastrlap-encoder@$car.service")" != active ]; do
     sleep 0.2
-    i=$((i + 1))
-    [ "$i" -lt 150 ] || fail "the stopped encoder (pid $pid) was not restarted within 30 s"
+    [ "$(uptime_s)" -lt "$end" ] || fail "the stopped encoder (pid $pid) was not restarted within 60 s"
   done
-  ok "kill -STOP of the encoder (pid $pid): restarted as pid $(main_pid encoder) and active $(since "$t") s later (WatchdogSec=3s, RestartSec=1s; restarts $restarts -> $(systemctl show -p NRestarts --value "fastrlap-encoder@$car.service"))"
+  ok "kill -STOP of the encoder (pid $pid): restarted as pid $(main_pid encoder) and active $(since "$t") s later (WatchdogSec=10s here, RestartSec=1s; restarts $restarts -> $(systemctl show -p NRestarts --value "fastrlap-encoder@$car.service"))"
   journalctl -b --no-pager -u "fastrlap-encoder@$car.service" | grep -i watchdog | sed 's/^/VMLOG /'
-  drives 30 || fail "the loop does not drive after the encoder's restart"
+  drives 60 || fail "the loop does not drive after the encoder's restart"
   ok "the loop drives again"
 
   lines="$(journalctl -b --no-pager -o cat "_SYSTEMD_UNIT=fastrlap-encoder@$car.service" | wc -l)"
@@ -142,6 +152,6 @@ fi
 t="$(now)"
 all_active 180 || fail "after the reboot, the enabled target did not come back"
 ok "after the reboot every unit came back by itself (active $(now) s after boot)"
-drives 30 || fail "the loop does not drive after the reboot"
+drives 60 || fail "the loop does not drive after the reboot"
 ok "the car drives after the reboot"
 finish pass
