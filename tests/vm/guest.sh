@@ -98,6 +98,7 @@ if [ "$phase" = 1 ]; then
   # allowed that age.
   sed -i -e 's/^rate_hz = .*/rate_hz = 1.0/' -e 's/^watchdog_ms = .*/watchdog_ms = 2500/' \
     -e 's/^command_timeout_ms = .*/command_timeout_ms = 2500/' /etc/fastrlap/fastrlap.toml
+  sed -i 's/^control_hz = .*/control_hz = 1.0/' /etc/fastrlap/sim.toml
   # ...and each loop's watchdog that much slower: 10 s, not 2 to 5 (drop-ins).
   for u in sensors encoder controller uplink recorder; do
     mkdir -p "/etc/systemd/system/fastrlap-$u@.service.d"
