@@ -93,24 +93,30 @@ struct Unit {
     after: Vec<String>,
     /// Files that must exist before it starts (systemd says which is missing).
     asserts: Vec<PathBuf>,
-    /// The control path: allowed realtime scheduling and locked memory (see [realtime]).
-    realtime: bool,
-    /// Needs the ONNX Runtime library.
-    onnx: bool,
-    /// Speaks IP (zenoh, the Foxglove server); the others only reach the bus and systemd.
-    network: bool,
-    /// Opens the car's devices: serial ports, the camera, the gamepad.
-    devices: bool,
+    needs: Needs,
     /// Sends WATCHDOG=1 from its loop; None: READY=1 only.
     watchdog_s: Option<u32>,
     /// Started by the target; otherwise `systemctl enable` attaches it.
     in_target: bool,
 }
 
+/// What a service's job needs beyond the bus, which its sandbox must leave open.
+#[derive(Clone, Copy, Default)]
+struct Needs {
+    /// The control path: allowed realtime scheduling and locked memory (see [realtime]).
+    realtime: bool,
+    /// The ONNX Runtime library.
+    onnx: bool,
+    /// IP (zenoh, the Foxglove server); the others only reach the bus and systemd.
+    network: bool,
+    /// The car's devices: serial ports, the camera, the gamepad.
+    devices: bool,
+}
+
 /// The sandbox of a service: the file system read-only but for its state, cache and the
 /// bus; no privileges, capabilities, namespaces or kernel knobs; only the system calls and
 /// address families its job needs. `systemd-analyze security` rates what is left.
-fn sandbox(unit: &Unit) -> String {
+fn sandbox(needs: Needs) -> String {
     let mut u = String::from(
         "NoNewPrivileges=yes\nCapabilityBoundingSet=\nAmbientCapabilities=\n\
          ProtectSystem=strict\nProtectHome=yes\n\
@@ -126,21 +132,21 @@ fn sandbox(unit: &Unit) -> String {
     u += "ReadWritePaths=/tmp/iceoryx2\n";
     // RemoveIPC= would delete every service's shared memory when one of them stops.
     u += "RemoveIPC=no\n";
-    if unit.devices {
+    if needs.devices {
         u += "DevicePolicy=closed\nDeviceAllow=char-ttyACM rw\nDeviceAllow=char-ttyUSB rw\n\
               DeviceAllow=char-ttyTHS rw\nDeviceAllow=char-video4linux rw\nDeviceAllow=char-input r\n\
               SupplementaryGroups=dialout video input\n";
     } else {
         u += "PrivateDevices=yes\n";
     }
-    if unit.network {
+    if needs.network {
         // AF_NETLINK: zenoh lists the interfaces.
         u += "RestrictAddressFamilies=AF_UNIX AF_INET AF_INET6 AF_NETLINK\n";
     } else {
         // The bus and systemd's sockets are files: a private network namespace keeps them.
         u += "RestrictAddressFamilies=AF_UNIX\nPrivateNetwork=yes\nIPAddressDeny=any\n";
     }
-    if unit.onnx {
+    if needs.onnx {
         // CUDA and TensorRT compile kernels into executable memory, and ONNX Runtime reads
         // /proc/cpuinfo for the CPU's features: neither MemoryDenyWriteExecute= nor
         // ProcSubset=pid. TensorRT's engines are cached here.
@@ -148,7 +154,7 @@ fn sandbox(unit: &Unit) -> String {
     } else {
         u += "MemoryDenyWriteExecute=yes\nProcSubset=pid\n";
     }
-    if unit.realtime {
+    if needs.realtime {
         // What [realtime] may ask for without root: SCHED_FIFO up to 99, nice down to -20,
         // mlockall. CPU affinity needs nothing.
         u += "LimitRTPRIO=99\nLimitNICE=-20\nLimitMEMLOCK=infinity\n";
@@ -168,7 +174,7 @@ fn render(unit: &Unit, layout: &Layout) -> Result<String> {
     for a in &unit.after {
         u += &format!("After={a}\n");
     }
-    if unit.network {
+    if unit.needs.network {
         u += "After=network-online.target\nWants=network-online.target\n";
     }
     for p in &unit.asserts {
@@ -195,7 +201,7 @@ fn render(unit: &Unit, layout: &Layout) -> Result<String> {
         state = layout.state_name
     );
     u += "Environment=RUST_LOG=info\n";
-    if let (true, Some(lib)) = (unit.onnx, &layout.ort_library) {
+    if let (true, Some(lib)) = (unit.needs.onnx, &layout.ort_library) {
         // Used when the config names no [onnxruntime] library.
         let lib = utf8(lib.as_os_str())?;
         u += &format!(
@@ -205,7 +211,7 @@ fn render(unit: &Unit, layout: &Layout) -> Result<String> {
                 .replace('"', "\\\"")
         );
     }
-    u += &sandbox(unit);
+    u += &sandbox(unit.needs);
     u += "\n[Install]\nWantedBy=fastrlap@%i.target\n";
     Ok(u)
 }
@@ -310,17 +316,17 @@ fn systemd(args: SystemdArgs) -> Result<()> {
         exec,
         after,
         asserts: Vec::new(),
-        realtime: false,
-        onnx: false,
-        network: false,
-        devices: false,
+        needs: Needs::default(),
         watchdog_s: Some(5),
         in_target: true,
     };
     let units = [
         Unit {
-            realtime: true,
-            devices: true,
+            needs: Needs {
+                realtime: true,
+                devices: true,
+                ..Needs::default()
+            },
             watchdog_s: Some(2),
             ..onboard(
                 OnboardService::Sensors,
@@ -330,8 +336,11 @@ fn systemd(args: SystemdArgs) -> Result<()> {
             )
         },
         Unit {
-            realtime: true,
-            onnx: true,
+            needs: Needs {
+                realtime: true,
+                onnx: true,
+                ..Needs::default()
+            },
             watchdog_s: Some(3),
             ..onboard(
                 OnboardService::Encoder,
@@ -342,8 +351,11 @@ fn systemd(args: SystemdArgs) -> Result<()> {
         },
         Unit {
             asserts: vec![actor, checkpoints],
-            realtime: true,
-            onnx: true,
+            needs: Needs {
+                realtime: true,
+                onnx: true,
+                ..Needs::default()
+            },
             watchdog_s: Some(3),
             ..onboard(
                 OnboardService::Controller,
@@ -356,7 +368,10 @@ fn systemd(args: SystemdArgs) -> Result<()> {
             )
         },
         Unit {
-            network: true,
+            needs: Needs {
+                network: true,
+                ..Needs::default()
+            },
             ..onboard(
                 OnboardService::Uplink,
                 "steps to the trainer, actors back (zenoh)",
@@ -377,10 +392,10 @@ fn systemd(args: SystemdArgs) -> Result<()> {
             exec: exec(BridgeArgs::BINARY, bridge.to_args())?,
             after: vec![unit_name(OnboardService::Sensors)],
             asserts: Vec::new(),
-            realtime: false,
-            onnx: false,
-            network: true,
-            devices: false,
+            needs: Needs {
+                network: true,
+                ..Needs::default()
+            },
             watchdog_s: None,
             in_target: false,
         },
@@ -439,18 +454,9 @@ fn trainer_unit(args: &SystemdArgs, layout: &Layout) -> Result<String> {
         ..ServeArgs::for_car(Some(args.config.clone()), CAR.into())
     };
     let exec = exec_line(&layout.bin.join(ServeArgs::BINARY), &serve.to_args())?;
-    let sandbox = sandbox(&Unit {
-        name: "trainer",
-        description: "",
-        exec: String::new(),
-        after: Vec::new(),
-        asserts: Vec::new(),
-        realtime: false,
-        onnx: false,
+    let sandbox = sandbox(Needs {
         network: true,
-        devices: false,
-        watchdog_s: None,
-        in_target: false,
+        ..Needs::default()
     });
     Ok(format!(
         "# Written by `fastrlap deploy systemd`; %i is the car it trains.\n[Unit]\n\
