@@ -7,14 +7,14 @@
 #   --profile P                             a cargo profile other than release (the tests: ci)
 # It installs what it needs first (scripts/setup-car.sh). Then, on the car:
 #   sudo apt install ./fastrlap-car_*.deb
-# and name NVIDIA's ONNX Runtime in /etc/fastrlap/fastrlap.toml (README, "Bringing up a car").
+# and link NVIDIA's ONNX Runtime to /usr/local/lib/libonnxruntime.so (docs/car.md).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
 target=native
 profile=release
 usage() {
-  sed -n '2,12p' "$0" | sed 's/^# \{0,1\}//'
+  sed -n '2,10p' "$0" | sed 's/^# \{0,1\}//'
 }
 while [ $# -gt 0 ]; do
   case "$1" in
