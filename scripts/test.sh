@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# Every check the project has: formatting, lints, the car's packages (amd64, and arm64
-# cross-built), and all tests (unit, integration, and end-to-end with real processes, the
+# Every check the project has: formatting, lints, the car's package (arm64, cross-built),
+# and all tests (unit, integration, and end-to-end with real processes, the
 # aarch64 services under qemu among them). CI runs exactly this. The VM test of the
 # package under systemd is scripts/test-vm.sh.
 set -euo pipefail
@@ -20,9 +20,8 @@ if cargo clippy --version >/dev/null 2>&1; then
 else
   echo "note: clippy is not installed; skipping the lint check" >&2
 fi
-# The car's packages, which the deploy and aarch64 tests check: amd64 from this build
-# (before the workspace's, whose `fastrlap` has the trainer), and arm64 cross-built.
-scripts/build-car.sh --profile ci
+# The car's package for the Jetson, cross-built: the deploy and aarch64 tests check it.
+# (The amd64 package, a build of its own, is scripts/test-vm.sh's.)
 scripts/build-car.sh --target aarch64 --profile ci
 # The end-to-end tests start the service binaries, which `cargo test` alone does not build.
 cargo build --workspace --profile ci --bins

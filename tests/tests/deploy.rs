@@ -1,5 +1,5 @@
 //! The car's package and its units: `scripts/build-car.sh` (run by scripts/test.sh for
-//! amd64 and, cross-built, for arm64) makes `fastrlap-car`, whose files, config and units
+//! arm64, cross-built; amd64 where built) makes `fastrlap-car`, whose files, config and units
 //! are checked here; `systemd-analyze verify` accepts the units in the unpacked package (it
 //! refuses, for one, an ExecStart that does not exist) and `systemd-analyze security`
 //! rates each. Whether they run under systemd is the VM test's (tests/tests/vm.rs).
@@ -90,7 +90,18 @@ const ONBOARD: [&str; 6] = [
 
 #[test]
 fn the_car_packages_hold_the_onboard_set_its_units_and_config() {
-    for arch in ["amd64", "arm64"] {
+    // scripts/test.sh builds the arm64 package; the amd64 one when it is there
+    // (scripts/build-car.sh, scripts/test-vm.sh).
+    let amd64 = target_dir().join(format!(
+        "debian/fastrlap-car_{}-1_amd64.deb",
+        env!("CARGO_PKG_VERSION")
+    ));
+    let arches: &[&str] = if amd64.is_file() {
+        &["arm64", "amd64"]
+    } else {
+        &["arm64"]
+    };
+    for &arch in arches {
         let deb = car_package(arch);
         let field = |name: &str| {
             run(Command::new("dpkg-deb").arg("--field").arg(&deb).arg(name))
