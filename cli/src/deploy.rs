@@ -113,6 +113,14 @@ struct Needs {
     devices: bool,
 }
 
+/// The encoder and the controller: ONNX Runtime on the control path.
+const INFERENCE: Needs = Needs {
+    realtime: true,
+    onnx: true,
+    network: false,
+    devices: false,
+};
+
 /// The sandbox of a service: the file system read-only but for its state, cache and the
 /// bus; no privileges, capabilities, namespaces or kernel knobs; only the system calls and
 /// address families its job needs. `systemd-analyze security` rates what is left.
@@ -336,11 +344,7 @@ fn systemd(args: SystemdArgs) -> Result<()> {
             )
         },
         Unit {
-            needs: Needs {
-                realtime: true,
-                onnx: true,
-                ..Needs::default()
-            },
+            needs: INFERENCE,
             watchdog_s: Some(3),
             ..onboard(
                 OnboardService::Encoder,
@@ -351,11 +355,7 @@ fn systemd(args: SystemdArgs) -> Result<()> {
         },
         Unit {
             asserts: vec![actor, checkpoints],
-            needs: Needs {
-                realtime: true,
-                onnx: true,
-                ..Needs::default()
-            },
+            needs: INFERENCE,
             watchdog_s: Some(3),
             ..onboard(
                 OnboardService::Controller,
