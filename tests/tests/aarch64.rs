@@ -14,7 +14,7 @@ use fastrlap_core::bus::wait;
 use fastrlap_core::config::Config;
 use fastrlap_core::launch::ServiceArgs;
 use fastrlap_core::messages::{CameraFrame, Command as DriveCommand, FEATURE_DIM, Features, Stamp};
-use fastrlap_e2e::{OUTDOOR_D_CHECKPOINTS, TestCar, bin, root, track, wait_for_consumers};
+use fastrlap_e2e::{OUTDOOR_D_CHECKPOINTS, TestCar, bin, root, stop, track, wait_for_consumers};
 use fastrlap_encoder::EncoderArgs;
 use fastrlap_practice::frames::FrameStack;
 use fastrlap_sensors::SensorsArgs;
@@ -52,15 +52,6 @@ fn spawn_emulated<A: ServiceArgs>(args: &A) -> Child {
         .stdin(Stdio::null())
         .spawn()
         .unwrap_or_else(|e| panic!("start {} under qemu-aarch64-static: {e}", A::BINARY))
-}
-
-fn stop(mut child: Child, name: &str) {
-    let _ = nix::sys::signal::kill(
-        nix::unistd::Pid::from_raw(child.id() as i32),
-        nix::sys::signal::Signal::SIGTERM,
-    );
-    let status = child.wait().expect("wait");
-    assert!(status.success(), "{name} (aarch64) exited with {status}");
 }
 
 /// The car's config with the library `library` in place of the x86-64 one.
