@@ -5,7 +5,7 @@
 #   scripts/build-car.sh --target aarch64   for a Jetson, from an x86-64 Debian: glibc 2.31 at
 #                                           most (JetPack 5 and 6), through Debian's rustc and zig
 #   --profile P                             a cargo profile other than release (the tests: ci)
-# It installs what it needs first (scripts/setup-car.sh). Then, on the car:
+# It installs what it needs first (scripts/setup-packaging.sh). Then, on the car:
 #   sudo apt install ./fastrlap-car_*.deb
 # and link NVIDIA's ONNX Runtime to /usr/local/lib/libonnxruntime.so (docs/car.md).
 set -euo pipefail
@@ -29,7 +29,7 @@ case "$target" in
   *) echo "build-car: --target is native or aarch64, not $target" >&2; exit 2 ;;
 esac
 
-scripts/setup-car.sh --target "$target"
+scripts/setup-packaging.sh --target "$target"
 
 packages=(-p fastrlap-sensors -p fastrlap-encoder -p fastrlap-controller -p fastrlap-uplink
   -p fastrlap-recorder -p fastrlap-bridge -p fastrlap)

@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
-# Every check the project has: formatting, lints, the car's package (arm64, cross-built),
-# and all tests (unit, integration, and end-to-end with real processes, the
-# aarch64 services under qemu among them). CI runs exactly this. The VM test of the
-# package under systemd is scripts/test-vm.sh.
+# Every check the project has: formatting, lints, the packages (the car's for arm64,
+# cross-built, and the trainer's), and all tests (unit, integration, and end-to-end with
+# real processes, the aarch64 services under qemu among them). CI runs exactly this. The VM test of the
+# packages under systemd is scripts/test-vm.sh.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 scripts/setup.sh
@@ -25,6 +25,8 @@ fi
 scripts/build-car.sh --target aarch64 --profile ci
 # The end-to-end tests start the service binaries, which `cargo test` alone does not build.
 cargo build --workspace --profile ci --bins
+# The trainer's package, from the binaries just built: the deploy test checks it.
+scripts/build-trainer.sh --profile ci
 # --tests: unit and integration tests; the project has no doc tests, and rustdoc would
 # otherwise compile every library once more to find none.
 cargo test --workspace --profile ci --tests

@@ -47,6 +47,10 @@ pub struct SystemdArgs {
     /// Folder of the services' state: checkpoints, spool, actors, recordings.
     #[arg(long, default_value = "/var/lib/fastrlap")]
     state: PathBuf,
+    /// The configuration the trainer's unit reads (the fastrlap-trainer package's).
+    #[cfg(feature = "trainer")]
+    #[arg(long, default_value = "/etc/fastrlap/trainer.toml")]
+    trainer_config: PathBuf,
 }
 
 pub fn run(cmd: DeployCommand) -> Result<()> {
@@ -100,9 +104,11 @@ struct Unit {
     in_target: bool,
 }
 
-/// What a service's job needs beyond the bus, which its sandbox must leave open.
-#[derive(Clone, Copy, Default)]
+/// What a service's job needs, which its sandbox must leave open.
+#[derive(Clone, Copy)]
 struct Needs {
+    /// The onboard bus (iceoryx2): every onboard service, not the trainer.
+    bus: bool,
     /// The control path: allowed realtime scheduling and locked memory (see [realtime]).
     realtime: bool,
     /// The ONNX Runtime library.
@@ -113,12 +119,20 @@ struct Needs {
     devices: bool,
 }
 
+/// An onboard service that needs nothing but the bus.
+const ON_THE_BUS: Needs = Needs {
+    bus: true,
+    realtime: false,
+    onnx: false,
+    network: false,
+    devices: false,
+};
+
 /// The encoder and the controller: ONNX Runtime on the control path.
 const INFERENCE: Needs = Needs {
     realtime: true,
     onnx: true,
-    network: false,
-    devices: false,
+    ..ON_THE_BUS
 };
 
 /// The sandbox of a service: the file system read-only but for its state, cache and the
@@ -134,11 +148,16 @@ fn sandbox(needs: Needs) -> String {
          LockPersonality=yes\nSystemCallArchitectures=native\n\
          SystemCallFilter=@system-service\nSystemCallErrorNumber=EPERM\nUMask=0027\n",
     );
-    // Not PrivateTmp=: iceoryx2 keeps the bus's sockets and records in /tmp/iceoryx2, which
-    // every service must share (systemd-tmpfiles makes it for the fastrlap user); its
-    // shared memory is in /dev/shm, which PrivateDevices= keeps.
-    u += "ReadWritePaths=/tmp/iceoryx2\n";
-    // RemoveIPC= would delete every service's shared memory when one of them stops.
+    if needs.bus {
+        // Not PrivateTmp=: iceoryx2 keeps the bus's sockets and records in /tmp/iceoryx2,
+        // which every service must share (systemd-tmpfiles makes it for the fastrlap user);
+        // its shared memory is in /dev/shm, which PrivateDevices= keeps.
+        u += "ReadWritePaths=/tmp/iceoryx2\n";
+    } else {
+        u += "PrivateTmp=yes\n";
+    }
+    // RemoveIPC= would delete the shared memory of every service of the fastrlap user when
+    // one unit stops.
     u += "RemoveIPC=no\n";
     if needs.devices {
         u += "DevicePolicy=closed\nDeviceAllow=char-ttyACM rw\nDeviceAllow=char-ttyUSB rw\n\
@@ -154,12 +173,10 @@ fn sandbox(needs: Needs) -> String {
         // The bus and systemd's sockets are files: a private network namespace keeps them.
         u += "RestrictAddressFamilies=AF_UNIX\nPrivateNetwork=yes\nIPAddressDeny=any\n";
     }
-    if needs.onnx {
-        // CUDA and TensorRT compile kernels into executable memory, and ONNX Runtime reads
-        // /proc/cpuinfo for the CPU's features: neither MemoryDenyWriteExecute= nor
-        // ProcSubset=pid. TensorRT's engines are cached here.
-        u += "CacheDirectory=fastrlap fastrlap/tensorrt\n";
-    } else {
+    // CUDA and TensorRT compile kernels into executable memory, and ONNX Runtime reads
+    // /proc/cpuinfo for the CPU's features: neither MemoryDenyWriteExecute= nor
+    // ProcSubset=pid where it runs.
+    if !needs.onnx {
         u += "MemoryDenyWriteExecute=yes\nProcSubset=pid\n";
     }
     if needs.realtime {
@@ -209,19 +226,31 @@ fn render(unit: &Unit, layout: &Layout) -> Result<String> {
         state = layout.state_name
     );
     u += "Environment=RUST_LOG=info\n";
-    if let (true, Some(lib)) = (unit.needs.onnx, &layout.ort_library) {
-        // Used when the config names no [onnxruntime] library.
-        let lib = utf8(lib.as_os_str())?;
-        u += &format!(
-            "Environment=\"ORT_DYLIB_PATH={}\"\n",
-            lib.replace('%', "%%")
-                .replace('\\', "\\\\")
-                .replace('"', "\\\"")
-        );
+    if unit.needs.onnx {
+        u += &ort_environment(layout)?;
+    }
+    if unit.needs.onnx {
+        // TensorRT's engines ([onnxruntime.tensorrt] engine_cache), kept across restarts.
+        u += "CacheDirectory=fastrlap fastrlap/tensorrt\n";
     }
     u += &sandbox(unit.needs);
     u += "\n[Install]\nWantedBy=fastrlap@%i.target\n";
     Ok(u)
+}
+
+/// `ORT_DYLIB_PATH` from `--ort-library`, used when the config names no [onnxruntime]
+/// library.
+fn ort_environment(layout: &Layout) -> Result<String> {
+    let Some(lib) = &layout.ort_library else {
+        return Ok(String::new());
+    };
+    let lib = utf8(lib.as_os_str())?;
+    Ok(format!(
+        "Environment=\"ORT_DYLIB_PATH={}\"\n",
+        lib.replace('%', "%%")
+            .replace('\\', "\\\\")
+            .replace('"', "\\\"")
+    ))
 }
 
 struct Layout {
@@ -324,7 +353,7 @@ fn systemd(args: SystemdArgs) -> Result<()> {
         exec,
         after,
         asserts: Vec::new(),
-        needs: Needs::default(),
+        needs: ON_THE_BUS,
         watchdog_s: Some(5),
         in_target: true,
     };
@@ -333,7 +362,7 @@ fn systemd(args: SystemdArgs) -> Result<()> {
             needs: Needs {
                 realtime: true,
                 devices: true,
-                ..Needs::default()
+                ..ON_THE_BUS
             },
             watchdog_s: Some(2),
             ..onboard(
@@ -370,7 +399,7 @@ fn systemd(args: SystemdArgs) -> Result<()> {
         Unit {
             needs: Needs {
                 network: true,
-                ..Needs::default()
+                ..ON_THE_BUS
             },
             ..onboard(
                 OnboardService::Uplink,
@@ -394,7 +423,7 @@ fn systemd(args: SystemdArgs) -> Result<()> {
             asserts: Vec::new(),
             needs: Needs {
                 network: true,
-                ..Needs::default()
+                ..ON_THE_BUS
             },
             watchdog_s: None,
             in_target: false,
@@ -441,22 +470,28 @@ fn systemd(args: SystemdArgs) -> Result<()> {
     Ok(())
 }
 
-/// The trainer on the workstation: one per car (`fastrlap-trainer@NAME`), reading the demo
-/// lap from its state folder.
+/// The trainer on the workstation: one per car (`fastrlap-trainer@NAME`), its data and the
+/// demo lap in its own folder, `/var/lib/fastrlap-trainer/NAME` (the fastrlap-trainer
+/// package's layout; `--prefix` says where its binary is).
 #[cfg(feature = "trainer")]
 fn trainer_unit(args: &SystemdArgs, layout: &Layout) -> Result<String> {
     use fastrlap_trainer::serve::ServeArgs;
-    let demo = PathBuf::from("/var/lib/fastrlap-trainer")
-        .join(CAR)
-        .join("demo.mcap");
+    let state = PathBuf::from("/var/lib/fastrlap-trainer").join(CAR);
+    let demo = state.join("demo.mcap");
     let serve = ServeArgs {
         demo: Some(demo.clone()),
-        ..ServeArgs::for_car(Some(args.config.clone()), CAR.into())
+        data: Some(state),
+        ..ServeArgs::for_car(Some(args.trainer_config.clone()), CAR.into())
     };
     let exec = exec_line(&layout.bin.join(ServeArgs::BINARY), &serve.to_args())?;
+    // ONNX Runtime encodes the demo lap's frames when it starts; the keys are beside the
+    // cars' folders (fastrlap-trainer keygen), so none but the user reads that folder.
     let sandbox = sandbox(Needs {
+        bus: false,
+        realtime: false,
+        onnx: true,
         network: true,
-        ..Needs::default()
+        devices: false,
     });
     Ok(format!(
         "# Written by `fastrlap deploy systemd`; %i is the car it trains.\n[Unit]\n\
@@ -464,9 +499,10 @@ fn trainer_unit(args: &SystemdArgs, layout: &Layout) -> Result<String> {
          After=network-online.target\nWants=network-online.target\n\
          AssertPathExists={}\n\n[Service]\nType=exec\nExecStart={exec}\n\
          Restart=on-failure\nRestartSec=5s\nUser=fastrlap\nGroup=fastrlap\n\
-         StateDirectory=fastrlap-trainer fastrlap-trainer/%i\nEnvironment=RUST_LOG=info\n\
-         {sandbox}\n[Install]\nWantedBy=multi-user.target\n",
-        utf8(demo.as_os_str())?.replace(CAR, "%i")
+         StateDirectory=fastrlap-trainer fastrlap-trainer/%i\nStateDirectoryMode=0750\n\
+         Environment=RUST_LOG=info\n{}{sandbox}\n[Install]\nWantedBy=multi-user.target\n",
+        utf8(demo.as_os_str())?.replace(CAR, "%i"),
+        ort_environment(layout)?,
     ))
 }
 

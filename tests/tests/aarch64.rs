@@ -58,7 +58,7 @@ fn spawn_emulated<A: ServiceArgs>(args: &A) -> Child {
 fn config_with_library(car: &TestCar, library: &Path, file: &str) -> PathBuf {
     assert!(
         library.is_file(),
-        "{} missing: run scripts/setup-car.sh --target aarch64 and scripts/setup.sh",
+        "{} missing: run scripts/setup-packaging.sh --target aarch64 and scripts/setup.sh",
         library.display()
     );
     let text = std::fs::read_to_string(&car.config).unwrap();

@@ -1,6 +1,6 @@
-//! The car's package and its units: `scripts/build-car.sh` (run by scripts/test.sh for
-//! arm64, cross-built; amd64 where built) makes `fastrlap-car`, whose files, config and units
-//! are checked here; `systemd-analyze verify` accepts the units in the unpacked package (it
+//! The packages and their units: `scripts/build-car.sh` (run by scripts/test.sh for
+//! arm64, cross-built; amd64 where built) makes `fastrlap-car`, `scripts/build-trainer.sh`
+//! makes `fastrlap-trainer`; their files, configs and units are checked here; `systemd-analyze verify` accepts the units in the unpacked package (it
 //! refuses, for one, an ExecStart that does not exist) and `systemd-analyze security`
 //! rates each. Whether they run under systemd is the VM test's (tests/tests/vm.rs).
 
@@ -226,6 +226,123 @@ fn the_car_packages_hold_the_onboard_set_its_units_and_config() {
             assert_eq!(text.contains("WatchdogSec="), u != "bridge", "{u}:\n{text}");
         }
     }
+}
+
+/// The files a package installs (not its folders), as paths below /.
+fn package_files(deb: &Path) -> Vec<String> {
+    run(Command::new("dpkg-deb").arg("--contents").arg(deb))
+        .lines()
+        .filter(|l| !l.starts_with('d'))
+        .filter_map(|l| l.split_whitespace().last())
+        .map(|p| p.trim_start_matches('.').to_string())
+        .collect()
+}
+
+#[test]
+fn the_trainer_package_holds_the_trainer_its_unit_and_config() {
+    let deb = target_dir().join(format!(
+        "debian/fastrlap-trainer_{}-1_amd64.deb",
+        env!("CARGO_PKG_VERSION")
+    ));
+    assert!(
+        deb.is_file(),
+        "{} missing: run scripts/build-trainer.sh --profile ci (scripts/test.sh does)",
+        deb.display()
+    );
+    let field = |name: &str| {
+        run(Command::new("dpkg-deb").arg("--field").arg(&deb).arg(name))
+            .trim()
+            .to_string()
+    };
+    assert_eq!(field("Package"), "fastrlap-trainer");
+    assert_eq!(field("Architecture"), "amd64");
+    let depends = field("Depends");
+    assert!(
+        depends.contains("libc6 (>= 2.") && depends.contains("systemd"),
+        "Depends: {depends}"
+    );
+    let unpacked = tempfile::tempdir().unwrap();
+    let root = unpacked.path();
+    run(Command::new("dpkg-deb").arg("-x").arg(&deb).arg(root));
+    let control = root.join("DEBIAN");
+    run(Command::new("dpkg-deb").arg("-e").arg(&deb).arg(&control));
+    let conffiles = std::fs::read_to_string(control.join("conffiles")).expect("conffiles");
+    assert_eq!(conffiles.trim(), "/etc/fastrlap/trainer.toml");
+    for script in ["postinst", "prerm", "postrm"] {
+        assert!(control.join(script).is_file(), "no {script}");
+    }
+    for f in [
+        "usr/bin/fastrlap-trainer",
+        "usr/lib/systemd/system/fastrlap-trainer@.service",
+        "usr/lib/sysusers.d/fastrlap-trainer.conf",
+        "usr/lib/tmpfiles.d/fastrlap-trainer.conf",
+        "usr/share/fastrlap-trainer/models/encoder.onnx",
+    ] {
+        assert!(root.join(f).is_file(), "the package lacks /{f}");
+    }
+    // The trainer alone: the car's set is fastrlap-car's.
+    assert!(!root.join("usr/bin/fastrlap").exists());
+    assert!(
+        !root
+            .join("usr/lib/systemd/system/fastrlap@.target")
+            .exists()
+    );
+    // Beside the car's package on one machine (the simulator, a test bench): no file of
+    // both, and the same service user whichever comes first.
+    let car = car_package("arm64");
+    let car_files = package_files(&car);
+    let shared: Vec<String> = package_files(&deb)
+        .into_iter()
+        .filter(|f| car_files.contains(f))
+        .collect();
+    assert!(shared.is_empty(), "in both packages: {shared:?}");
+    let car_root = tempfile::tempdir().unwrap();
+    run(Command::new("dpkg-deb")
+        .arg("-x")
+        .arg(&car)
+        .arg(car_root.path()));
+    assert_eq!(
+        std::fs::read_to_string(root.join("usr/lib/sysusers.d/fastrlap-trainer.conf")).unwrap(),
+        std::fs::read_to_string(car_root.path().join("usr/lib/sysusers.d/fastrlap.conf")).unwrap(),
+        "the two packages make the fastrlap user differently"
+    );
+
+    // The shipped config loads and points into the install and its state folder.
+    let config = fastrlap_core::config::Config::load(Some(&root.join("etc/fastrlap/trainer.toml")))
+        .expect("the packaged config");
+    assert_eq!(
+        config.trainer.signing_key,
+        PathBuf::from("/var/lib/fastrlap-trainer/keys/actor.key")
+    );
+    assert_eq!(
+        config.encoder.model,
+        PathBuf::from("/usr/share/fastrlap-trainer/models/encoder.onnx")
+    );
+    assert_eq!(
+        config.onnxruntime.library,
+        Some(PathBuf::from("/usr/local/lib/libonnxruntime.so"))
+    );
+    let unit =
+        std::fs::read_to_string(root.join("usr/lib/systemd/system/fastrlap-trainer@.service"))
+            .unwrap();
+    for line in [
+        "ExecStart=/usr/bin/fastrlap-trainer serve --config /etc/fastrlap/trainer.toml --car %i",
+        "--data /var/lib/fastrlap-trainer/%i",
+        "StateDirectory=fastrlap-trainer fastrlap-trainer/%i",
+        "ProtectSystem=strict",
+    ] {
+        assert!(
+            unit.contains(line),
+            "the trainer's unit lacks {line}:\n{unit}"
+        );
+    }
+    let out = verify(root, &["fastrlap-trainer@car-7.service".to_string()]);
+    assert!(
+        out.status.success(),
+        "systemd-analyze verify: {}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
 }
 
 /// The trainer's unit needs the trainer's binary, which the car's package leaves out:

@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
-# Installs what scripts/build-car.sh needs, from the package registries only:
-#   always           cargo-deb (the crate registry), which makes the Debian package
+# Installs what the package builds (scripts/build-car.sh, scripts/build-trainer.sh) need,
+# from the package registries only:
+#   always           cargo-deb (the crate registry), which makes the Debian packages
 #   --target aarch64 Debian's rustc-web and cargo-web with the arm64 standard library
 #                    (libstd-rust-web-dev:arm64), zig (the ziglang wheel, in .venv-zig/)
 #                    with cargo-zigbuild, and qemu-user-static with the arm64 C and C++
@@ -19,18 +20,18 @@ target=native
 
 apt_install() {
   if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
-    echo "setup-car: installing $* with apt-get" >&2
+    echo "setup-packaging: installing $* with apt-get" >&2
     apt-get update -qq
     DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends "$@" >/dev/null
   else
-    echo "setup-car: needs $* (on Debian: sudo apt-get install $*)" >&2
+    echo "setup-packaging: needs $* (on Debian: sudo apt-get install $*)" >&2
     exit 1
   fi
 }
 
 cargo_install() { # crate version binary
   if ! "$3" --version 2>/dev/null | grep -qF "$2"; then
-    echo "setup-car: installing $1 $2 from the crate registry" >&2
+    echo "setup-packaging: installing $1 $2 from the crate registry" >&2
     cargo install --quiet --locked "$1@$2"
   fi
 }
@@ -50,7 +51,7 @@ if [ "$target" = aarch64 ]; then
   command -v qemu-aarch64-static >/dev/null 2>&1 && [ -e /usr/aarch64-linux-gnu/lib/libstdc++.so.6 ] ||
     apt_install qemu-user-static libc6-arm64-cross libstdc++6-arm64-cross
   if ! .venv-zig/bin/python -m ziglang version 2>/dev/null | grep -qxF "$ZIGLANG_VERSION"; then
-    echo "setup-car: installing zig $ZIGLANG_VERSION (the ziglang wheel) into .venv-zig" >&2
+    echo "setup-packaging: installing zig $ZIGLANG_VERSION (the ziglang wheel) into .venv-zig" >&2
     rm -rf .venv-zig
     python3 -m venv .venv-zig
     .venv-zig/bin/python -m pip install --quiet --disable-pip-version-check "ziglang==$ZIGLANG_VERSION"
@@ -61,7 +62,7 @@ fi
 # JetPack's age of ONNX Runtime for aarch64, from the wheel for that platform: the tests run
 # the aarch64 services on it under qemu.
 if [ "$target" = aarch64 ] && [ ! -f .ort/aarch64/libonnxruntime.so.1.20.1 ]; then
-  echo "setup-car: fetching the aarch64 onnxruntime==1.20.1 wheel for its library" >&2
+  echo "setup-packaging: fetching the aarch64 onnxruntime==1.20.1 wheel for its library" >&2
   tmp="$(mktemp -d)"
   trap 'rm -rf "$tmp"' EXIT
   .venv-zig/bin/python -m pip download --quiet --disable-pip-version-check --no-deps \
