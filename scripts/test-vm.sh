@@ -1,10 +1,12 @@
 #!/usr/bin/env bash
-# The car's package under a real systemd: boots Debian bookworm in a VM (qemu, systemd as
-# PID 1), installs the amd64 fastrlap-car package with dpkg -i and runs tests/vm/guest.sh
-# there: fastrlap@sim.target with a goal-seeking actor on the simulator, every unit READY,
-# the loop driving, the watchdog restarting a stopped encoder, the journal, `fastrlap
-# status` as the service user, and the enabled target back after a reboot.
-#   scripts/test-vm.sh [--deb FILE]   default: builds it (scripts/build-car.sh --profile ci)
+# The packages under a real systemd: boots Debian bookworm in a VM (qemu, systemd as PID 1),
+# installs the amd64 fastrlap-car and fastrlap-trainer packages with dpkg -i and runs
+# tests/vm/guest.sh there: the trainer's unit for car sim with a demo lap made here, then
+# fastrlap@sim.target with a goal-seeking actor on the simulator, every unit READY, the loop
+# driving, its steps stored by the trainer, the watchdog restarting a stopped encoder, the
+# journal, `fastrlap status` as the service user, and the enabled target back after a reboot.
+#   scripts/test-vm.sh [--deb FILE] [--trainer-deb FILE]
+#                      default: builds them (scripts/build-car.sh and build-trainer.sh, --profile ci)
 # The VM's image is built once per machine (debootstrap, a few minutes) and kept in
 # ${FASTRLAP_VM_CACHE:-~/.cache/fastrlap/vm}. The guest runs under TCG (software emulation);
 # FASTRLAP_VM_KVM=1 uses KVM where a guest boots with it. Needs root (debootstrap), and
@@ -13,10 +15,12 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 
 deb=
+trainer_deb=
 while [ $# -gt 0 ]; do
   case "$1" in
     --deb) deb="$2"; shift 2 ;;
-    -h|--help) sed -n '2,11p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
+    --trainer-deb) trainer_deb="$2"; shift 2 ;;
+    -h|--help) sed -n '2,13p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
     *) echo "test-vm: unknown argument $1" >&2; exit 2 ;;
   esac
 done
@@ -37,7 +41,13 @@ if [ -z "$deb" ]; then
   scripts/build-car.sh --profile ci
   deb="$(ls -t target/debian/fastrlap-car_*_amd64.deb | head -1)"
 fi
-[ -f "$deb" ] || { echo "test-vm: no package at $deb" >&2; exit 1; }
+if [ -z "$trainer_deb" ]; then
+  scripts/build-trainer.sh --profile ci
+  trainer_deb="$(ls -t target/debian/fastrlap-trainer_*_amd64.deb | head -1)"
+fi
+for f in "$deb" "$trainer_deb"; do
+  [ -f "$f" ] || { echo "test-vm: no package at $f" >&2; exit 1; }
+done
 
 cache="${FASTRLAP_VM_CACHE:-$HOME/.cache/fastrlap/vm}"
 base="$cache/bookworm.img"
@@ -78,12 +88,15 @@ run="$(mktemp -d)"
 trap 'rm -rf "$run"' EXIT
 payload="$run/payload"
 mkdir -p "$payload"
-cp "$deb" "$payload/"
+cp "$deb" "$trainer_deb" "$payload/"
 cp tests/vm/guest.sh "$payload/guest.sh"
 cp .ort/libonnxruntime.so.1.31.1 "$payload/libonnxruntime.so"
 target/ci/fastrlap model goal-seeking-actor --out "$payload/goal-seeking.onnx" >/dev/null
-target/ci/fastrlap-trainer keygen --out "$run/keys/actor.key" >/dev/null
-cp "$run/keys/actor.pub" "$payload/actor.pub"
+# The trainer's demo lap, driven here (the VM's emulated CPU would take many minutes).
+echo "test-vm: recording the demo lap on outdoor-d for the VM's trainer" >&2
+target/ci/fastrlap demo --track tracks/outdoor-d.toml --out "$run/demo" >"$run/demo.log" 2>&1 ||
+  { tail -20 "$run/demo.log" >&2; exit 1; }
+cp "$run/demo/demo.mcap" "$payload/demo.mcap"
 # outdoor-d's checkpoints (tests/src/lib.rs, OUTDOOR_D_CHECKPOINTS).
 cat >"$payload/checkpoints.toml" <<'TOML'
 format = 1

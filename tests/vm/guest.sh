@@ -1,7 +1,7 @@
 #!/bin/sh
 # Runs inside the test VM at each boot (vmtest.service, from the payload disk that
-# scripts/test-vm.sh attaches): installs the car's package, starts fastrlap@sim.target and
-# checks it under systemd. Every finding is a line "VMTEST ..." on the second serial port
+# scripts/test-vm.sh attaches): installs the car's and the trainer's packages, starts
+# fastrlap-trainer@sim and fastrlap@sim.target and checks them under systemd. Every finding is a line "VMTEST ..." on the second serial port
 # (ttyS1); the last is "VMTEST END pass" or "VMTEST END fail".
 exec >/dev/ttyS1 2>&1
 P=/payload
@@ -28,7 +28,7 @@ fail() {
     grep -E ' /tmp| /dev/shm| /dev ' /proc/"$pid"/mountinfo | sed "s/^/VMLOG $u mount: /"
     echo "VMLOG $u sees $(ls /proc/"$pid"/root/tmp/iceoryx2/services 2>&1 | wc -l) service files, $(ls /proc/"$pid"/root/dev/shm 2>&1 | wc -l) in /dev/shm"
   done
-  systemctl --no-pager status 'fastrlap-*' 2>&1 | sed 's/^/VMLOG /' | head -80
+  systemctl --no-pager status 'fastrlap-*' 2>&1 | sed 's/^/VMLOG /' | head -100
   journalctl -b --no-pager -n 120 -u 'fastrlap-*' | sed 's/^/VMLOG /'
   finish fail
 }
@@ -83,16 +83,36 @@ say "BOOT phase $phase at $(now) s of uptime"
 
 if [ "$phase" = 1 ]; then
   t="$(now)"
-  dpkg -i "$P"/fastrlap-car_*_amd64.deb >/tmp/dpkg.log 2>&1 || { sed 's/^/VMLOG /' /tmp/dpkg.log; fail "dpkg -i"; }
-  ok "dpkg -i in $(since "$t") s: $(dpkg-query -W -f '${Package} ${Version} ${Architecture}' fastrlap-car)"
+  dpkg -i "$P"/fastrlap-car_*_amd64.deb "$P"/fastrlap-trainer_*_amd64.deb >/tmp/dpkg.log 2>&1 ||
+    { sed 's/^/VMLOG /' /tmp/dpkg.log; fail "dpkg -i"; }
+  ok "dpkg -i of both in $(since "$t") s: $(dpkg-query -W -f '${Package} ${Version} ${Architecture}, ' fastrlap-car fastrlap-trainer)"
   getent passwd fastrlap >/dev/null || fail "systemd-sysusers made no fastrlap user"
   [ -d /tmp/iceoryx2 ] || fail "systemd-tmpfiles made no /tmp/iceoryx2"
-  ok "the fastrlap user and /tmp/iceoryx2 exist"
+  [ "$(stat -c %U:%a /var/lib/fastrlap-trainer/keys)" = fastrlap:700 ] || fail "systemd-tmpfiles made no private keys folder"
+  ok "the fastrlap user, /tmp/iceoryx2 and the trainer's keys folder exist"
 
-  # What a person adds on a car: the runtime library, the trainer's public key, the
-  # checkpoints; here, the goal-seeking actor in place of the untrained one.
+  # The trainer's side, as on a workstation: the runtime library, its keys, the demo lap
+  # and its checkpoints in the car's folder.
   cp "$P/libonnxruntime.so" /usr/local/lib/libonnxruntime.so
-  cp "$P/actor.pub" /etc/fastrlap/actor.pub
+  runuser -u fastrlap -- fastrlap-trainer keygen --config /etc/fastrlap/trainer.toml >/tmp/keygen.log 2>&1 ||
+    { sed 's/^/VMLOG /' /tmp/keygen.log; fail "fastrlap-trainer keygen as the service user"; }
+  install -d -o fastrlap -g fastrlap /var/lib/fastrlap-trainer/$car
+  install -o fastrlap -g fastrlap -m 0644 "$P/demo.mcap" "$P/checkpoints.toml" /var/lib/fastrlap-trainer/$car/
+  t="$(now)"
+  systemctl start "fastrlap-trainer@$car.service" || fail "systemctl start fastrlap-trainer@$car"
+  # It encodes the demo lap's frames (emulated: minutes) before it serves.
+  end=$(($(uptime_s) + 600))
+  until journalctl -b --no-pager -o cat -u "fastrlap-trainer@$car.service" | grep -q "trainer serving"; do
+    [ "$(systemctl is-active "fastrlap-trainer@$car.service")" = active ] || fail "the trainer's unit stopped"
+    [ "$(uptime_s)" -lt "$end" ] || fail "the trainer did not serve within 600 s"
+    sleep 1
+  done
+  journalctl -b --no-pager -o cat -u "fastrlap-trainer@$car.service" | grep -E "demo buffer|trainer serving" | sed 's/^/VMLOG trainer: /'
+  ok "the trainer's unit serves $(since "$t") s after its start (the demo lap encoded in its sandbox)"
+
+  # What a person adds on a car: the trainer's public key, the checkpoints; here, the
+  # goal-seeking actor in place of the untrained one.
+  cp /var/lib/fastrlap-trainer/keys/actor.pub /etc/fastrlap/actor.pub
   cp "$P/goal-seeking.onnx" /usr/share/fastrlap/models/actor-initial.onnx
   # Under TCG the encoder takes about 0.4 s a frame: this car runs at 1 Hz (the CPU is shared with builds), its features
   # allowed that age.
@@ -122,6 +142,17 @@ if [ "$phase" = 1 ]; then
     echo
   done
   ok "the hardened units share the bus"
+
+  # The car's steps reach the trainer's unit (the uplink's and the trainer's sandboxes
+  # both open to the network) and are stored there.
+  steps=/var/lib/fastrlap-trainer/$car/$car/steps.log
+  end=$(($(uptime_s) + 120))
+  until [ -s "$steps" ]; do
+    [ "$(uptime_s)" -lt "$end" ] || fail "the trainer stored no step of the car within 120 s"
+    sleep 1
+  done
+  sleep 5
+  ok "the trainer stores the car's steps: $steps holds $(stat -c %s "$steps") bytes"
 
   pid="$(main_pid encoder)"
   restarts="$(systemctl show -p NRestarts --value "fastrlap-encoder@$car.service")"
