@@ -2,13 +2,12 @@
 
 use std::ffi::OsString;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, ExitStatus, Stdio};
+use std::process::{Command, ExitStatus, Stdio};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
 use fastrlap_core::launch::ServiceArgs;
-use nix::sys::signal::{Signal, kill};
-use nix::unistd::Pid;
+use fastrlap_core::process::Guarded;
 
 /// A service binary installed next to this one (`cargo build --workspace` puts them there).
 pub fn sibling(name: &str) -> Result<PathBuf> {
@@ -24,41 +23,36 @@ pub fn sibling(name: &str) -> Result<PathBuf> {
     Ok(path)
 }
 
-/// A running service; stopped with SIGTERM (then SIGKILL) when dropped.
+/// A running service: a [`Guarded`] child (its own process group, SIGTERM when this
+/// process dies, stopped when dropped) started from the binary beside this one.
 pub struct Service {
     pub name: String,
-    child: Option<Child>,
+    child: Guarded,
 }
 
 impl Service {
-    /// Starts binary `name` with `args`; its output goes to this process's stderr.
     /// Starts the service that `args` are for.
     pub fn launch<A: ServiceArgs>(args: &A) -> Result<Service> {
         Service::start(A::BINARY, &args.to_args())
     }
 
+    /// Starts binary `name` with `args`; its output goes to this process's stderr.
     pub fn start(name: &str, args: &[OsString]) -> Result<Service> {
         let path = sibling(name)?;
         tracing::debug!(%name, ?args, "starting");
-        let child = Command::new(&path)
+        let mut command = Command::new(&path);
+        command
             .args(args)
             .stdin(Stdio::null())
             .stdout(Stdio::inherit())
-            .stderr(Stdio::inherit())
-            .spawn()
-            .with_context(|| format!("cannot start {}", path.display()))?;
-        Ok(Service {
-            name: name.to_string(),
-            child: Some(child),
-        })
+            .stderr(Stdio::inherit());
+        Service::spawn(name, &path, &mut command)
     }
 
     #[cfg(feature = "trainer")]
-    /// Starts binary `name` with `args` under supervision: its output appended to `log`, in
-    /// a process group of its own (a Ctrl-C reaches the supervisor, which stops the services
-    /// in order), and sent SIGTERM if the supervisor dies.
+    /// Starts binary `name` with `args` under supervision: its output appended to `log`
+    /// (at info unless RUST_LOG says otherwise).
     pub fn start_supervised(name: &str, args: &[OsString], log: &Path) -> Result<Service> {
-        use std::os::unix::process::CommandExt;
         let path = sibling(name)?;
         let file = std::fs::OpenOptions::new()
             .create(true)
@@ -72,88 +66,40 @@ impl Service {
             .stdin(Stdio::null())
             .stdout(file.try_clone()?)
             .stderr(file)
-            .env("NO_COLOR", "1")
-            .process_group(0);
+            .env("NO_COLOR", "1");
         if std::env::var_os("RUST_LOG").is_none() {
             command.env("RUST_LOG", "info");
         }
-        // SAFETY: between fork and exec only prctl(2), which is async-signal-safe, runs.
-        #[allow(unsafe_code)]
-        unsafe {
-            command.pre_exec(|| {
-                nix::sys::prctl::set_pdeathsig(Signal::SIGTERM).map_err(std::io::Error::from)
-            });
-        }
-        let child = command
-            .spawn()
+        Service::spawn(name, &path, &mut command)
+    }
+
+    fn spawn(name: &str, path: &Path, command: &mut Command) -> Result<Service> {
+        let child = Guarded::spawn(name, command)
             .with_context(|| format!("cannot start {}", path.display()))?;
         Ok(Service {
             name: name.to_string(),
-            child: Some(child),
+            child,
         })
     }
 
+    #[cfg(feature = "trainer")]
     pub fn pid(&self) -> Option<u32> {
-        self.child.as_ref().map(Child::id)
+        self.child.pid()
     }
 
     /// Exit status if it has exited.
     pub fn try_wait(&mut self) -> Result<Option<ExitStatus>> {
-        match self.child.as_mut() {
-            Some(c) => Ok(c.try_wait()?),
-            None => bail!("{} was already reaped", self.name),
-        }
+        Ok(self.child.try_wait()?)
     }
 
     /// Waits up to `timeout` for it to exit by itself.
     pub fn wait_timeout(&mut self, timeout: Duration) -> Result<Option<ExitStatus>> {
-        let end = Instant::now() + timeout;
-        loop {
-            if let Some(s) = self.try_wait()? {
-                self.child = None;
-                return Ok(Some(s));
-            }
-            if Instant::now() >= end {
-                return Ok(None);
-            }
-            std::thread::sleep(Duration::from_millis(20));
-        }
-    }
-
-    /// Sends `signal`.
-    pub fn signal(&self, signal: Signal) -> Result<()> {
-        if let Some(pid) = self.pid() {
-            kill(Pid::from_raw(pid as i32), signal)
-                .with_context(|| format!("cannot signal {}", self.name))?;
-        }
-        Ok(())
+        Ok(self.child.wait_timeout(timeout)?)
     }
 
     /// Asks it to stop (SIGTERM) and waits; kills it after `grace`.
     pub fn stop(&mut self, grace: Duration) -> Result<ExitStatus> {
-        if self.child.is_none() {
-            bail!("{} was already reaped", self.name);
-        }
-        if let Some(s) = self.try_wait()? {
-            self.child = None;
-            return Ok(s);
-        }
-        self.signal(Signal::SIGTERM)?;
-        if let Some(s) = self.wait_timeout(grace)? {
-            return Ok(s);
-        }
-        tracing::warn!("{} did not stop within {grace:?}: killing it", self.name);
-        let mut child = self.child.take().context("child vanished")?;
-        child.kill()?;
-        Ok(child.wait()?)
-    }
-}
-
-impl Drop for Service {
-    fn drop(&mut self) {
-        if self.child.is_some() {
-            let _ = self.stop(Duration::from_secs(5));
-        }
+        Ok(self.child.stop(grace)?)
     }
 }
 

@@ -2,13 +2,14 @@
 //! models and checkpoints, and a watcher on the bus.
 
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::{Command, Stdio};
 use std::sync::atomic::{AtomicU32, Ordering};
 use std::time::{Duration, Instant};
 
 use fastrlap_controller::ControllerArgs;
 use fastrlap_core::bus::{Bus, BusSubscriber, Topic, wait};
 use fastrlap_core::launch::ServiceArgs;
+pub use fastrlap_core::process::Guarded;
 use fastrlap_encoder::EncoderArgs;
 use fastrlap_onnx::nets::{ActorWeights, ModelInfo};
 use fastrlap_sensors::SensorsArgs;
@@ -143,13 +144,13 @@ impl TestCar {
     }
 
     /// Starts the service that `args` are for.
-    pub fn spawn<A: ServiceArgs>(&self, args: &A) -> Child {
-        Command::new(bin(A::BINARY))
-            .args(args.to_args())
-            .env("RUST_LOG", "warn")
-            .stdin(Stdio::null())
-            .spawn()
-            .unwrap_or_else(|e| panic!("start {}: {e}", A::BINARY))
+    pub fn spawn<A: ServiceArgs>(&self, args: &A) -> Guarded {
+        spawn(
+            Command::new(bin(A::BINARY))
+                .args(args.to_args())
+                .env("RUST_LOG", "warn")
+                .stdin(Stdio::null()),
+        )
     }
 
     /// Runs the `fastrlap` CLI with the car's arguments and `extra`; returns stdout.
@@ -219,12 +220,22 @@ impl TestCar {
     }
 }
 
+/// Starts `command` as a [`Guarded`] child: every process a test starts goes through
+/// here, so that a failing test leaves none running (it is stopped when dropped, and when
+/// the test's thread ends).
+pub fn spawn(command: &mut Command) -> Guarded {
+    let program = Path::new(command.get_program());
+    let name = program
+        .file_name()
+        .unwrap_or(program.as_os_str())
+        .to_string_lossy()
+        .into_owned();
+    Guarded::spawn(&name, command).unwrap_or_else(|e| panic!("start {name}: {e}"))
+}
+
 /// Stops a child with SIGTERM and checks it exits cleanly.
-pub fn stop(mut child: Child, name: &str) {
-    let _ = nix::sys::signal::kill(
-        nix::unistd::Pid::from_raw(child.id() as i32),
-        nix::sys::signal::Signal::SIGTERM,
-    );
+pub fn stop(mut child: Guarded, name: &str) {
+    let _ = child.signal(nix::sys::signal::Signal::SIGTERM);
     let status = child.wait().expect("wait");
     assert!(status.success(), "{name} exited with {status}");
 }
@@ -320,22 +331,22 @@ impl LinkedCar {
 
     /// Starts the service that `args` are for, with its log (at info) in `<binary>.log` of
     /// the car's folder.
-    pub fn spawn_logged<A: ServiceArgs>(&self, args: &A) -> Child {
+    pub fn spawn_logged<A: ServiceArgs>(&self, args: &A) -> Guarded {
         let name = A::BINARY;
         let log = std::fs::OpenOptions::new()
             .create(true)
             .append(true)
             .open(self.log_path(name))
             .expect("log file");
-        Command::new(bin(name))
-            .args(args.to_args())
-            .env("RUST_LOG", "info")
-            .env("NO_COLOR", "1")
-            .stdin(Stdio::null())
-            .stdout(Stdio::null())
-            .stderr(log)
-            .spawn()
-            .unwrap_or_else(|e| panic!("start {name}: {e}"))
+        spawn(
+            Command::new(bin(name))
+                .args(args.to_args())
+                .env("RUST_LOG", "info")
+                .env("NO_COLOR", "1")
+                .stdin(Stdio::null())
+                .stdout(Stdio::null())
+                .stderr(log),
+        )
     }
 
     pub fn log_path(&self, name: &str) -> PathBuf {
@@ -351,11 +362,11 @@ impl LinkedCar {
         ServeArgs::for_car(Some(self.car.config.clone()), self.car.name.clone())
     }
 
-    pub fn trainer(&self, args: &ServeArgs) -> Child {
+    pub fn trainer(&self, args: &ServeArgs) -> Guarded {
         self.spawn_logged(args)
     }
 
-    pub fn uplink(&self) -> Child {
+    pub fn uplink(&self) -> Guarded {
         self.spawn_logged(&UplinkArgs {
             config: Some(self.car.config.clone()),
             car: self.car.name.clone(),

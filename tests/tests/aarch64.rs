@@ -6,7 +6,7 @@
 //! the same frames. Emulation is slow; nothing here measures speed.
 
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use fastrlap_controller::ControllerArgs;
@@ -14,7 +14,9 @@ use fastrlap_core::bus::wait;
 use fastrlap_core::config::Config;
 use fastrlap_core::launch::ServiceArgs;
 use fastrlap_core::messages::{CameraFrame, Command as DriveCommand, FEATURE_DIM, Features, Stamp};
-use fastrlap_e2e::{OUTDOOR_D_CHECKPOINTS, TestCar, bin, root, stop, track, wait_for_consumers};
+use fastrlap_e2e::{
+    Guarded, OUTDOOR_D_CHECKPOINTS, TestCar, bin, root, stop, track, wait_for_consumers,
+};
 use fastrlap_encoder::EncoderArgs;
 use fastrlap_practice::frames::FrameStack;
 use fastrlap_sensors::SensorsArgs;
@@ -43,15 +45,15 @@ fn aarch64_bin(name: &str) -> PathBuf {
 }
 
 /// Starts an aarch64 service under qemu-user.
-fn spawn_emulated<A: ServiceArgs>(args: &A) -> Child {
-    Command::new("qemu-aarch64-static")
-        .args(["-L", "/usr/aarch64-linux-gnu"])
-        .arg(aarch64_bin(A::BINARY))
-        .args(args.to_args())
-        .env("RUST_LOG", "warn")
-        .stdin(Stdio::null())
-        .spawn()
-        .unwrap_or_else(|e| panic!("start {} under qemu-aarch64-static: {e}", A::BINARY))
+fn spawn_emulated<A: ServiceArgs>(args: &A) -> Guarded {
+    fastrlap_e2e::spawn(
+        Command::new("qemu-aarch64-static")
+            .args(["-L", "/usr/aarch64-linux-gnu"])
+            .arg(aarch64_bin(A::BINARY))
+            .args(args.to_args())
+            .env("RUST_LOG", "warn")
+            .stdin(Stdio::null()),
+    )
 }
 
 /// The car's config with the library `library` in place of the x86-64 one.

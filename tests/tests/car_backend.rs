@@ -5,7 +5,7 @@
 //! is back.
 
 use std::path::Path;
-use std::process::{Child, Command as Process, Stdio};
+use std::process::{Command as Process, Stdio};
 use std::time::{Duration, Instant};
 
 use fastrlap_core::bus::{Bus, BusPublisher, BusSubscriber, wait};
@@ -13,7 +13,7 @@ use fastrlap_core::launch::ServiceArgs;
 use fastrlap_core::messages::{
     CameraFrame, Command, DriveMode, Stamp, StepRecord, TelemetryEvent, TelemetryKind, VehicleState,
 };
-use fastrlap_e2e::{TestCar, bin, root, stop, wait_for_consumers};
+use fastrlap_e2e::{Guarded, TestCar, bin, root, stop, wait_for_consumers};
 use fastrlap_fakes::{FakeGps, FakeUm7, FakeVesc, FakeVescLog, Trouble};
 use fastrlap_gps::Protocol;
 use fastrlap_sensors::SensorsArgs;
@@ -138,17 +138,17 @@ impl RealCar {
         um7
     }
 
-    fn sensors(&self) -> Child {
+    fn sensors(&self) -> Guarded {
         let args = SensorsArgs {
             track: None,
             ..self.car.sensors("")
         };
-        Process::new(bin(SensorsArgs::BINARY))
-            .args(args.to_args())
-            .env("RUST_LOG", "info")
-            .stdin(Stdio::null())
-            .spawn()
-            .unwrap()
+        fastrlap_e2e::spawn(
+            Process::new(bin(SensorsArgs::BINARY))
+                .args(args.to_args())
+                .env("RUST_LOG", "info")
+                .stdin(Stdio::null()),
+        )
     }
 }
 

@@ -262,7 +262,6 @@ fn killing_the_encoder_stops_the_car_and_a_restart_resumes() {
     );
     encoder.kill().expect("kill -9 the encoder");
     let killed = monotonic_ns();
-    encoder.wait().unwrap();
     let before = seen.len();
     collect_until(
         &bus,

@@ -14,7 +14,7 @@ use fastrlap_core::messages::{
     Command as CarCommand, DriveMode, SimTruth, StepRecord, TelemetryEvent, TelemetryKind,
 };
 use fastrlap_core::recording::Recording;
-use fastrlap_e2e::{FoxgloveClient, TestCar, bin, free_port, stored_steps, track};
+use fastrlap_e2e::{FoxgloveClient, Guarded, TestCar, bin, free_port, stored_steps, track};
 use fastrlap_practice::laps::{LapCounter, TruthPoint};
 use nix::sys::signal::{Signal, kill};
 use nix::unistd::Pid;
@@ -45,30 +45,24 @@ fn processes_of(car: &str) -> Vec<String> {
     found
 }
 
-fn start_practice(
-    car: &TestCar,
-    out: &Path,
-    minutes: &str,
-    utd: &str,
-    extra: &[&str],
-) -> std::process::Child {
-    Command::new(bin("fastrlap"))
-        .args([
-            "practice",
-            "--track",
-            &track("indoor-c"),
-            "--minutes",
-            minutes,
-        ])
-        .args(["--utd", utd, "--start-training", "256"])
-        .args(["--out", out.to_str().unwrap()])
-        .args(car.args())
-        .args(extra)
-        .env("RUST_LOG", "warn")
-        .stdin(Stdio::null())
-        .stdout(Stdio::null())
-        .spawn()
-        .expect("start fastrlap practice")
+fn start_practice(car: &TestCar, out: &Path, minutes: &str, utd: &str, extra: &[&str]) -> Guarded {
+    fastrlap_e2e::spawn(
+        Command::new(bin("fastrlap"))
+            .args([
+                "practice",
+                "--track",
+                &track("indoor-c"),
+                "--minutes",
+                minutes,
+            ])
+            .args(["--utd", utd, "--start-training", "256"])
+            .args(["--out", out.to_str().unwrap()])
+            .args(car.args())
+            .args(extra)
+            .env("RUST_LOG", "warn")
+            .stdin(Stdio::null())
+            .stdout(Stdio::null()),
+    )
 }
 
 /// The recording's ground truth holds each sample once and in order, and the laps and

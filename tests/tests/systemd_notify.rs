@@ -6,12 +6,12 @@
 
 use std::os::unix::net::UnixDatagram;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::{Command, Stdio};
 
 use std::time::{Duration, Instant};
 
 use fastrlap_core::launch::ServiceArgs;
-use fastrlap_e2e::{LinkedCar, OUTDOOR_D_CHECKPOINTS, bin, stop, track};
+use fastrlap_e2e::{Guarded, LinkedCar, OUTDOOR_D_CHECKPOINTS, bin, stop, track};
 use fastrlap_recorder::RecorderArgs;
 use fastrlap_uplink::UplinkArgs;
 
@@ -19,7 +19,7 @@ use fastrlap_uplink::UplinkArgs;
 struct Notified {
     name: &'static str,
     socket: UnixDatagram,
-    child: Option<Child>,
+    child: Option<Guarded>,
     /// Messages with the time they came.
     got: Vec<(Instant, String)>,
 }
@@ -30,17 +30,17 @@ impl Notified {
         let socket = UnixDatagram::bind(&path).expect("bind the notify socket");
         socket.set_nonblocking(true).unwrap();
         let log = std::fs::File::create(car.log_path(A::BINARY)).expect("log file");
-        let child = Command::new(bin(A::BINARY))
-            .args(args.to_args())
-            .env("NOTIFY_SOCKET", &path)
-            .env("WATCHDOG_USEC", "1000000")
-            .env("RUST_LOG", "info")
-            .env("NO_COLOR", "1")
-            .stdin(Stdio::null())
-            .stdout(Stdio::null())
-            .stderr(log)
-            .spawn()
-            .unwrap_or_else(|e| panic!("start {}: {e}", A::BINARY));
+        let child = fastrlap_e2e::spawn(
+            Command::new(bin(A::BINARY))
+                .args(args.to_args())
+                .env("NOTIFY_SOCKET", &path)
+                .env("WATCHDOG_USEC", "1000000")
+                .env("RUST_LOG", "info")
+                .env("NO_COLOR", "1")
+                .stdin(Stdio::null())
+                .stdout(Stdio::null())
+                .stderr(log),
+        );
         Notified {
             name: A::BINARY,
             socket,
@@ -197,7 +197,6 @@ fn every_service_is_ready_then_pings_the_watchdog_while_it_works() {
     let mut sensors = services.remove(0);
     let mut child = sensors.child.take().unwrap();
     child.kill().unwrap();
-    child.wait().unwrap();
     let killed = Instant::now();
     loop {
         let status = fastrlap_status(&t.name);

@@ -6,7 +6,7 @@
 use std::io::Write;
 use std::os::unix::fs::OpenOptionsExt;
 use std::path::Path;
-use std::process::{Child, Command, Stdio};
+use std::process::{Command, Stdio};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
@@ -14,7 +14,7 @@ use std::time::{Duration, Instant};
 use fastrlap_core::bus::{BusSubscriber, wait};
 use fastrlap_core::clock::monotonic_ns;
 use fastrlap_core::messages::{Command as CarCommand, DriveMode, SimTruth};
-use fastrlap_e2e::{TestCar, bin, box_track, track};
+use fastrlap_e2e::{Guarded, TestCar, bin, box_track, track};
 use fastrlap_joystick::JsEvent;
 use fastrlap_sim::geometry::Vec2;
 use fastrlap_sim::{Track, World};
@@ -56,17 +56,17 @@ fn send(pad: &mut std::fs::File, h: Hold, t_ms: u32) {
     pad.write_all(&bytes).expect("write to the pad's FIFO");
 }
 
-fn teleop(car: &TestCar, track: &Path, pad: &Path, extra: &[&str]) -> Child {
-    Command::new(bin("fastrlap"))
-        .arg("teleop")
-        .args(car.args())
-        .args(["--track", track.to_str().unwrap()])
-        .args(["--joystick", pad.to_str().unwrap()])
-        .args(extra)
-        .env("RUST_LOG", "info")
-        .stdin(Stdio::null())
-        .spawn()
-        .expect("start fastrlap teleop")
+fn teleop(car: &TestCar, track: &Path, pad: &Path, extra: &[&str]) -> Guarded {
+    fastrlap_e2e::spawn(
+        Command::new(bin("fastrlap"))
+            .arg("teleop")
+            .args(car.args())
+            .args(["--track", track.to_str().unwrap()])
+            .args(["--joystick", pad.to_str().unwrap()])
+            .args(extra)
+            .env("RUST_LOG", "info")
+            .stdin(Stdio::null()),
+    )
 }
 
 fn drain<T: fastrlap_core::bus::Topic + Copy>(sub: &BusSubscriber<T>, into: &mut Vec<(u64, T)>) {
@@ -218,16 +218,16 @@ fn a_demo_lap_by_teleop_feeds_checkpoints_and_practice() {
     let world = World::new(Track::load(Path::new(&indoor)).expect("indoor-c"));
     let route = world.route.length();
 
-    let mut demo = Command::new(bin("fastrlap"))
-        .args(["demo", "--teleop", "--track", &indoor])
-        .args(car.args())
-        .args(["--out", out.to_str().unwrap()])
-        .args(["--joystick", pad_path.to_str().unwrap()])
-        .args(["--time-scale", "2", "--timeout-s", "400"])
-        .env("RUST_LOG", "info")
-        .stdin(Stdio::null())
-        .spawn()
-        .expect("start fastrlap demo --teleop");
+    let mut demo = fastrlap_e2e::spawn(
+        Command::new(bin("fastrlap"))
+            .args(["demo", "--teleop", "--track", &indoor])
+            .args(car.args())
+            .args(["--out", out.to_str().unwrap()])
+            .args(["--joystick", pad_path.to_str().unwrap()])
+            .args(["--time-scale", "2", "--timeout-s", "400"])
+            .env("RUST_LOG", "info")
+            .stdin(Stdio::null()),
+    );
 
     // The person: steers toward the route 1 m ahead, at about 1 m/s.
     let done = Arc::new(AtomicBool::new(false));

@@ -5,10 +5,10 @@
 //! is refused at start.
 
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-use fastrlap_e2e::{bin, free_port, root, stop, stored_steps, zero_steps};
+use fastrlap_e2e::{Guarded, bin, free_port, root, stop, stored_steps, zero_steps};
 use fastrlap_link::keys;
 use fastrlap_link::wire::{self, Ack, Kind};
 use zenoh::Wait;
@@ -80,17 +80,17 @@ impl Site {
 
     fn serve(&self) -> Trainer {
         let log = std::fs::File::create(self.path("trainer.log")).unwrap();
-        let child = Command::new(bin("fastrlap-trainer"))
-            .args(["serve", "--car", "a", "--car", "b", "--config"])
-            .arg(&self.config)
-            .env("RUST_LOG", "info")
-            .env("NO_COLOR", "1")
-            .stdin(Stdio::null())
-            .stdout(Stdio::null())
-            .stderr(log)
-            .spawn()
-            .unwrap();
-        Trainer(Some(child))
+        let child = fastrlap_e2e::spawn(
+            Command::new(bin("fastrlap-trainer"))
+                .args(["serve", "--car", "a", "--car", "b", "--config"])
+                .arg(&self.config)
+                .env("RUST_LOG", "info")
+                .env("NO_COLOR", "1")
+                .stdin(Stdio::null())
+                .stdout(Stdio::null())
+                .stderr(log),
+        );
+        Trainer(child)
     }
 
     fn log(&self) -> String {
@@ -98,21 +98,12 @@ impl Site {
     }
 }
 
-/// The trainer's process, killed if the test fails before it stops it.
-struct Trainer(Option<Child>);
+/// The trainer's process (stopped when dropped, should the test fail first).
+struct Trainer(Guarded);
 
 impl Trainer {
-    fn stop(mut self) {
-        stop(self.0.take().expect("running"), "trainer");
-    }
-}
-
-impl Drop for Trainer {
-    fn drop(&mut self) {
-        if let Some(mut child) = self.0.take() {
-            let _ = child.kill();
-            let _ = child.wait();
-        }
+    fn stop(self) {
+        stop(self.0, "trainer");
     }
 }
 

@@ -1,14 +1,14 @@
 //! The link with real processes on loopback: sensors (simulator), encoder, controller,
 //! uplink and `fastrlap-trainer serve`, zenoh between them.
 
-use std::process::Child;
 use std::time::{Duration, Instant};
 
 use fastrlap_controller::ControllerArgs;
 use fastrlap_core::bus::{Bus, BusPublisher, BusSubscriber, Delivery};
 use fastrlap_core::messages::{StepRecord, TelemetryEvent, TelemetryKind, VehicleState};
 use fastrlap_e2e::{
-    LinkedCar, OUTDOOR_D_CHECKPOINTS, StatusWatch, stop, track, wait_for_consumers, zero_steps,
+    Guarded, LinkedCar, OUTDOOR_D_CHECKPOINTS, StatusWatch, stop, track, wait_for_consumers,
+    zero_steps,
 };
 use fastrlap_encoder::EncoderArgs;
 use fastrlap_link::keys;
@@ -76,7 +76,7 @@ fn watch_for(w: &mut Watch, timeout: Duration, what: &str, mut ok: impl FnMut(&W
     }
 }
 
-fn alive(child: &mut Child, name: &str) {
+fn alive(child: &mut Guarded, name: &str) {
     assert!(
         child.try_wait().unwrap().is_none(),
         "{name} exited: {:?}",
@@ -85,7 +85,7 @@ fn alive(child: &mut Child, name: &str) {
 }
 
 /// The car and its services, started in the order a car boots.
-fn start_car(l: &LinkedCar) -> (Child, Child, Child) {
+fn start_car(l: &LinkedCar) -> (Guarded, Guarded, Guarded) {
     let actor = l.car.goal_seeking_actor(-0.35, 3.0, 0);
     let cp = l.car.checkpoints(&OUTDOOR_D_CHECKPOINTS);
     let encoder = l.spawn_logged(&l.car.encoder());
@@ -255,7 +255,6 @@ fn a_dropped_link_and_a_crashed_uplink_lose_nothing() {
 
     // kill -9 the uplink mid-run; its successor replays the spool and the topic's history.
     uplink.kill().unwrap();
-    uplink.wait().unwrap();
     std::thread::sleep(Duration::from_secs(2));
     let mut uplink = l.uplink();
     w.drain();
@@ -266,7 +265,6 @@ fn a_dropped_link_and_a_crashed_uplink_lose_nothing() {
 
     // The trainer goes away for 20 s while the car keeps driving.
     trainer.kill().unwrap();
-    trainer.wait().unwrap();
     let down = Instant::now();
     while down.elapsed() < Duration::from_secs(20) {
         w.drain();

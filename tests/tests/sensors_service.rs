@@ -1,71 +1,32 @@
 //! fastrlap-sensors as a real process, watched and driven from this one over the bus.
 
-use std::path::{Path, PathBuf};
-use std::process::{Child, Command as Process, Stdio};
-use std::sync::atomic::{AtomicU32, Ordering};
+use std::process::{Command as Process, Stdio};
 use std::time::{Duration, Instant};
 
 use fastrlap_core::bus::{Bus, BusSubscriber, Topic, nodes, wait};
 use fastrlap_core::messages::{
     CameraFrame, Command, DriveMode, EstopRequest, EstopSource, SimTruth, Stamp, VehicleState,
 };
+use fastrlap_e2e::{Guarded, TestCar, bin, root, spawn};
 
-static NEXT: AtomicU32 = AtomicU32::new(0);
-
-fn repo(p: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..").join(p)
-}
-
-/// A car of its own for one test (tests run in parallel), with a config naming it.
-struct TestCar {
-    name: String,
-    config: PathBuf,
-    _dir: tempfile::TempDir,
-}
-
-fn test_car(tag: &str) -> TestCar {
-    let name = format!(
-        "t{}-{tag}-{}",
-        std::process::id(),
-        NEXT.fetch_add(1, Ordering::Relaxed)
-    );
-    let dir = tempfile::tempdir().expect("temp dir");
-    let config = dir.path().join("fastrlap.toml");
-    std::fs::write(
-        &config,
-        format!(
-            "[cars.{name}]\nbackend = \"sim\"\nsim_config = {:?}\n",
-            repo("config/sim.toml").to_str().expect("utf-8 path")
-        ),
+fn sensors(car: &TestCar, extra: &[&str]) -> Guarded {
+    spawn(
+        Process::new(bin("fastrlap-sensors"))
+            .args(car.args())
+            .args([
+                "--track",
+                root().join("tracks/indoor-c.toml").to_str().unwrap(),
+            ])
+            .args(extra)
+            .env("RUST_LOG", "warn")
+            // The e-stop latch file stays with the test.
+            .env("RUNTIME_DIRECTORY", car.dir.path())
+            .stdin(Stdio::null()),
     )
-    .expect("write config");
-    TestCar {
-        name,
-        config,
-        _dir: dir,
-    }
 }
 
-fn sensors(car: &TestCar, extra: &[&str]) -> Child {
-    Process::new(env!("CARGO_BIN_EXE_fastrlap-sensors"))
-        .args(["--car", &car.name, "--config", car.config.to_str().unwrap()])
-        .args(["--track", repo("tracks/indoor-c.toml").to_str().unwrap()])
-        .args(extra)
-        .env("RUST_LOG", "warn")
-        // The e-stop latch file stays with the test.
-        .env("RUNTIME_DIRECTORY", car._dir.path())
-        .stdin(Stdio::null())
-        .spawn()
-        .expect("start fastrlap-sensors")
-}
-
-fn stop(mut child: Child) {
-    let _ = nix::sys::signal::kill(
-        nix::unistd::Pid::from_raw(child.id() as i32),
-        nix::sys::signal::Signal::SIGTERM,
-    );
-    let status = child.wait().expect("wait");
-    assert!(status.success(), "sensors exited with {status}");
+fn stop(child: Guarded) {
+    fastrlap_e2e::stop(child, "sensors");
 }
 
 /// Every pending sample's payload.
@@ -94,7 +55,7 @@ fn speed(t: &SimTruth) -> f64 {
 
 #[test]
 fn frames_at_ten_hertz_commands_drive_and_silence_brakes() {
-    let car = test_car("rate");
+    let car = TestCar::new("rate");
     let bus = Bus::open(&car.name, "test-observer").expect("bus");
     let frames = bus
         .subscriber_with_buffer::<CameraFrame>(64)
@@ -197,7 +158,7 @@ fn frames_at_ten_hertz_commands_drive_and_silence_brakes() {
 
 #[test]
 fn lockstep_waits_for_the_answer_to_each_frame() {
-    let car = test_car("lockstep");
+    let car = TestCar::new("lockstep");
     let bus = Bus::open(&car.name, "test-driver").expect("bus");
     let frames = bus
         .subscriber_with_buffer::<CameraFrame>(64)
@@ -261,7 +222,7 @@ fn lockstep_waits_for_the_answer_to_each_frame() {
 /// wait with it.
 #[test]
 fn waiting_for_the_trainer_the_e_stop_latches_at_once() {
-    let car = test_car("estop-trainer");
+    let car = TestCar::new("estop-trainer");
     let bus = Bus::open(&car.name, "test-driver").expect("bus");
     let frames = bus
         .subscriber_with_buffer::<CameraFrame>(64)
@@ -327,7 +288,7 @@ fn waiting_for_the_trainer_the_e_stop_latches_at_once() {
 
 #[test]
 fn after_kill_9_a_restart_reconnects_and_cleans_up() {
-    let car = test_car("restart");
+    let car = TestCar::new("restart");
     let bus = Bus::open(&car.name, "test-observer").expect("bus");
     let frames = bus
         .subscriber_with_buffer::<CameraFrame>(64)
@@ -353,9 +314,8 @@ fn after_kill_9_a_restart_reconnects_and_cleans_up() {
 
     let mut first = sensors(&car, &["--time-scale", "5"]);
     receive_some("from the first process");
-    let pid = first.id() as i32;
+    let pid = first.pid().expect("running") as i32;
     first.kill().expect("kill -9");
-    first.wait().expect("reap");
     std::thread::sleep(Duration::from_millis(300));
     drain_frames(&frames);
     let stale = nodes().expect("nodes");
@@ -376,7 +336,7 @@ fn after_kill_9_a_restart_reconnects_and_cleans_up() {
 }
 
 fn run_expecting_failure(args: &[&str]) -> String {
-    let out = Process::new(env!("CARGO_BIN_EXE_fastrlap-sensors"))
+    let out = Process::new(bin("fastrlap-sensors"))
         .args(args)
         .output()
         .expect("run");
@@ -388,7 +348,7 @@ fn run_expecting_failure(args: &[&str]) -> String {
 
 #[test]
 fn bad_input_is_refused_clearly() {
-    let track = repo("tracks/indoor-c.toml");
+    let track = root().join("tracks/indoor-c.toml");
     let track = track.to_str().unwrap();
     let dir = tempfile::tempdir().expect("temp dir");
 
@@ -409,7 +369,7 @@ fn bad_input_is_refused_clearly() {
     let err = run_expecting_failure(&["--config", unknown.to_str().unwrap(), "--track", track]);
     assert!(err.contains("unknown field `turbo`"), "{err}");
 
-    let config = repo("config/fastrlap.toml");
+    let config = root().join("config/fastrlap.toml");
     let err = run_expecting_failure(&[
         "--config",
         config.to_str().unwrap(),
