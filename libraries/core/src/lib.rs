@@ -6,7 +6,6 @@
 pub mod bus;
 pub mod clock;
 pub mod config;
-pub mod control;
 pub mod dataset;
 pub mod health;
 pub mod launch;

@@ -3,6 +3,7 @@
 //! all use this one copy, so a transition means the same thing wherever it is made.
 
 pub mod checkpoints;
+pub mod control;
 pub mod features;
 pub mod frames;
 pub mod laps;

@@ -5,8 +5,8 @@
 
 use std::collections::VecDeque;
 
+use crate::control::{self, Actuation, Goal};
 use fastrlap_core::config::{CarConfig, ControllerConfig};
-use fastrlap_core::control::{self, Actuation, Goal};
 use fastrlap_core::messages::{ACTION_DIM, DriveMode, PROPRIO_DIM, VehicleState, step_flags};
 use rand::{RngExt, SeedableRng};
 use rand_xoshiro::Xoshiro256PlusPlus;

@@ -9,11 +9,11 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result, bail};
 use candle_core::{D, DType, Device, Tensor};
 use fastrlap_core::config::ControllerConfig;
-use fastrlap_core::control::{goal_in_car_frame, proprio, reward};
 use fastrlap_core::messages::VehicleState;
 use fastrlap_onnx::nets::{
     ACTIONS, ENCODER_CHANNELS, EncoderWeights, IMAGE_SIZE, ModelInfo, PROPRIO,
 };
+use fastrlap_practice::control::{goal_in_car_frame, proprio, reward};
 use rand::{Rng, RngExt, SeedableRng};
 use rand_distr::{Distribution, Geometric};
 use rand_xoshiro::Xoshiro256PlusPlus;

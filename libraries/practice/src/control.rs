@@ -1,8 +1,9 @@
-//! Control math shared by the controller (on the car) and the trainer: the shifted-tanh
-//! action squashing, the observation, the mapping of actions to the car, and the reward.
+//! The practising math of the state machine, shared by the controller (on the car) and the
+//! trainer: the shifted-tanh action squashing, the observation, the mapping of actions to
+//! the car, and the reward.
 
-use crate::config::{CarConfig, RewardConfig};
-use crate::messages::{ACTION_DIM, PROPRIO_DIM, VehicleState};
+use fastrlap_core::config::{CarConfig, RewardConfig};
+use fastrlap_core::messages::{ACTION_DIM, PROPRIO_DIM, VehicleState};
 
 /// y = prev + d tanh((x - prev) / d), clipped to [-1, 1]: each action stays within `d` of
 /// the previous one.
@@ -168,7 +169,7 @@ mod tests {
 
     #[test]
     fn actions_map_onto_the_car() {
-        let car = crate::config::Config::default().cars["sim"].clone();
+        let car = fastrlap_core::config::Config::default().cars["sim"].clone();
         let a = actuation([-1.0, 1.0], &car);
         assert_eq!((a.speed, a.steering), (0.5, 0.5));
         let a = actuation([1.0, -1.0], &car);
