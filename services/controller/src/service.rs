@@ -8,7 +8,9 @@ use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use anyhow::Result;
-use fastrlap_core::bus::{Bus, BusPublisher, BusSubscriber, Delivery, Wake, attach, wait};
+use fastrlap_core::bus::{
+    Bus, BusPublisher, BusSample, BusSubscriber, Delivery, Wake, attach, wait,
+};
 use fastrlap_core::clock::monotonic_ns;
 use fastrlap_core::config::{CarConfig, Config};
 use fastrlap_core::health::{BEAT_EVERY, Health, OnboardService};
@@ -101,13 +103,50 @@ fn load_actor(runtime: &Runtime, update: &ModelUpdate) -> Result<Actor> {
     Ok(actor)
 }
 
+/// What the controller listens to.
+struct Inputs {
+    features: BusSubscriber<Features>,
+    states: BusSubscriber<VehicleState>,
+    models: BusSubscriber<ModelUpdate>,
+    /// The sensors hold the latch and say so in every state; a request seen here stops the
+    /// car's commands at once, before the first state that shows it.
+    estops: BusSubscriber<EstopRequest>,
+}
+
+/// The controller between ticks: its actor, the state machine, and what it has seen.
+struct Controller<'a> {
+    config: &'a Config,
+    options: &'a Options,
+    health: Health,
+    runtime: Runtime,
+    actor: Actor,
+    practice: Practice,
+    ports: Ports,
+    rng: Xoshiro256PlusPlus,
+    /// The newest states, to pair with features.
+    recent: VecDeque<VehicleState>,
+    /// Features waiting for their state.
+    pending: Option<BusSample<Features>>,
+    step: u64,
+    episode: u64,
+    estop_requested: bool,
+    watchdog_ns: u64,
+    last_features_ns: Option<u64>,
+    /// The state a watchdog stop last answered (one stop per state).
+    stopped_for: Option<u64>,
+    mode: DriveMode,
+    last_report: Instant,
+    last_offer: Instant,
+    ticks: u64,
+}
+
 /// Runs until SIGINT/SIGTERM.
 pub fn run(bus: &Bus, config: &Config, car: &CarConfig, options: &Options) -> Result<()> {
-    let mut health = Health::start(bus, OnboardService::Controller)?;
+    let health = Health::start(bus, OnboardService::Controller)?;
     let runtime = Runtime::init(config)?;
-    let mut actor = runtime.actor(&options.actor)?;
+    let actor = runtime.actor(&options.actor)?;
     let checkpoints = fastrlap_practice::checkpoints::Checkpoints::load(&options.checkpoints)?;
-    let mut practice = Practice::new(
+    let practice = Practice::new(
         config.controller.clone(),
         car.clone(),
         checkpoints.points.clone(),
@@ -119,14 +158,13 @@ pub fn run(bus: &Bus, config: &Config, car: &CarConfig, options: &Options) -> Re
     } else {
         Delivery::Lossy
     };
-    let features: BusSubscriber<Features> = bus.subscriber()?;
-    let states: BusSubscriber<VehicleState> = bus.subscriber()?;
-    let models: BusSubscriber<ModelUpdate> = bus.subscriber()?;
-    // The sensors hold the latch and say so in every state; a request seen here stops the
-    // car's commands at once, before the first state that shows it.
-    let estops: BusSubscriber<EstopRequest> = bus.subscriber()?;
-    let mut estop_requested = false;
-    let mut ports = Ports {
+    let inputs = Inputs {
+        features: bus.subscriber()?,
+        states: bus.subscriber()?,
+        models: bus.subscriber()?,
+        estops: bus.subscriber()?,
+    };
+    let ports = Ports {
         commands: bus.publisher_with(delivery)?,
         steps: bus.publisher_with(delivery)?,
         telemetry: bus.publisher_with(delivery)?,
@@ -135,13 +173,12 @@ pub fn run(bus: &Bus, config: &Config, car: &CarConfig, options: &Options) -> Re
     let _guards = attach(
         &waitset,
         [
-            features.listener(),
-            states.listener(),
-            models.listener(),
-            estops.listener(),
+            inputs.features.listener(),
+            inputs.states.listener(),
+            inputs.models.listener(),
+            inputs.estops.listener(),
         ],
     )?;
-    let watchdog_ns = config.controller.watchdog_ms * 1_000_000;
     tracing::info!(
         car = %options.car,
         actor = %actor.info.path.display(),
@@ -152,66 +189,94 @@ pub fn run(bus: &Bus, config: &Config, car: &CarConfig, options: &Options) -> Re
         watchdog_ms = config.controller.watchdog_ms,
         "controller ready"
     );
-    health.set_model_version(actor.info.version);
-    health.ready(&format!(
+    let mut c = Controller {
+        config,
+        options,
+        health,
+        runtime,
+        actor,
+        practice,
+        ports,
+        rng: Xoshiro256PlusPlus::seed_from_u64(options.seed ^ 0x5eed_ac70),
+        recent: VecDeque::with_capacity(STATES_KEPT),
+        pending: None,
+        step: options.first_step,
+        episode: 0,
+        estop_requested: false,
+        watchdog_ns: config.controller.watchdog_ms * 1_000_000,
+        last_features_ns: None,
+        stopped_for: None,
+        mode: DriveMode::Stop,
+        last_report: Instant::now(),
+        last_offer: Instant::now(),
+        ticks: 0,
+    };
+    c.health.set_model_version(c.actor.info.version);
+    c.health.ready(&format!(
         "waiting for features (actor version {})",
-        actor.info.version
+        c.actor.info.version
     ));
 
-    let mut rng = Xoshiro256PlusPlus::seed_from_u64(options.seed ^ 0x5eed_ac70);
-    let mut recent: VecDeque<VehicleState> = VecDeque::with_capacity(STATES_KEPT);
-    let mut pending = None;
-    let mut step = options.first_step;
-    let mut episode = 0u64;
-    let mut last_features_ns: Option<u64> = None;
-    let mut stopped_for: Option<u64> = None;
-    let mut mode = DriveMode::Stop;
-    let mut last_report = Instant::now();
-    let mut last_offer = Instant::now();
-    let mut ticks = 0u64;
-    let poll = Duration::from_millis((config.controller.watchdog_ms / 4).max(5)).min(BEAT_EVERY);
-
     loop {
-        health.tick();
-        // Wake exactly when the newest features turn stale, so the stop is not late.
-        let timeout = last_features_ns.map_or(poll, |t| {
-            let due = (t + watchdog_ns).saturating_sub(monotonic_ns());
-            Duration::from_nanos(due).clamp(Duration::from_micros(500), poll)
-        });
-        let wake = wait(&waitset, timeout)?;
+        c.health.tick();
+        let wake = wait(&waitset, c.wait_timeout())?;
         if wake == Wake::Terminate || bus.termination_requested() {
             tracing::info!("termination requested");
-            health.stopping("termination requested");
+            c.health.stopping("termination requested");
             return Ok(());
         }
-        if last_offer.elapsed() >= OFFER_HISTORY_EVERY {
+        if c.last_offer.elapsed() >= OFFER_HISTORY_EVERY {
             // An uplink restarted meanwhile gets the steps it missed (the topic's history).
-            ports.steps.offer_history()?;
-            last_offer = Instant::now();
+            c.ports.steps.offer_history()?;
+            c.last_offer = Instant::now();
         }
+        c.take_models(&inputs.models)?;
+        c.take_states(&inputs.estops, &inputs.states)?;
+        match c.take_features(&inputs.features)? {
+            Some(sample) => c.on_features(&sample)?,
+            None => c.on_no_features()?,
+        }
+    }
+}
+
+impl Controller<'_> {
+    /// How long to wait for input: until the newest features turn stale at the latest, so
+    /// that the watchdog's stop is not late.
+    fn wait_timeout(&self) -> Duration {
+        let poll =
+            Duration::from_millis((self.config.controller.watchdog_ms / 4).max(5)).min(BEAT_EVERY);
+        self.last_features_ns.map_or(poll, |t| {
+            let due = (t + self.watchdog_ns).saturating_sub(monotonic_ns());
+            Duration::from_nanos(due).clamp(Duration::from_micros(500), poll)
+        })
+    }
+
+    /// Swaps in each proposed actor that loads and matches its announced hash.
+    fn take_models(&mut self, models: &BusSubscriber<ModelUpdate>) -> Result<()> {
         models.clear_events()?;
         while let Some(sample) = models.receive()? {
             let update = *sample.payload();
-            match load_actor(&runtime, &update) {
+            match load_actor(&self.runtime, &update) {
                 Ok(new) => {
                     tracing::info!(version = new.info.version, path = %new.info.path.display(), "new actor");
-                    ports.telemetry(
+                    self.ports.telemetry(
                         0,
                         TelemetryKind::ModelLoaded,
                         new.info.version as i64,
                         0.0,
                         "actor",
                     )?;
-                    actor = new;
-                    health.set_model_version(actor.info.version);
+                    self.actor = new;
+                    self.health.set_model_version(self.actor.info.version);
                 }
                 Err(e) => {
                     tracing::warn!(
                         "refused a new actor, keeping version {}: {e:#}",
-                        actor.info.version
+                        self.actor.info.version
                     );
-                    health.error(format!("refused actor version {}: {e:#}", update.version));
-                    ports.telemetry(
+                    self.health
+                        .error(format!("refused actor version {}: {e:#}", update.version));
+                    self.ports.telemetry(
                         0,
                         TelemetryKind::ModelRefused,
                         update.version as i64,
@@ -221,153 +286,178 @@ pub fn run(bus: &Bus, config: &Config, car: &CarConfig, options: &Options) -> Re
                 }
             }
         }
+        Ok(())
+    }
+
+    /// E-stop requests, then the states (which carry the latch from the sensors on).
+    fn take_states(
+        &mut self,
+        estops: &BusSubscriber<EstopRequest>,
+        states: &BusSubscriber<VehicleState>,
+    ) -> Result<()> {
         estops.clear_events()?;
         while let Some(r) = estops.receive()? {
-            estop_requested = r.payload().latch != 0;
+            self.estop_requested = r.payload().latch != 0;
         }
         states.clear_events()?;
         while let Some(s) = states.receive()? {
             if s.payload().estop != 0 {
                 // From here the states carry the latch, and its release.
-                estop_requested = false;
+                self.estop_requested = false;
             }
-            if recent.len() == STATES_KEPT {
-                recent.pop_front();
+            if self.recent.len() == STATES_KEPT {
+                self.recent.pop_front();
             }
-            recent.push_back(*s.payload());
+            self.recent.push_back(*s.payload());
         }
+        Ok(())
+    }
+
+    /// The newest features once their state is here (published before the frame, so
+    /// normally at once); older ones are skipped.
+    fn take_features(
+        &mut self,
+        features: &BusSubscriber<Features>,
+    ) -> Result<Option<BusSample<Features>>> {
         features.clear_events()?;
         let mut skipped = 0;
         while let Some(f) = features.receive()? {
-            if pending.is_some() {
+            if self.pending.is_some() {
                 skipped += 1;
             }
-            pending = Some(f);
+            self.pending = Some(f);
         }
         if skipped > 0 {
             tracing::warn!(skipped, "fell behind: acting on the newest features only");
         }
-        let now = monotonic_ns();
-
-        // Features wait here for their state (published before the frame, so normally there).
-        let matched = pending
+        let matched = self
+            .pending
             .as_ref()
-            .is_some_and(|f| recent.iter().any(|s| s.stamp == f.payload().stamp));
-        let newest = if matched { pending.take() } else { None };
-        let Some(sample) = newest else {
-            // No new features: stop the car if they have gone stale while frames go on.
-            // In lockstep the car waits for its command: time stands still, nothing is stale.
-            let stale = !options.lossless
-                && last_features_ns.is_none_or(|t| now.saturating_sub(t) >= watchdog_ns);
-            if let Some(s) = recent.back()
-                && stale
-                && last_features_ns.is_some()
-                && stopped_for != Some(s.stamp.seq)
-            {
-                if mode != DriveMode::Stop {
-                    tracing::warn!(
-                        "watchdog: no features for {} ms: stop",
-                        config.controller.watchdog_ms
-                    );
-                    ports.telemetry(
-                        s.sensor_time_ns,
-                        TelemetryKind::ModeChange,
-                        DriveMode::Stop as i64,
-                        0.0,
-                        "watchdog: features stale",
-                    )?;
-                    health.set_status("stopped: no features");
-                    mode = DriveMode::Stop;
-                    practice.interrupt();
-                }
-                ports.command(s.stamp, 0.0, 0.0, DriveMode::Stop)?;
-                stopped_for = Some(s.stamp.seq);
-            }
-            continue;
-        };
-        let f = sample.payload();
-        last_features_ns = Some(f.stamp.capture_ns);
-        let Some(state) = recent.iter().rev().find(|s| s.stamp == f.stamp).copied() else {
-            continue;
-        };
-        let age = now.saturating_sub(f.stamp.capture_ns);
-        if age > watchdog_ns && !options.lossless {
-            if mode != DriveMode::Stop {
-                tracing::warn!(age_ms = age / 1_000_000, "watchdog: features stale: stop");
-                ports.telemetry(
-                    state.sensor_time_ns,
-                    TelemetryKind::ModeChange,
-                    DriveMode::Stop as i64,
-                    0.0,
-                    "watchdog: data stale",
-                )?;
-                mode = DriveMode::Stop;
-            }
-            practice.interrupt();
-            ports.command(f.stamp, 0.0, 0.0, DriveMode::Stop)?;
-            continue;
-        }
+            .is_some_and(|f| self.recent.iter().any(|s| s.stamp == f.payload().stamp));
+        Ok(if matched { self.pending.take() } else { None })
+    }
 
-        if state.estop != 0 || estop_requested {
-            // The e-stop holds: stop, record no step, and start a new episode after it.
-            if mode != DriveMode::Stop {
-                tracing::warn!("e-stop latched: stop; practice paused");
-                ports.telemetry(
-                    state.sensor_time_ns,
-                    TelemetryKind::ModeChange,
-                    DriveMode::Stop as i64,
-                    0.0,
-                    "e-stop",
-                )?;
-                health.set_status("stopped: e-stop latched");
-                mode = DriveMode::Stop;
+    /// Commands a stop answering `answers`; the first one after driving also says why, in
+    /// the telemetry and (with `status`) in the service's status. True if it was driving.
+    fn stop(
+        &mut self,
+        answers: Stamp,
+        sensor_time_ns: u64,
+        why: &str,
+        status: Option<&str>,
+    ) -> Result<bool> {
+        let was_driving = self.mode != DriveMode::Stop;
+        if was_driving {
+            self.ports.telemetry(
+                sensor_time_ns,
+                TelemetryKind::ModeChange,
+                DriveMode::Stop as i64,
+                0.0,
+                why,
+            )?;
+            if let Some(s) = status {
+                self.health.set_status(s);
             }
-            practice.interrupt();
-            ports.command(f.stamp, 0.0, 0.0, DriveMode::Stop)?;
-            health.progress(1);
-            continue;
+            self.mode = DriveMode::Stop;
         }
-        let t = state.sensor_time_ns as f64 * 1e-9;
-        let tick = practice.observe(t, &state);
-        let policy_action = if tick.policy {
-            match actor.run(&f.values, &tick.proprio) {
-                Ok(dist) => {
-                    let raw = [0, 1].map(|k| {
-                        if options.eval {
-                            dist.mean[k]
-                        } else {
-                            let eps: f32 = StandardNormal.sample(&mut rng);
-                            dist.mean[k] + dist.log_std[k].exp() * eps
-                        }
-                    });
-                    Some(practice.squash(raw))
-                }
-                Err(e) => {
-                    tracing::error!("actor failed: {e}");
-                    health.error(format!("actor failed: {e}"));
-                    None
-                }
+        self.ports.command(answers, 0.0, 0.0, DriveMode::Stop)?;
+        Ok(was_driving)
+    }
+
+    /// No new features: stop the car, once per state, if they have gone stale while
+    /// frames go on. In lockstep the car waits for its command: nothing is ever stale.
+    fn on_no_features(&mut self) -> Result<()> {
+        let now = monotonic_ns();
+        let stale = !self.options.lossless
+            && self
+                .last_features_ns
+                .is_some_and(|t| now.saturating_sub(t) >= self.watchdog_ns);
+        let Some(s) = self.recent.back().copied() else {
+            return Ok(());
+        };
+        if !stale || self.stopped_for == Some(s.stamp.seq) {
+            return Ok(());
+        }
+        let status = Some("stopped: no features");
+        if self.stop(
+            s.stamp,
+            s.sensor_time_ns,
+            "watchdog: features stale",
+            status,
+        )? {
+            tracing::warn!(
+                "watchdog: no features for {} ms: stop",
+                self.config.controller.watchdog_ms
+            );
+            self.practice.interrupt();
+        }
+        self.stopped_for = Some(s.stamp.seq);
+        Ok(())
+    }
+
+    /// New features with their state: a stop if they are stale or the e-stop holds, else
+    /// one tick of the state machine and the actor.
+    fn on_features(&mut self, sample: &BusSample<Features>) -> Result<()> {
+        let f = sample.payload();
+        self.last_features_ns = Some(f.stamp.capture_ns);
+        let Some(state) = self
+            .recent
+            .iter()
+            .rev()
+            .find(|s| s.stamp == f.stamp)
+            .copied()
+        else {
+            return Ok(());
+        };
+        let age = monotonic_ns().saturating_sub(f.stamp.capture_ns);
+        if age > self.watchdog_ns && !self.options.lossless {
+            if self.stop(f.stamp, state.sensor_time_ns, "watchdog: data stale", None)? {
+                tracing::warn!(age_ms = age / 1_000_000, "watchdog: features stale: stop");
             }
+            self.practice.interrupt();
+            return Ok(());
+        }
+        if state.estop != 0 || self.estop_requested {
+            // The e-stop holds: stop, record no step, and start a new episode after it.
+            let status = Some("stopped: e-stop latched");
+            if self.stop(f.stamp, state.sensor_time_ns, "e-stop", status)? {
+                tracing::warn!("e-stop latched: stop; practice paused");
+            }
+            self.practice.interrupt();
+            self.health.progress(1);
+            return Ok(());
+        }
+        self.act(f, &state)
+    }
+
+    /// One practice tick: the state machine, the actor's sampled (or mean) action, the
+    /// command, the step record and the telemetry of what happened.
+    fn act(&mut self, f: &Features, state: &VehicleState) -> Result<()> {
+        let t = state.sensor_time_ns as f64 * 1e-9;
+        let tick = self.practice.observe(t, state);
+        let policy_action = if tick.policy {
+            self.policy(f, &tick.proprio)
         } else {
             None
         };
-        let decision: Decision = practice.decide(&tick, policy_action);
-        ports.command(
+        let decision: Decision = self.practice.decide(&tick, policy_action);
+        self.ports.command(
             f.stamp,
             decision.actuation.speed,
             decision.actuation.steering,
             decision.mode,
         )?;
         if tick.flags & step_flags::EPISODE_START != 0 {
-            episode += 1;
+            self.episode += 1;
         }
         let flags = tick.step_flags(policy_action.is_some());
-        ports.steps.publish(|r, _| {
+        let (step, episode, actor_version) = (self.step, self.episode, self.actor.info.version);
+        self.ports.steps.publish(|r, _| {
             r.stamp = f.stamp;
             r.step = step;
             r.episode = episode;
             r.sensor_time_ns = state.sensor_time_ns;
-            r.actor_version = actor.info.version;
+            r.actor_version = actor_version;
             r.features.copy_from_slice(&f.values[..FEATURE_DIM]);
             r.proprio = tick.proprio;
             r.action = decision.action;
@@ -375,68 +465,105 @@ pub fn run(bus: &Bus, config: &Config, car: &CarConfig, options: &Options) -> Re
             r.flags = flags;
             r.checkpoint = tick.checkpoint;
         })?;
-        step += 1;
-        ticks += 1;
-        health.progress(1);
-        stopped_for = None;
-        if decision.mode != mode {
-            ports.telemetry(
+        self.step += 1;
+        self.ticks += 1;
+        self.health.progress(1);
+        self.stopped_for = None;
+        if decision.mode != self.mode {
+            self.ports.telemetry(
                 state.sensor_time_ns,
                 TelemetryKind::ModeChange,
                 decision.mode as i64,
                 0.0,
                 decision.mode.name(),
             )?;
-            mode = decision.mode;
+            self.mode = decision.mode;
         }
         for event in &tick.events {
-            let ns = state.sensor_time_ns;
-            match *event {
-                Event::CheckpointReached(i) => {
-                    ports.telemetry(ns, TelemetryKind::CheckpointReached, i as i64, 0.0, "")?
-                }
-                Event::LapCompleted(n, lap) => {
-                    tracing::info!("lap {n}: {lap:.2} s (checkpoints)");
-                    ports.telemetry(
-                        ns,
-                        TelemetryKind::LapCompleted,
-                        n as i64,
-                        lap,
-                        "checkpoints",
-                    )?
-                }
-                Event::Collision(n, accel) => {
-                    tracing::info!("collision {n} ({accel:.0} m/s^2): recovering");
-                    ports.telemetry(
-                        ns,
-                        TelemetryKind::Collision,
-                        n as i64,
-                        f64::from(accel),
-                        "detected",
-                    )?
-                }
-                Event::Stuck => tracing::info!("stuck: recovering"),
-                Event::ModeChanged(_) => {}
+            self.event(state.sensor_time_ns, event)?;
+        }
+        self.report();
+        Ok(())
+    }
+
+    /// The actor's action for these features: sampled, or its mean with `--eval`; None if
+    /// it failed (the state machine then brakes).
+    fn policy(&mut self, f: &Features, proprio: &[f32]) -> Option<[f32; 2]> {
+        match self.actor.run(&f.values, proprio) {
+            Ok(dist) => {
+                let raw = [0, 1].map(|k| {
+                    if self.options.eval {
+                        dist.mean[k]
+                    } else {
+                        let eps: f32 = StandardNormal.sample(&mut self.rng);
+                        dist.mean[k] + dist.log_std[k].exp() * eps
+                    }
+                });
+                Some(self.practice.squash(raw))
+            }
+            Err(e) => {
+                tracing::error!("actor failed: {e}");
+                self.health.error(format!("actor failed: {e}"));
+                None
             }
         }
-        if last_report.elapsed() >= Duration::from_secs(5) {
-            let per_s = ticks as f64 / last_report.elapsed().as_secs_f64();
-            health.set_status(format!(
-                "{} at {per_s:.1} Hz, actor version {}, {} laps",
-                mode.name(),
-                actor.info.version,
-                practice.laps()
-            ));
-            tracing::info!(
-                ticks_per_s = per_s,
-                mode = mode.name(),
-                laps = practice.laps(),
-                collisions = practice.collisions(),
-                actor_version = actor.info.version,
-                "controlling"
-            );
-            ticks = 0;
-            last_report = Instant::now();
+    }
+
+    /// Telemetry (and a log line) for what the state machine saw happen.
+    fn event(&mut self, ns: u64, event: &Event) -> Result<()> {
+        match *event {
+            Event::CheckpointReached(i) => {
+                self.ports
+                    .telemetry(ns, TelemetryKind::CheckpointReached, i as i64, 0.0, "")?
+            }
+            Event::LapCompleted(n, lap) => {
+                tracing::info!("lap {n}: {lap:.2} s (checkpoints)");
+                self.ports.telemetry(
+                    ns,
+                    TelemetryKind::LapCompleted,
+                    n as i64,
+                    lap,
+                    "checkpoints",
+                )?
+            }
+            Event::Collision(n, accel) => {
+                tracing::info!("collision {n} ({accel:.0} m/s^2): recovering");
+                self.ports.telemetry(
+                    ns,
+                    TelemetryKind::Collision,
+                    n as i64,
+                    f64::from(accel),
+                    "detected",
+                )?
+            }
+            Event::Stuck => tracing::info!("stuck: recovering"),
+            Event::ModeChanged(_) => {}
         }
+        Ok(())
+    }
+
+    /// Every five seconds of driving: the rate, mode, laps and actor in the status and the
+    /// log (a stop's status stays until the car drives again).
+    fn report(&mut self) {
+        if self.last_report.elapsed() < Duration::from_secs(5) {
+            return;
+        }
+        let per_s = self.ticks as f64 / self.last_report.elapsed().as_secs_f64();
+        self.health.set_status(format!(
+            "{} at {per_s:.1} Hz, actor version {}, {} laps",
+            self.mode.name(),
+            self.actor.info.version,
+            self.practice.laps()
+        ));
+        tracing::info!(
+            ticks_per_s = per_s,
+            mode = self.mode.name(),
+            laps = self.practice.laps(),
+            collisions = self.practice.collisions(),
+            actor_version = self.actor.info.version,
+            "controlling"
+        );
+        self.ticks = 0;
+        self.last_report = Instant::now();
     }
 }
