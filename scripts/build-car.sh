@@ -64,7 +64,7 @@ cp models/encoder.onnx "$stage/models/encoder.onnx"
 cp config/sim.toml "$stage/etc/sim.toml"
 cp tracks/*.toml "$stage/tracks/"
 # The shipped config with the package's paths: the install's, the services' state and
-# cache folders, and NVIDIA's ONNX Runtime where the README says to put it.
+# cache folders, and NVIDIA's ONNX Runtime where docs/car.md says to put it.
 sed -e 's|^library = "[^"]*"\(.*\)$|library = "/usr/local/lib/libonnxruntime.so"   # NVIDIA'"'"'s build for your JetPack, or the onnxruntime wheel'"'"'s: link it here|' \
   -e 's|^# track = "[^"]*"|track = "/usr/share/fastrlap/tracks/outdoor-d.toml"|' \
   -e 's|^# engine_cache = "[^"]*"|engine_cache = "/var/cache/fastrlap/tensorrt"|' \

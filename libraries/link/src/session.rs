@@ -15,7 +15,7 @@ pub enum SessionError {
         "[{table}] {what} over plain TCP, which anyone on that network can read and write. \
          Use tls/ endpoints with certificates: `fastrlap-trainer keygen` on the trainer, \
          `fastrlap-trainer enroll --car NAME --out DIR` for each car, then the tls = {{ ... }} \
-         lines it prints (README: \"A car and a trainer on two machines\"); or set \
+         lines it prints (docs/link.md: \"A car and a trainer on two machines\"); or set \
          allow_insecure = true in [{table}] to accept the risk"
     )]
     Insecure { table: String, what: String },
