@@ -66,6 +66,38 @@ fn car_package(arch: &str) -> PathBuf {
     path
 }
 
+/// Package `deb` unpacked (its control files in DEBIAN/) after checking its name,
+/// architecture, dependencies and maintainer scripts; and its conffiles.
+fn unpack(deb: &Path, package: &str, arch: &str) -> (tempfile::TempDir, String) {
+    let field = |name: &str| {
+        run(Command::new("dpkg-deb").arg("--field").arg(deb).arg(name))
+            .trim()
+            .to_string()
+    };
+    assert_eq!(field("Package"), package);
+    assert_eq!(field("Architecture"), arch);
+    let depends = field("Depends");
+    assert!(
+        depends.contains("libc6 (>= 2.") && depends.contains("systemd"),
+        "{package} {arch}: Depends: {depends}"
+    );
+    let unpacked = tempfile::tempdir().unwrap();
+    run(Command::new("dpkg-deb")
+        .arg("-x")
+        .arg(deb)
+        .arg(unpacked.path()));
+    let control = unpacked.path().join("DEBIAN");
+    run(Command::new("dpkg-deb").arg("-e").arg(deb).arg(&control));
+    for script in ["postinst", "prerm", "postrm"] {
+        assert!(
+            control.join(script).is_file(),
+            "{package} {arch}: no {script}"
+        );
+    }
+    let conffiles = std::fs::read_to_string(control.join("conffiles")).expect("conffiles");
+    (unpacked, conffiles)
+}
+
 /// The highest `GLIBC_x.y` an ELF file asks for, as (x, y).
 fn highest_glibc(elf: &Path) -> (u32, u32) {
     run(Command::new("readelf").arg("-V").arg(elf))
@@ -102,34 +134,14 @@ fn the_car_packages_hold_the_onboard_set_its_units_and_config() {
         &["arm64"]
     };
     for &arch in arches {
-        let deb = car_package(arch);
-        let field = |name: &str| {
-            run(Command::new("dpkg-deb").arg("--field").arg(&deb).arg(name))
-                .trim()
-                .to_string()
-        };
-        assert_eq!(field("Package"), "fastrlap-car");
-        assert_eq!(field("Architecture"), arch);
-        let depends = field("Depends");
-        assert!(
-            depends.contains("libc6 (>= 2.") && depends.contains("systemd"),
-            "{arch}: Depends: {depends}"
-        );
-        let unpacked = tempfile::tempdir().unwrap();
+        let (unpacked, conffiles) = unpack(&car_package(arch), "fastrlap-car", arch);
         let root = unpacked.path();
-        run(Command::new("dpkg-deb").arg("-x").arg(&deb).arg(root));
-        let control = root.join("DEBIAN");
-        run(Command::new("dpkg-deb").arg("-e").arg(&deb).arg(&control));
-        let conffiles = std::fs::read_to_string(control.join("conffiles")).expect("conffiles");
         assert!(
             conffiles
                 .lines()
                 .any(|l| l == "/etc/fastrlap/fastrlap.toml"),
             "{arch}: conffiles: {conffiles}"
         );
-        for script in ["postinst", "prerm", "postrm"] {
-            assert!(control.join(script).is_file(), "{arch}: no {script}");
-        }
         let mut files = vec![
             "usr/lib/systemd/system/fastrlap@.target".to_string(),
             "usr/lib/sysusers.d/fastrlap.conf".into(),
@@ -249,28 +261,9 @@ fn the_trainer_package_holds_the_trainer_its_unit_and_config() {
         "{} missing: run scripts/build-trainer.sh --profile ci (scripts/test.sh does)",
         deb.display()
     );
-    let field = |name: &str| {
-        run(Command::new("dpkg-deb").arg("--field").arg(&deb).arg(name))
-            .trim()
-            .to_string()
-    };
-    assert_eq!(field("Package"), "fastrlap-trainer");
-    assert_eq!(field("Architecture"), "amd64");
-    let depends = field("Depends");
-    assert!(
-        depends.contains("libc6 (>= 2.") && depends.contains("systemd"),
-        "Depends: {depends}"
-    );
-    let unpacked = tempfile::tempdir().unwrap();
+    let (unpacked, conffiles) = unpack(&deb, "fastrlap-trainer", "amd64");
     let root = unpacked.path();
-    run(Command::new("dpkg-deb").arg("-x").arg(&deb).arg(root));
-    let control = root.join("DEBIAN");
-    run(Command::new("dpkg-deb").arg("-e").arg(&deb).arg(&control));
-    let conffiles = std::fs::read_to_string(control.join("conffiles")).expect("conffiles");
     assert_eq!(conffiles.trim(), "/etc/fastrlap/trainer.toml");
-    for script in ["postinst", "prerm", "postrm"] {
-        assert!(control.join(script).is_file(), "no {script}");
-    }
     for f in [
         "usr/bin/fastrlap-trainer",
         "usr/lib/systemd/system/fastrlap-trainer@.service",
