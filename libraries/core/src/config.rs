@@ -64,7 +64,7 @@ pub struct CarConfig {
     #[serde(default = "default_max_speed")]
     pub max_speed: f32,
     /// Steering angle at steering action +-1, rad.
-    #[serde(default = "default_max_steering")]
+    #[serde(default = "default_max_steering", deserialize_with = "positive_f32")]
     pub max_steering: f32,
     /// The motor controller (backend "car").
     #[serde(default)]
@@ -81,6 +81,47 @@ pub struct CarConfig {
     /// The GPS receiver (backend "car", pose source "gps-ekf").
     #[serde(default)]
     pub gps: Option<GpsConfig>,
+}
+
+impl CarConfig {
+    /// What its fields' own checks cannot see: how the tables fit together.
+    fn check(&self, name: &str) -> Result<(), String> {
+        if !(self.min_speed.is_finite()
+            && self.max_speed.is_finite()
+            && self.min_speed < self.max_speed)
+        {
+            return Err(format!(
+                "[cars.{name}]: min_speed ({}) must be below max_speed ({})",
+                self.min_speed, self.max_speed
+            ));
+        }
+        if let Some(c) = &self.camera {
+            c.check().map_err(|e| format!("[cars.{name}.camera] {e}"))?;
+        }
+        if let Some(imu) = &self.imu
+            && imu.source == ImuSource::Um7
+            && imu.port.is_none()
+        {
+            return Err(format!(
+                "[cars.{name}.imu] source = \"um7\" needs its port (e.g. port = \"/dev/ttyUSB0\")"
+            ));
+        }
+        let gps_pose = self
+            .pose
+            .as_ref()
+            .is_some_and(|p| p.source == PoseSource::GpsEkf);
+        if gps_pose && self.gps.is_none() {
+            return Err(format!(
+                "[cars.{name}.pose] source = \"gps-ekf\" needs a [cars.{name}.gps] table (at least port = \"/dev/ttyACM1\")"
+            ));
+        }
+        if self.backend == Backend::Car && self.vesc.is_none() {
+            return Err(format!(
+                "[cars.{name}]: backend \"car\" needs a [cars.{name}.vesc] table (at least port = \"/dev/ttyACM0\")"
+            ));
+        }
+        Ok(())
+    }
 }
 
 /// What a GPS receiver speaks.
@@ -138,6 +179,30 @@ pub struct CameraConfig {
     /// pixels; the largest centred square if absent.
     #[serde(default)]
     pub crop: Option<[u32; 4]>,
+}
+
+impl CameraConfig {
+    /// The crop within the image, and YUYV's two pixels a sample.
+    fn check(&self) -> Result<(), String> {
+        let crop = self.crop.unwrap_or([0, 0, self.width.min(self.height), 1]);
+        let fits = crop[2] > 0
+            && crop[3] > 0
+            && crop[0] + crop[2] <= self.width
+            && crop[1] + crop[3] <= self.height;
+        if !fits {
+            return Err(format!(
+                "crop {crop:?} does not fit the {}x{} image",
+                self.width, self.height
+            ));
+        }
+        if self.format == CameraFormat::Yuyv && !self.width.is_multiple_of(2) {
+            return Err(format!(
+                "format \"yuyv\" needs an even width, got {}",
+                self.width
+            ));
+        }
+        Ok(())
+    }
 }
 
 fn default_camera_width() -> u32 {
@@ -287,6 +352,51 @@ fn poll_hz<'de, D: serde::Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
         "must be within (0, 1000] Hz",
     )
 }
+fn positive_f64<'de, D: serde::Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+    checked(d, |v: &f64| v.is_finite() && *v > 0.0, "must be > 0")
+}
+fn positive_f32<'de, D: serde::Deserializer<'de>>(d: D) -> Result<f32, D::Error> {
+    checked(d, |v: &f32| v.is_finite() && *v > 0.0, "must be > 0")
+}
+fn at_least_one<'de, D, T>(d: D) -> Result<T, D::Error>
+where
+    D: serde::Deserializer<'de>,
+    T: Deserialize<'de> + std::fmt::Display + PartialOrd + From<u8>,
+{
+    checked(d, |v: &T| *v >= T::from(1), "must be at least 1")
+}
+fn batch_steps<'de, D: serde::Deserializer<'de>>(d: D) -> Result<usize, D::Error> {
+    checked(
+        d,
+        |v: &usize| (1..=MAX_BATCH_STEPS).contains(v),
+        &format!("must be within 1..={MAX_BATCH_STEPS}"),
+    )
+}
+fn deadzone<'de, D: serde::Deserializer<'de>>(d: D) -> Result<f32, D::Error> {
+    checked(
+        d,
+        |v: &f32| (0.0..0.5).contains(v),
+        "must be within [0, 0.5)",
+    )
+}
+fn nice<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Option<i32>, D::Error> {
+    checked(
+        d,
+        |v: &i32| (-20..=19).contains(v),
+        "must be within -20..=19",
+    )
+    .map(Some)
+}
+fn sched_fifo<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Option<i32>, D::Error> {
+    checked(d, |v: &i32| (1..=99).contains(v), "must be within 1..=99").map(Some)
+}
+fn cpus<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Vec<usize>, D::Error> {
+    let cpus = Vec::<usize>::deserialize(d)?;
+    match cpus.iter().find(|&&c| c >= 1024) {
+        Some(c) => Err(serde::de::Error::custom(format!("no CPU {c}"))),
+        None => Ok(cpus),
+    }
+}
 
 /// Where the car's accelerometer and gyro come from.
 #[derive(Debug, Clone, Copy, Default, Deserialize, PartialEq, Eq)]
@@ -338,8 +448,10 @@ fn default_max_steering() -> f32 {
 #[serde(deny_unknown_fields, default)]
 pub struct SensorsConfig {
     /// Frames and states per second.
+    #[serde(deserialize_with = "positive_f64")]
     pub rate_hz: f64,
     /// With no command for this long the car brakes to a stop, ms.
+    #[serde(deserialize_with = "at_least_one")]
     pub command_timeout_ms: u64,
 }
 
@@ -375,6 +487,7 @@ pub struct OnnxRuntimeConfig {
     /// silent fall back; nodes a provider does not support still run on the CPU.
     pub execution_providers: Vec<ExecutionProvider>,
     /// Threads per inference (one keeps the control loop's other core free).
+    #[serde(deserialize_with = "at_least_one")]
     pub intra_threads: usize,
     /// Settings of the TensorRT provider (used when it is listed).
     pub tensorrt: TensorRtConfig,
@@ -443,18 +556,25 @@ impl Default for RewardConfig {
 #[serde(deny_unknown_fields, default)]
 pub struct ControllerConfig {
     /// A checkpoint counts as reached within this distance, m.
+    #[serde(deserialize_with = "positive_f32")]
     pub goal_radius_m: f32,
     /// Horizontal acceleration above which a collision is declared, m/s^2.
+    #[serde(deserialize_with = "positive_f32")]
     pub collision_accel: f32,
     /// Stuck: moved less than this in the last `stuck_window_s` while commanding throttle, m.
+    #[serde(deserialize_with = "positive_f32")]
     pub stuck_distance_m: f32,
+    #[serde(deserialize_with = "positive_f32")]
     pub stuck_window_s: f32,
     /// Scripted pseudo-reset: this long, at this wheel speed (m/s), with a random steering.
+    #[serde(deserialize_with = "positive_f32")]
     pub recovery_s: f32,
     pub recovery_speed: f32,
     /// Features or state older than this stop the car, ms.
+    #[serde(deserialize_with = "at_least_one")]
     pub watchdog_ms: u64,
     /// Half-width of the shifted tanh around the previous action.
+    #[serde(deserialize_with = "positive_f32")]
     pub action_range: f32,
     pub reward: RewardConfig,
 }
@@ -541,14 +661,17 @@ pub const DEFAULT_TRAINER_ENDPOINT: &str = "tcp/127.0.0.1:7447";
 pub struct UplinkConfig {
     pub zenoh: ZenohConfig,
     /// Step records per zenoh message.
+    #[serde(deserialize_with = "batch_steps")]
     pub batch_steps: usize,
     /// LZ4-compress batches (features are mostly zeros after the ReLU).
     pub compress: bool,
     /// Batches not yet acknowledged by the trainer live here (relative to this file).
     pub spool_dir: PathBuf,
     /// Largest spool, MiB: when full, new steps are refused (and logged), old ones kept.
+    #[serde(deserialize_with = "at_least_one")]
     pub spool_max_mib: u64,
     /// Resend batches the trainer has not acknowledged after this long, ms.
+    #[serde(deserialize_with = "at_least_one")]
     pub resend_after_ms: u64,
     /// Verified actors are written here (relative to this file).
     pub models_dir: PathBuf,
@@ -585,10 +708,13 @@ impl Default for UplinkConfig {
 #[serde(deny_unknown_fields, default)]
 pub struct RealtimeSettings {
     /// CPUs it may run on, e.g. `[2, 3]` (empty: any).
+    #[serde(deserialize_with = "cpus")]
     pub cpu_affinity: Vec<usize>,
     /// Nice level, -20 (first) to 19 (last); below 0 needs CAP_SYS_NICE.
+    #[serde(deserialize_with = "nice")]
     pub nice: Option<i32>,
     /// SCHED_FIFO at this priority, 1 to 99; needs CAP_SYS_NICE or `LimitRTPRIO=`.
+    #[serde(deserialize_with = "sched_fifo")]
     pub sched_fifo: Option<i32>,
     /// Lock all its memory in RAM (no page faults in the control path); needs
     /// CAP_IPC_LOCK or `LimitMEMLOCK=infinity`.
@@ -617,11 +743,33 @@ pub struct TeleopConfig {
     /// Latches the e-stop (B).
     pub estop_button: u8,
     /// Wheel speed at full throttle, m/s (the demo lap is slow).
+    #[serde(deserialize_with = "positive_f32")]
     pub max_speed: f32,
     /// Stick travel ignored around the centre, as a fraction of full travel.
+    #[serde(deserialize_with = "deadzone")]
     pub deadzone: f32,
     /// The pad silent for longer than this stops the car, ms.
+    #[serde(deserialize_with = "at_least_one")]
     pub silence_ms: u64,
+}
+
+impl TeleopConfig {
+    /// One control, one job: no button or axis serves two.
+    fn check(&self) -> Result<(), String> {
+        let distinct = self.deadman_button != self.record_button
+            && self.deadman_button != self.estop_button
+            && self.record_button != self.estop_button
+            && self.throttle_axis != self.steering_axis;
+        if distinct {
+            Ok(())
+        } else {
+            Err(
+                "[teleop] deadman, record and e-stop buttons, and the throttle and steering \
+                 axes, must all differ"
+                    .into(),
+            )
+        }
+    }
 }
 
 impl Default for TeleopConfig {
@@ -677,6 +825,7 @@ pub struct TrainerConfig {
     /// Every step received is stored here before it is acknowledged (relative to this file).
     pub data_dir: PathBuf,
     /// A new actor goes to the cars this often, s (the paper: 2 s).
+    #[serde(deserialize_with = "positive_f64")]
     pub publish_every_s: f64,
     /// Steps received before training starts.
     pub start_training: usize,
@@ -802,162 +951,9 @@ impl Config {
         config.path = path.to_path_buf();
         for (name, car) in &config.cars {
             validate_car_name(name).map_err(|e| invalid(format!("[cars.{name}]: {e}")))?;
-            let speeds_ok = car.min_speed.is_finite()
-                && car.max_speed.is_finite()
-                && car.min_speed < car.max_speed;
-            if !speeds_ok {
-                return Err(invalid(format!(
-                    "[cars.{name}]: min_speed ({}) must be below max_speed ({})",
-                    car.min_speed, car.max_speed
-                )));
-            }
-            if let Some(c) = &car.camera {
-                let crop = c.crop.unwrap_or([0, 0, c.width.min(c.height), 1]);
-                let fits = crop[2] > 0
-                    && crop[3] > 0
-                    && crop[0] + crop[2] <= c.width
-                    && crop[1] + crop[3] <= c.height;
-                if !fits {
-                    return Err(invalid(format!(
-                        "[cars.{name}.camera] crop {crop:?} does not fit the {}x{} image",
-                        c.width, c.height
-                    )));
-                }
-                if c.format == CameraFormat::Yuyv && !c.width.is_multiple_of(2) {
-                    return Err(invalid(format!(
-                        "[cars.{name}.camera] format \"yuyv\" needs an even width, got {}",
-                        c.width
-                    )));
-                }
-            }
-            if let Some(imu) = &car.imu
-                && imu.source == ImuSource::Um7
-                && imu.port.is_none()
-            {
-                return Err(invalid(format!(
-                    "[cars.{name}.imu] source = \"um7\" needs its port (e.g. port = \"/dev/ttyUSB0\")"
-                )));
-            }
-            let gps_pose = car
-                .pose
-                .as_ref()
-                .is_some_and(|p| p.source == PoseSource::GpsEkf);
-            if gps_pose && car.gps.is_none() {
-                return Err(invalid(format!(
-                    "[cars.{name}.pose] source = \"gps-ekf\" needs a [cars.{name}.gps] table (at least port = \"/dev/ttyACM1\")"
-                )));
-            }
-            if car.backend == Backend::Car && car.vesc.is_none() {
-                return Err(invalid(format!(
-                    "[cars.{name}]: backend \"car\" needs a [cars.{name}.vesc] table (at least port = \"/dev/ttyACM0\")"
-                )));
-            }
-            if !(car.max_steering > 0.0 && car.max_steering.is_finite()) {
-                return Err(invalid(format!(
-                    "[cars.{name}]: max_steering must be > 0, got {}",
-                    car.max_steering
-                )));
-            }
+            car.check(name).map_err(invalid)?;
         }
-        let s = &config.sensors;
-        if !(s.rate_hz > 0.0 && s.rate_hz.is_finite()) {
-            return Err(invalid(format!(
-                "[sensors] rate_hz must be > 0, got {}",
-                s.rate_hz
-            )));
-        }
-        if s.command_timeout_ms == 0 {
-            return Err(invalid("[sensors] command_timeout_ms must be > 0".into()));
-        }
-        if config.onnxruntime.intra_threads == 0 {
-            return Err(invalid(
-                "[onnxruntime] intra_threads must be at least 1".into(),
-            ));
-        }
-        let c = &config.controller;
-        let positive = [
-            ("goal_radius_m", c.goal_radius_m),
-            ("collision_accel", c.collision_accel),
-            ("stuck_distance_m", c.stuck_distance_m),
-            ("stuck_window_s", c.stuck_window_s),
-            ("recovery_s", c.recovery_s),
-            ("action_range", c.action_range),
-        ];
-        for (key, v) in positive {
-            if !(v.is_finite() && v > 0.0) {
-                return Err(invalid(format!("[controller] {key} must be > 0, got {v}")));
-            }
-        }
-        if c.watchdog_ms == 0 {
-            return Err(invalid("[controller] watchdog_ms must be > 0".into()));
-        }
-        let u = &config.uplink;
-        if u.batch_steps == 0 || u.batch_steps > MAX_BATCH_STEPS {
-            return Err(invalid(format!(
-                "[uplink] batch_steps must be 1..={MAX_BATCH_STEPS}, got {}",
-                u.batch_steps
-            )));
-        }
-        if u.spool_max_mib == 0 || u.resend_after_ms == 0 {
-            return Err(invalid(
-                "[uplink] spool_max_mib and resend_after_ms must be > 0".into(),
-            ));
-        }
-        let r = &config.realtime;
-        for (name, rt) in [
-            ("sensors", &r.sensors),
-            ("encoder", &r.encoder),
-            ("controller", &r.controller),
-            ("uplink", &r.uplink),
-            ("recorder", &r.recorder),
-        ] {
-            if let Some(n) = rt.nice.filter(|n| !(-20..=19).contains(n)) {
-                return Err(invalid(format!(
-                    "[realtime.{name}] nice must be -20..=19, got {n}"
-                )));
-            }
-            if let Some(p) = rt.sched_fifo.filter(|p| !(1..=99).contains(p)) {
-                return Err(invalid(format!(
-                    "[realtime.{name}] sched_fifo must be 1..=99, got {p}"
-                )));
-            }
-            if let Some(c) = rt.cpu_affinity.iter().find(|&&c| c >= 1024) {
-                return Err(invalid(format!(
-                    "[realtime.{name}] cpu_affinity: no CPU {c}"
-                )));
-            }
-        }
-        let p = &config.teleop;
-        let distinct = p.deadman_button != p.record_button
-            && p.deadman_button != p.estop_button
-            && p.record_button != p.estop_button
-            && p.throttle_axis != p.steering_axis;
-        if !distinct {
-            return Err(invalid(
-                "[teleop] deadman, record and e-stop buttons, and the throttle and steering \
-                 axes, must all differ"
-                    .into(),
-            ));
-        }
-        if !(p.max_speed.is_finite() && p.max_speed > 0.0) {
-            return Err(invalid(format!(
-                "[teleop] max_speed must be > 0 m/s, got {}",
-                p.max_speed
-            )));
-        }
-        if !(0.0..0.5).contains(&p.deadzone) || p.silence_ms == 0 {
-            return Err(invalid(format!(
-                "[teleop] deadzone must be in [0, 0.5) (got {}) and silence_ms > 0 (got {})",
-                p.deadzone, p.silence_ms
-            )));
-        }
-        let t = &config.trainer;
-        if !(t.publish_every_s.is_finite() && t.publish_every_s > 0.0) {
-            return Err(invalid(format!(
-                "[trainer] publish_every_s must be > 0, got {}",
-                t.publish_every_s
-            )));
-        }
+        config.teleop.check().map_err(invalid)?;
         Ok(config)
     }
 
@@ -1035,17 +1031,36 @@ mod tests {
     }
 
     #[test]
-    fn realtime_settings_out_of_range_are_refused_naming_the_table() {
-        for (line, want) in [
-            ("nice = -21", "[realtime.encoder] nice"),
-            ("sched_fifo = 0", "[realtime.encoder] sched_fifo"),
-            ("cpu_affinity = [4096]", "[realtime.encoder] cpu_affinity"),
+    fn values_out_of_range_are_refused_by_line_and_key() {
+        for (table, line, want) in [
+            (
+                "realtime.encoder",
+                "nice = -21",
+                "-21: must be within -20..=19",
+            ),
+            (
+                "realtime.encoder",
+                "sched_fifo = 0",
+                "0: must be within 1..=99",
+            ),
+            ("realtime.encoder", "cpu_affinity = [4096]", "no CPU 4096"),
+            ("sensors", "rate_hz = 0.0", "0: must be > 0"),
+            ("controller", "watchdog_ms = 0", "0: must be at least 1"),
+            ("uplink", "batch_steps = 0", "0: must be within 1..="),
+            ("teleop", "deadzone = 0.7", "0.7: must be within [0, 0.5)"),
+            ("trainer", "publish_every_s = -1.0", "-1: must be > 0"),
         ] {
-            let text = format!("[cars.sim]\nbackend = \"sim\"\n[realtime.encoder]\n{line}\n");
+            let text = format!("[cars.sim]\nbackend = \"sim\"\n[{table}]\n{line}\n");
             let e = Config::parse(&text, Path::new("t.toml"))
                 .unwrap_err()
                 .to_string();
-            assert!(e.contains(want), "{line}: {e}");
+            assert!(
+                e.contains("t.toml")
+                    && e.contains("line 4")
+                    && e.contains(line)
+                    && e.contains(want),
+                "{line}: {e}"
+            );
         }
         let text = "[cars.sim]\nbackend = \"sim\"\n[realtime.encodr]\nnice = 1\n";
         let e = Config::parse(text, Path::new("t.toml"))
