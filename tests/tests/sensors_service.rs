@@ -3,7 +3,7 @@
 use std::process::{Command as Process, Stdio};
 use std::time::{Duration, Instant};
 
-use fastrlap_core::bus::{Bus, BusSubscriber, Topic, nodes, wait};
+use fastrlap_core::bus::{BusSubscriber, Topic, nodes, wait};
 use fastrlap_core::messages::{
     CameraFrame, Command, DriveMode, EstopRequest, EstopSource, SimTruth, Stamp, VehicleState,
 };
@@ -56,7 +56,7 @@ fn speed(t: &SimTruth) -> f64 {
 #[test]
 fn frames_at_ten_hertz_commands_drive_and_silence_brakes() {
     let car = TestCar::new("rate");
-    let bus = Bus::open(&car.name, "test-observer").expect("bus");
+    let bus = car.bus("test-observer");
     let frames = bus
         .subscriber_with_buffer::<CameraFrame>(64)
         .expect("frames");
@@ -159,7 +159,7 @@ fn frames_at_ten_hertz_commands_drive_and_silence_brakes() {
 #[test]
 fn lockstep_waits_for_the_answer_to_each_frame() {
     let car = TestCar::new("lockstep");
-    let bus = Bus::open(&car.name, "test-driver").expect("bus");
+    let bus = car.bus("test-driver");
     let frames = bus
         .subscriber_with_buffer::<CameraFrame>(64)
         .expect("frames");
@@ -223,7 +223,7 @@ fn lockstep_waits_for_the_answer_to_each_frame() {
 #[test]
 fn waiting_for_the_trainer_the_e_stop_latches_at_once() {
     let car = TestCar::new("estop-trainer");
-    let bus = Bus::open(&car.name, "test-driver").expect("bus");
+    let bus = car.bus("test-driver");
     let frames = bus
         .subscriber_with_buffer::<CameraFrame>(64)
         .expect("frames");
@@ -289,7 +289,7 @@ fn waiting_for_the_trainer_the_e_stop_latches_at_once() {
 #[test]
 fn after_kill_9_a_restart_reconnects_and_cleans_up() {
     let car = TestCar::new("restart");
-    let bus = Bus::open(&car.name, "test-observer").expect("bus");
+    let bus = car.bus("test-observer");
     let frames = bus
         .subscriber_with_buffer::<CameraFrame>(64)
         .expect("frames");

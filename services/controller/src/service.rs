@@ -233,7 +233,7 @@ pub fn run(bus: &Bus, config: &Config, car: &CarConfig, options: &Options) -> Re
         c.take_models(&inputs.models)?;
         c.take_states(&inputs.estops, &inputs.states)?;
         match c.take_features(&inputs.features)? {
-            Some(sample) => c.on_features(&sample)?,
+            Some((sample, state)) => c.on_features(&sample, state)?,
             None => c.on_no_features()?,
         }
     }
@@ -313,12 +313,12 @@ impl Controller<'_> {
         Ok(())
     }
 
-    /// The newest features once their state is here (published before the frame, so
-    /// normally at once); older ones are skipped.
+    /// The newest features with their state, once that is here (published before the
+    /// frame, so normally at once); older features are skipped.
     fn take_features(
         &mut self,
         features: &BusSubscriber<Features>,
-    ) -> Result<Option<BusSample<Features>>> {
+    ) -> Result<Option<(BusSample<Features>, VehicleState)>> {
         features.clear_events()?;
         let mut skipped = 0;
         while let Some(f) = features.receive()? {
@@ -330,11 +330,14 @@ impl Controller<'_> {
         if skipped > 0 {
             tracing::warn!(skipped, "fell behind: acting on the newest features only");
         }
-        let matched = self
-            .pending
-            .as_ref()
-            .is_some_and(|f| self.recent.iter().any(|s| s.stamp == f.payload().stamp));
-        Ok(if matched { self.pending.take() } else { None })
+        let state = self.pending.as_ref().and_then(|f| {
+            self.recent
+                .iter()
+                .rev()
+                .find(|s| s.stamp == f.payload().stamp)
+                .copied()
+        });
+        Ok(state.and_then(|state| Some((self.pending.take()?, state))))
     }
 
     /// Commands a stop answering `answers`; the first one after driving also says why, in
@@ -397,18 +400,9 @@ impl Controller<'_> {
 
     /// New features with their state: a stop if they are stale or the e-stop holds, else
     /// one tick of the state machine and the actor.
-    fn on_features(&mut self, sample: &BusSample<Features>) -> Result<()> {
+    fn on_features(&mut self, sample: &BusSample<Features>, state: VehicleState) -> Result<()> {
         let f = sample.payload();
         self.last_features_ns = Some(f.stamp.capture_ns);
-        let Some(state) = self
-            .recent
-            .iter()
-            .rev()
-            .find(|s| s.stamp == f.stamp)
-            .copied()
-        else {
-            return Ok(());
-        };
         let age = monotonic_ns().saturating_sub(f.stamp.capture_ns);
         if age > self.watchdog_ns && !self.options.lossless {
             if self.stop(f.stamp, state.sensor_time_ns, "watchdog: data stale", None)? {
