@@ -1,5 +1,6 @@
 //! `fastrlap bench`: benchmark programs that print figures.
 
+use fastrlap_core::launch::CarArgs;
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -149,10 +150,8 @@ pub struct LoopBenchArgs {
     /// Seconds to measure (real time).
     #[arg(long, default_value_t = 60.0)]
     seconds: f64,
-    #[arg(long, default_value = "sim")]
-    car: String,
-    #[arg(long)]
-    config: Option<PathBuf>,
+    #[command(flatten)]
+    target: CarArgs,
     /// Serve the live view (fastrlap-bridge) on ADDR:PORT during the run.
     #[arg(long)]
     live: Option<String>,
@@ -219,15 +218,14 @@ fn bench_loop(args: LoopBenchArgs) -> Result<()> {
     let lap = crate::demo::LapArgs {
         track: Some(args.track.clone()),
         out: dir.path().to_path_buf(),
-        car: args.car.clone(),
-        config: args.config.clone(),
+        target: args.target.clone(),
         seed: 0,
         time_scale: None,
         timeout_s: 600,
     };
     let (mcap, _) = crate::demo::record(&lap, fastrlap_sim::DriverKind::Demo, "demo")?;
-    let config = fastrlap_core::config::Config::load(args.config.as_deref())?;
-    let rec = fastrlap_core::recording::Recording::read(&mcap, Some(&args.car), false)?;
+    let config = args.target.load()?;
+    let rec = fastrlap_core::recording::Recording::read(&mcap, Some(&args.target.car), false)?;
     let path: Vec<[f32; 2]> = rec.states.iter().map(|s| [s.pose[0], s.pose[1]]).collect();
     let checkpoints = fastrlap_practice::checkpoints::Checkpoints {
         format: 1,
@@ -250,7 +248,11 @@ fn bench_loop(args: LoopBenchArgs) -> Result<()> {
         fastrlap_onnx::nets::ActorWeights::goal_seeking(-0.35, 3.0).to_onnx(&info),
     )?;
     let mut bridge = match &args.live {
-        Some(addr) => Some(crate::live::launch(&args.car, addr, Some(cp.clone()))?),
+        Some(addr) => Some(crate::live::launch(
+            &args.target.car,
+            addr,
+            Some(cp.clone()),
+        )?),
         None => None,
     };
     let _stalled = match (&args.live, args.stalled_client) {
@@ -258,8 +260,7 @@ fn bench_loop(args: LoopBenchArgs) -> Result<()> {
         _ => None,
     };
     let options = crate::stack::StackOptions {
-        car: args.car.clone(),
-        config: args.config,
+        target: args.target,
         track: args.track,
         actor,
         checkpoints: cp,

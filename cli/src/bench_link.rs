@@ -2,12 +2,12 @@
 //! features (the simulator's camera through the encoder), batched and encoded exactly as
 //! the uplink sends them.
 
+use fastrlap_core::launch::CarArgs;
 use std::path::PathBuf;
 use std::sync::Arc;
 
 use anyhow::Result;
 use clap::Args;
-use fastrlap_core::config::Config;
 use fastrlap_core::messages::PROPRIO_DIM;
 use fastrlap_inference::Runtime;
 use fastrlap_link::wire::{self, Kind, StepBatch, WireStep};
@@ -23,12 +23,8 @@ pub struct LinkBenchArgs {
     /// Control steps to encode.
     #[arg(long, default_value_t = 600)]
     steps: u64,
-    /// Car name (a [cars.NAME] table of the config).
-    #[arg(long, default_value = "sim")]
-    car: String,
-    /// Configuration file [default: $FASTRLAP_CONFIG or config/fastrlap.toml].
-    #[arg(long)]
-    config: Option<PathBuf>,
+    #[command(flatten)]
+    target: CarArgs,
     /// Print one JSON object instead of text.
     #[arg(long)]
     json: bool,
@@ -50,8 +46,8 @@ struct LinkBench {
 }
 
 pub fn run(args: LinkBenchArgs) -> Result<()> {
-    let config = Config::load(args.config.as_deref())?;
-    let car = config.car(&args.car)?.clone();
+    let config = args.target.load()?;
+    let car = config.car(&args.target.car)?.clone();
     let track = crate::load_track(&args.track)?;
     let name = track.name.clone();
     let params = crate::load_sim_params(None)?;
@@ -101,7 +97,7 @@ pub fn run(args: LinkBenchArgs) -> Result<()> {
         });
         if batch.len() == batch_steps || n + 1 == args.steps {
             let b = StepBatch {
-                car: args.car.clone(),
+                car: args.target.car.clone(),
                 lost_before: 0,
                 steps: std::mem::take(&mut batch),
             };

@@ -8,6 +8,7 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result, bail};
 use clap::{Args, Subcommand};
 use fastrlap_core::config::{Config, ImuSource};
+use fastrlap_core::launch::CarArgs;
 use fastrlap_gps::Gps;
 use fastrlap_imu::um7::Um7;
 use fastrlap_sensors::car::{check_camera, gps_settings, um7_settings, vesc_settings};
@@ -32,16 +33,7 @@ pub enum CarCommand {
 }
 
 #[derive(Args)]
-pub struct CarArgs {
-    /// Configuration file [default: $FASTRLAP_CONFIG or config/fastrlap.toml].
-    #[arg(long)]
-    config: Option<PathBuf>,
-    /// The car: its [cars.NAME] table.
-    #[arg(long, default_value = "car")]
-    car: String,
-}
-
-#[derive(Args)]
+#[command(mut_arg("car", |a| a.default_value("car")))]
 pub struct ProbeArgs {
     #[command(flatten)]
     car: CarArgs,
@@ -51,6 +43,7 @@ pub struct ProbeArgs {
 }
 
 #[derive(Args)]
+#[command(mut_arg("car", |a| a.default_value("car")))]
 pub struct DriveArgs {
     #[command(flatten)]
     car: CarArgs,
@@ -124,7 +117,7 @@ struct ProbeReport {
 }
 
 fn load(args: &CarArgs) -> Result<(Config, fastrlap_core::config::CarConfig)> {
-    let config = Config::load(args.config.as_deref())?;
+    let config = args.load()?;
     let car = config.car(&args.car)?.clone();
     Ok((config, car))
 }

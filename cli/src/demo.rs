@@ -2,6 +2,7 @@
 //! MCAP: a scripted driver's, or a person's (`fastrlap demo --teleop`), recorded while the
 //! pad's record button is held.
 
+use fastrlap_core::launch::CarArgs;
 use std::path::PathBuf;
 use std::time::Duration;
 
@@ -25,12 +26,8 @@ pub struct LapArgs {
     /// Folder for the recording and its summary.
     #[arg(long)]
     pub out: PathBuf,
-    /// Car name (a [cars.NAME] table of the config).
-    #[arg(long, default_value = "sim")]
-    pub car: String,
-    /// Configuration file [default: $FASTRLAP_CONFIG or config/fastrlap.toml].
-    #[arg(long)]
-    pub config: Option<PathBuf>,
+    #[command(flatten)]
+    pub target: CarArgs,
     /// Seed of the simulator's sensor noise.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -110,8 +107,8 @@ pub fn record(args: &LapArgs, driver: DriverKind, name: &str) -> Result<(PathBuf
         .context("--track: the scripted drivers drive a simulated track")?;
     // Refuse bad input here, before any process starts.
     crate::load_track(track)?;
-    let config = fastrlap_core::config::Config::load(args.config.as_deref())?;
-    config.car(&args.car)?;
+    let config = args.target.load()?;
+    config.car(&args.target.car)?;
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("cannot create {}", args.out.display()))?;
     let mcap = args.out.join(format!("{name}.mcap"));
@@ -120,8 +117,7 @@ pub fn record(args: &LapArgs, driver: DriverKind, name: &str) -> Result<(PathBuf
     let _ = std::fs::remove_file(&ready);
 
     let mut recorder = Service::launch(&RecorderArgs {
-        config: args.config.clone(),
-        car: args.car.clone(),
+        target: args.target.clone(),
         out: mcap.clone(),
         ready_file: Some(ready.clone()),
     })?;
@@ -129,8 +125,7 @@ pub fn record(args: &LapArgs, driver: DriverKind, name: &str) -> Result<(PathBuf
     let _ = std::fs::remove_file(&ready);
 
     let sensors_args = SensorsArgs {
-        config: args.config.clone(),
-        car: args.car.clone(),
+        target: args.target.clone(),
         track: Some(track.clone()),
         seed: args.seed,
         lockstep: args.time_scale.is_none(),
@@ -153,7 +148,7 @@ pub fn record(args: &LapArgs, driver: DriverKind, name: &str) -> Result<(PathBuf
         bail!("fastrlap-recorder failed ({status})");
     }
 
-    let recording = Recording::read(&mcap, Some(&args.car), false)?;
+    let recording = Recording::read(&mcap, Some(&args.target.car), false)?;
     let summary = summarise(&recording)?;
     std::fs::write(
         &summary_path,
@@ -177,7 +172,9 @@ fn print_summary(name: &str, args: &LapArgs, mcap: &std::path::Path, summary: &L
     let place = args
         .track
         .as_ref()
-        .map_or(format!("car {}", args.car), |t| t.display().to_string());
+        .map_or(format!("car {}", args.target.car), |t| {
+            t.display().to_string()
+        });
     println!(
         "{name} lap on {place}: {:.2} s, {:.1} m, {} collision(s), {} frames ({} dropped) -> {}",
         summary.lap_time_s,
@@ -243,8 +240,8 @@ enum LapEnd {
 /// is held, and the lap ends back at the start (the simulator) or when it is released.
 pub fn record_teleop(args: &DemoArgs) -> Result<(PathBuf, LapSummary)> {
     let lap = &args.lap;
-    let config = fastrlap_core::config::Config::load(lap.config.as_deref())?;
-    let car = config.car(&lap.car)?;
+    let config = lap.target.load()?;
+    let car = config.car(&lap.target.car)?;
     let simulated = car.backend == fastrlap_core::config::Backend::Sim;
     std::fs::create_dir_all(&lap.out)
         .with_context(|| format!("cannot create {}", lap.out.display()))?;
@@ -253,22 +250,21 @@ pub fn record_teleop(args: &DemoArgs) -> Result<(PathBuf, LapSummary)> {
     let ready = lap.out.join(".demo.recorder-ready");
     let _ = std::fs::remove_file(&ready);
     if simulated && lap.track.is_none() {
-        bail!("car {:?} is simulated: give its --track", lap.car);
+        bail!("car {:?} is simulated: give its --track", lap.target.car);
     }
     let mut services = crate::teleop::launch_beside(
         &config,
         &crate::teleop::Setting {
-            config_path: &lap.config,
-            car: &lap.car,
+            target: &lap.target,
             track: lap.track.as_deref(),
             seed: lap.seed,
             time_scale: lap.time_scale.unwrap_or(1.0),
             live: args.live.as_deref(),
         },
     )?;
-    let bus = fastrlap_core::bus::Bus::open(&lap.car, "fastrlap-demo")?;
+    let bus = fastrlap_core::bus::Bus::open(&lap.target.car, "fastrlap-demo")?;
     let input = crate::teleop::Input::open(&config.teleop, args.joystick.clone(), args.keyboard)?;
-    let mut teleop = crate::teleop::Teleop::new(&bus, &config, &lap.car, input)?;
+    let mut teleop = crate::teleop::Teleop::new(&bus, &config, &lap.target.car, input)?;
     let states = bus.subscriber()?;
     let telemetry = bus.subscriber::<fastrlap_core::messages::TelemetryEvent>()?;
     let waitset = bus.waitset()?;
@@ -290,8 +286,7 @@ pub fn record_teleop(args: &DemoArgs) -> Result<(PathBuf, LapSummary)> {
         if wants && recorder.is_none() {
             tracing::info!("record pressed: starting the recorder");
             recorder = Some(Service::launch(&RecorderArgs {
-                config: lap.config.clone(),
-                car: lap.car.clone(),
+                target: lap.target.clone(),
                 out: mcap.clone(),
                 ready_file: Some(ready.clone()),
             })?);
@@ -345,7 +340,7 @@ pub fn record_teleop(args: &DemoArgs) -> Result<(PathBuf, LapSummary)> {
     for mut s in services {
         s.stop(Duration::from_secs(10))?;
     }
-    let recording = Recording::read(&mcap, Some(&lap.car), false)?;
+    let recording = Recording::read(&mcap, Some(&lap.target.car), false)?;
     let summary = summarise_teleop(&recording)?;
     std::fs::write(
         &summary_path,

@@ -2,6 +2,7 @@
 //! layout. Template units (`%i` = the car's name) under `fastrlap@.target`; each command
 //! line is rendered from the service's own argument type, as every other launcher does.
 
+use fastrlap_core::launch::CarArgs;
 use std::ffi::OsString;
 use std::path::{Path, PathBuf};
 
@@ -290,12 +291,11 @@ fn systemd(args: SystemdArgs) -> Result<()> {
         ort_library: args.ort_library.clone(),
         state_name,
     };
-    let config = Some(args.config.clone());
+    let target = CarArgs::new(Some(args.config.clone()), CAR);
     let car_state = args.state.join(CAR);
     let exec = |binary: &str, a: Vec<OsString>| exec_line(&layout.bin.join(binary), &a);
     let sensors = SensorsArgs {
-        config: config.clone(),
-        car: CAR.into(),
+        target: target.clone(),
         track: None,
         seed: 0,
         lockstep: false,
@@ -306,8 +306,7 @@ fn systemd(args: SystemdArgs) -> Result<()> {
         wait_for_trainer: false,
     };
     let encoder = EncoderArgs {
-        config: config.clone(),
-        car: CAR.into(),
+        target: target.clone(),
         model: None,
         lockstep: false,
         state_based: false,
@@ -315,8 +314,7 @@ fn systemd(args: SystemdArgs) -> Result<()> {
     let actor = args.prefix.join("share/fastrlap/models/actor-initial.onnx");
     let checkpoints = car_state.join("checkpoints.toml");
     let controller = ControllerArgs {
-        config: config.clone(),
-        car: CAR.into(),
+        target: target.clone(),
         actor: actor.clone(),
         checkpoints: checkpoints.clone(),
         eval: false,
@@ -326,16 +324,14 @@ fn systemd(args: SystemdArgs) -> Result<()> {
         first_step: 0,
     };
     let uplink = UplinkArgs {
-        config: config.clone(),
-        car: CAR.into(),
+        target: target.clone(),
         connect: Vec::new(),
         spool: None,
         models: None,
         public_key: None,
     };
     let recorder = RecorderArgs {
-        config: config.clone(),
-        car: CAR.into(),
+        target: target.clone(),
         out: car_state.join("recordings"),
         ready_file: None,
     };

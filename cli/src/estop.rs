@@ -2,6 +2,7 @@
 //! from the trainer's (zenoh, signed with the trainer's key), and wait until the car says
 //! it holds.
 
+use fastrlap_core::launch::CarArgs;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
@@ -9,7 +10,6 @@ use anyhow::{Context, Result, bail};
 use clap::Args;
 use fastrlap_core::bus::{Bus, BusPublisher};
 use fastrlap_core::clock::monotonic_ns;
-use fastrlap_core::config::Config;
 use fastrlap_core::messages::{EstopRequest, EstopSource, TelemetryKind, VehicleState};
 use fastrlap_link::signing::ActorSigner;
 use fastrlap_link::wire::{self, Kind, TelemetryBatch};
@@ -18,9 +18,8 @@ use zenoh::Wait;
 
 #[derive(Args)]
 pub struct EstopArgs {
-    /// Car name (a [cars.NAME] table of the config).
-    #[arg(long, default_value = "sim")]
-    pub car: String,
+    #[command(flatten)]
+    pub target: CarArgs,
     /// Release the latch instead: the car then drives again on fresh commands only.
     #[arg(long)]
     pub release: bool,
@@ -39,9 +38,6 @@ pub struct EstopArgs {
     /// signing_key].
     #[arg(long, requires = "remote")]
     pub signing_key: Option<PathBuf>,
-    /// Configuration file [default: $FASTRLAP_CONFIG or config/fastrlap.toml].
-    #[arg(long)]
-    pub config: Option<PathBuf>,
     /// Fail if the car has not confirmed within this many seconds.
     #[arg(long, default_value_t = 2.0)]
     pub timeout_s: f64,
@@ -60,13 +56,13 @@ pub fn run(args: EstopArgs) -> Result<()> {
         remote(&args, timeout)?;
         println!(
             "e-stop {what} on car {:?} (confirmed by its telemetry)",
-            args.car
+            args.target.car
         );
     } else {
         let state = local(&args, timeout)?;
         println!(
             "e-stop {what} on car {:?}: frame {}, wheel speed {:.2} m/s",
-            args.car, state.stamp.seq, state.wheel_speed
+            args.target.car, state.stamp.seq, state.wheel_speed
         );
     }
     Ok(())
@@ -75,7 +71,7 @@ pub fn run(args: EstopArgs) -> Result<()> {
 /// On the car's bus: sends the request until a state from the sensors service shows it.
 fn local(args: &EstopArgs, timeout: Duration) -> Result<VehicleState> {
     let latch = !args.release;
-    let bus = Bus::open(&args.car, "fastrlap-estop")?;
+    let bus = Bus::open(&args.target.car, "fastrlap-estop")?;
     let mut requests: BusPublisher<EstopRequest> = bus.publisher()?;
     let states = bus.subscriber::<VehicleState>()?;
     let start = Instant::now();
@@ -100,10 +96,10 @@ fn local(args: &EstopArgs, timeout: Duration) -> Result<VehicleState> {
             bail!(
                 "no state from car {:?} shows the e-stop {} within {:.1} s: is its \
                  fastrlap-sensors running (fastrlap status --car {})?",
-                args.car,
+                args.target.car,
                 if latch { "latched" } else { "released" },
                 timeout.as_secs_f64(),
-                args.car
+                args.target.car
             );
         }
         if !bus.sleep(Duration::from_millis(10)) {
@@ -116,7 +112,7 @@ fn local(args: &EstopArgs, timeout: Duration) -> Result<VehicleState> {
 /// the car's telemetry reports the change.
 fn remote(args: &EstopArgs, timeout: Duration) -> Result<()> {
     let latch = !args.release;
-    let config = Config::load(args.config.as_deref())?;
+    let config = args.target.load()?;
     let key = args
         .signing_key
         .clone()
@@ -143,11 +139,11 @@ fn remote(args: &EstopArgs, timeout: Duration) -> Result<()> {
     let session = session::open(&zenoh, "trainer.zenoh", &session::Access::Open)?;
     let z = |what: &str, e: zenoh::Error| anyhow::anyhow!("zenoh: cannot {what}: {e}");
     let orders = session
-        .declare_publisher(keys::estop(&args.car))
+        .declare_publisher(keys::estop(&args.target.car))
         .wait()
         .map_err(|e| z("declare the e-stop publisher", e))?;
     let telemetry = session
-        .declare_subscriber(keys::telemetry(&args.car))
+        .declare_subscriber(keys::telemetry(&args.target.car))
         .wait()
         .map_err(|e| z("subscribe the car's telemetry", e))?;
     let want = if latch {
@@ -159,7 +155,7 @@ fn remote(args: &EstopArgs, timeout: Duration) -> Result<()> {
     let mut sent: Option<Instant> = None;
     loop {
         if sent.is_none_or(|t| t.elapsed() >= RESEND_EVERY) {
-            let order = signer.estop(&args.car, latch, &args.why);
+            let order = signer.estop(&args.target.car, latch, &args.why);
             orders
                 .put(wire::encode(Kind::Estop, &order, false))
                 .wait()
@@ -179,7 +175,7 @@ fn remote(args: &EstopArgs, timeout: Duration) -> Result<()> {
             bail!(
                 "car {:?} did not confirm the e-stop order within {:.1} s over zenoh \
                  (connect {:?}): is its uplink connected, with the trainer's public key?",
-                args.car,
+                args.target.car,
                 timeout.as_secs_f64(),
                 zenoh.connect
             );

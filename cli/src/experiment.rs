@@ -3,13 +3,13 @@
 //! state machine and reward) with the trainer, and a fixed number of updates per control
 //! step, so results do not depend on the machine's speed.
 
+use fastrlap_core::launch::CarArgs;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
 use clap::Args;
-use fastrlap_core::config::Config;
 use fastrlap_core::messages::FEATURE_DIM;
 use fastrlap_inference::Runtime;
 use fastrlap_practice::checkpoints::extract;
@@ -45,12 +45,8 @@ pub struct ExperimentArgs {
     pub start_training: u64,
     #[command(flatten)]
     pub ablations: Ablations,
-    /// Configuration file [default: $FASTRLAP_CONFIG or config/fastrlap.toml].
-    #[arg(long)]
-    pub config: Option<PathBuf>,
-    /// Car of the config whose speed and steering ranges to use.
-    #[arg(long, default_value = "sim")]
-    pub car: String,
+    #[command(flatten)]
+    pub target: CarArgs,
     /// Encoder model instead of the config's [encoder] model (to compare encoders, e.g. a
     /// pre-trained one with `fastrlap model random-encoder`'s).
     #[arg(long)]
@@ -123,8 +119,8 @@ fn step_record(
 
 pub fn run(args: ExperimentArgs) -> Result<Metrics> {
     let started = Instant::now();
-    let config = Config::load(args.config.as_deref())?;
-    let car = config.car(&args.car)?.clone();
+    let config = args.target.load()?;
+    let car = config.car(&args.target.car)?.clone();
     let track = crate::load_track(&args.track)?;
     let name = track.name.clone();
     let params = fastrlap_practice::simulated::car_sim_params(&config, &car)?;

@@ -1,5 +1,6 @@
 //! `fastrlap checkpoints` and `fastrlap run`.
 
+use fastrlap_core::launch::CarArgs;
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
@@ -87,10 +88,8 @@ pub struct RunArgs {
     /// Act with the policy's mean.
     #[arg(long)]
     eval: bool,
-    #[arg(long, default_value = "sim")]
-    car: String,
-    #[arg(long)]
-    config: Option<PathBuf>,
+    #[command(flatten)]
+    target: CarArgs,
     #[arg(long, default_value_t = 0)]
     seed: u64,
     /// Print one JSON object instead of text.
@@ -131,14 +130,13 @@ pub fn print_report(r: &RunReport, json: bool) -> Result<()> {
 pub fn run(args: RunArgs) -> Result<()> {
     crate::load_track(&args.track)?;
     Checkpoints::load(&args.checkpoints)?;
-    let config = Config::load(args.config.as_deref())?;
-    config.car(&args.car)?;
+    let config = args.target.load()?;
+    config.car(&args.target.car)?;
     if !(args.minutes.is_finite() && args.minutes > 0.0) {
         bail!("--minutes must be positive");
     }
     let options = StackOptions {
-        car: args.car,
-        config: args.config,
+        target: args.target,
         track: args.track,
         actor: args
             .actor

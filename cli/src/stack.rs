@@ -1,6 +1,7 @@
 //! The onboard stack as processes (sensors on the simulator, encoder, controller) and a
 //! monitor on the bus that measures what they do.
 
+use fastrlap_core::launch::CarArgs;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
@@ -21,8 +22,7 @@ use crate::procs::Service;
 /// How the stack is started.
 #[derive(Debug, Clone)]
 pub struct StackOptions {
-    pub car: String,
-    pub config: Option<PathBuf>,
+    pub target: CarArgs,
     pub track: PathBuf,
     pub actor: PathBuf,
     pub checkpoints: PathBuf,
@@ -36,15 +36,13 @@ pub struct StackOptions {
 /// Starts the encoder and the controller and waits until they listen.
 pub fn start_consumers(o: &StackOptions, bus: &Bus) -> Result<(Service, Service)> {
     let mut encoder = Service::launch(&EncoderArgs {
-        config: o.config.clone(),
-        car: o.car.clone(),
+        target: o.target.clone(),
         model: None,
         lockstep: o.lockstep,
         state_based: false,
     })?;
     let mut controller = Service::launch(&ControllerArgs {
-        config: o.config.clone(),
-        car: o.car.clone(),
+        target: o.target.clone(),
         actor: o.actor.clone(),
         checkpoints: o.checkpoints.clone(),
         eval: o.eval,
@@ -71,8 +69,7 @@ pub fn start_consumers(o: &StackOptions, bus: &Bus) -> Result<(Service, Service)
 /// Starts the sensors service driving for the configured duration.
 pub fn start_sensors(o: &StackOptions) -> Result<Service> {
     Service::launch(&SensorsArgs {
-        config: o.config.clone(),
-        car: o.car.clone(),
+        target: o.target.clone(),
         track: Some(o.track.clone()),
         seed: o.seed,
         lockstep: o.lockstep,
@@ -268,7 +265,7 @@ impl Seen {
 
 /// Runs the whole stack for `o.duration_s` simulated seconds and reports.
 pub fn run(o: &StackOptions, period_s: f64) -> Result<RunReport> {
-    let bus = Bus::open(&o.car, "fastrlap-cli")?;
+    let bus = Bus::open(&o.target.car, "fastrlap-cli")?;
     let mut monitor = Monitor::new(&bus)?;
     let (mut encoder, mut controller) = start_consumers(o, &bus)?;
     let mut sensors = start_sensors(o)?;

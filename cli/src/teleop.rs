@@ -3,6 +3,7 @@
 //! Nothing moves unless the deadman is held and the pad keeps speaking; its e-stop button
 //! latches the car's e-stop.
 
+use fastrlap_core::launch::CarArgs;
 use std::io::Read;
 use std::os::fd::AsFd;
 use std::path::{Path, PathBuf};
@@ -21,9 +22,8 @@ use crate::procs::Service;
 
 #[derive(Args)]
 pub struct TeleopArgs {
-    /// Car name (a [cars.NAME] table of the config).
-    #[arg(long, default_value = "sim")]
-    pub car: String,
+    #[command(flatten)]
+    pub target: CarArgs,
     /// A simulated car: start its sensors on this track (on the clock). Without it the
     /// car's sensors service must be running already (a real car's systemd unit).
     #[arg(long)]
@@ -39,9 +39,6 @@ pub struct TeleopArgs {
     /// Serve the live view for Foxglove on ADDR:PORT while driving.
     #[arg(long, num_args = 0..=1, default_missing_value = crate::live::DEFAULT_ADDR)]
     pub live: Option<String>,
-    /// Configuration file [default: $FASTRLAP_CONFIG or config/fastrlap.toml].
-    #[arg(long)]
-    pub config: Option<PathBuf>,
     /// Seed of the simulator's sensor noise.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -398,8 +395,7 @@ pub const INPUT_EVERY: Duration = Duration::from_millis(20);
 
 /// Where a person drives from.
 pub struct Setting<'a> {
-    pub config_path: &'a Option<PathBuf>,
-    pub car: &'a str,
+    pub target: &'a CarArgs,
     /// A simulated car's course: its sensors (the simulator) are started for it on the
     /// clock. None drives the car's running sensors service.
     pub track: Option<&'a Path>,
@@ -409,16 +405,15 @@ pub struct Setting<'a> {
     pub live: Option<&'a str>,
 }
 
-/// Starts the services a person driving `setting.car` needs beside the car's own. A real
+/// Starts the services a person driving `setting.target.car` needs beside the car's own. A real
 /// car drives where it is: a track for it is refused.
 pub fn launch_beside(config: &Config, setting: &Setting) -> Result<Vec<Service>> {
     let mut services = Vec::new();
-    match (setting.track, config.car(setting.car)?.backend) {
+    match (setting.track, config.car(&setting.target.car)?.backend) {
         (Some(track), Backend::Sim) => {
             crate::load_track(track)?;
             services.push(Service::launch(&SensorsArgs {
-                config: setting.config_path.clone(),
-                car: setting.car.to_string(),
+                target: setting.target.clone(),
                 track: Some(track.to_path_buf()),
                 seed: setting.seed,
                 lockstep: false,
@@ -431,37 +426,36 @@ pub fn launch_beside(config: &Config, setting: &Setting) -> Result<Vec<Service>>
         }
         (Some(_), Backend::Car) => bail!(
             "car {:?} is a real car: it drives where it is (leave out --track)",
-            setting.car
+            &setting.target.car
         ),
         (None, _) => {
-            tracing::info!(car = %setting.car, "driving the car's running sensors service")
+            tracing::info!(car = %&setting.target.car, "driving the car's running sensors service")
         }
     }
     if let Some(addr) = setting.live {
-        services.push(crate::live::launch(setting.car, addr, None)?);
+        services.push(crate::live::launch(&setting.target.car, addr, None)?);
     }
     Ok(services)
 }
 
 pub fn run(args: TeleopArgs) -> Result<()> {
-    let config = Config::load(args.config.as_deref())?;
+    let config = args.target.load()?;
     if !(args.time_scale > 0.0 && args.time_scale.is_finite()) {
         bail!("--time-scale must be > 0");
     }
     let mut services = launch_beside(
         &config,
         &Setting {
-            config_path: &args.config,
-            car: &args.car,
+            target: &args.target,
             track: args.track.as_deref(),
             seed: args.seed,
             time_scale: args.time_scale,
             live: args.live.as_deref(),
         },
     )?;
-    let bus = Bus::open(&args.car, "fastrlap-teleop")?;
+    let bus = Bus::open(&args.target.car, "fastrlap-teleop")?;
     let input = Input::open(&config.teleop, args.joystick.clone(), args.keyboard)?;
-    let mut teleop = Teleop::new(&bus, &config, &args.car, input)?;
+    let mut teleop = Teleop::new(&bus, &config, &args.target.car, input)?;
     let states = bus.subscriber()?;
     let waitset = bus.waitset()?;
     let _guard = attach(&waitset, [states.listener()])?;

@@ -1,6 +1,7 @@
 //! Helpers for the end-to-end tests: the project's binaries, a car of one's own per test,
 //! models and checkpoints, and a watcher on the bus.
 
+use std::ffi::OsString;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::sync::atomic::{AtomicU32, Ordering};
@@ -8,7 +9,7 @@ use std::time::{Duration, Instant};
 
 use fastrlap_controller::ControllerArgs;
 use fastrlap_core::bus::{Bus, BusSubscriber, Topic, wait};
-use fastrlap_core::launch::ServiceArgs;
+use fastrlap_core::launch::{CarArgs, CommandLine, ServiceArgs};
 pub use fastrlap_core::process::Guarded;
 use fastrlap_encoder::EncoderArgs;
 use fastrlap_onnx::nets::{ActorWeights, ModelInfo};
@@ -89,14 +90,14 @@ impl TestCar {
         self.dir.path().join(file)
     }
 
-    /// Arguments every service takes.
-    pub fn args(&self) -> Vec<String> {
-        vec![
-            "--car".into(),
-            self.name.clone(),
-            "--config".into(),
-            self.config.to_str().expect("utf-8").into(),
-        ]
+    /// This car of this config, as every service takes them.
+    pub fn target(&self) -> CarArgs {
+        CarArgs::new(Some(self.config.clone()), &self.name)
+    }
+
+    /// The command line of [`TestCar::target`].
+    pub fn args(&self) -> Vec<OsString> {
+        CommandLine::new().car(&self.target()).build()
     }
 
     pub fn bus(&self, node: &str) -> Bus {
@@ -106,8 +107,7 @@ impl TestCar {
     /// The sensors of this car on `track`, on the clock.
     pub fn sensors(&self, track: &str) -> SensorsArgs {
         SensorsArgs {
-            config: Some(self.config.clone()),
-            car: self.name.clone(),
+            target: self.target(),
             track: Some(PathBuf::from(track)),
             seed: 0,
             lockstep: false,
@@ -121,8 +121,7 @@ impl TestCar {
 
     pub fn encoder(&self) -> EncoderArgs {
         EncoderArgs {
-            config: Some(self.config.clone()),
-            car: self.name.clone(),
+            target: self.target(),
             model: None,
             lockstep: false,
             state_based: false,
@@ -131,8 +130,7 @@ impl TestCar {
 
     pub fn controller(&self, actor: &Path, checkpoints: &Path) -> ControllerArgs {
         ControllerArgs {
-            config: Some(self.config.clone()),
-            car: self.name.clone(),
+            target: self.target(),
             actor: actor.to_path_buf(),
             checkpoints: checkpoints.to_path_buf(),
             eval: false,
@@ -368,8 +366,7 @@ impl LinkedCar {
 
     pub fn uplink(&self) -> Guarded {
         self.spawn_logged(&UplinkArgs {
-            config: Some(self.car.config.clone()),
-            car: self.car.name.clone(),
+            target: self.car.target(),
             connect: Vec::new(),
             spool: None,
             models: None,

@@ -12,7 +12,7 @@ use std::time::{Duration, Instant};
 use fastrlap_controller::ControllerArgs;
 use fastrlap_core::bus::wait;
 use fastrlap_core::config::Config;
-use fastrlap_core::launch::ServiceArgs;
+use fastrlap_core::launch::{CarArgs, ServiceArgs};
 use fastrlap_core::messages::{CameraFrame, Command as DriveCommand, FEATURE_DIM, Features, Stamp};
 use fastrlap_e2e::{
     Guarded, OUTDOOR_D_CHECKPOINTS, TestCar, bin, root, stop, track, wait_for_consumers,
@@ -92,20 +92,21 @@ fn the_aarch64_services_drive_under_emulation_with_the_features_of_x86_64() {
     let frames = bus.subscriber_with_buffer::<CameraFrame>(64).unwrap();
     let features = bus.subscriber_with_buffer::<Features>(64).unwrap();
     let commands = bus.subscriber_with_buffer::<DriveCommand>(64).unwrap();
+    let arm = CarArgs::new(Some(arm_config), &car.name);
     let encoder = spawn_emulated(&EncoderArgs {
-        config: Some(arm_config.clone()),
+        target: arm.clone(),
         lockstep: true,
         ..car.encoder()
     });
     let controller = spawn_emulated(&ControllerArgs {
-        config: Some(arm_config.clone()),
+        target: arm.clone(),
         lockstep: true,
         ..car.controller(&actor, &cp)
     });
     wait_for_consumers(&bus, Duration::from_secs(300));
     let start = Instant::now();
     let sensors = spawn_emulated(&SensorsArgs {
-        config: Some(arm_config),
+        target: arm,
         lockstep: true,
         ..car.sensors(&track("outdoor-d"))
     });

@@ -128,8 +128,7 @@ fn every_service_is_ready_then_pings_the_watchdog_while_it_works() {
         Notified::start(
             &car,
             &UplinkArgs {
-                config: Some(t.config.clone()),
-                car: t.name.clone(),
+                target: t.target(),
                 connect: Vec::new(),
                 spool: None,
                 models: None,
@@ -139,8 +138,7 @@ fn every_service_is_ready_then_pings_the_watchdog_while_it_works() {
         Notified::start(
             &car,
             &RecorderArgs {
-                config: Some(t.config.clone()),
-                car: t.name.clone(),
+                target: t.target(),
                 out: recordings.clone(),
                 ready_file: None,
             },

@@ -5,6 +5,7 @@
 //! hands the demo to the trainer and practises; the lap times, collisions and pictures it
 //! leaves are the paper's measures.
 
+use fastrlap_core::launch::CarArgs;
 use std::collections::BTreeMap;
 use std::ffi::OsString;
 use std::io::{IsTerminal, Write};
@@ -81,12 +82,8 @@ pub struct PracticeArgs {
     pub seed: u64,
     #[command(flatten)]
     pub ablations: Ablations,
-    /// Configuration file [default: $FASTRLAP_CONFIG or config/fastrlap.toml].
-    #[arg(long)]
-    pub config: Option<PathBuf>,
-    /// The car of the config to practise with.
-    #[arg(long, default_value = "sim")]
-    pub car: String,
+    #[command(flatten)]
+    pub target: CarArgs,
     /// A demo lap recorded already (`fastrlap demo --teleop --out DIR` for this car, or
     /// this --name): DIR/demo.mcap and DIR/demo.json. Without it the scripted demo driver
     /// records one.
@@ -201,10 +198,10 @@ fn wait_for_consumers(bus: &Bus, supervisor: &mut Supervisor, seen: &Seen) -> Re
 pub fn run(args: PracticeArgs) -> Result<()> {
     let started = Instant::now();
     check(&args)?;
-    let base = Config::load(args.config.as_deref())?;
-    let car = base.car(&args.car)?.clone();
+    let base = args.target.load()?;
+    let car = base.car(&args.target.car)?.clone();
     let track = crate::load_track(&args.track)?;
-    let name = args.name.clone().unwrap_or_else(|| args.car.clone());
+    let name = args.name.clone().unwrap_or_else(|| args.target.car.clone());
     std::fs::create_dir_all(args.out.join("logs"))
         .with_context(|| format!("cannot create {}", args.out.display()))?;
     let out = args
@@ -237,8 +234,7 @@ pub fn run(args: PracticeArgs) -> Result<()> {
             let lap_args = crate::demo::LapArgs {
                 track: Some(args.track.clone()),
                 out: out.clone(),
-                car: name.clone(),
-                config: Some(config_path.clone()),
+                target: CarArgs::new(Some(config_path.clone()), &name),
                 seed: args.seed,
                 time_scale: None,
                 timeout_s: 900,
@@ -498,8 +494,7 @@ mod tests {
             start_training: Some(100),
             seed: 0,
             ablations: Ablations::default(),
-            config: None,
-            car: "sim".into(),
+            target: CarArgs::default(),
             demo: None,
             live: None,
             name: Some("run-a".into()),

@@ -2,6 +2,7 @@
 //! configuration (folders, keys and a loopback port of its own).
 
 use super::*;
+use fastrlap_core::launch::CarArgs;
 
 /// The services, in the order they start (the reverse of the order they stop).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
@@ -60,8 +61,7 @@ impl Plan {
     pub(super) fn args(&self, role: Role, seen: &Seen, recorder_starts: u32) -> Vec<OsString> {
         let lockstep = !self.args.realtime;
         let ablations = &self.args.ablations;
-        let config = Some(self.config.clone());
-        let car = self.name.clone();
+        let target = CarArgs::new(Some(self.config.clone()), &self.name);
         let seed = self.args.seed;
         match role {
             Role::Recorder => {
@@ -70,8 +70,7 @@ impl Plan {
                     n => format!("practice.{n}.mcap"),
                 };
                 RecorderArgs {
-                    config,
-                    car,
+                    target: target.clone(),
                     out: self.out.join(file),
                     ready_file: Some(self.out.join(".recorder-ready")),
                 }
@@ -80,8 +79,8 @@ impl Plan {
             Role::Trainer => {
                 let demo = !ablations.no_demo_data;
                 ServeArgs {
-                    config,
-                    cars: vec![car],
+                    config: target.config.clone(),
+                    cars: vec![target.car.clone()],
                     demo: demo.then(|| self.demo.clone()),
                     checkpoints: demo.then(|| self.checkpoints.clone()),
                     listen: Vec::new(),
@@ -98,8 +97,7 @@ impl Plan {
                 .to_args()
             }
             Role::Uplink => UplinkArgs {
-                config,
-                car,
+                target: target.clone(),
                 connect: Vec::new(),
                 spool: None,
                 models: None,
@@ -107,16 +105,14 @@ impl Plan {
             }
             .to_args(),
             Role::Encoder => EncoderArgs {
-                config,
-                car,
+                target: target.clone(),
                 model: None,
                 lockstep,
                 state_based: ablations.state_based,
             }
             .to_args(),
             Role::Controller => ControllerArgs {
-                config,
-                car,
+                target: target.clone(),
                 actor: self.actor.clone(),
                 checkpoints: self.checkpoints.clone(),
                 eval: false,
@@ -128,8 +124,7 @@ impl Plan {
             }
             .to_args(),
             Role::Sensors => SensorsArgs {
-                config,
-                car,
+                target: target.clone(),
                 track: Some(self.args.track.clone()),
                 seed,
                 lockstep,
@@ -167,7 +162,7 @@ pub(super) fn write_run_config(
     name: &str,
     out: &Path,
 ) -> Result<PathBuf> {
-    let car = args.car.as_str();
+    let car = args.target.car.as_str();
     let mut table: toml::Table = if base.path.is_file() {
         let text = std::fs::read_to_string(&base.path)
             .with_context(|| format!("cannot read {}", base.path.display()))?;

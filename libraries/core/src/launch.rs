@@ -5,7 +5,9 @@
 
 use std::ffi::OsString;
 use std::fmt::Display;
-use std::path::Path;
+use std::path::{Path, PathBuf};
+
+use crate::config::{Config, ConfigError};
 
 /// A service's arguments.
 pub trait ServiceArgs {
@@ -13,6 +15,41 @@ pub trait ServiceArgs {
     const BINARY: &'static str;
     /// The command line (without the binary) that parses back into this value.
     fn to_args(&self) -> Vec<OsString>;
+}
+
+/// The configuration file and the car in it: the two arguments that every command and
+/// service of the car takes, flattened into each one's arguments.
+#[derive(clap::Args, Debug, Clone, PartialEq)]
+pub struct CarArgs {
+    /// Configuration file [default: $FASTRLAP_CONFIG or config/fastrlap.toml].
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Car name: its [cars.NAME] table of the config, and its topics fastrlap/NAME/...
+    #[arg(long, default_value = "sim")]
+    pub car: String,
+}
+
+impl CarArgs {
+    /// The given car of the given file.
+    pub fn new(config: Option<PathBuf>, car: &str) -> CarArgs {
+        CarArgs {
+            config,
+            car: car.to_string(),
+        }
+    }
+
+    /// The configuration these arguments name (the car's table is looked up by
+    /// [`Config::car`], where the caller needs it).
+    pub fn load(&self) -> Result<Config, ConfigError> {
+        Config::load(self.config.as_deref())
+    }
+}
+
+impl Default for CarArgs {
+    /// The simulated car of the default configuration, as the command line's defaults.
+    fn default() -> CarArgs {
+        CarArgs::new(None, "sim")
+    }
 }
 
 /// Builds a command line flag by flag; paths stay `OsString`s, so no path is refused for
@@ -74,6 +111,12 @@ impl CommandLine {
         }
     }
 
+    /// `--config PATH` when there is one, and `--car NAME`.
+    pub fn car(self, args: &CarArgs) -> Self {
+        self.path_opt("config", args.config.as_deref())
+            .value("car", &args.car)
+    }
+
     pub fn build(self) -> Vec<OsString> {
         self.0
     }
@@ -113,5 +156,23 @@ mod tests {
                 "tcp/127.0.0.1:2"
             ]
         );
+    }
+
+    #[test]
+    fn car_args_render_and_parse_back() {
+        #[derive(clap::Parser, Debug, PartialEq)]
+        struct Command {
+            #[command(flatten)]
+            target: CarArgs,
+        }
+        use clap::Parser;
+        for target in [
+            CarArgs::default(),
+            CarArgs::new(Some(PathBuf::from("/etc/fastrlap/fastrlap.toml")), "car-1"),
+        ] {
+            let line = CommandLine::new().car(&target).build();
+            let parsed = Command::try_parse_from(std::iter::once("x".into()).chain(line)).unwrap();
+            assert_eq!(parsed.target, target);
+        }
     }
 }

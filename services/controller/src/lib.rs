@@ -6,7 +6,7 @@ use std::ffi::OsString;
 use std::path::PathBuf;
 
 use clap::Parser;
-use fastrlap_core::launch::{CommandLine, ServiceArgs};
+use fastrlap_core::launch::{CarArgs, CommandLine, ServiceArgs};
 
 /// The command line of `fastrlap-controller`.
 #[derive(Parser, Debug, Clone, PartialEq)]
@@ -21,12 +21,8 @@ use fastrlap_core::launch::{CommandLine, ServiceArgs};
         new actor when the model topic announces a checked file. Stops on SIGINT/SIGTERM."
 )]
 pub struct ControllerArgs {
-    /// Configuration file [default: $FASTRLAP_CONFIG or config/fastrlap.toml].
-    #[arg(long)]
-    pub config: Option<PathBuf>,
-    /// Car name: its [cars.NAME] table, and its topics fastrlap/NAME/...
-    #[arg(long, default_value = "sim")]
-    pub car: String,
+    #[command(flatten)]
+    pub target: CarArgs,
     /// The actor model (ONNX) to start with.
     #[arg(long)]
     pub actor: PathBuf,
@@ -57,8 +53,7 @@ impl ServiceArgs for ControllerArgs {
 
     fn to_args(&self) -> Vec<OsString> {
         CommandLine::new()
-            .path_opt("config", self.config.as_deref())
-            .value("car", &self.car)
+            .car(&self.target)
             .path("actor", &self.actor)
             .path("checkpoints", &self.checkpoints)
             .flag("eval", self.eval)
@@ -80,8 +75,7 @@ mod tests {
     #[test]
     fn the_rendered_command_line_parses_back() {
         let all = ControllerArgs {
-            config: Some(PathBuf::from("a.toml")),
-            car: "car-1".into(),
+            target: CarArgs::new(Some(PathBuf::from("a.toml")), "car-1"),
             actor: PathBuf::from("actor.onnx"),
             checkpoints: PathBuf::from("checkpoints.toml"),
             eval: true,
@@ -91,7 +85,7 @@ mod tests {
             first_step: 1234,
         };
         let few = ControllerArgs {
-            config: None,
+            target: CarArgs::new(None, &all.target.car),
             eval: false,
             lockstep: false,
             no_pseudo_resets: false,

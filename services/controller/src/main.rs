@@ -5,7 +5,6 @@ use clap::Parser;
 use fastrlap_controller::ControllerArgs;
 use fastrlap_controller::service::{Options, run};
 use fastrlap_core::bus::Bus;
-use fastrlap_core::config::Config;
 use fastrlap_practice::machine;
 
 fn main() {
@@ -17,16 +16,16 @@ fn main() {
 }
 
 fn real_main(args: ControllerArgs) -> Result<()> {
-    let config = Config::load(args.config.as_deref())?;
-    let car = config.car(&args.car)?.clone();
+    let config = args.target.load()?;
+    let car = config.car(&args.target.car)?.clone();
     fastrlap_core::realtime::apply("controller", &config.realtime.controller);
-    let bus = Bus::open(&args.car, "fastrlap-controller")?;
+    let bus = Bus::open(&args.target.car, "fastrlap-controller")?;
     run(
         &bus,
         &config,
         &car,
         &Options {
-            car: args.car,
+            car: args.target.car,
             actor: args.actor,
             checkpoints: args.checkpoints,
             eval: args.eval,

@@ -5,7 +5,7 @@
 use std::ffi::OsString;
 
 use clap::Parser;
-use fastrlap_core::launch::{CommandLine, ServiceArgs};
+use fastrlap_core::launch::{CarArgs, CommandLine, ServiceArgs};
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
@@ -32,12 +32,8 @@ const OFFER_HISTORY_EVERY: Duration = Duration::from_millis(500);
         frame's stamp. Stops on SIGINT/SIGTERM."
 )]
 pub struct EncoderArgs {
-    /// Configuration file [default: $FASTRLAP_CONFIG or config/fastrlap.toml].
-    #[arg(long)]
-    pub config: Option<PathBuf>,
-    /// Car name: its topics fastrlap/NAME/...
-    #[arg(long, default_value = "sim")]
-    pub car: String,
+    #[command(flatten)]
+    pub target: CarArgs,
     /// Encoder model [default: the config's [encoder] model].
     #[arg(long)]
     pub model: Option<PathBuf>,
@@ -54,8 +50,7 @@ impl ServiceArgs for EncoderArgs {
 
     fn to_args(&self) -> Vec<OsString> {
         CommandLine::new()
-            .path_opt("config", self.config.as_deref())
-            .value("car", &self.car)
+            .car(&self.target)
             .path_opt("model", self.model.as_deref())
             .flag("lockstep", self.lockstep)
             .flag("state-based", self.state_based)
@@ -225,18 +220,16 @@ mod tests {
     #[test]
     fn the_rendered_command_line_parses_back() {
         let all = EncoderArgs {
-            config: Some(PathBuf::from("a.toml")),
-            car: "car-1".into(),
+            target: CarArgs::new(Some(PathBuf::from("a.toml")), "car-1"),
             model: Some(PathBuf::from("models/encoder.onnx")),
             lockstep: true,
             state_based: true,
         };
         let few = EncoderArgs {
-            config: None,
+            target: CarArgs::new(None, &all.target.car),
             model: None,
             lockstep: false,
             state_based: false,
-            ..all.clone()
         };
         for args in [all, few] {
             let line = std::iter::once(OsString::from(EncoderArgs::BINARY)).chain(args.to_args());

@@ -3,7 +3,6 @@
 use anyhow::Result;
 use clap::Parser;
 use fastrlap_core::bus::Bus;
-use fastrlap_core::config::Config;
 use fastrlap_encoder::{EncoderArgs, Options, load_encoder, run};
 
 fn main() {
@@ -12,8 +11,8 @@ fn main() {
 }
 
 fn real_main(args: EncoderArgs) -> Result<()> {
-    let config = Config::load(args.config.as_deref())?;
-    config.car(&args.car)?;
+    let config = args.target.load()?;
+    config.car(&args.target.car)?;
     fastrlap_core::realtime::apply("encoder", &config.realtime.encoder);
     let options = Options {
         model: args.model,
@@ -22,6 +21,6 @@ fn real_main(args: EncoderArgs) -> Result<()> {
     };
     // The model is loaded and warmed up before joining the bus: no frame waits for it.
     let encoder = load_encoder(&config, &options)?;
-    let bus = Bus::open(&args.car, "fastrlap-encoder")?;
+    let bus = Bus::open(&args.target.car, "fastrlap-encoder")?;
     run(&bus, encoder, &options)
 }

@@ -6,7 +6,7 @@
 use std::ffi::OsString;
 
 use clap::Parser;
-use fastrlap_core::launch::{CommandLine, ServiceArgs};
+use fastrlap_core::launch::{CarArgs, CommandLine, ServiceArgs};
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
@@ -28,13 +28,8 @@ use fastrlap_core::recording::{CommandRecord, McapLog, StateRecord, TelemetryRec
         the file."
 )]
 pub struct RecorderArgs {
-    /// Configuration file, for `[realtime.recorder]` [default: $FASTRLAP_CONFIG or
-    /// config/fastrlap.toml].
-    #[arg(long)]
-    pub config: Option<PathBuf>,
-    /// Car whose topics fastrlap/NAME/... to record.
-    #[arg(long, default_value = "sim")]
-    pub car: String,
+    #[command(flatten)]
+    pub target: CarArgs,
     /// MCAP file to write (replaced if it exists), or an existing folder: then each start
     /// writes a new file CAR-UNIXTIME.mcap in it, so that a restarted recorder (a systemd
     /// unit's) never overwrites a recording.
@@ -51,8 +46,7 @@ impl ServiceArgs for RecorderArgs {
 
     fn to_args(&self) -> Vec<OsString> {
         CommandLine::new()
-            .path_opt("config", self.config.as_deref())
-            .value("car", &self.car)
+            .car(&self.target)
             .path("out", &self.out)
             .path_opt("ready-file", self.ready_file.as_deref())
             .build()
@@ -245,13 +239,12 @@ mod tests {
     #[test]
     fn the_rendered_command_line_parses_back() {
         let all = RecorderArgs {
-            config: Some(PathBuf::from("a.toml")),
-            car: "car-1".into(),
+            target: CarArgs::new(Some(PathBuf::from("a.toml")), "car-1"),
             out: PathBuf::from("run/practice.mcap"),
             ready_file: Some(PathBuf::from("run/.ready")),
         };
         let few = RecorderArgs {
-            config: None,
+            target: CarArgs::new(None, &all.target.car),
             ready_file: None,
             ..all.clone()
         };

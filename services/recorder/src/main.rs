@@ -11,9 +11,9 @@ fn main() {
 }
 
 fn real_main(args: RecorderArgs) -> Result<()> {
-    let config = fastrlap_core::config::Config::load(args.config.as_deref())?;
+    let config = args.target.load()?;
     fastrlap_core::realtime::apply("recorder", &config.realtime.recorder);
-    let bus = Bus::open(&args.car, "fastrlap-recorder")?;
+    let bus = Bus::open(&args.target.car, "fastrlap-recorder")?;
     let stats = fastrlap_recorder::record(&bus, &args.out, || match &args.ready_file {
         Some(p) => std::fs::write(p, b"ready\n")
             .map_err(|e| anyhow::anyhow!("cannot write {}: {e}", p.display())),

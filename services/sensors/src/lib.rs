@@ -14,7 +14,7 @@ use fastrlap_core::bus::{
 };
 use fastrlap_core::config::{Backend, CarConfig, Config, SensorsConfig};
 use fastrlap_core::health::{BEAT_EVERY, Health, OnboardService};
-use fastrlap_core::launch::{CommandLine, ServiceArgs};
+use fastrlap_core::launch::{CarArgs, CommandLine, ServiceArgs};
 use fastrlap_core::messages::{
     CameraFrame, Command, DriveMode, EstopRequest, FRAME_SIZE, SimTruth, Stamp, TelemetryEvent,
     TelemetryKind, TrainerProgress, VehicleState,
@@ -45,12 +45,8 @@ use vehicle::{Input, Vehicle};
         service. Stops on SIGINT/SIGTERM, or after --laps / --duration."
 )]
 pub struct SensorsArgs {
-    /// Configuration file [default: $FASTRLAP_CONFIG or config/fastrlap.toml].
-    #[arg(long)]
-    pub config: Option<PathBuf>,
-    /// Car name: its [cars.NAME] table in the config, and its topics fastrlap/NAME/...
-    #[arg(long, default_value = "sim")]
-    pub car: String,
+    #[command(flatten)]
+    pub target: CarArgs,
     /// Track file (the simulator backend; a real car drives where it is).
     #[arg(long)]
     pub track: Option<PathBuf>,
@@ -88,8 +84,7 @@ impl ServiceArgs for SensorsArgs {
 
     fn to_args(&self) -> Vec<OsString> {
         CommandLine::new()
-            .path_opt("config", self.config.as_deref())
-            .value("car", &self.car)
+            .car(&self.target)
             .path_opt("track", self.track.as_deref())
             .value("seed", self.seed)
             .flag("lockstep", self.lockstep)
@@ -711,8 +706,7 @@ mod tests {
     #[test]
     fn the_rendered_command_line_parses_back() {
         let all = SensorsArgs {
-            config: Some(PathBuf::from("/etc/fastrlap/fastrlap.toml")),
-            car: "car-1".into(),
+            target: CarArgs::new(Some(PathBuf::from("/etc/fastrlap/fastrlap.toml")), "car-1"),
             track: Some(PathBuf::from("tracks/indoor c.toml")),
             seed: 7,
             lockstep: false,
@@ -723,7 +717,7 @@ mod tests {
             wait_for_trainer: false,
         };
         let few = SensorsArgs {
-            config: None,
+            target: CarArgs::new(None, &all.target.car),
             track: None,
             lockstep: true,
             time_scale: 1.0,

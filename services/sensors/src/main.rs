@@ -3,7 +3,6 @@
 use anyhow::Result;
 use clap::Parser;
 use fastrlap_core::bus::Bus;
-use fastrlap_core::config::Config;
 use fastrlap_sensors::{Options, Pacing, SensorsArgs, run};
 
 fn main() {
@@ -18,15 +17,15 @@ fn real_main(args: SensorsArgs) -> Result<()> {
             args.time_scale
         );
     }
-    let config = Config::load(args.config.as_deref())?;
-    config.car(&args.car)?;
+    let config = args.target.load()?;
+    config.car(&args.target.car)?;
     fastrlap_core::realtime::apply("sensors", &config.realtime.sensors);
-    let bus = Bus::open(&args.car, "fastrlap-sensors")?;
+    let bus = Bus::open(&args.target.car, "fastrlap-sensors")?;
     let summary = run(
         &bus,
         &config,
         Options {
-            car: args.car,
+            car: args.target.car,
             track: args.track,
             seed: args.seed,
             pacing: if args.lockstep {

@@ -12,7 +12,7 @@ pub mod spool;
 use std::ffi::OsString;
 
 use clap::Parser;
-use fastrlap_core::launch::{CommandLine, ServiceArgs};
+use fastrlap_core::launch::{CarArgs, CommandLine, ServiceArgs};
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
@@ -48,12 +48,8 @@ use crate::spool::{Spool, SpoolError};
         to the sensors service. Stops on SIGINT/SIGTERM; the spool stays."
 )]
 pub struct UplinkArgs {
-    /// Configuration file [default: $FASTRLAP_CONFIG or config/fastrlap.toml].
-    #[arg(long)]
-    pub config: Option<PathBuf>,
-    /// Car name: its topics fastrlap/NAME/...
-    #[arg(long, default_value = "sim")]
-    pub car: String,
+    #[command(flatten)]
+    pub target: CarArgs,
     /// Zenoh endpoint of the trainer, e.g. tcp/192.168.1.10:7447 (repeatable)
     /// [default: the config's [uplink.zenoh] connect].
     #[arg(long)]
@@ -74,8 +70,7 @@ impl ServiceArgs for UplinkArgs {
 
     fn to_args(&self) -> Vec<OsString> {
         CommandLine::new()
-            .path_opt("config", self.config.as_deref())
-            .value("car", &self.car)
+            .car(&self.target)
             .values("connect", &self.connect)
             .path_opt("spool", self.spool.as_deref())
             .path_opt("models", self.models.as_deref())
@@ -477,20 +472,18 @@ mod tests {
     #[test]
     fn the_rendered_command_line_parses_back() {
         let all = UplinkArgs {
-            config: Some(PathBuf::from("a.toml")),
-            car: "car-1".into(),
+            target: CarArgs::new(Some(PathBuf::from("a.toml")), "car-1"),
             connect: vec!["tcp/127.0.0.1:7447".into(), "tcp/[::1]:7447".into()],
             spool: Some(PathBuf::from("spool")),
             models: Some(PathBuf::from("models")),
             public_key: Some(PathBuf::from("actor.pub")),
         };
         let few = UplinkArgs {
-            config: None,
+            target: CarArgs::new(None, &all.target.car),
             connect: Vec::new(),
             spool: None,
             models: None,
             public_key: None,
-            ..all.clone()
         };
         for args in [all, few] {
             let line = std::iter::once(OsString::from(UplinkArgs::BINARY)).chain(args.to_args());

@@ -3,7 +3,6 @@
 use anyhow::Result;
 use clap::Parser;
 use fastrlap_core::bus::Bus;
-use fastrlap_core::config::Config;
 use fastrlap_uplink::{Options, UplinkArgs, resolve_paths, run};
 
 fn main() {
@@ -12,8 +11,8 @@ fn main() {
 }
 
 fn real_main(args: UplinkArgs) -> Result<()> {
-    let config = Config::load(args.config.as_deref())?;
-    config.car(&args.car)?;
+    let config = args.target.load()?;
+    config.car(&args.target.car)?;
     fastrlap_core::realtime::apply("uplink", &config.realtime.uplink);
     let (spool_dir, models_dir, public_key) = resolve_paths(&config);
     let mut zenoh = config.resolve_zenoh(&config.uplink.zenoh);
@@ -21,12 +20,16 @@ fn real_main(args: UplinkArgs) -> Result<()> {
         zenoh.connect = args.connect;
     }
     let options = Options {
-        spool_dir: args.spool.unwrap_or_else(|| spool_dir.join(&args.car)),
-        models_dir: args.models.unwrap_or_else(|| models_dir.join(&args.car)),
+        spool_dir: args
+            .spool
+            .unwrap_or_else(|| spool_dir.join(&args.target.car)),
+        models_dir: args
+            .models
+            .unwrap_or_else(|| models_dir.join(&args.target.car)),
         public_key: args.public_key.unwrap_or(public_key),
         zenoh,
         uplink: config.uplink.clone(),
-        car: args.car,
+        car: args.target.car,
     };
     let bus = Bus::open(&options.car, "fastrlap-uplink")?;
     run(&bus, &options)
