@@ -1,12 +1,17 @@
 //! fastrlap-camera: what the car's camera delivers (MJPEG or YUYV buffers at its own size)
 //! turned into the bus contract's 128x128 RGB frame: decoded, cropped, area-averaged.
 //! [`Replay`] plays recorded buffers as a camera, for a car without one and for tests.
+//! Frames come from V4L2 devices ([`V4l2Camera`]) or, with the `gstreamer` feature, from
+//! GStreamer pipelines ([`pipeline`]).
 
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
+pub mod pipeline;
 pub mod v4l2;
 
+#[cfg(feature = "gstreamer")]
+pub use pipeline::GstCamera;
 pub use v4l2::V4l2Camera;
 
 /// The side of the square RGB frame on the bus.
@@ -19,6 +24,9 @@ pub enum Format {
     Mjpeg,
     /// YUV 4:2:2, Y0 U Y1 V per two pixels.
     Yuyv,
+    /// Blue, green, red and a byte unused per pixel, rows possibly padded: what a
+    /// GStreamer pipeline hands its appsink (`video/x-raw,format=BGRx`).
+    Bgrx,
 }
 
 /// The part of the camera image that becomes the frame, in camera pixels.
@@ -88,6 +96,14 @@ pub enum CameraError {
         width: usize,
         height: usize,
     },
+    #[error(
+        "a BGRx buffer of {got} bytes is not {height} rows of at least {width} pixels of 4 bytes"
+    )]
+    BgrxLength {
+        got: usize,
+        width: usize,
+        height: usize,
+    },
     #[error("crop {crop:?} does not fit a {width}x{height} image")]
     Crop {
         crop: Crop,
@@ -105,6 +121,18 @@ pub enum CameraError {
     Recording { path: PathBuf, message: String },
     #[error("camera {path}: {message}")]
     Device { path: PathBuf, message: String },
+    /// A GStreamer pipeline failed: the element that said so, and what it said.
+    #[error("GStreamer {element}: {message}")]
+    Pipeline { element: String, message: String },
+    /// A GStreamer pipeline delivered no frame within the deadline.
+    #[error("GStreamer pipeline: no frame for {0:?}")]
+    NoFrame(Duration),
+    #[error(
+        "this build has no GStreamer camera source: build with the `gstreamer` feature, where \
+         GStreamer's development files are (on Debian: apt install libgstreamer1.0-dev \
+         libgstreamer-plugins-base1.0-dev; JetPack has them)"
+    )]
+    NoGstreamer,
 }
 
 /// Decodes a JPEG to RGB: (pixels, width, height).
@@ -132,21 +160,46 @@ pub fn decode_jpeg(jpeg: &[u8]) -> Result<(Vec<u8>, usize, usize), CameraError> 
 /// Area-averages `crop` of a `width`-wide RGB image into the SIZE x SIZE frame `out`
 /// (each frame pixel the mean of the camera pixels it covers; nearest when enlarging).
 pub fn scale(rgb: &[u8], width: usize, crop: Crop, out: &mut [u8]) {
+    scale_pixels(rgb, Layout::RGB, width * 3, crop, out);
+}
+
+/// Where red, green and blue are in a pixel of `bytes` bytes.
+#[derive(Debug, Clone, Copy)]
+struct Layout {
+    bytes: usize,
+    rgb: [usize; 3],
+}
+
+impl Layout {
+    const RGB: Layout = Layout {
+        bytes: 3,
+        rgb: [0, 1, 2],
+    };
+    const BGRX: Layout = Layout {
+        bytes: 4,
+        rgb: [2, 1, 0],
+    };
+}
+
+/// [`scale`] for any pixel layout and row stride (bytes from one row to the next), so a
+/// mapped buffer is read where it lies.
+fn scale_pixels(pixels: &[u8], layout: Layout, stride: usize, crop: Crop, out: &mut [u8]) {
     assert_eq!(out.len(), SIZE * SIZE * 3, "a frame is {SIZE}x{SIZE} RGB");
     let span = |i: usize, len: usize| {
         let a = i * len / SIZE;
         (a, ((i + 1) * len / SIZE).max(a + 1).min(len))
     };
+    let b = layout.bytes;
     for y in 0..SIZE {
         let (y0, y1) = span(y, crop.height);
         for x in 0..SIZE {
             let (x0, x1) = span(x, crop.width);
             let mut sum = [0u32; 3];
             for sy in crop.y + y0..crop.y + y1 {
-                let row = &rgb[(sy * width + crop.x + x0) * 3..(sy * width + crop.x + x1) * 3];
-                for px in row.chunks_exact(3) {
-                    for k in 0..3 {
-                        sum[k] += u32::from(px[k]);
+                let row = &pixels[sy * stride + (crop.x + x0) * b..sy * stride + (crop.x + x1) * b];
+                for px in row.chunks_exact(b) {
+                    for (k, &at) in layout.rgb.iter().enumerate() {
+                        sum[k] += u32::from(px[at]);
                     }
                 }
             }
@@ -234,6 +287,19 @@ impl Converter {
                 self.rgb.resize(self.width * self.height * 3, 0);
                 yuyv_rows_to_rgb(buffer, self.width, self.crop, &mut self.rgb);
             }
+            Format::Bgrx => {
+                // Rows may be padded: the stride is what the buffer holds per row.
+                let stride = buffer.len() / self.height;
+                if stride < self.width * 4 || stride * self.height != buffer.len() {
+                    return Err(CameraError::BgrxLength {
+                        got: buffer.len(),
+                        width: self.width,
+                        height: self.height,
+                    });
+                }
+                scale_pixels(buffer, Layout::BGRX, stride, self.crop, out);
+                return Ok(());
+            }
         }
         scale(&self.rgb, self.width, self.crop, out);
         Ok(())
@@ -290,11 +356,11 @@ impl Replay {
                 .into_iter()
                 .map(<[u8]>::to_vec)
                 .collect(),
-            Format::Yuyv => {
-                let size = width * height * 2;
+            Format::Yuyv | Format::Bgrx => {
+                let size = width * height * if format == Format::Yuyv { 2 } else { 4 };
                 if size == 0 || !bytes.len().is_multiple_of(size) {
                     return Err(bad(format!(
-                        "{} bytes is not a whole number of {width}x{height} YUYV buffers ({size} bytes each)",
+                        "{} bytes is not a whole number of {width}x{height} {format:?} buffers ({size} bytes each)",
                         bytes.len()
                     )));
                 }
@@ -380,6 +446,18 @@ mod tests {
         out
     }
 
+    /// RGB to BGRx rows, each followed by `pad` bytes.
+    fn bgrx(rgb: &[u8], w: usize, pad: usize) -> Vec<u8> {
+        rgb.chunks_exact(w * 3)
+            .flat_map(|row| {
+                row.chunks_exact(3)
+                    .flat_map(|p| [p[2], p[1], p[0], 0xAA])
+                    .chain(std::iter::repeat_n(0x55, pad))
+                    .collect::<Vec<u8>>()
+            })
+            .collect()
+    }
+
     fn mean_abs_diff(a: &[u8], b: &[u8]) -> f64 {
         a.iter()
             .zip(b)
@@ -419,6 +497,9 @@ mod tests {
         for (format, buffer) in [
             (Format::Mjpeg, jpeg(&src, w, h)),
             (Format::Yuyv, yuyv(&src, w, h)),
+            (Format::Bgrx, bgrx(&src, w, 0)),
+            // Rows padded to a stride beyond the width, as a pipeline may hand them over.
+            (Format::Bgrx, bgrx(&src, w, 64)),
         ] {
             let mut c = Converter::new(format, w, h, crop).unwrap();
             let mut got = vec![0u8; SIZE * SIZE * 3];
@@ -450,6 +531,13 @@ mod tests {
         let mut truncated = jpeg(&picture(320, 240), 320, 240);
         truncated.truncate(truncated.len() / 3);
         let _ = m.frame(&truncated, &mut out);
+        let mut b = Converter::new(Format::Bgrx, 320, 240, Crop::whole(320, 240)).unwrap();
+        for wrong in [0, 320 * 4 * 240 - 4, 319 * 4 * 240] {
+            assert!(matches!(
+                b.frame(&vec![0u8; wrong], &mut out),
+                Err(CameraError::BgrxLength { .. })
+            ));
+        }
         assert!(
             Converter::new(
                 Format::Mjpeg,

@@ -247,6 +247,8 @@ impl V4l2Camera {
         let pixelformat = match format {
             Format::Mjpeg => fourcc(b"MJPG"),
             Format::Yuyv => fourcc(b"YUYV"),
+            // V4L2_PIX_FMT_XBGR32: bytes B, G, R, unused.
+            Format::Bgrx => fourcc(b"XR24"),
         };
         let mut f: V4l2Format = zeroed();
         f.kind = BUF_TYPE_VIDEO_CAPTURE;
