@@ -2,6 +2,8 @@
 # Builds the trainer and its Debian package, target/debian/fastrlap-trainer_VERSION_amd64.deb,
 # for the workstation that trains the cars (the machine it runs on):
 #   scripts/build-trainer.sh [--profile P]   a cargo profile other than release (the tests: ci)
+#                            [--no-build]    package the binaries already in target/P (the
+#                                            tests' workspace build), building nothing
 # It installs what it needs first (scripts/setup-packaging.sh). Then, on the workstation:
 #   sudo apt install ./fastrlap-trainer_*.deb
 # and link the onnxruntime wheel's library to /usr/local/lib/libonnxruntime.so (docs/car.md).
@@ -9,21 +11,29 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 
 profile=release
+build=1
 usage() {
-  sed -n '2,7p' "$0" | sed 's/^# \{0,1\}//'
+  sed -n '2,9p' "$0" | sed 's/^# \{0,1\}//'
 }
 while [ $# -gt 0 ]; do
   case "$1" in
     --profile) profile="$2"; shift 2 ;;
+    --no-build) build=0; shift ;;
     -h|--help) usage; exit 0 ;;
     *) echo "build-trainer: unknown argument $1" >&2; usage >&2; exit 2 ;;
   esac
 done
 
 scripts/setup-packaging.sh
-# `fastrlap` with its trainer feature writes the trainer's unit.
-cargo build --locked --profile "$profile" -p fastrlap-trainer -p fastrlap --bins
 out="${CARGO_TARGET_DIR:-target}/$profile"
+# `fastrlap` with its trainer feature writes the trainer's unit.
+if [ "$build" = 1 ]; then
+  cargo build --locked --profile "$profile" -p fastrlap-trainer -p fastrlap --bins
+else
+  for b in fastrlap fastrlap-trainer; do
+    [ -x "$out/$b" ] || { echo "build-trainer: --no-build, but $out/$b is not built" >&2; exit 1; }
+  done
+fi
 
 # What the package installs besides the binary, where cargo-deb looks for it
 # (target/release/fastrlap-trainer-package/ in trainer/Cargo.toml's assets).

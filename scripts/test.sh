@@ -26,7 +26,7 @@ scripts/build-car.sh --target aarch64 --profile ci
 # The end-to-end tests start the service binaries, which `cargo test` alone does not build.
 cargo build --workspace --profile ci --bins
 # The trainer's package, from the binaries just built: the deploy test checks it.
-scripts/build-trainer.sh --profile ci
+scripts/build-trainer.sh --profile ci --no-build
 # --tests: unit and integration tests; the project has no doc tests, and rustdoc would
 # otherwise compile every library once more to find none.
 cargo test --workspace --profile ci --tests
