@@ -3,7 +3,8 @@
 # Debian package, target/debian/fastrlap-car_VERSION_ARCH.deb:
 #   scripts/build-car.sh                    for this machine: natively on a Jetson, amd64 on a PC
 #   scripts/build-car.sh --target aarch64   for a Jetson, from an x86-64 Debian: glibc 2.31 at
-#                                           most (JetPack 5 and 6), through Debian's rustc and zig
+#                                           most (JetPack 5 and 6), through Debian's rustc and zig;
+#                                           without the GStreamer camera source (V4L2 only)
 #   --profile P                             a cargo profile other than release (the tests: ci)
 # It installs what it needs first (scripts/setup-packaging.sh). Then, on the car:
 #   sudo apt install ./fastrlap-car_*.deb
@@ -14,7 +15,7 @@ cd "$(dirname "$0")/.."
 target=native
 profile=release
 usage() {
-  sed -n '2,10p' "$0" | sed 's/^# \{0,1\}//'
+  sed -n '2,11p' "$0" | sed 's/^# \{0,1\}//'
 }
 while [ $# -gt 0 ]; do
   case "$1" in
@@ -47,7 +48,15 @@ if [ "$target" = aarch64 ]; then
   run=(qemu-aarch64-static -L /usr/aarch64-linux-gnu)
   cargo_deb_target=(--target "$triple" --variant aarch64 --no-strip)
 else
-  cargo build --locked --profile "$profile" --no-default-features "${packages[@]}" --bins
+  # The GStreamer camera source (CSI cameras) where GStreamer's development files are: on
+  # JetPack, and where scripts/setup.sh installed Debian's.
+  features=()
+  if pkg-config --exists gstreamer-1.0 gstreamer-app-1.0 gstreamer-video-1.0 2>/dev/null; then
+    features=(--features fastrlap-sensors/gstreamer,fastrlap/gstreamer)
+  else
+    echo "build-car: no GStreamer development files: building without the GStreamer camera source" >&2
+  fi
+  cargo build --locked --profile "$profile" --no-default-features "${features[@]}" "${packages[@]}" --bins
   out="$target_dir/$profile"
   run=()
   cargo_deb_target=()

@@ -5,7 +5,9 @@
 #   .ort/   libonnxruntime.so.1.31.1 taken from that wheel, which the services load, and
 #           libonnxruntime.so.1.20.1 from the 1.20.1 wheel (the oldest release the services
 #           support: JetPack's builds are of that age; a test runs the loop on it)
-# and, from Debian's packages, the HDF5 library the RECON importer links (libhdf5-dev).
+# and, from Debian's packages, the HDF5 library the RECON importer links (libhdf5-dev) and
+# GStreamer's development files and plugins (the sensors service's GStreamer camera source,
+# its tests' test pattern, JPEG decoder and v4l2src).
 # Safe to run again: it does nothing when all are in place.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -20,8 +22,16 @@ have_zenoh() { [ -x .venv/bin/python ] && .venv/bin/python -c "import zenoh" 2>/
 have_hdf5() { command -v pkg-config >/dev/null 2>&1 && pkg-config --exists hdf5; }
 
 have_systemd_analyze() { command -v systemd-analyze >/dev/null 2>&1; }
+GST_PACKAGES="libgstreamer1.0-dev libgstreamer-plugins-base1.0-dev gstreamer1.0-plugins-base gstreamer1.0-plugins-good gstreamer1.0-tools"
+have_gstreamer() {
+  command -v pkg-config >/dev/null 2>&1 && pkg-config --exists gstreamer-1.0 gstreamer-app-1.0 gstreamer-video-1.0 &&
+    command -v gst-inspect-1.0 >/dev/null 2>&1 &&
+    for element in videotestsrc videoconvert appsink jpegdec v4l2src; do
+      gst-inspect-1.0 --exists "$element" || return 1
+    done
+}
 
-if [ -f "$lib" ] && [ -f "$oldest" ] && have_venv && have_zenoh && have_hdf5 && have_systemd_analyze; then
+if [ -f "$lib" ] && [ -f "$oldest" ] && have_venv && have_zenoh && have_hdf5 && have_systemd_analyze && have_gstreamer; then
   exit 0
 fi
 
@@ -41,6 +51,17 @@ if ! have_systemd_analyze; then
     apt-get update -qq && apt-get install -y -qq --no-install-recommends systemd >/dev/null
   else
     echo "setup: needs systemd-analyze (on Debian: sudo apt-get install systemd)" >&2
+    exit 1
+  fi
+fi
+
+if ! have_gstreamer; then
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
+    echo "setup: installing GStreamer with apt-get (the GStreamer camera source)" >&2
+    # shellcheck disable=SC2086
+    apt-get update -qq && apt-get install -y -qq --no-install-recommends $GST_PACKAGES pkg-config >/dev/null
+  else
+    echo "setup: needs GStreamer (on Debian: sudo apt-get install $GST_PACKAGES)," >&2
     exit 1
   fi
 fi

@@ -1,16 +1,18 @@
 //! Bringing up a real car: `fastrlap car probe` opens each configured device and says what
 //! answered; `fastrlap car drive` spins the wheels (off the ground) through the same driver
-//! the car backend uses, to check and calibrate the speed and steering mapping.
+//! the car backend uses, to check and calibrate the speed and steering mapping;
+//! `fastrlap car camera` writes the frame the encoder would see, to aim and crop the camera.
 
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
 use clap::{Args, Subcommand};
-use fastrlap_core::config::{Config, ImuSource};
+use fastrlap_core::config::{CameraConfig, CameraSource, Config, ImuSource};
 use fastrlap_core::launch::CarArgs;
 use fastrlap_gps::Gps;
 use fastrlap_imu::um7::Um7;
+use fastrlap_sensors::camera::Camera;
 use fastrlap_sensors::car::{check_camera, gps_settings, um7_settings, vesc_settings};
 use fastrlap_vesc::{Setpoint, Vesc};
 use nix::sys::signal::{SigSet, Signal};
@@ -30,6 +32,46 @@ pub enum CarCommand {
     /// The wheels-off-the-ground test: command a speed and steering angle through the VESC
     /// driver at the control rate, print the wheel speed read back each second, then brake.
     Drive(DriveArgs),
+    /// Write what the encoder would see: the camera's newest frame, cropped and scaled to
+    /// 128x128 as the sensors service does, as a PNG, to aim the camera and set its crop.
+    /// Stop the car's sensors service first: a V4L2 device has one reader.
+    Camera(CameraArgs),
+}
+
+#[derive(Args)]
+#[command(mut_arg("car", |a| a.default_value("car")))]
+pub struct CameraArgs {
+    #[command(flatten)]
+    car: CarArgs,
+    /// The PNG to write (the last frame read).
+    #[arg(long, default_value = "frame.png")]
+    out: PathBuf,
+    /// Keep reading for this long and report the frames: their rate, their age when read,
+    /// and the camera's faults and recoveries (a camera that fails is opened again, as the
+    /// sensors service does).
+    #[arg(long)]
+    seconds: Option<f64>,
+    /// With --seconds: print one JSON object (frames, fps, age_p50_ms, age_max_ms, faults,
+    /// recoveries, last_error).
+    #[arg(long, requires = "seconds")]
+    json: bool,
+}
+
+/// What `car camera --seconds` saw.
+#[derive(Serialize)]
+struct CameraWatch {
+    source: String,
+    seconds: f64,
+    /// Distinct frames (by capture time).
+    frames: u64,
+    fps: f64,
+    /// How old a frame was when it was read: now minus its capture time.
+    age_p50_ms: f64,
+    age_max_ms: f64,
+    /// Times the camera failed after delivering, and came back after failing.
+    faults: u64,
+    recoveries: u64,
+    last_error: Option<String>,
 }
 
 #[derive(Args)]
@@ -37,7 +79,8 @@ pub enum CarCommand {
 pub struct ProbeArgs {
     #[command(flatten)]
     car: CarArgs,
-    /// Print JSON (keys vesc.fw_version, vesc.hw_name, vesc.values_hz, imu.rate_hz, ...).
+    /// Print JSON (keys vesc.fw_version, vesc.hw_name, vesc.values_hz, imu.rate_hz,
+    /// camera.caps, camera.fps, ...).
     #[arg(long)]
     json: bool,
 }
@@ -62,6 +105,117 @@ pub fn run(command: CarCommand) -> Result<()> {
     match command {
         CarCommand::Probe(args) => probe(args),
         CarCommand::Drive(args) => drive(args),
+        CarCommand::Camera(args) => camera(args),
+    }
+}
+
+fn camera(args: CameraArgs) -> Result<()> {
+    let (_, car) = load(&args.car)?;
+    let name = &args.car.car;
+    let Some(c) = &car.camera else {
+        bail!("car {name:?} has no [cars.{name}.camera] table");
+    };
+    let mut camera = Camera::open(name, c)?;
+    let mut rgb = vec![0u8; fastrlap_core::messages::FRAME_BYTES];
+    camera.frame(&mut rgb)?;
+    let side = fastrlap_core::messages::FRAME_SIZE as u32;
+    let watch = match args.seconds {
+        Some(s) if !(s.is_finite() && s > 0.0 && s <= 3600.0) => {
+            bail!("--seconds must be within (0, 3600], got {s}")
+        }
+        Some(s) => Some(watch_camera(
+            &mut camera,
+            c,
+            Duration::from_secs_f64(s),
+            &mut rgb,
+        )),
+        None => None,
+    };
+    crate::picture::write_png(&args.out, side, side, &rgb)?;
+    match watch {
+        Some(w) if args.json => println!("{}", serde_json::to_string(&w)?),
+        Some(w) => println!(
+            "{}: {} frames in {:.1} s ({:.1} frames/s), {:.1} ms old when read (median; {:.1} at most), \
+             {} faults, {} recoveries{}; the last frame in {}",
+            w.source,
+            w.frames,
+            w.seconds,
+            w.fps,
+            w.age_p50_ms,
+            w.age_max_ms,
+            w.faults,
+            w.recoveries,
+            w.last_error
+                .map(|e| format!(" (last: {e})"))
+                .unwrap_or_default(),
+            args.out.display()
+        ),
+        None => println!(
+            "wrote {} ({side}x{side}, what the encoder sees of {})",
+            args.out.display(),
+            camera_source(c)
+        ),
+    }
+    Ok(())
+}
+
+/// Reads `camera` for `over`, as the sensors service would, through its faults.
+fn watch_camera(
+    camera: &mut Camera,
+    c: &CameraConfig,
+    over: Duration,
+    rgb: &mut [u8],
+) -> CameraWatch {
+    let mut frame = vec![0u8; rgb.len()];
+    let (mut ages, mut last, mut failing) = (Vec::new(), None, false);
+    let (mut faults, mut recoveries, mut last_error) = (0, 0, None);
+    let (mut first, mut newest) = (None, 0u64);
+    let start = Instant::now();
+    while start.elapsed() < over {
+        match camera.frame(&mut frame) {
+            Ok(captured) => {
+                let now = fastrlap_core::clock::monotonic_ns();
+                if failing {
+                    recoveries += 1;
+                    failing = false;
+                }
+                if last != Some(captured) {
+                    ages.push(now.saturating_sub(captured) as f64 * 1e-6);
+                    first.get_or_insert(captured);
+                    newest = captured;
+                    last = Some(captured);
+                    rgb.copy_from_slice(&frame);
+                }
+            }
+            Err(e) => {
+                // The cause, not the waits for the camera to open again that follow it.
+                if !failing {
+                    faults += 1;
+                    failing = true;
+                    tracing::warn!("camera: {e:#}");
+                    last_error = Some(format!("{e:#}"));
+                }
+                std::thread::sleep(Duration::from_millis(20));
+            }
+        }
+    }
+    let frames = ages.len() as u64;
+    let span = first.map_or(0.0, |f| newest.saturating_sub(f) as f64 * 1e-9);
+    ages.sort_by(f64::total_cmp);
+    CameraWatch {
+        source: camera_source(c),
+        seconds: start.elapsed().as_secs_f64(),
+        frames,
+        fps: if span > 0.0 {
+            (frames - 1) as f64 / span
+        } else {
+            0.0
+        },
+        age_p50_ms: ages.get(ages.len() / 2).copied().unwrap_or(0.0),
+        age_max_ms: ages.last().copied().unwrap_or(0.0),
+        faults,
+        recoveries,
+        last_error,
     }
 }
 
@@ -97,11 +251,21 @@ struct GpsReport {
 
 #[derive(Serialize)]
 struct CameraReport {
-    device: PathBuf,
+    /// `v4l2 /dev/video0` or `gstreamer csi` (or the pipeline).
+    source: String,
     ok: bool,
-    format: Option<&'static str>,
+    /// What was negotiated (GStreamer's caps; V4L2's format and size).
+    caps: Option<String>,
+    /// Distinct frames a second, measured.
     fps: Option<f64>,
     error: Option<String>,
+}
+
+fn camera_source(c: &CameraConfig) -> String {
+    match c.source {
+        CameraSource::V4l2 => format!("v4l2 {}", c.device.display()),
+        CameraSource::Gstreamer => format!("gstreamer {}", c.pipeline.as_deref().unwrap_or("")),
+    }
 }
 
 #[derive(Serialize)]
@@ -159,17 +323,17 @@ fn probe(args: ProbeArgs) -> Result<()> {
             .camera
             .as_ref()
             .map(|c| match check_camera(&args.car.car, &car) {
-                Ok((format, fps)) => CameraReport {
-                    device: c.device.clone(),
+                Ok(delivered) => CameraReport {
+                    source: camera_source(c),
                     ok: true,
-                    format: Some(format),
-                    fps: Some(fps),
+                    caps: Some(delivered.caps),
+                    fps: Some(delivered.fps),
                     error: None,
                 },
                 Err(e) => CameraReport {
-                    device: c.device.clone(),
+                    source: camera_source(c),
                     ok: false,
-                    format: None,
+                    caps: None,
                     fps: None,
                     error: Some(format!("{e:#}")),
                 },
@@ -329,12 +493,12 @@ fn print_probe(r: &ProbeReport) {
     if let Some(c) = &r.camera {
         match &c.error {
             None => println!(
-                "  camera {}: {} at {} frames/s",
-                c.device.display(),
-                c.format.unwrap_or("?"),
+                "  camera {}: {}, {:.1} frames/s measured",
+                c.source,
+                c.caps.as_deref().unwrap_or("?"),
                 c.fps.unwrap_or(0.0)
             ),
-            Some(e) => println!("  camera {}: FAILED: {e}", c.device.display()),
+            Some(e) => println!("  camera {}: FAILED: {e}", c.source),
         }
     }
 }

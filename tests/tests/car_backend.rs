@@ -101,6 +101,23 @@ impl RealCar {
         RealCar { car, fake }
     }
 
+    /// Reads the camera through GStreamer `pipeline` instead of replaying buffers.
+    fn with_pipeline(&self, pipeline: &str) {
+        let name = &self.car.name;
+        let text = std::fs::read_to_string(&self.car.config).unwrap();
+        let start = text.find(&format!("[cars.{name}.camera]")).unwrap();
+        // The next table's opening bracket.
+        let end = start + 1 + text[start + 1..].find("\n[").unwrap() + 1;
+        let table = format!(
+            "[cars.{name}.camera]\nsource = \"gstreamer\"\npipeline = {pipeline:?}\nwidth = 320\nheight = 240\nfps = 20.0\n"
+        );
+        std::fs::write(
+            &self.car.config,
+            format!("{}{table}{}", &text[..start], &text[end..]),
+        )
+        .unwrap();
+    }
+
     /// Drives the pose from a fake GPS (NMEA) moving east at `speed` instead of odometry.
     fn with_gps(&self, speed: f64) -> FakeGps {
         let gps = FakeGps::start(
@@ -327,6 +344,64 @@ fn a_failing_vesc_stops_the_car_until_it_is_back() {
             .collect::<Vec<_>>()
     );
     assert!(fake.log().connections >= 2);
+    stop(sensors, "fastrlap-sensors");
+}
+
+#[test]
+fn a_gstreamer_camera_that_ends_brakes_the_car_until_its_pipeline_is_rebuilt() {
+    let car = RealCar::new("gst");
+    // Two seconds of a moving ball, then the end of the stream, every time it is built.
+    car.with_pipeline(
+        "videotestsrc is-live=true num-buffers=40 pattern=ball ! \
+         video/x-raw,width=320,height=240,framerate=20/1 ! videoconvert ! \
+         video/x-raw,format=BGRx ! appsink",
+    );
+    let mut d = Driver::new(&car.car.name);
+    let sensors = car.sensors();
+    let fake = &car.fake;
+    assert!(
+        d.run(Some((0.5, 0.0)), |d| d.seen_frames.len() >= 5
+            && driving(&fake.log(), 2100)),
+        "frames {}, fake {:?}",
+        d.seen_frames.len(),
+        fake.log()
+    );
+    // The ball on black: lit, not all of it.
+    assert!(
+        d.seen_frames
+            .iter()
+            .any(|&(_, lit)| lit > 0 && lit < (128 * 128 * 3) as u64),
+        "{:?}",
+        &d.seen_frames[..5]
+    );
+    for round in 1..=2 {
+        assert!(
+            d.run(Some((0.5, 0.0)), |d| d.saw(TelemetryKind::DeviceFault)
+                >= round),
+            "round {round}: the end of the stream was not reported"
+        );
+        assert!(
+            d.run(Some((0.5, 0.0)), |_| fake.log().braking),
+            "{:?}",
+            fake.log()
+        );
+        assert!(
+            d.run(Some((0.5, 0.0)), |d| d.saw(TelemetryKind::DeviceRecovered)
+                >= round),
+            "round {round}: the pipeline was not rebuilt"
+        );
+        assert!(d.run(Some((0.5, 0.0)), |_| driving(&fake.log(), 2100)));
+    }
+    let fault = d
+        .events
+        .iter()
+        .find(|e| e.telemetry_kind() == Some(TelemetryKind::DeviceFault))
+        .unwrap();
+    assert!(
+        fault.text().contains("camera") && fault.text().contains("end of stream"),
+        "{}",
+        fault.text()
+    );
     stop(sensors, "fastrlap-sensors");
 }
 

@@ -96,9 +96,70 @@ fn probe_reports_the_gps_and_the_camera_too() {
     assert_eq!(report["gps"]["fix"], true, "{report}");
     assert_eq!(report["gps"]["satellites"], 14);
     assert!(report["gps"]["rate_hz"].as_f64().unwrap() > 0.0, "{report}");
-    assert_eq!(report["camera"]["format"], "mjpeg");
-    assert_eq!(report["camera"]["fps"], 30.0);
+    assert_eq!(report["camera"]["ok"], true, "{report}");
+    let caps = report["camera"]["caps"].as_str().unwrap();
+    assert!(caps.contains("mjpeg") && caps.contains("64x48"), "{caps}");
+    // Replayed at the configured 30 frames/s, measured (loosely: this machine may be busy).
+    let fps = report["camera"]["fps"].as_f64().unwrap();
+    assert!((10.0..=31.0).contains(&fps), "{report}");
     assert_eq!(report["vesc"]["fw_version"], "6.02");
+}
+
+#[test]
+fn probe_and_camera_read_a_gstreamer_pipeline() {
+    let dir = tempfile::tempdir().unwrap();
+    let fake = fake(dir.path());
+    let config = car_config(dir.path(), fake.path());
+    let mut text = std::fs::read_to_string(&config).unwrap();
+    text.push_str(
+        "[cars.rc.camera]\nsource = \"gstreamer\"\npipeline = \"test\"\nwidth = 320\nheight = 240\nfps = 15.0\n",
+    );
+    std::fs::write(&config, text).unwrap();
+    let report = probe_json(&config);
+    assert_eq!(report["camera"]["source"], "gstreamer test", "{report}");
+    let caps = report["camera"]["caps"].as_str().unwrap();
+    assert!(
+        caps.contains("BGRx")
+            && caps.contains("width=(int)320")
+            && caps.contains("height=(int)240"),
+        "{caps}"
+    );
+    let fps = report["camera"]["fps"].as_f64().unwrap();
+    assert!((5.0..=16.0).contains(&fps), "{report}");
+
+    let png = dir.path().join("frame.png");
+    let out = Command::new(bin("fastrlap"))
+        .args(["car", "camera", "--car", "rc", "--config"])
+        .arg(&config)
+        .arg("--out")
+        .arg(&png)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let decoder = png::Decoder::new(std::io::BufReader::new(std::fs::File::open(&png).unwrap()));
+    let reader = decoder.read_info().unwrap();
+    assert_eq!((reader.info().width, reader.info().height), (128, 128));
+
+    // A pipeline that cannot be built is refused with the element's name.
+    let broken = std::fs::read_to_string(&config).unwrap().replace(
+        "pipeline = \"test\"",
+        "pipeline = \"nosuchcamerasrc ! appsink\"",
+    );
+    std::fs::write(&config, broken).unwrap();
+    let out = Command::new(bin("fastrlap"))
+        .args(["car", "camera", "--car", "rc", "--config"])
+        .arg(&config)
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && stderr.contains("nosuchcamerasrc"),
+        "{stderr}"
+    );
 }
 
 #[test]

@@ -158,21 +158,47 @@ pub enum CameraFormat {
     #[default]
     Mjpeg,
     Yuyv,
+    /// Blue, green, red, unused (V4L2's XR24).
+    Bgrx,
+}
+
+/// What reads the camera.
+#[derive(Debug, Clone, Copy, Default, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "lowercase")]
+pub enum CameraSource {
+    /// V4L2 memory-mapped capture from `device` (or a file of recorded buffers).
+    #[default]
+    V4l2,
+    /// A GStreamer pipeline: `pipeline`, a preset or a whole pipeline.
+    Gstreamer,
 }
 
 /// The car's camera: captured at its own size, cropped and scaled to the 128x128 frame.
 #[derive(Debug, Clone, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct CameraConfig {
+    #[serde(default)]
+    pub source: CameraSource,
     /// A V4L2 device (/dev/video0), or a file of recorded buffers in `format` to replay as
-    /// the camera (JPEGs back to back, or raw YUYV buffers back to back).
+    /// the camera (JPEGs back to back, or raw buffers back to back); also the device of
+    /// the GStreamer preset "usb".
+    #[serde(default = "default_camera_device")]
     pub device: PathBuf,
+    /// GStreamer (`source = "gstreamer"`): "csi" (nvarguscamerasrc, a Jetson's CSI
+    /// sensor), "usb" (v4l2src on `device`, MJPEG decoded), "test" (a moving test
+    /// pattern), or a pipeline of one's own ending in an appsink.
+    #[serde(default)]
+    pub pipeline: Option<String>,
+    /// The CSI sensor of the preset "csi" (nvarguscamerasrc's sensor-id).
+    #[serde(default)]
+    pub sensor_id: u32,
     #[serde(default = "default_camera_width", deserialize_with = "pixels")]
     pub width: u32,
     #[serde(default = "default_camera_height", deserialize_with = "pixels")]
     pub height: u32,
     #[serde(default = "default_camera_fps", deserialize_with = "fps")]
     pub fps: f64,
+    /// What V4L2 delivers (a GStreamer pipeline always hands over BGRx).
     #[serde(default)]
     pub format: CameraFormat,
     /// The part of the image that becomes the frame: [x, y, width, height] in camera
@@ -182,7 +208,8 @@ pub struct CameraConfig {
 }
 
 impl CameraConfig {
-    /// The crop within the image, and YUYV's two pixels a sample.
+    /// The crop within the image, YUYV's two pixels a sample, and a pipeline exactly
+    /// where GStreamer reads the camera.
     fn check(&self) -> Result<(), String> {
         let crop = self.crop.unwrap_or([0, 0, self.width.min(self.height), 1]);
         let fits = crop[2] > 0
@@ -195,16 +222,31 @@ impl CameraConfig {
                 self.width, self.height
             ));
         }
-        if self.format == CameraFormat::Yuyv && !self.width.is_multiple_of(2) {
+        if self.source == CameraSource::V4l2
+            && self.format == CameraFormat::Yuyv
+            && !self.width.is_multiple_of(2)
+        {
             return Err(format!(
                 "format \"yuyv\" needs an even width, got {}",
                 self.width
             ));
         }
-        Ok(())
+        match (self.source, &self.pipeline) {
+            (CameraSource::Gstreamer, None) => Err(
+                "source = \"gstreamer\" needs a pipeline: \"csi\", \"usb\", \"test\", or one ending in an appsink"
+                    .into(),
+            ),
+            (CameraSource::V4l2, Some(_)) => {
+                Err("a pipeline is read by source = \"gstreamer\" only".into())
+            }
+            _ => Ok(()),
+        }
     }
 }
 
+fn default_camera_device() -> PathBuf {
+    PathBuf::from("/dev/video0")
+}
 fn default_camera_width() -> u32 {
     640
 }
@@ -1091,6 +1133,37 @@ mod tests {
         )
         .unwrap();
         assert_eq!(car, defaults.car("car").unwrap());
+    }
+
+    #[test]
+    fn a_gstreamer_camera_needs_a_pipeline_and_only_it_has_one() {
+        let car = |camera: &str| {
+            format!(
+                "[cars.rc]\nbackend = \"car\"\n[cars.rc.vesc]\nport = \"/dev/ttyACM0\"\n\
+                 [cars.rc.camera]\n{camera}\n"
+            )
+        };
+        let c = Config::parse(
+            &car("source = \"gstreamer\"\npipeline = \"csi\"\nsensor_id = 1"),
+            Path::new("car.toml"),
+        )
+        .unwrap();
+        let camera = c.car("rc").unwrap().camera.clone().unwrap();
+        assert_eq!(camera.source, CameraSource::Gstreamer);
+        assert_eq!(
+            (camera.pipeline.as_deref(), camera.sensor_id),
+            (Some("csi"), 1)
+        );
+        for (camera, what) in [
+            ("source = \"gstreamer\"", "needs a pipeline"),
+            ("pipeline = \"test\"", "source = \"gstreamer\" only"),
+            ("source = \"argus\"", "line 6"),
+        ] {
+            let e = Config::parse(&car(camera), Path::new("car.toml"))
+                .expect_err(camera)
+                .to_string();
+            assert!(e.contains("car.toml") && e.contains(what), "{camera}: {e}");
+        }
     }
 
     #[test]

@@ -5,17 +5,15 @@
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
-use fastrlap_camera::{Converter, Crop, Format, Replay, V4l2Camera};
 use fastrlap_core::clock::monotonic_ns;
-use fastrlap_core::config::{
-    CameraConfig, CameraFormat, CarConfig, GpsProtocol, ImuSource, PoseSource,
-};
+use fastrlap_core::config::{CarConfig, GpsProtocol, ImuSource, PoseSource};
 use fastrlap_core::messages::{SimTruth, Stamp, VehicleState};
 use fastrlap_gps::{Anchor, Gps, GpsSettings, Protocol};
 use fastrlap_imu::um7::{Um7, Um7Settings};
 use fastrlap_pose::{EkfSettings, HeadingEkf, Odometry};
 use fastrlap_vesc::{Setpoint, Vesc, VescSettings};
 
+use crate::camera::{Camera, Delivered};
 use crate::vehicle::{Happened, Input, Vehicle};
 
 /// Wheel speeds older than this are not trusted.
@@ -145,82 +143,15 @@ impl Pose {
     }
 }
 
-/// Where frames come from.
-enum Camera {
-    /// A V4L2 device.
-    Device(Box<V4l2Camera>, Duration),
-    /// Recorded buffers played at the camera's rate.
-    Replay(Replay),
-}
+/// How long `car probe` measures the camera's rate.
+const MEASURE_CAMERA_FOR: Duration = Duration::from_secs(1);
 
-impl Camera {
-    /// Writes the newest frame into `rgb`; returns its capture time on CLOCK_MONOTONIC.
-    fn frame(&mut self, converter: &mut Converter, rgb: &mut [u8]) -> Result<u64> {
-        match self {
-            Camera::Device(camera, wait) => {
-                let (bytes, captured) = camera.newest(*wait)?;
-                converter.frame(bytes, rgb)?;
-                Ok(captured.unwrap_or_else(monotonic_ns))
-            }
-            Camera::Replay(replay) => {
-                let (buffer, at) = replay.newest();
-                converter.frame(buffer, rgb)?;
-                Ok(monotonic_ns().saturating_sub(at.elapsed().as_nanos() as u64))
-            }
-        }
-    }
-}
-
-fn open_camera(name: &str, c: &CameraConfig) -> Result<(Camera, Converter)> {
-    let (w, h) = (c.width as usize, c.height as usize);
-    let format = match c.format {
-        CameraFormat::Mjpeg => Format::Mjpeg,
-        CameraFormat::Yuyv => Format::Yuyv,
-    };
-    let crop = match c.crop {
-        Some([x, y, cw, ch]) => Crop {
-            x: x as usize,
-            y: y as usize,
-            width: cw as usize,
-            height: ch as usize,
-        },
-        None => Crop::centered_square(w, h),
-    };
-    let converter =
-        Converter::new(format, w, h, crop).with_context(|| format!("[cars.{name}.camera]"))?;
-    let kind = std::fs::metadata(&c.device)
-        .with_context(|| format!("[cars.{name}.camera] device {}", c.device.display()))?;
-    let camera = if kind.is_file() {
-        let replay = Replay::open(&c.device, format, w, h, c.fps)?;
-        tracing::info!(
-            device = %c.device.display(),
-            buffers = replay.len(),
-            "camera: replaying recorded buffers"
-        );
-        Camera::Replay(replay)
-    } else {
-        let camera = V4l2Camera::open(&c.device, format, c.width, c.height, c.fps)?;
-        tracing::info!(device = %c.device.display(), width = c.width, height = c.height, fps = c.fps, format = ?c.format, "camera streaming");
-        // Two frame periods: a camera that delivers nothing for that long is failing.
-        Camera::Device(Box::new(camera), Duration::from_secs_f64(2.0 / c.fps))
-    };
-    Ok((camera, converter))
-}
-
-/// Opens car `name`'s camera and turns its newest buffer into a frame, for `car probe`:
-/// what it delivers (format name, frames per second).
-pub fn check_camera(name: &str, car: &CarConfig) -> Result<(&'static str, f64)> {
+/// Opens car `name`'s camera and measures what it delivers, for `car probe`.
+pub fn check_camera(name: &str, car: &CarConfig) -> Result<Delivered> {
     let Some(c) = &car.camera else {
         bail!("car {name:?} has no [cars.{name}.camera] table");
     };
-    let (mut camera, mut converter) = open_camera(name, c)?;
-    let mut frame = vec![0u8; fastrlap_camera::SIZE * fastrlap_camera::SIZE * 3];
-    camera.frame(&mut converter, &mut frame)?;
-    let format = match c.format {
-        CameraFormat::Mjpeg => "mjpeg",
-        CameraFormat::Yuyv => "yuyv",
-    };
-    Ok((format, c.fps))
+    Camera::open(name, c)?.measure(MEASURE_CAMERA_FOR)
 }
 
 /// What the car senses, as of the last step.
@@ -238,7 +169,6 @@ pub struct CarVehicle {
     /// The UM7, where it is the IMU (else the VESC's).
     um7: Option<Um7>,
     camera: Camera,
-    converter: Converter,
     pose: Pose,
     sensed: Sensed,
     last_step: Instant,
@@ -272,7 +202,7 @@ impl CarVehicle {
             },
         };
         let settings = vesc_settings(name, car)?;
-        let (camera, converter) = open_camera(name, camera)?;
+        let camera = Camera::open(name, camera)?;
         let um7 = match um7_settings(name, car)? {
             Some(s) => Some(Um7::start(s)?),
             None => None,
@@ -282,7 +212,6 @@ impl CarVehicle {
             vesc,
             um7,
             camera,
-            converter,
             pose,
             sensed: Sensed::default(),
             last_step: Instant::now(),
@@ -323,7 +252,7 @@ impl Vehicle for CarVehicle {
     }
 
     fn capture(&mut self, rgb: &mut [u8]) -> u64 {
-        match self.camera.frame(&mut self.converter, rgb) {
+        match self.camera.frame(rgb) {
             Ok(captured_ns) => {
                 if let Some((_, n, _)) = self.camera_failing.take() {
                     tracing::info!("camera frames readable again after {n} bad ones");

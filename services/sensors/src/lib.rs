@@ -22,6 +22,7 @@ use fastrlap_core::messages::{
 use fastrlap_sim::DriverKind;
 use std::ffi::OsString;
 
+pub mod camera;
 pub mod car;
 pub mod estop;
 pub mod sim_vehicle;
