@@ -2,12 +2,12 @@
 //! features (the simulator's camera through the encoder), batched and encoded exactly as
 //! the uplink sends them.
 
-use fastrlap_core::launch::CarArgs;
 use std::path::PathBuf;
 use std::sync::Arc;
 
 use anyhow::Result;
 use clap::Args;
+use fastrlap_core::launch::CarArgs;
 use fastrlap_core::messages::PROPRIO_DIM;
 use fastrlap_inference::Runtime;
 use fastrlap_link::wire::{self, Kind, StepBatch, WireStep};

@@ -2,12 +2,12 @@
 //! MCAP: a scripted driver's, or a person's (`fastrlap demo --teleop`), recorded while the
 //! pad's record button is held.
 
-use fastrlap_core::launch::CarArgs;
 use std::path::PathBuf;
 use std::time::Duration;
 
 use anyhow::{Context, Result, bail};
 use clap::Args;
+use fastrlap_core::launch::CarArgs;
 use fastrlap_core::messages::TelemetryKind;
 use fastrlap_core::recording::Recording;
 use serde::Serialize;

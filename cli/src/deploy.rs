@@ -2,7 +2,6 @@
 //! layout. Template units (`%i` = the car's name) under `fastrlap@.target`; each command
 //! line is rendered from the service's own argument type, as every other launcher does.
 
-use fastrlap_core::launch::CarArgs;
 use std::ffi::OsString;
 use std::path::{Path, PathBuf};
 
@@ -13,6 +12,7 @@ use fastrlap_controller::ControllerArgs;
 use fastrlap_core::bus::validate_car_name;
 use fastrlap_core::config::Config;
 use fastrlap_core::health::OnboardService;
+use fastrlap_core::launch::CarArgs;
 use fastrlap_core::launch::ServiceArgs;
 use fastrlap_encoder::EncoderArgs;
 use fastrlap_recorder::RecorderArgs;

@@ -2,7 +2,6 @@
 //! from the trainer's (zenoh, signed with the trainer's key), and wait until the car says
 //! it holds.
 
-use fastrlap_core::launch::CarArgs;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
@@ -10,6 +9,7 @@ use anyhow::{Context, Result, bail};
 use clap::Args;
 use fastrlap_core::bus::{Bus, BusPublisher};
 use fastrlap_core::clock::monotonic_ns;
+use fastrlap_core::launch::CarArgs;
 use fastrlap_core::messages::{EstopRequest, EstopSource, TelemetryKind, VehicleState};
 use fastrlap_link::signing::ActorSigner;
 use fastrlap_link::wire::{self, Kind, TelemetryBatch};

@@ -3,13 +3,13 @@
 //! state machine and reward) with the trainer, and a fixed number of updates per control
 //! step, so results do not depend on the machine's speed.
 
-use fastrlap_core::launch::CarArgs;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
 use clap::Args;
+use fastrlap_core::launch::CarArgs;
 use fastrlap_core::messages::FEATURE_DIM;
 use fastrlap_inference::Runtime;
 use fastrlap_practice::checkpoints::extract;

@@ -1,11 +1,11 @@
 //! `fastrlap checkpoints` and `fastrlap run`.
 
-use fastrlap_core::launch::CarArgs;
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
 use clap::Args;
 use fastrlap_core::config::Config;
+use fastrlap_core::launch::CarArgs;
 use fastrlap_core::recording::Recording;
 use fastrlap_practice::checkpoints::{Checkpoints, extract};
 

@@ -1,13 +1,13 @@
 //! The onboard stack as processes (sensors on the simulator, encoder, controller) and a
 //! monitor on the bus that measures what they do.
 
-use fastrlap_core::launch::CarArgs;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use anyhow::{Result, bail};
 use fastrlap_core::bus::{Bus, BusSubscriber, GapCounter, Topic, Wake, attach, wait};
 use fastrlap_core::clock::monotonic_ns;
+use fastrlap_core::launch::CarArgs;
 use fastrlap_core::messages::{
     CameraFrame, Command, DriveMode, Features, SimTruth, TelemetryEvent, TelemetryKind,
 };

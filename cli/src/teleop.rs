@@ -3,7 +3,6 @@
 //! Nothing moves unless the deadman is held and the pad keeps speaking; its e-stop button
 //! latches the car's e-stop.
 
-use fastrlap_core::launch::CarArgs;
 use std::io::Read;
 use std::os::fd::AsFd;
 use std::path::{Path, PathBuf};
@@ -14,6 +13,7 @@ use anyhow::{Context, Result, bail};
 use clap::Args;
 use fastrlap_core::bus::{Bus, BusPublisher, BusSubscriber, Ipc, WaitSet, Wake, attach, wait};
 use fastrlap_core::config::{Backend, Config, TeleopConfig};
+use fastrlap_core::launch::CarArgs;
 use fastrlap_core::messages::{Command, DriveMode, EstopRequest, EstopSource, VehicleState};
 use fastrlap_joystick::Joystick;
 use fastrlap_sensors::SensorsArgs;

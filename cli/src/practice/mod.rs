@@ -5,7 +5,6 @@
 //! hands the demo to the trainer and practises; the lap times, collisions and pictures it
 //! leaves are the paper's measures.
 
-use fastrlap_core::launch::CarArgs;
 use std::collections::BTreeMap;
 use std::ffi::OsString;
 use std::io::{IsTerminal, Write};
@@ -18,6 +17,7 @@ use clap::Args;
 use fastrlap_controller::ControllerArgs;
 use fastrlap_core::bus::{Bus, BusSubscriber, Topic, Wake, attach, wait};
 use fastrlap_core::config::Config;
+use fastrlap_core::launch::CarArgs;
 use fastrlap_core::launch::ServiceArgs;
 use fastrlap_core::messages::{
     CameraFrame, DriveMode, Features, SimTruth, StepRecord, TelemetryEvent, TelemetryKind,
