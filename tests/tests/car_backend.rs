@@ -2,12 +2,13 @@
 //! speaks the VESC protocol, the camera replays MJPEG buffers made from the simulator's
 //! renders. Frames and state go onto the bus at the control rate, commands reach the VESC
 //! with the configured mapping, silence brakes, and a failing VESC stops the car until it
-//! is back.
+//! is back. A GStreamer camera, on GStreamer's test source, does the same for frames.
 
 use std::path::Path;
 use std::process::{Command as Process, Stdio};
 use std::time::{Duration, Instant};
 
+use fastrlap_camera::{Converter, Crop, Format, GstCamera};
 use fastrlap_core::bus::{Bus, BusPublisher, BusSubscriber, wait};
 use fastrlap_core::launch::ServiceArgs;
 use fastrlap_core::messages::{
@@ -169,6 +170,15 @@ impl RealCar {
     }
 }
 
+/// A frame as it arrived, against the pattern the camera shows.
+struct FrameCheck {
+    at: Instant,
+    /// From its capture to the start of its publication (the frame's stamp).
+    age_ms: f64,
+    equal: bool,
+    black: bool,
+}
+
 /// A driver on the bus: answers every new frame with a command, or stays silent.
 struct Driver {
     bus: Bus,
@@ -177,6 +187,9 @@ struct Driver {
     telemetry: BusSubscriber<TelemetryEvent>,
     commands: BusPublisher<Command>,
     seen_frames: Vec<(Stamp, u64)>,
+    /// Each frame against `pattern`, where one is set.
+    pattern: Option<Vec<u8>>,
+    checks: Vec<FrameCheck>,
     seen_states: Vec<VehicleState>,
     events: Vec<TelemetryEvent>,
     last_command: Option<Instant>,
@@ -192,6 +205,8 @@ impl Driver {
             commands: bus.publisher().unwrap(),
             bus,
             seen_frames: Vec::new(),
+            pattern: None,
+            checks: Vec::new(),
             seen_states: Vec::new(),
             events: Vec::new(),
             last_command: None,
@@ -210,6 +225,14 @@ impl Driver {
                 let f = sample.payload();
                 let lit = f.rgb.iter().filter(|&&b| b > 0).count() as u64;
                 self.seen_frames.push((f.stamp, lit));
+                if let Some(pattern) = &self.pattern {
+                    self.checks.push(FrameCheck {
+                        at: Instant::now(),
+                        age_ms: f.stamp.capture_ns.saturating_sub(f.sensor_time_ns) as f64 * 1e-6,
+                        equal: f.rgb[..] == pattern[..],
+                        black: lit == 0,
+                    });
+                }
                 if let Some((speed, steering)) = command {
                     self.commands
                         .publish(|c, stamp| {
@@ -347,60 +370,136 @@ fn a_failing_vesc_stops_the_car_until_it_is_back() {
     stop(sensors, "fastrlap-sensors");
 }
 
+/// SMPTE colour bars (100%, without the snow of `smpte`), 320x240: a pattern that does not move.
+const BARS: &str = "videotestsrc is-live=true pattern=smpte100 ! \
+                    video/x-raw,width=320,height=240,framerate=20/1";
+
+/// The bars as the project's own code crops and scales them, from a pipeline of the test's.
+fn bars_frame() -> Vec<u8> {
+    let description = format!("{BARS} ! videoconvert ! video/x-raw,format=BGRx ! appsink");
+    let mut camera = GstCamera::open(&description, 320, 240).unwrap();
+    let mut converter =
+        Converter::new(Format::Bgrx, 320, 240, Crop::centered_square(320, 240)).unwrap();
+    let mut frame = vec![0u8; FRAME_BYTES];
+    let (converted, _) = camera
+        .newest(Duration::from_secs(10), |rows| {
+            converter.frame(rows, &mut frame)
+        })
+        .unwrap();
+    converted.unwrap();
+    frame
+}
+
+fn percentile(sorted: &[f64], p: f64) -> f64 {
+    sorted[((sorted.len() - 1) as f64 * p).round() as usize]
+}
+
 #[test]
-fn a_gstreamer_camera_that_ends_brakes_the_car_until_its_pipeline_is_rebuilt() {
+fn a_gstreamer_camera_publishes_its_pattern_at_the_control_rate_and_an_error_brakes_until_rebuilt()
+{
     let car = RealCar::new("gst");
-    // Two seconds of a moving ball, then the end of the stream, every time it is built.
-    car.with_pipeline(
-        "videotestsrc is-live=true num-buffers=40 pattern=ball ! \
-         video/x-raw,width=320,height=240,framerate=20/1 ! videoconvert ! \
-         video/x-raw,format=BGRx ! appsink",
-    );
+    // identity fails the stream after 300 buffers: 15 s after each build, mid-run.
+    car.with_pipeline(&format!(
+        "{BARS} ! identity error-after=300 ! videoconvert ! video/x-raw,format=BGRx ! appsink"
+    ));
     let mut d = Driver::new(&car.car.name);
+    d.pattern = Some(bars_frame());
     let sensors = car.sensors();
     let fake = &car.fake;
     assert!(
-        d.run(Some((0.5, 0.0)), |d| d.seen_frames.len() >= 5
+        d.run(Some((0.5, 0.0)), |d| d.checks.iter().any(|c| c.equal)
             && driving(&fake.log(), 2100)),
         "frames {}, fake {:?}",
         d.seen_frames.len(),
         fake.log()
     );
-    // The ball on black: lit, not all of it.
+    let start = Instant::now();
     assert!(
-        d.seen_frames
-            .iter()
-            .any(|&(_, lit)| lit > 0 && lit < (128 * 128 * 3) as u64),
-        "{:?}",
-        &d.seen_frames[..5]
+        d.run(Some((0.5, 0.0)), |d| d.saw(TelemetryKind::DeviceFault) >= 1),
+        "no fault from the pipeline's error"
     );
-    for round in 1..=2 {
-        assert!(
-            d.run(Some((0.5, 0.0)), |d| d.saw(TelemetryKind::DeviceFault)
-                >= round),
-            "round {round}: the end of the stream was not reported"
-        );
-        assert!(
-            d.run(Some((0.5, 0.0)), |_| fake.log().braking),
-            "{:?}",
-            fake.log()
-        );
-        assert!(
-            d.run(Some((0.5, 0.0)), |d| d.saw(TelemetryKind::DeviceRecovered)
-                >= round),
-            "round {round}: the pipeline was not rebuilt"
-        );
-        assert!(d.run(Some((0.5, 0.0)), |_| driving(&fake.log(), 2100)));
-    }
+    let faulted = Instant::now();
+    assert!(
+        d.run(Some((0.5, 0.0)), |_| fake.log().braking),
+        "{:?}",
+        fake.log()
+    );
+    eprintln!(
+        "braked {:.0} ms after the fault was seen",
+        fake.log()
+            .braking_since
+            .map_or(0.0, |b| b.saturating_duration_since(faulted).as_secs_f64()
+                * 1e3)
+    );
+    assert!(
+        d.run(Some((0.5, 0.0)), |d| d.saw(TelemetryKind::DeviceRecovered)
+            >= 1),
+        "the pipeline was not rebuilt"
+    );
+    assert!(d.run(Some((0.5, 0.0)), |_| driving(&fake.log(), 2100)));
+    // Thirty seconds of frames in all.
+    d.run(Some((0.5, 0.0)), |_| {
+        start.elapsed() >= Duration::from_secs(30)
+    });
+
     let fault = d
         .events
         .iter()
         .find(|e| e.telemetry_kind() == Some(TelemetryKind::DeviceFault))
         .unwrap();
     assert!(
-        fault.text().contains("camera") && fault.text().contains("end of stream"),
+        fault.text().contains("camera") && fault.text().contains("identity"),
         "{}",
         fault.text()
+    );
+    let run: Vec<&FrameCheck> = d.checks.iter().filter(|c| c.at >= start).collect();
+    let seconds = start.elapsed().as_secs_f64();
+    // Every frame is the bars exactly, or black while the camera is failing.
+    assert!(
+        run.iter().all(|c| c.equal || c.black),
+        "a frame neither the bars nor black"
+    );
+    let bars: Vec<&&FrameCheck> = run.iter().filter(|c| c.equal).collect();
+    // At the control rate (loosely: this machine may be busy).
+    let rate = run.len() as f64 / seconds;
+    assert!(
+        (7.0..=11.0).contains(&rate),
+        "{} frames in {seconds:.1} s",
+        run.len()
+    );
+    assert!(
+        bars.len() as f64 >= 0.8 * run.len() as f64,
+        "{} of {} were the bars",
+        bars.len(),
+        run.len()
+    );
+    let mut ages: Vec<f64> = bars.iter().map(|c| c.age_ms).collect();
+    let third = ages.len() / 3;
+    let median = |v: &[f64]| {
+        let mut v = v.to_vec();
+        v.sort_by(f64::total_cmp);
+        percentile(&v, 0.5)
+    };
+    let (early, late) = (median(&ages[..third]), median(&ages[ages.len() - third..]));
+    ages.sort_by(f64::total_cmp);
+    eprintln!(
+        "{} frames in {seconds:.1} s ({rate:.1}/s), {} the bars, {} black; age at publication \
+         p50 {:.1} ms, p99 {:.1} ms; median of the first third {early:.1} ms, of the last {late:.1} ms",
+        run.len(),
+        bars.len(),
+        run.len() - bars.len(),
+        percentile(&ages, 0.5),
+        percentile(&ages, 0.99)
+    );
+    // The newest frame, not a queue: a frame is at most a frame period (50 ms) old when the
+    // 10 Hz tick takes it, plus the latency, and that does not grow over the run. (The
+    // tick's phase to the camera's frames, so the age within the period, changes when the
+    // pipeline is built again.) A queue would age by 50 ms a second at this rate.
+    assert!(late < early + 50.0, "ages grew: {early:.1} -> {late:.1} ms");
+    assert!(
+        percentile(&ages, 0.99) < 150.0,
+        "p99 {:.1} ms",
+        percentile(&ages, 0.99)
     );
     stop(sensors, "fastrlap-sensors");
 }
