@@ -1,6 +1,5 @@
 //! `fastrlap bench`: benchmark programs that print figures.
 
-use fastrlap_core::launch::CarArgs;
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -9,6 +8,7 @@ use anyhow::Result;
 use clap::{Args, Subcommand};
 
 pub use crate::bench_bus::{BusBenchArgs, BusPeerArgs};
+use fastrlap_core::launch::CarArgs;
 use fastrlap_sim::drivers::DEFAULT_MAX_SPEED;
 use fastrlap_sim::geometry::Vec2;
 use fastrlap_sim::world::QueryScratch;
@@ -26,6 +26,9 @@ pub enum BenchCommand {
     /// controller with a scripted goal-seeking actor) in real time, and the 10 Hz period's
     /// jitter.
     Loop(LoopBenchArgs),
+    /// How old a car's camera frame is when it is on the bus: capture to subscriber at the
+    /// control rate, as the sensors service publishes it (V4L2, GStreamer, replayed buffers).
+    Camera(crate::bench_camera::CameraBenchArgs),
     /// Bytes per second one car puts on its zenoh steps key: real features, batched and
     /// encoded as the uplink sends them.
     Link(crate::bench_link::LinkBenchArgs),
@@ -68,6 +71,7 @@ pub fn run(cmd: BenchCommand) -> Result<()> {
         BenchCommand::BusPeer(args) => crate::bench_bus::peer(args),
         BenchCommand::Loop(args) => bench_loop(args),
         BenchCommand::Link(args) => crate::bench_link::run(args),
+        BenchCommand::Camera(args) => crate::bench_camera::run(args),
     }
 }
 

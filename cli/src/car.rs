@@ -261,7 +261,8 @@ struct CameraReport {
     error: Option<String>,
 }
 
-fn camera_source(c: &CameraConfig) -> String {
+/// What reads the camera, in words: `v4l2 /dev/video0`, `gstreamer csi`.
+pub(crate) fn camera_source(c: &CameraConfig) -> String {
     match c.source {
         CameraSource::V4l2 => format!("v4l2 {}", c.device.display()),
         CameraSource::Gstreamer => format!("gstreamer {}", c.pipeline.as_deref().unwrap_or("")),

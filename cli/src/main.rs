@@ -4,6 +4,7 @@
 
 mod bench;
 mod bench_bus;
+mod bench_camera;
 mod bench_link;
 mod car;
 #[cfg(feature = "trainer")]
