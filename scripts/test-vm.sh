@@ -4,11 +4,13 @@
 # tests/vm/guest.sh there: the trainer's unit for car sim with a demo lap made here, then
 # fastrlap@sim.target with a goal-seeking actor on the simulator, every unit READY, the loop
 # driving, its steps stored by the trainer, the watchdog restarting a stopped encoder, the
-# journal, `fastrlap status` as the service user, and the enabled target back after a reboot.
+# journal, `fastrlap status` as the service user, and the enabled target back after a reboot;
+# then the camera: V4L2 capture from vivid (the kernel's virtual video driver) through a
+# disconnect and the module loaded again, and the GStreamer test pattern.
 #   scripts/test-vm.sh [--deb FILE] [--trainer-deb FILE]
 #                      default: builds them (scripts/build-car.sh and build-trainer.sh, --profile ci)
-# The VM's image is built once per machine (debootstrap, a few minutes) and kept in
-# ${FASTRLAP_VM_CACHE:-~/.cache/fastrlap/vm}. The guest runs under TCG (software emulation);
+# The VM's image is built once per machine and version (debootstrap, a few minutes) and kept
+# in ${FASTRLAP_VM_CACHE:-~/.cache/fastrlap/vm}/v2. The guest runs under TCG (software emulation);
 # FASTRLAP_VM_KVM=1 uses KVM where a guest boots with it. Needs root (debootstrap), and
 # installs debootstrap, qemu-system-x86, qemu-utils and e2fsprogs with apt-get when missing.
 set -euo pipefail
@@ -49,7 +51,8 @@ for f in "$deb" "$trainer_deb"; do
   [ -f "$f" ] || { echo "test-vm: no package at $f" >&2; exit 1; }
 done
 
-cache="${FASTRLAP_VM_CACHE:-$HOME/.cache/fastrlap/vm}"
+# v2: GStreamer's libraries (the car's package links them) and v4l-utils (vivid's controls).
+cache="${FASTRLAP_VM_CACHE:-$HOME/.cache/fastrlap/vm}/v2"
 base="$cache/bookworm.img"
 if [ ! -f "$base" ]; then
   [ "$(id -u)" = 0 ] || { echo "test-vm: building the VM image needs root (debootstrap)" >&2; exit 1; }
@@ -57,7 +60,8 @@ if [ ! -f "$base" ]; then
   mkdir -p "$cache"
   root="$cache/root.partial"
   rm -rf "$root"
-  debootstrap --variant=minbase --include=systemd-sysv,linux-image-amd64,udev,kmod,jq \
+  debootstrap --variant=minbase \
+    --include=systemd-sysv,linux-image-amd64,udev,kmod,jq,libgstreamer1.0-0,libgstreamer-plugins-base1.0-0,gstreamer1.0-plugins-base,v4l-utils \
     bookworm "$root" http://deb.debian.org/debian >"$cache/debootstrap.log" 2>&1 ||
     { tail -20 "$cache/debootstrap.log" >&2; exit 1; }
   echo fastrlap-vm >"$root/etc/hostname"

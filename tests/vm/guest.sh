@@ -186,4 +186,69 @@ all_active 180 || fail "after the reboot, the enabled target did not come back"
 ok "after the reboot every unit came back by itself (active $(now) s after boot)"
 drives 60 || fail "the loop does not drive after the reboot"
 ok "the car drives after the reboot"
+
+# The camera against a kernel device: vivid, the virtual video test driver, one capture
+# node with one webcam input. `fastrlap car camera --seconds` reads it as the sensors
+# service does (the real ioctls, mmap'ed buffers, the newest frame, monotonic stamps).
+vivid() { modprobe vivid n_devs=1 node_types=0x1 num_inputs=1 input_types=0x0 && udevadm settle; }
+vivid || fail "modprobe vivid"
+[ -c /dev/video0 ] || fail "vivid made no /dev/video0"
+v4l2-ctl -d /dev/video0 --info 2>&1 | grep -E 'Driver name|Card type' | sed 's/^/VMLOG vivid: /'
+camera_config() { # $1 format, $2 width, $3 height
+  printf '[cars.cam]\nbackend = "car"\n[cars.cam.vesc]\nport = "/dev/ttyACM0"\n[cars.cam.camera]\n%s\nwidth = %s\nheight = %s\nfps = 30.0\n' \
+    "$1" "$2" "$3" >/tmp/camera.toml
+}
+read_camera() { # $1 seconds; the JSON report in /tmp/watch.json
+  fastrlap car camera --config /tmp/camera.toml --car cam --seconds "$1" --json --out /tmp/frame.png \
+    >/tmp/watch.json 2>/tmp/watch.log
+}
+camera_config 'device = "/dev/video0"
+format = "yuyv"' 640 480
+read_camera 5 || { sed 's/^/VMLOG /' /tmp/watch.log; fail "V4L2 capture from vivid in YUYV"; }
+echo "VMLOG yuyv: $(cat /tmp/watch.json)"
+jq -e '.frames >= 25 and .fps > 10 and .fps < 33 and .age_p50_ms < 200 and .faults == 0' /tmp/watch.json >/dev/null ||
+  fail "vivid's YUYV frames: $(cat /tmp/watch.json)"
+ok "V4L2 from vivid, YUYV 640x480 asked at 30/s: $(jq -r '"\(.frames) frames, \(.fps | . * 10 | round / 10) frames/s, \(.age_p50_ms | . * 10 | round / 10) ms old when read (median), \(.age_max_ms | round) ms at most"' /tmp/watch.json)"
+# Capture to bus, as `fastrlap bench camera` prints it (docs/results.md).
+fastrlap bench camera --config /tmp/camera.toml --car cam --seconds 10 --json >/tmp/bench.json 2>/tmp/bench.log ||
+  { sed 's/^/VMLOG /' /tmp/bench.log; fail "fastrlap bench camera on vivid"; }
+ok "bench camera on vivid: $(jq -c '{frames, camera_fps, capture_to_bus_p50_ms, capture_to_bus_p99_ms, capture_to_bus_max_ms, frame_p50_ms}' /tmp/bench.json)"
+camera_config 'device = "/dev/video0"
+format = "bgrx"' 640 480
+if read_camera 3 && jq -e '.frames > 5' /tmp/watch.json >/dev/null; then
+  ok "V4L2 from vivid, BGRx (XR24): $(jq -c '{frames, fps}' /tmp/watch.json)"
+else
+  say "NOTE vivid BGRx (XR24): $(tail -1 /tmp/watch.log)"
+fi
+
+# Unplugged while capturing: vivid's disconnect control unregisters the device (rmmod
+# cannot while a reader holds it open); the camera faults and closes, the module is loaded
+# again, and the camera opens again by itself.
+camera_config 'device = "/dev/video0"
+format = "yuyv"' 640 480
+read_camera 14 &
+reader=$!
+sleep 4
+v4l2-ctl -d /dev/video0 -c disconnect=1 || fail "vivid's disconnect control"
+t="$(now)"
+end=$(($(uptime_s) + 10))
+until rmmod vivid 2>/dev/null; do
+  [ "$(uptime_s)" -lt "$end" ] || fail "vivid stayed in use after the disconnect (the camera kept it open)"
+  sleep 0.2
+done
+ok "vivid disconnected and unloaded $(since "$t") s later (the camera closed it)"
+sleep 1
+vivid || fail "modprobe vivid again"
+wait "$reader" || { sed 's/^/VMLOG /' /tmp/watch.log; fail "car camera through the unplug"; }
+echo "VMLOG unplug: $(cat /tmp/watch.json)"
+jq -e '.faults >= 1 and .recoveries >= 1' /tmp/watch.json >/dev/null ||
+  fail "the camera did not fault and come back: $(cat /tmp/watch.json)"
+ok "unplug while capturing: $(jq -r '"\(.faults) fault(s) (\(.last_error)), \(.recoveries) recovery, \(.frames) frames in all"' /tmp/watch.json)"
+
+# The GStreamer source of the package, on GStreamer's test pattern.
+camera_config 'source = "gstreamer"
+pipeline = "test"' 320 240
+read_camera 4 || { sed 's/^/VMLOG /' /tmp/watch.log; fail "the GStreamer test pattern"; }
+jq -e '.frames >= 20 and .faults == 0' /tmp/watch.json >/dev/null || fail "GStreamer frames: $(cat /tmp/watch.json)"
+ok "GStreamer test pattern in the package: $(jq -c '{frames, fps, age_p50_ms}' /tmp/watch.json)"
 finish pass
