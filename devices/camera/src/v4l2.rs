@@ -196,6 +196,8 @@ pub struct V4l2Camera {
     buffers: Vec<Mapped>,
     /// The buffer held since the last take (given back on the next).
     held: Option<u32>,
+    /// The frame rate the driver granted, where it has a rate control.
+    fps: Option<f64>,
 }
 
 // SAFETY: the mapped buffers are owned by this value alone and only read through &mut self.
@@ -293,8 +295,19 @@ impl V4l2Camera {
         };
         // SAFETY: fd is open; parm is a correctly sized v4l2_streamparm. Some cameras have
         // no frame rate control: their own rate is kept.
-        if let Err(e) = unsafe { vidioc_s_parm(fd, &mut parm) } {
-            tracing::warn!(device = %path.display(), "the camera's frame rate cannot be set ({}); keeping its own", e.desc());
+        let granted = match unsafe { vidioc_s_parm(fd, &mut parm) } {
+            Err(e) => {
+                tracing::warn!(device = %path.display(), "the camera's frame rate cannot be set ({}); keeping its own", e.desc());
+                None
+            }
+            Ok(_) => {
+                // SAFETY: a capture stream's parameters are the `capture` member.
+                let t = unsafe { parm.parm.capture.timeperframe };
+                (t.numerator > 0).then(|| f64::from(t.denominator) / f64::from(t.numerator))
+            }
+        };
+        if let Some(granted) = granted.filter(|g| (g - fps).abs() > 0.01 * fps) {
+            tracing::warn!(device = %path.display(), "the camera runs at {granted:.2} frames/s, not the {fps} asked (the nearest it has)");
         }
         let mut req = RequestBuffers {
             count: BUFFERS,
@@ -315,6 +328,7 @@ impl V4l2Camera {
             path: path.to_path_buf(),
             buffers: Vec::new(),
             held: None,
+            fps: granted,
         };
         for index in 0..req.count {
             let mut b = camera.buffer(index);
@@ -371,6 +385,11 @@ impl V4l2Camera {
             message: format!("VIDIOC_QBUF: {}", e.desc()),
         })?;
         Ok(())
+    }
+
+    /// The frame rate the driver granted (None: it has no rate control).
+    pub fn fps(&self) -> Option<f64> {
+        self.fps
     }
 
     /// The newest frame, waiting up to `timeout` for one: its bytes and its capture time

@@ -160,7 +160,14 @@ impl Camera {
         let c = &self.config;
         let size = format!("{}x{} at {} frames/s asked", c.width, c.height, c.fps);
         match &self.source {
-            Some(Source::Device(_)) => format!("v4l2 {:?} {size}", c.format).to_lowercase(),
+            Some(Source::Device(d)) => match d.fps() {
+                Some(fps) => format!(
+                    "v4l2 {:?} {}x{} at {fps:.2} frames/s granted ({} asked)",
+                    c.format, c.width, c.height, c.fps
+                )
+                .to_lowercase(),
+                None => format!("v4l2 {:?} {size}", c.format).to_lowercase(),
+            },
             #[cfg(feature = "gstreamer")]
             Some(Source::Pipeline(p)) => p.caps().unwrap_or_else(|| "not negotiated".into()),
             Some(Source::Replay(..)) => {
