@@ -6,11 +6,12 @@
 # driving, its steps stored by the trainer, the watchdog restarting a stopped encoder, the
 # journal, `fastrlap status` as the service user, and the enabled target back after a reboot;
 # then the camera: V4L2 capture from vivid (the kernel's virtual video driver) through a
-# disconnect and the module loaded again, and the GStreamer test pattern.
+# disconnect and the module loaded again, GStreamer's v4l2src on vivid, and the GStreamer test
+# pattern.
 #   scripts/test-vm.sh [--deb FILE] [--trainer-deb FILE]
 #                      default: builds them (scripts/build-car.sh and build-trainer.sh, --profile ci)
 # The VM's image is built once per machine and version (debootstrap, a few minutes) and kept
-# in ${FASTRLAP_VM_CACHE:-~/.cache/fastrlap/vm}/v2. The guest runs under TCG (software emulation);
+# in ${FASTRLAP_VM_CACHE:-~/.cache/fastrlap/vm}/v3. The guest runs under TCG (software emulation);
 # FASTRLAP_VM_KVM=1 uses KVM where a guest boots with it. Needs root (debootstrap), and
 # installs debootstrap, qemu-system-x86, qemu-utils and e2fsprogs with apt-get when missing.
 set -euo pipefail
@@ -51,8 +52,9 @@ for f in "$deb" "$trainer_deb"; do
   [ -f "$f" ] || { echo "test-vm: no package at $f" >&2; exit 1; }
 done
 
-# v2: GStreamer's libraries (the car's package links them) and v4l-utils (vivid's controls).
-cache="${FASTRLAP_VM_CACHE:-$HOME/.cache/fastrlap/vm}/v2"
+# v3: GStreamer's libraries (the car's package links them), its base plugins (the test
+# pattern) and what v4l2src links, and v4l-utils (vivid's controls).
+cache="${FASTRLAP_VM_CACHE:-$HOME/.cache/fastrlap/vm}/v3"
 base="$cache/bookworm.img"
 if [ ! -f "$base" ]; then
   [ "$(id -u)" = 0 ] || { echo "test-vm: building the VM image needs root (debootstrap)" >&2; exit 1; }
@@ -61,7 +63,7 @@ if [ ! -f "$base" ]; then
   root="$cache/root.partial"
   rm -rf "$root"
   debootstrap --variant=minbase \
-    --include=systemd-sysv,linux-image-amd64,udev,kmod,jq,libgstreamer1.0-0,libgstreamer-plugins-base1.0-0,gstreamer1.0-plugins-base,v4l-utils \
+    --include=systemd-sysv,linux-image-amd64,udev,kmod,jq,libgstreamer1.0-0,libgstreamer-plugins-base1.0-0,gstreamer1.0-plugins-base,libgudev-1.0-0,v4l-utils \
     bookworm "$root" http://deb.debian.org/debian >"$cache/debootstrap.log" 2>&1 ||
     { tail -20 "$cache/debootstrap.log" >&2; exit 1; }
   echo fastrlap-vm >"$root/etc/hostname"
@@ -94,6 +96,10 @@ payload="$run/payload"
 mkdir -p "$payload"
 cp "$deb" "$trainer_deb" "$payload/"
 cp tests/vm/guest.sh "$payload/guest.sh"
+# GStreamer's v4l2src, from this machine's gstreamer1.0-plugins-good (scripts/setup.sh): the
+# package itself does not install in a debootstrap image (its dconf-service needs a dbus).
+mkdir -p "$payload/gst-plugins"
+cp "$(pkg-config --variable=pluginsdir gstreamer-1.0)/libgstvideo4linux2.so" "$payload/gst-plugins/"
 cp .ort/libonnxruntime.so.1.31.1 "$payload/libonnxruntime.so"
 target/ci/fastrlap model goal-seeking-actor --out "$payload/goal-seeking.onnx" >/dev/null
 # The trainer's demo lap, driven here (the VM's emulated CPU would take many minutes).

@@ -245,6 +245,18 @@ jq -e '.faults >= 1 and .recoveries >= 1' /tmp/watch.json >/dev/null ||
   fail "the camera did not fault and come back: $(cat /tmp/watch.json)"
 ok "unplug while capturing: $(jq -r '"\(.faults) fault(s) (\(.last_error)), \(.recoveries) recovery, \(.frames) frames in all"' /tmp/watch.json)"
 
+# The GStreamer source on the same device: v4l2src (the plugin from the payload), YUY2
+# converted to BGRx.
+export GST_PLUGIN_PATH="$P/gst-plugins"
+camera_config 'source = "gstreamer"
+pipeline = "v4l2src device=/dev/video0 ! video/x-raw,format=YUY2,width=640,height=480 ! videoconvert ! video/x-raw,format=BGRx ! appsink"' 640 480
+read_camera 5 || { sed 's/^/VMLOG /' /tmp/watch.log; fail "GStreamer's v4l2src on vivid"; }
+jq -e '.frames >= 25 and .faults == 0' /tmp/watch.json >/dev/null || fail "v4l2src frames: $(cat /tmp/watch.json)"
+ok "GStreamer v4l2src on vivid: $(jq -c '{frames, fps, age_p50_ms, age_max_ms}' /tmp/watch.json)"
+fastrlap bench camera --config /tmp/camera.toml --car cam --seconds 10 --json >/tmp/bench.json 2>/tmp/bench.log ||
+  { sed 's/^/VMLOG /' /tmp/bench.log; fail "fastrlap bench camera on v4l2src"; }
+ok "bench camera on v4l2src (vivid): $(jq -c '{frames, camera_fps, capture_to_bus_p50_ms, capture_to_bus_p99_ms, capture_to_bus_max_ms, frame_p50_ms}' /tmp/bench.json)"
+
 # The GStreamer source of the package, on GStreamer's test pattern.
 camera_config 'source = "gstreamer"
 pipeline = "test"' 320 240
