@@ -50,7 +50,7 @@ pub fn describe(spec: &str, device: &Path, sensor_id: u32, at: Request) -> Resul
              nvvidconv ! {bgrx} ! appsink name=fastrlap"
         ),
         "usb" => format!(
-            "v4l2src device={} ! image/jpeg,{caps} ! jpegdec ! videoconvert ! {bgrx} ! \
+            "v4l2src device=\"{}\" ! image/jpeg,{caps} ! jpegdec ! videoconvert ! {bgrx} ! \
              appsink name=fastrlap",
             device.display()
         ),
@@ -282,7 +282,7 @@ mod tests {
         assert!(csi.starts_with("nvarguscamerasrc sensor-id=1 ! video/x-raw(memory:NVMM),width=1280,height=720,framerate=30/1 ! nvvidconv"), "{csi}");
         let usb = describe("usb", Path::new("/dev/video2"), 0, AT).unwrap();
         assert!(
-            usb.starts_with("v4l2src device=/dev/video2 ! image/jpeg,width=1280"),
+            usb.starts_with("v4l2src device=\"/dev/video2\" ! image/jpeg,width=1280"),
             "{usb}"
         );
         let test = describe(

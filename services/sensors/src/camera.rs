@@ -31,6 +31,8 @@ pub struct Camera {
     converter: Converter,
     /// None while closed after a fault.
     source: Option<Source>,
+    /// What closed it, said again while it stays closed.
+    cause: String,
     /// Two frame periods: a camera that delivers nothing for that long is failing.
     deadline: Duration,
     reopen_at: Instant,
@@ -68,6 +70,7 @@ impl Camera {
             config: c.clone(),
             converter,
             source: Some(source),
+            cause: String::new(),
             deadline: Duration::from_secs_f64(2.0 / c.fps),
             reopen_at: Instant::now(),
             backoff: REOPEN_FIRST,
@@ -104,7 +107,12 @@ impl Camera {
             Err(e) => {
                 self.source = None;
                 self.reopen_at = Instant::now() + self.backoff;
-                Err(anyhow::Error::new(e).context("closed, to be opened again"))
+                self.cause = e.to_string();
+                bail!(
+                    "{} (closed; opened again in {} ms)",
+                    self.cause,
+                    self.backoff.as_millis()
+                )
             }
         }
     }
@@ -113,7 +121,8 @@ impl Camera {
         let now = Instant::now();
         if now < self.reopen_at {
             bail!(
-                "closed after a fault; opened again in {} ms",
+                "{} (closed; opened again in {} ms)",
+                self.cause,
                 (self.reopen_at - now).as_millis()
             );
         }
@@ -125,9 +134,14 @@ impl Camera {
                 Ok(())
             }
             Err(e) => {
-                self.reopen_at = now + self.backoff;
-                self.backoff = (self.backoff * 2).min(REOPEN_AT_MOST);
-                Err(e.context("opening again"))
+                let wait = self.backoff;
+                self.reopen_at = now + wait;
+                self.backoff = (wait * 2).min(REOPEN_AT_MOST);
+                bail!(
+                    "{} (opening it again failed: {e:#}; next try in {} ms)",
+                    self.cause,
+                    wait.as_millis()
+                )
             }
         }
     }
