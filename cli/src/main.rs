@@ -43,8 +43,8 @@ use fastrlap_sim::{DriverKind, Track};
         service a separate process on the iceoryx2 bus under a supervisor, the trainer beside \
         them. demo and expert record a lap through the same services; teleop drives by \
         gamepad or keyboard. On a car: car brings it up (probe its devices, drive its \
-        wheels), deploy writes its systemd units, status reads its services' health, estop \
-        latches its e-stop. experiment and report run and compare the method in-process; \
+        wheels, see what its camera sees), deploy writes its systemd units, status reads its \
+        services' health, estop latches its e-stop. experiment and report run and compare the method in-process; \
         drive, check-track, render and map work on tracks; model, checkpoints and run \
         handle models and recordings; bench measures. Logs go to stderr (RUST_LOG=debug for \
         more)."

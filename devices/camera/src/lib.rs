@@ -1,4 +1,4 @@
-//! fastrlap-camera: what the car's camera delivers (MJPEG or YUYV buffers at its own size)
+//! fastrlap-camera: what the car's camera delivers (MJPEG, YUYV or BGRx buffers at its own size)
 //! turned into the bus contract's 128x128 RGB frame: decoded, cropped, area-averaged.
 //! [`Replay`] plays recorded buffers as a camera, for a car without one and for tests.
 //! Frames come from V4L2 devices ([`V4l2Camera`]) or, with the `gstreamer` feature, from
