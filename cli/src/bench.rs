@@ -37,6 +37,12 @@ pub enum BenchCommand {
     BusPeer(BusPeerArgs),
 }
 
+/// The nearest-rank `p` quantile of `sorted` values, None where there are none.
+pub(crate) fn quantile<T: Copy>(sorted: &[T], p: f64) -> Option<T> {
+    let last = sorted.len().checked_sub(1)?;
+    Some(sorted[(last as f64 * p).round() as usize])
+}
+
 #[derive(Args)]
 pub struct SimBenchArgs {
     /// Track to benchmark on.

@@ -68,12 +68,9 @@ struct BusBench {
     uds_received: u64,
 }
 
+/// The `p` quantile of `sorted` nanoseconds, in microseconds (NaN where there are none).
 fn percentile(sorted: &[u64], p: f64) -> f64 {
-    if sorted.is_empty() {
-        return f64::NAN;
-    }
-    let i = ((sorted.len() - 1) as f64 * p).round() as usize;
-    sorted[i] as f64 / 1000.0
+    crate::bench::quantile(sorted, p).map_or(f64::NAN, |ns| ns as f64 / 1000.0)
 }
 
 /// The publisher side: paced sends, each stamped just before it leaves.

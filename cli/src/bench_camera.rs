@@ -14,6 +14,8 @@ use fastrlap_core::clock::monotonic_ns;
 use fastrlap_core::launch::CarArgs;
 use fastrlap_core::messages::{CameraFrame, FRAME_SIZE};
 use fastrlap_sensors::camera::Camera;
+
+use crate::bench::quantile;
 use serde::Serialize;
 
 #[derive(Args)]
@@ -52,13 +54,6 @@ struct CameraBench {
     frame_p50_ms: f64,
 }
 
-fn percentile(sorted: &[f64], p: f64) -> f64 {
-    if sorted.is_empty() {
-        return 0.0;
-    }
-    sorted[((sorted.len() - 1) as f64 * p).round() as usize]
-}
-
 pub fn run(args: CameraBenchArgs) -> Result<()> {
     if !(args.seconds.is_finite() && args.seconds > 0.0) {
         bail!("--seconds must be > 0");
@@ -74,7 +69,6 @@ pub fn run(args: CameraBenchArgs) -> Result<()> {
         bail!("--hz must be within (0, 1000], got {hz}");
     }
     let mut camera = Camera::open(name, c)?;
-    let delivered = camera.measure(Duration::from_millis(500))?;
     // A bus of the benchmark's own: a running car's is left alone.
     let bus = Bus::open(
         &format!("bench-camera-{}", std::process::id()),
@@ -129,16 +123,16 @@ pub fn run(args: CameraBenchArgs) -> Result<()> {
     converts.sort_by(f64::total_cmp);
     let report = CameraBench {
         source: crate::car::camera_source(c),
-        caps: delivered.caps,
+        caps: camera.caps(),
         seconds,
         tick_hz: hz,
         frames: ages.len() as u64 + failed,
         failed,
         camera_fps: captures as f64 / seconds,
-        capture_to_bus_p50_ms: percentile(&ages, 0.5),
-        capture_to_bus_p99_ms: percentile(&ages, 0.99),
+        capture_to_bus_p50_ms: quantile(&ages, 0.5).unwrap_or(0.0),
+        capture_to_bus_p99_ms: quantile(&ages, 0.99).unwrap_or(0.0),
         capture_to_bus_max_ms: ages.last().copied().unwrap_or(0.0),
-        frame_p50_ms: percentile(&converts, 0.5),
+        frame_p50_ms: quantile(&converts, 0.5).unwrap_or(0.0),
     };
     if args.json {
         println!("{}", serde_json::to_string(&report)?);

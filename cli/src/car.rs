@@ -12,7 +12,7 @@ use fastrlap_core::config::{CameraConfig, CameraSource, Config, ImuSource};
 use fastrlap_core::launch::CarArgs;
 use fastrlap_gps::Gps;
 use fastrlap_imu::um7::Um7;
-use fastrlap_sensors::camera::Camera;
+use fastrlap_sensors::camera::{Camera, Watched};
 use fastrlap_sensors::car::{check_camera, gps_settings, um7_settings, vesc_settings};
 use fastrlap_vesc::{Setpoint, Vesc};
 use nix::sys::signal::{SigSet, Signal};
@@ -51,8 +51,8 @@ pub struct CameraArgs {
     /// sensors service does).
     #[arg(long)]
     seconds: Option<f64>,
-    /// With --seconds: print one JSON object (frames, fps, age_p50_ms, age_max_ms, faults,
-    /// recoveries, last_error).
+    /// With --seconds: print one JSON object (source, caps, seconds, frames, fps,
+    /// age_p50_ms, age_max_ms, faults, recoveries, last_error).
     #[arg(long, requires = "seconds")]
     json: bool,
 }
@@ -61,17 +61,8 @@ pub struct CameraArgs {
 #[derive(Serialize)]
 struct CameraWatch {
     source: String,
-    seconds: f64,
-    /// Distinct frames (by capture time).
-    frames: u64,
-    fps: f64,
-    /// How old a frame was when it was read: now minus its capture time.
-    age_p50_ms: f64,
-    age_max_ms: f64,
-    /// Times the camera failed after delivering, and came back after failing.
-    faults: u64,
-    recoveries: u64,
-    last_error: Option<String>,
+    #[serde(flatten)]
+    watched: Watched,
 }
 
 #[derive(Args)]
@@ -123,12 +114,10 @@ fn camera(args: CameraArgs) -> Result<()> {
         Some(s) if !(s.is_finite() && s > 0.0 && s <= 3600.0) => {
             bail!("--seconds must be within (0, 3600], got {s}")
         }
-        Some(s) => Some(watch_camera(
-            &mut camera,
-            c,
-            Duration::from_secs_f64(s),
-            &mut rgb,
-        )),
+        Some(s) => Some(CameraWatch {
+            source: camera_source(c),
+            watched: camera.watch(Duration::from_secs_f64(s), &mut rgb),
+        }),
         None => None,
     };
     crate::picture::write_png(&args.out, side, side, &rgb)?;
@@ -138,14 +127,15 @@ fn camera(args: CameraArgs) -> Result<()> {
             "{}: {} frames in {:.1} s ({:.1} frames/s), {:.1} ms old when read (median; {:.1} at most), \
              {} faults, {} recoveries{}; the last frame in {}",
             w.source,
-            w.frames,
-            w.seconds,
-            w.fps,
-            w.age_p50_ms,
-            w.age_max_ms,
-            w.faults,
-            w.recoveries,
-            w.last_error
+            w.watched.frames,
+            w.watched.seconds,
+            w.watched.fps,
+            w.watched.age_p50_ms,
+            w.watched.age_max_ms,
+            w.watched.faults,
+            w.watched.recoveries,
+            w.watched
+                .last_error
                 .map(|e| format!(" (last: {e})"))
                 .unwrap_or_default(),
             args.out.display()
@@ -157,66 +147,6 @@ fn camera(args: CameraArgs) -> Result<()> {
         ),
     }
     Ok(())
-}
-
-/// Reads `camera` for `over`, as the sensors service would, through its faults.
-fn watch_camera(
-    camera: &mut Camera,
-    c: &CameraConfig,
-    over: Duration,
-    rgb: &mut [u8],
-) -> CameraWatch {
-    let mut frame = vec![0u8; rgb.len()];
-    let (mut ages, mut last, mut failing) = (Vec::new(), None, false);
-    let (mut faults, mut recoveries, mut last_error) = (0, 0, None);
-    let (mut first, mut newest) = (None, 0u64);
-    let start = Instant::now();
-    while start.elapsed() < over {
-        match camera.frame(&mut frame) {
-            Ok(captured) => {
-                let now = fastrlap_core::clock::monotonic_ns();
-                if failing {
-                    recoveries += 1;
-                    failing = false;
-                }
-                if last != Some(captured) {
-                    ages.push(now.saturating_sub(captured) as f64 * 1e-6);
-                    first.get_or_insert(captured);
-                    newest = captured;
-                    last = Some(captured);
-                    rgb.copy_from_slice(&frame);
-                }
-            }
-            Err(e) => {
-                // The cause, not the waits for the camera to open again that follow it.
-                if !failing {
-                    faults += 1;
-                    failing = true;
-                    tracing::warn!("camera: {e:#}");
-                    last_error = Some(format!("{e:#}"));
-                }
-                std::thread::sleep(Duration::from_millis(20));
-            }
-        }
-    }
-    let frames = ages.len() as u64;
-    let span = first.map_or(0.0, |f| newest.saturating_sub(f) as f64 * 1e-9);
-    ages.sort_by(f64::total_cmp);
-    CameraWatch {
-        source: camera_source(c),
-        seconds: start.elapsed().as_secs_f64(),
-        frames,
-        fps: if span > 0.0 {
-            (frames - 1) as f64 / span
-        } else {
-            0.0
-        },
-        age_p50_ms: ages.get(ages.len() / 2).copied().unwrap_or(0.0),
-        age_max_ms: ages.last().copied().unwrap_or(0.0),
-        faults,
-        recoveries,
-        last_error,
-    }
 }
 
 #[derive(Serialize)]

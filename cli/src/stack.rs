@@ -126,11 +126,9 @@ pub struct Monitor {
     seen: Seen,
 }
 
+/// The `p` quantile of `sorted` nanoseconds, in microseconds (0 where there are none).
 fn percentile_us(sorted: &[u64], p: f64) -> f64 {
-    if sorted.is_empty() {
-        return 0.0;
-    }
-    sorted[((sorted.len() - 1) as f64 * p).round() as usize] as f64 / 1000.0
+    crate::bench::quantile(sorted, p).map_or(0.0, |ns| ns as f64 / 1000.0)
 }
 
 impl Monitor {

@@ -39,13 +39,24 @@ pub struct Camera {
     backoff: Duration,
 }
 
-/// What a camera delivers, for `fastrlap car probe`.
-#[derive(Debug, Clone)]
-pub struct Delivered {
-    /// What reads the camera, in words: `v4l2 mjpeg 640x480`, or GStreamer's negotiated caps.
+/// What a camera delivered while it was watched (`car probe`, `car camera --seconds`).
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct Watched {
+    /// What reads the camera, in words: `v4l2 mjpeg 640x480 ...`, or GStreamer's caps.
     pub caps: String,
-    /// Distinct frames a second, measured.
+    pub seconds: f64,
+    /// Distinct frames (by capture time).
+    pub frames: u64,
+    /// Distinct frames a second.
     pub fps: f64,
+    /// How old a frame was when it was read: now minus its capture time.
+    pub age_p50_ms: f64,
+    pub age_max_ms: f64,
+    /// Times the camera failed after delivering, and came back after failing.
+    pub faults: u64,
+    pub recoveries: u64,
+    /// What made it fail last (the cause, not the waits to open it again that follow).
+    pub last_error: Option<String>,
 }
 
 impl Camera {
@@ -146,31 +157,63 @@ impl Camera {
         }
     }
 
-    /// Reads frames for `over` and says what came: the caps and the rate of distinct frames.
-    pub fn measure(&mut self, over: Duration) -> Result<Delivered> {
-        let mut rgb = vec![0u8; fastrlap_camera::SIZE * fastrlap_camera::SIZE * 3];
-        let first = self.frame(&mut rgb)?;
-        let (mut last, mut distinct) = (first, 0u32);
-        let until = Instant::now() + over;
-        while Instant::now() < until {
-            let at = self.frame(&mut rgb)?;
-            if at != last {
-                distinct += 1;
-                last = at;
+    /// Reads frames for `over` as the sensors service would, through its faults, and says
+    /// what came; the newest distinct frame is left in `rgb`.
+    pub fn watch(&mut self, over: Duration, rgb: &mut [u8]) -> Watched {
+        let mut frame = vec![0u8; rgb.len()];
+        let (mut ages, mut last, mut failing) = (Vec::new(), None, false);
+        let (mut faults, mut recoveries, mut last_error) = (0, 0, None);
+        let (mut first, mut newest) = (None, 0u64);
+        let start = Instant::now();
+        while start.elapsed() < over {
+            match self.frame(&mut frame) {
+                Ok(captured) => {
+                    let now = monotonic_ns();
+                    if failing {
+                        recoveries += 1;
+                        failing = false;
+                    }
+                    if last != Some(captured) {
+                        ages.push(now.saturating_sub(captured) as f64 * 1e-6);
+                        first.get_or_insert(captured);
+                        newest = captured;
+                        last = Some(captured);
+                        rgb.copy_from_slice(&frame);
+                    }
+                }
+                Err(e) => {
+                    if !failing {
+                        faults += 1;
+                        failing = true;
+                        tracing::warn!("camera: {e:#}");
+                        last_error = Some(format!("{e:#}"));
+                    }
+                    std::thread::sleep(Duration::from_millis(20));
+                }
             }
         }
-        let span = (last - first) as f64 * 1e-9;
-        Ok(Delivered {
+        let frames = ages.len() as u64;
+        let span = first.map_or(0.0, |f| newest.saturating_sub(f) as f64 * 1e-9);
+        ages.sort_by(f64::total_cmp);
+        Watched {
             caps: self.caps(),
+            seconds: start.elapsed().as_secs_f64(),
+            frames,
             fps: if span > 0.0 {
-                f64::from(distinct) / span
+                (frames - 1) as f64 / span
             } else {
                 0.0
             },
-        })
+            age_p50_ms: ages.get(ages.len() / 2).copied().unwrap_or(0.0),
+            age_max_ms: ages.last().copied().unwrap_or(0.0),
+            faults,
+            recoveries,
+            last_error,
+        }
     }
 
-    fn caps(&self) -> String {
+    /// What reads the camera and what it was asked or granted, in words.
+    pub fn caps(&self) -> String {
         let c = &self.config;
         let size = format!("{}x{} at {} frames/s asked", c.width, c.height, c.fps);
         match &self.source {

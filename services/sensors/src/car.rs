@@ -13,7 +13,7 @@ use fastrlap_imu::um7::{Um7, Um7Settings};
 use fastrlap_pose::{EkfSettings, HeadingEkf, Odometry};
 use fastrlap_vesc::{Setpoint, Vesc, VescSettings};
 
-use crate::camera::{Camera, Delivered};
+use crate::camera::{Camera, Watched};
 use crate::vehicle::{Happened, Input, Vehicle};
 
 /// Wheel speeds older than this are not trusted.
@@ -146,12 +146,18 @@ impl Pose {
 /// How long `car probe` measures the camera's rate.
 const MEASURE_CAMERA_FOR: Duration = Duration::from_secs(1);
 
-/// Opens car `name`'s camera and measures what it delivers, for `car probe`.
-pub fn check_camera(name: &str, car: &CarConfig) -> Result<Delivered> {
+/// Opens car `name`'s camera and watches what it delivers, for `car probe`: an error if
+/// any frame failed.
+pub fn check_camera(name: &str, car: &CarConfig) -> Result<Watched> {
     let Some(c) = &car.camera else {
         bail!("car {name:?} has no [cars.{name}.camera] table");
     };
-    Camera::open(name, c)?.measure(MEASURE_CAMERA_FOR)
+    let mut rgb = vec![0u8; fastrlap_core::messages::FRAME_BYTES];
+    let watched = Camera::open(name, c)?.watch(MEASURE_CAMERA_FOR, &mut rgb);
+    match watched.last_error {
+        Some(e) => bail!("{e}"),
+        None => Ok(watched),
+    }
 }
 
 /// What the car senses, as of the last step.
