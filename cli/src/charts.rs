@@ -90,6 +90,7 @@ mod tests {
             wall_s: 0.0,
             ablations: vec![],
             encoder: String::new(),
+            method: vec![],
         };
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("laps.png");

@@ -9,7 +9,7 @@ use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
 use clap::Args;
-use fastrlap_core::launch::CarArgs;
+use fastrlap_core::launch::{CarArgs, CommandLine};
 use fastrlap_core::messages::FEATURE_DIM;
 use fastrlap_inference::Runtime;
 use fastrlap_practice::checkpoints::extract;
@@ -36,13 +36,33 @@ pub struct ExperimentArgs {
     pub out: PathBuf,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    #[command(flatten)]
+    pub method: Method,
+}
+
+/// How an experiment learns: everything but its track, seed, length and folder, so that a
+/// sweep runs one method over many of those.
+#[derive(Args, Clone, Debug)]
+pub struct Method {
     /// Critic updates per control step (RLPD's update-to-data ratio); each full update is
     /// 8 critic minibatches and one actor step.
-    #[arg(long, default_value_t = 8)]
+    #[arg(long, default_value_t = UTD)]
     pub utd: u32,
     /// Online steps before training starts.
-    #[arg(long, default_value_t = 1024)]
+    #[arg(long, default_value_t = START_TRAINING)]
     pub start_training: u64,
+    /// Actor steps of behaviour cloning on the demo lap before practice (0: practice
+    /// starts from the untrained actor, as in the paper).
+    #[arg(long, default_value_t = 0)]
+    pub clone_demo: u32,
+    /// Weight of a prior toward the demo lap's actions in the actor's loss at the first
+    /// update (their negative log-likelihood), fading to 0 over --prior-updates (0: RLPD's
+    /// loss, as in the paper).
+    #[arg(long, default_value_t = 0.0)]
+    pub demo_prior: f32,
+    /// Updates over which the demo prior fades to 0.
+    #[arg(long, default_value_t = PRIOR_UPDATES)]
+    pub prior_updates: u64,
     #[command(flatten)]
     pub ablations: Ablations,
     #[command(flatten)]
@@ -51,6 +71,53 @@ pub struct ExperimentArgs {
     /// pre-trained one with `fastrlap model random-encoder`'s).
     #[arg(long)]
     pub encoder: Option<PathBuf>,
+}
+
+const UTD: u32 = 8;
+const START_TRAINING: u64 = 1024;
+const PRIOR_UPDATES: u64 = 2000;
+
+impl Method {
+    /// The demo prior's weight at update `n`: linearly from --demo-prior to 0.
+    pub fn prior_weight(&self, n: u64) -> f32 {
+        if self.prior_updates == 0 {
+            return 0.0;
+        }
+        self.demo_prior * (1.0 - n as f32 / self.prior_updates as f32).max(0.0)
+    }
+
+    /// The options that parse back into this method; those at their defaults are left
+    /// out, so that an older build that lacks a newer option runs the same command line.
+    pub fn to_args(&self) -> Vec<std::ffi::OsString> {
+        CommandLine::new()
+            .value_opt("utd", (self.utd != UTD).then_some(self.utd))
+            .value_opt(
+                "start-training",
+                (self.start_training != START_TRAINING).then_some(self.start_training),
+            )
+            .value_opt(
+                "clone-demo",
+                (self.clone_demo != 0).then_some(self.clone_demo),
+            )
+            .value_opt(
+                "demo-prior",
+                (self.demo_prior != 0.0).then_some(self.demo_prior),
+            )
+            .value_opt(
+                "prior-updates",
+                (self.prior_updates != PRIOR_UPDATES).then_some(self.prior_updates),
+            )
+            .flag("no-demo-data", self.ablations.no_demo_data)
+            .flag("no-pseudo-resets", self.ablations.no_pseudo_resets)
+            .flag("state-based", self.ablations.state_based)
+            .path_opt("config", self.target.config.as_deref())
+            .value_opt(
+                "car",
+                (self.target.car != "sim").then_some(&self.target.car),
+            )
+            .path_opt("encoder", self.encoder.as_deref())
+            .build()
+    }
 }
 
 /// The paper's ablations, shared by `fastrlap experiment` and `fastrlap practice`.
@@ -119,8 +186,9 @@ fn step_record(
 
 pub fn run(args: ExperimentArgs) -> Result<Metrics> {
     let started = Instant::now();
-    let config = args.target.load()?;
-    let car = config.car(&args.target.car)?.clone();
+    let method = &args.method;
+    let config = method.target.load()?;
+    let car = config.car(&method.target.car)?.clone();
     let track = crate::load_track(&args.track)?;
     let name = track.name.clone();
     let params = fastrlap_practice::simulated::car_sim_params(&config, &car)?;
@@ -128,11 +196,14 @@ pub fn run(args: ExperimentArgs) -> Result<Metrics> {
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("cannot create {}", args.out.display()))?;
     let runtime = Runtime::init(&config)?;
-    let encoder_model = args
+    let encoder_model = method
         .encoder
         .clone()
         .unwrap_or_else(|| config.resolve(&config.encoder.model));
-    let mut eyes = Eyes::new(runtime.encoder(&encoder_model)?, args.ablations.state_based);
+    let mut eyes = Eyes::new(
+        runtime.encoder(&encoder_model)?,
+        method.ablations.state_based,
+    );
     let expert = expert_lap(&scene, &params, f64::from(car.max_speed))?;
 
     // The demo lap: checkpoints from its pose estimates, transitions for the demo buffer.
@@ -149,7 +220,7 @@ pub fn run(args: ExperimentArgs) -> Result<Metrics> {
         "demo lap recorded"
     );
     let options = practice::Options {
-        pseudo_resets: !args.ablations.no_pseudo_resets,
+        pseudo_resets: !method.ablations.no_pseudo_resets,
     };
     let demo = demo::demo_replay(
         &demo_ticks,
@@ -170,6 +241,21 @@ pub fn run(args: ExperimentArgs) -> Result<Metrics> {
     let mut agent = Agent::new(agent_config.clone(), args.seed);
     let mut online = Replay::new(config.trainer.replay_capacity);
     let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(args.seed ^ 0xBA7C);
+    // Behaviour cloning and the prior take the actor step's number of rows.
+    let rows = agent_config.batch_size / agent_config.utd.max(1);
+    if method.clone_demo > 0 {
+        let cloning = Instant::now();
+        let mut loss = f32::NAN;
+        for _ in 0..method.clone_demo {
+            loss = agent.clone_step(&sample_mixed(&demo, None, rows, &mut rng))?;
+        }
+        tracing::info!(
+            steps = method.clone_demo,
+            loss,
+            wall_s = cloning.elapsed().as_secs_f64(),
+            "actor cloned from the demo lap"
+        );
+    }
     let mut sim = Sim::new(scene.clone(), params.clone(), args.seed.wrapping_add(1));
     let mut fsm = Practice::new(
         config.controller.clone(),
@@ -217,12 +303,18 @@ pub fn run(args: ExperimentArgs) -> Result<Metrics> {
                 lap.t_s
             );
         }
-        if n + 1 >= args.start_training && !online.is_empty() {
-            credit += f64::from(args.utd) / per_update;
+        if n + 1 >= method.start_training && !online.is_empty() {
+            credit += f64::from(method.utd) / per_update;
             while credit >= 1.0 {
-                let demo_buf = (!args.ablations.no_demo_data).then_some(&demo);
+                let demo_buf = (!method.ablations.no_demo_data).then_some(&demo);
                 let batch = sample_mixed(&online, demo_buf, agent_config.batch_size, &mut rng);
-                agent.update(&batch)?;
+                let weight = method.prior_weight(agent.updates);
+                if let (Some(demo), true) = (demo_buf, weight > 0.0) {
+                    let prior = sample_mixed(demo, None, rows, &mut rng);
+                    agent.update_with_prior(&batch, Some((&prior, weight)))?;
+                } else {
+                    agent.update(&batch)?;
+                }
                 credit -= 1.0;
             }
         }
@@ -250,8 +342,13 @@ pub fn run(args: ExperimentArgs) -> Result<Metrics> {
             expert_lap_s: expert,
             updates: agent.updates,
             wall_s: started.elapsed().as_secs_f64(),
-            ablations: args.ablations.names(),
+            ablations: method.ablations.names(),
             encoder: encoder_model.display().to_string(),
+            method: method
+                .to_args()
+                .iter()
+                .map(|w| w.to_string_lossy().into_owned())
+                .collect(),
         },
         &laps,
     );
@@ -300,4 +397,73 @@ pub fn print(m: &Metrics, out: &Path) {
         m.wall_s,
         out.display()
     );
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    #[derive(Parser)]
+    struct Line {
+        #[command(flatten)]
+        method: Method,
+    }
+
+    fn parse(words: &[std::ffi::OsString]) -> Method {
+        Line::try_parse_from(std::iter::once("x".into()).chain(words.iter().cloned()))
+            .unwrap()
+            .method
+    }
+
+    #[test]
+    fn a_method_renders_to_the_command_line_it_came_from() {
+        let all: Vec<std::ffi::OsString> = [
+            "--utd",
+            "4",
+            "--start-training",
+            "64",
+            "--clone-demo",
+            "500",
+            "--demo-prior",
+            "0.5",
+            "--prior-updates",
+            "300",
+            "--no-demo-data",
+            "--no-pseudo-resets",
+            "--state-based",
+            "--config",
+            "c.toml",
+            "--car",
+            "other",
+            "--encoder",
+            "e.onnx",
+        ]
+        .iter()
+        .map(Into::into)
+        .collect();
+        let method = parse(&all);
+        assert_eq!(
+            format!("{:?}", parse(&method.to_args())),
+            format!("{method:?}")
+        );
+        // The defaults render to nothing, so an older build takes the same line.
+        assert!(parse(&[]).to_args().is_empty());
+    }
+
+    #[test]
+    fn the_prior_fades_linearly_to_nothing() {
+        let mut m = parse(&[
+            "--demo-prior".into(),
+            "2".into(),
+            "--prior-updates".into(),
+            "100".into(),
+        ]);
+        assert_eq!(m.prior_weight(0), 2.0);
+        assert_eq!(m.prior_weight(50), 1.0);
+        assert_eq!(m.prior_weight(100), 0.0);
+        assert_eq!(m.prior_weight(1000), 0.0);
+        m.prior_updates = 0;
+        assert_eq!(m.prior_weight(0), 0.0);
+    }
 }

@@ -25,6 +25,8 @@ mod report;
 mod runs;
 mod stack;
 mod status;
+#[cfg(feature = "trainer")]
+mod sweep;
 mod teleop;
 
 use std::path::PathBuf;
@@ -79,8 +81,13 @@ enum Command {
     /// then autonomous practice with a live view; writes DIR/metrics.json, DIR/laps.png,
     /// DIR/paths.png and DIR/practice.mcap.
     Practice(practice::PracticeArgs),
+    #[cfg(feature = "trainer")]
+    /// One experiment per track and seed, as many at once as there are cores: a table of
+    /// the figures over seeds per track (DIR/sweep.md) and their best lap so far in one
+    /// chart (DIR/sweep.png).
+    Sweep(sweep::SweepArgs),
     /// Several runs' metrics side by side as a markdown table, and their best lap so far in
-    /// one chart.
+    /// one chart; or a sweep's table, or two sweeps compared with a rank test.
     Report(report::ReportArgs),
     #[cfg(feature = "trainer")]
     /// Draw an experiment's lap chart (DIR/laps.png) again from its DIR/metrics.json.
@@ -157,6 +164,8 @@ fn main() {
         }
         #[cfg(feature = "trainer")]
         Command::Practice(args) => practice::run(args),
+        #[cfg(feature = "trainer")]
+        Command::Sweep(args) => sweep::run(args),
         Command::Report(args) => report::run(args),
         #[cfg(feature = "trainer")]
         Command::Chart { dir } => experiment::chart(&dir),

@@ -13,7 +13,8 @@ use fastrlap_practice::metrics::Metrics;
 #[derive(Args)]
 pub struct ReportArgs {
     /// Run folders, each with the metrics.json of `fastrlap practice` or `fastrlap
-    /// experiment`.
+    /// experiment`; or one sweep's folder (`fastrlap sweep`), or two to compare (before,
+    /// after).
     #[arg(required = true)]
     pub dirs: Vec<PathBuf>,
     /// Where to draw the running-minimum chart.
@@ -154,7 +155,44 @@ pub fn chart(runs: &[(String, Metrics)], path: &Path) -> Result<()> {
     c.save(path)
 }
 
+/// A sweep's table and chart, or two sweeps compared.
+#[cfg(feature = "trainer")]
+fn sweeps(args: &ReportArgs) -> Result<()> {
+    use crate::sweep;
+    match args.dirs.as_slice() {
+        [one] => {
+            let s = sweep::load(one)?;
+            print!("{}", sweep::summary::table(&s));
+            sweep::summary::chart(&s, &args.chart)?;
+        }
+        [first, second] => {
+            let (a, b) = (sweep::load(first)?, sweep::load(second)?);
+            let (na, nb) = (label(first), label(second));
+            println!("## {na}\n\n{}", sweep::summary::table(&a));
+            println!("## {nb}\n\n{}", sweep::summary::table(&b));
+            print!(
+                "## {na} against {nb}\n\n{}",
+                sweep::compare(&a, &b, (&na, &nb))?
+            );
+            sweep::summary::chart(&b, &args.chart)?;
+        }
+        _ => bail!("give one sweep's folder, or two to compare"),
+    }
+    println!("\nchart: {}", args.chart.display());
+    Ok(())
+}
+
 pub fn run(args: ReportArgs) -> Result<()> {
+    let is_sweep = |d: &PathBuf| d.join("sweep.json").is_file();
+    if args.dirs.iter().any(is_sweep) {
+        if !args.dirs.iter().all(is_sweep) {
+            bail!("give sweeps' folders (with sweep.json) or runs' folders, not both");
+        }
+        #[cfg(feature = "trainer")]
+        return sweeps(&args);
+        #[cfg(not(feature = "trainer"))]
+        bail!("this build of fastrlap has no trainer: it reads runs, not sweeps");
+    }
     let mut runs = Vec::new();
     for dir in &args.dirs {
         runs.push((label(dir), load(dir)?));

@@ -125,6 +125,25 @@ fn check(args: &PracticeArgs) -> Result<()> {
 
 /// A demo lap from an earlier `fastrlap demo`: its recording (checked to be `car`'s) and
 /// its summary.
+/// The learning options of a practice run, as command-line words, for metrics.json.
+fn practice_method(args: &PracticeArgs) -> Vec<String> {
+    let mut words = vec![
+        if args.realtime {
+            "--realtime"
+        } else {
+            "--lockstep"
+        }
+        .to_string(),
+    ];
+    if !args.realtime {
+        words.extend(["--utd".to_string(), args.utd.to_string()]);
+    }
+    if let Some(n) = args.start_training {
+        words.extend(["--start-training".to_string(), n.to_string()]);
+    }
+    words
+}
+
 fn recorded_demo(dir: &Path, car: &str) -> Result<(PathBuf, crate::demo::LapSummary)> {
     let mcap = dir.join("demo.mcap");
     let json = dir.join("demo.json");
@@ -328,6 +347,7 @@ pub fn run(args: PracticeArgs) -> Result<()> {
             wall_s: started.elapsed().as_secs_f64(),
             ablations: args.ablations.names(),
             encoder: config.resolve(&config.encoder.model).display().to_string(),
+            method: practice_method(&args),
         },
         &seen.laps,
     );

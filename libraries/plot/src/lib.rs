@@ -236,6 +236,37 @@ impl Chart {
         self.line_px(&px, color, width);
     }
 
+    /// A filled band between two curves: (x, lower, upper) points in order of x.
+    pub fn band(&mut self, pts: &[(f64, f64, f64)], color: Color) {
+        let mut pb = PathBuilder::new();
+        let Some(&(x0, _, top0)) = pts.first() else {
+            return;
+        };
+        let (px, py) = self.px(x0, top0);
+        pb.move_to(px, py);
+        for &(x, _, top) in &pts[1..] {
+            let (px, py) = self.px(x, top);
+            pb.line_to(px, py);
+        }
+        for &(x, bottom, _) in pts.iter().rev() {
+            let (px, py) = self.px(x, bottom);
+            pb.line_to(px, py);
+        }
+        pb.close();
+        if let Some(path) = pb.finish() {
+            let mut paint = Paint::default();
+            paint.set_color(color);
+            paint.anti_alias = true;
+            self.pm.fill_path(
+                &path,
+                &paint,
+                tiny_skia::FillRule::Winding,
+                Transform::identity(),
+                None,
+            );
+        }
+    }
+
     /// Dots at data points.
     pub fn dots(&mut self, pts: &[(f64, f64)], color: Color) {
         let mut paint = Paint::default();

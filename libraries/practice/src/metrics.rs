@@ -35,9 +35,13 @@ pub struct Metrics {
     /// The encoder model the features came from (absent in older files).
     #[serde(default)]
     pub encoder: String,
+    /// The learning options it ran with, as command-line words (absent in older files).
+    #[serde(default)]
+    pub method: Vec<String>,
 }
 
-fn median(mut v: Vec<f64>) -> Option<f64> {
+/// The median of `v` (the mean of the middle two of an even count), None when empty.
+pub fn median(mut v: Vec<f64>) -> Option<f64> {
     if v.is_empty() {
         return None;
     }
@@ -62,6 +66,7 @@ pub struct Run {
     pub wall_s: f64,
     pub ablations: Vec<String>,
     pub encoder: String,
+    pub method: Vec<String>,
 }
 
 impl Metrics {
@@ -83,6 +88,7 @@ impl Metrics {
             wall_s: run.wall_s,
             ablations: run.ablations,
             encoder: run.encoder,
+            method: run.method,
         };
         m.summarise();
         m

@@ -599,6 +599,42 @@ fn sample(
     }
 }
 
+/// The negative log-likelihood of `b`'s actions under the actor (per row and coordinate,
+/// without constants) and its gradient into `grad`. The shifted tanh is inverted to the
+/// Gaussian's space, where the likelihood has a closed form; an action outside the
+/// squash's reach from the previous action (the demo driver is not bound by it) counts as
+/// the nearest one inside.
+fn demo_likelihood(
+    k: Kernels,
+    pass: &mut Option<ActorPass>,
+    actor: &[f32],
+    b: Rows,
+    d: f32,
+    grad: &mut [f32],
+) -> f32 {
+    if pass.as_ref().is_none_or(|p| p.rows() != b.n) {
+        *pass = Some(ActorPass::new(k, b.n));
+    }
+    let pass = pass.as_mut().expect("made above");
+    pass.forward(actor, b.features, b.proprio);
+    let mut loss = 0.0;
+    let scale = 1.0 / (b.n * ACTIONS) as f32;
+    for r in 0..b.n {
+        for c in 0..ACTIONS {
+            let (mean, log_std) = pass.gaussian(r, c);
+            let raw = pass.out[r * ACTOR_OUT + ACTIONS + c];
+            let prev = b.proprio[r * PROPRIO + PREV_ACTION + c];
+            let target = policy::unsquash(b.actions[r * ACTIONS + c], prev, d);
+            let (nll, dm, dl) = policy::gaussian_nll(target, mean, log_std);
+            loss += nll * scale;
+            pass.d_out[r * ACTOR_OUT + c] = dm * scale;
+            pass.d_out[r * ACTOR_OUT + ACTIONS + c] = dl * scale * policy::clamp_log_std_pass(raw);
+        }
+    }
+    pass.backward(actor, b.features, b.proprio, grad);
+    loss
+}
+
 /// The noise generator of update `n`.
 fn update_rng(seed: u64, n: u64) -> Xoshiro256PlusPlus {
     Xoshiro256PlusPlus::seed_from_u64(seed ^ n.wrapping_mul(0x9E37_79B9_7F4A_7C15))
@@ -625,11 +661,14 @@ pub struct Agent {
     temperature_opt: Moments,
     actor_grad: Vec<f32>,
     critic_grad: Vec<f32>,
+    /// The prior's gradient, where an update has one.
+    prior_grad: Vec<f32>,
     /// Noise of the current update: reseeded from (seed, update count) at each update, so
     /// that a run resumed from a checkpoint draws the same noise.
     rng: Xoshiro256PlusPlus,
     work: Option<Workspace>,
     single: Option<ActorPass>,
+    cloning: Option<ActorPass>,
 }
 
 impl Agent {
@@ -647,11 +686,13 @@ impl Agent {
             temperature_opt: Moments::new(1),
             actor_grad: vec![0.0; actor::LEN],
             critic_grad: vec![0.0; critic::LEN],
+            prior_grad: Vec::new(),
             actor,
             critic,
             rng: update_rng(seed, u64::MAX),
             work: None,
             single: None,
+            cloning: None,
         }
     }
 
@@ -661,6 +702,7 @@ impl Agent {
         self.kernels = kernels;
         self.work = None;
         self.single = None;
+        self.cloning = None;
     }
 
     pub fn kernels(&self) -> Kernels {
@@ -691,7 +733,24 @@ impl Agent {
 
     /// One update on `batch` (of `batch_size` transitions).
     pub fn update(&mut self, batch: &Batch) -> Result<UpdateInfo> {
+        self.update_with_prior(batch, None)
+    }
+
+    /// One update on `batch`, its actor step's loss plus `weight` times the negative
+    /// log-likelihood of the demonstrated actions of `prior` (a prior toward the demo lap;
+    /// `None`: RLPD's update).
+    pub fn update_with_prior(
+        &mut self,
+        batch: &Batch,
+        prior: Option<(&Batch, f32)>,
+    ) -> Result<UpdateInfo> {
         batch.check()?;
+        if let Some((p, _)) = prior {
+            p.check()?;
+            if p.is_empty() {
+                bail!("a prior of no demonstrated actions");
+            }
+        }
         let utd = self.config.utd.max(1);
         let mini = batch.len() / utd;
         if mini == 0 {
@@ -711,7 +770,8 @@ impl Agent {
             info.q = q;
         }
         let last = batch.rows((utd - 1) * mini, utd * mini);
-        let (loss, entropy) = self.actor_step(last);
+        let prior = prior.map(|(p, w)| (p.rows(0, p.len()), w));
+        let (loss, entropy) = self.actor_step(last, prior);
         self.temperature_step(entropy);
         self.updates += 1;
         info.actor_loss = loss;
@@ -832,7 +892,7 @@ impl Agent {
 
     /// The actor's step on a minibatch: temperature x log pi - mean Q over the heads (held
     /// constant), and Adam. Returns the loss and the entropy estimate.
-    fn actor_step(&mut self, b: Rows) -> (f32, f32) {
+    fn actor_step(&mut self, b: Rows, prior: Option<(Rows, f32)>) -> (f32, f32) {
         let adam = self.adam();
         let d = self.config.action_range;
         let temperature = self.temperature();
@@ -842,6 +902,8 @@ impl Agent {
             critic,
             actor_opt,
             actor_grad,
+            prior_grad,
+            cloning,
             rng,
             work,
             ..
@@ -902,12 +964,44 @@ impl Agent {
             }
         }
         actor_pass.backward(actor, b.features, b.proprio, actor_grad);
+        if let Some((p, weight)) = prior {
+            prior_grad.resize(actor::LEN, 0.0);
+            demo_likelihood(k, cloning, actor, p, d, prior_grad);
+            for (g, pg) in actor_grad.iter_mut().zip(prior_grad.iter()) {
+                *g += weight * pg;
+            }
+        }
         let rates = actor_opt.next(&adam);
         rates.step(k, actor, &mut actor_opt.m, &mut actor_opt.v, actor_grad);
 
         let log_prob_sum: f32 = log_prob.iter().sum();
         let loss = (temperature * log_prob_sum - q_sum / ENSEMBLE as f32) / n;
         (loss, -log_prob_sum / n)
+    }
+
+    /// One behaviour-cloning step of the actor on `batch` (the demo lap's transitions):
+    /// the negative log-likelihood of each demonstrated action under the policy (see
+    /// [`demo_likelihood`]), Adam on the actor alone. It gives the actor the demo's way of
+    /// driving, and a confidence from how well it fits, before practice starts. Returns the
+    /// loss.
+    pub fn clone_step(&mut self, batch: &Batch) -> Result<f32> {
+        batch.check()?;
+        if batch.is_empty() {
+            bail!("behaviour cloning on an empty batch");
+        }
+        let adam = self.adam();
+        let (d, k) = (self.config.action_range, self.kernels);
+        let Agent {
+            actor,
+            actor_opt,
+            actor_grad,
+            cloning,
+            ..
+        } = self;
+        let loss = demo_likelihood(k, cloning, actor, batch.rows(0, batch.len()), d, actor_grad);
+        let rates = actor_opt.next(&adam);
+        rates.step(k, actor, &mut actor_opt.m, &mut actor_opt.v, actor_grad);
+        Ok(loss)
     }
 
     /// temperature * (entropy - target): lowers the temperature when entropy is above
@@ -1121,4 +1215,111 @@ pub fn update_flops(config: &AgentConfig) -> f64 {
     let actor_step =
         projection + actor_mlp + projection + e * (head + head_to_action) + actor_backward;
     config.utd.max(1) as f64 * critic_step + actor_step
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The mean action's distance from the batch's, over its rows.
+    fn imitation_error(agent: &mut Agent, b: &Batch) -> f32 {
+        let mut sum = 0.0;
+        for r in 0..b.len() {
+            let features = &b.features[r * FEATURES..(r + 1) * FEATURES];
+            let proprio = &b.proprio[r * PROPRIO..(r + 1) * PROPRIO];
+            let a = agent.act(features, proprio, false).unwrap();
+            for (c, v) in a.iter().enumerate() {
+                sum += (v - b.actions[r * ACTIONS + c]).abs();
+            }
+        }
+        sum / (b.len() * ACTIONS) as f32
+    }
+
+    #[test]
+    fn behaviour_cloning_brings_the_actor_to_the_demonstrated_actions() {
+        let mut rng = Xoshiro256PlusPlus::seed_from_u64(3);
+        let mut batch = crate::bench::random_batch(64, &mut rng);
+        // Demonstrated actions within the squash's reach, depending on the observation.
+        for r in 0..batch.len() {
+            for c in 0..ACTIONS {
+                let prev = batch.proprio[r * PROPRIO + PREV_ACTION + c];
+                let sign = if batch.features[r * FEATURES + c] > 1.0 {
+                    1.0
+                } else {
+                    -1.0
+                };
+                batch.actions[r * ACTIONS + c] = (prev + 0.15 * sign).clamp(-1.0, 1.0);
+            }
+        }
+        let mut agent = Agent::new(AgentConfig::default(), 0);
+        let before = imitation_error(&mut agent, &batch);
+        let first = agent.clone_step(&batch).unwrap();
+        let mut last = first;
+        for _ in 0..300 {
+            last = agent.clone_step(&batch).unwrap();
+        }
+        let after = imitation_error(&mut agent, &batch);
+        assert!(last < first - 1.0, "loss {first} -> {last}");
+        assert!(after < 0.3 * before, "imitation error {before} -> {after}");
+        // The critics are left alone.
+        let fresh = Agent::new(AgentConfig::default(), 0);
+        assert_eq!(agent.critic, fresh.critic);
+        assert_eq!(agent.updates, 0);
+    }
+
+    #[test]
+    fn a_prior_pulls_the_actor_toward_the_demonstrated_actions_and_none_is_rlpd() {
+        let mut rng = Xoshiro256PlusPlus::seed_from_u64(5);
+        let batch = crate::bench::random_batch(512, &mut rng);
+        let mut demo = crate::bench::random_batch(64, &mut rng);
+        for r in 0..demo.len() {
+            for c in 0..ACTIONS {
+                let prev = demo.proprio[r * PROPRIO + PREV_ACTION + c];
+                demo.actions[r * ACTIONS + c] = (prev - 0.15).clamp(-1.0, 1.0);
+            }
+        }
+        let mut plain = Agent::new(AgentConfig::default(), 0);
+        let mut weightless = Agent::new(AgentConfig::default(), 0);
+        let mut pulled = Agent::new(AgentConfig::default(), 0);
+        for n in 0..20 {
+            plain.update(&batch).unwrap();
+            weightless
+                .update_with_prior(&batch, Some((&demo, 0.0)))
+                .unwrap();
+            pulled
+                .update_with_prior(&batch, Some((&demo, 5.0)))
+                .unwrap();
+            if n == 0 {
+                // The critic steps come before the actor's: only the actor differs yet.
+                assert!(plain.critic == pulled.critic && plain.actor != pulled.actor);
+            }
+        }
+        assert!(
+            plain.actor == weightless.actor,
+            "a weight of 0 is RLPD's update"
+        );
+        let (e_plain, e_pulled) = (
+            imitation_error(&mut plain, &demo),
+            imitation_error(&mut pulled, &demo),
+        );
+        assert!(e_pulled < 0.7 * e_plain, "{e_plain} -> {e_pulled}");
+        let mut empty = demo.clone();
+        empty.actions.clear();
+        assert!(
+            pulled
+                .update_with_prior(&batch, Some((&empty, 1.0)))
+                .is_err()
+        );
+    }
+
+    #[test]
+    fn behaviour_cloning_refuses_a_malformed_batch() {
+        let mut agent = Agent::new(AgentConfig::default(), 0);
+        let mut rng = Xoshiro256PlusPlus::seed_from_u64(3);
+        let mut batch = crate::bench::random_batch(8, &mut rng);
+        batch.actions.pop();
+        let e = agent.clone_step(&batch).unwrap_err().to_string();
+        assert!(e.contains("actions"), "{e}");
+        assert!(agent.clone_step(&Batch::default()).is_err());
+    }
 }

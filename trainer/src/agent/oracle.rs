@@ -654,7 +654,7 @@ mod parity {
         if bug == Mutation::AdamStep {
             ours.actor_opt.t += 1;
         }
-        let (loss, entropy) = ours.actor_step(b.rows(k * MINI, (k + 1) * MINI));
+        let (loss, entropy) = ours.actor_step(b.rows(k * MINI, (k + 1) * MINI), None);
         let mb = BatchTensors::new(&rows(b, k * MINI, (k + 1) * MINI)).unwrap();
         let (o_loss, o_entropy, o_grads) = oracle.actor_step(&mb).unwrap();
         let tensors = params::actor_tensors();
@@ -891,7 +891,7 @@ mod parity {
             for k in 0..config().utd {
                 stepped.critic_step(b.rows(k * MINI, (k + 1) * MINI));
             }
-            let (_, entropy) = stepped.actor_step(b.rows(2 * MINI, 3 * MINI));
+            let (_, entropy) = stepped.actor_step(b.rows(2 * MINI, 3 * MINI), None);
             stepped.temperature_step(entropy);
             stepped.updates += 1;
         }

@@ -72,10 +72,27 @@ pub fn squash_backward(
     let du = d_action * through_clip * d * (1.0 - t * t) + d_log_prob * 2.0 * t;
     let d_mean = du / d;
     let d_log_std = d_mean * std * eps - d_log_prob;
-    (
-        d_mean,
-        d_log_std * clamp_pass(raw_log_std, LOG_STD_MIN, LOG_STD_MAX),
-    )
+    (d_mean, d_log_std * clamp_log_std_pass(raw_log_std))
+}
+
+/// The pre-squash value x whose shifted tanh around `prev` is `action`; an action the
+/// squash cannot reach from `prev` maps to that of the nearest one it can (99.9% of the way
+/// to the range's edge, where atanh is still finite).
+pub fn unsquash(action: f32, prev: f32, d: f32) -> f32 {
+    let reach = 0.999;
+    prev + d * ((action - prev) / d).clamp(-reach, reach).atanh()
+}
+
+/// -log N(x; mean, exp(log_std)) without its constant, and its gradients at the mean and
+/// the log-std.
+pub fn gaussian_nll(x: f32, mean: f32, log_std: f32) -> (f32, f32, f32) {
+    let z = (x - mean) * (-log_std).exp();
+    (0.5 * z * z + log_std, -z * (-log_std).exp(), 1.0 - z * z)
+}
+
+/// How much of a gradient at the clamped log-std reaches the network's raw output.
+pub fn clamp_log_std_pass(raw: f32) -> f32 {
+    clamp_pass(raw, LOG_STD_MIN, LOG_STD_MAX)
 }
 
 /// r + gamma * mask * min(q_i, q_j): the regression target, without an entropy bonus.
@@ -111,6 +128,41 @@ mod tests {
             );
             assert!(
                 (f64::from(dl) - nl).abs() < 2e-2 * nl.abs().max(1.0),
+                "{dl} vs {nl}"
+            );
+        }
+    }
+
+    #[test]
+    fn unsquash_inverts_the_squash_within_its_reach() {
+        let d = 0.2f32;
+        for (x, prev) in [(0.25f32, 0.2f32), (-0.4, -0.3), (0.0, 0.1)] {
+            let a = squash(x, -1.0, prev, 0.0, d).action;
+            assert!((unsquash(a, prev, d) - x).abs() < 1e-4, "{x} {prev}");
+        }
+        // Out of reach: the nearest reachable action's value, finite.
+        let far = unsquash(0.9, 0.0, d);
+        assert!(far.is_finite() && far > unsquash(0.19, 0.0, d));
+    }
+
+    #[test]
+    fn gaussian_nll_gradients_match_numeric_derivatives() {
+        for (x, mean, ls) in [
+            (0.3f32, 0.1f32, -1.0f32),
+            (-0.5, 0.2, 0.3),
+            (0.0, 0.0, -2.0),
+        ] {
+            let (_, dm, dl) = gaussian_nll(x, mean, ls);
+            let h = 1e-3f32;
+            let f = |m: f32, l: f32| f64::from(gaussian_nll(x, m, l).0);
+            let nm = (f(mean + h, ls) - f(mean - h, ls)) / (2.0 * f64::from(h));
+            let nl = (f(mean, ls + h) - f(mean, ls - h)) / (2.0 * f64::from(h));
+            assert!(
+                (f64::from(dm) - nm).abs() < 1e-2 * nm.abs().max(1.0),
+                "{dm} vs {nm}"
+            );
+            assert!(
+                (f64::from(dl) - nl).abs() < 1e-2 * nl.abs().max(1.0),
                 "{dl} vs {nl}"
             );
         }

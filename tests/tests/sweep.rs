@@ -1,0 +1,156 @@
+//! `fastrlap sweep` as a user runs it: two seeds on one track, a simulated minute each, two
+//! experiment processes at once; the table, the chart and the file that `fastrlap report`
+//! reads; an interrupted sweep going on where it stopped; and a run made again from its
+//! recorded command line coming out the same.
+
+use std::path::Path;
+use std::process::Command;
+
+use fastrlap_e2e::{TestCar, bin, track};
+use serde_json::Value;
+
+fn fastrlap(args: &[&str], car: &TestCar) -> String {
+    let out = Command::new(bin("fastrlap"))
+        .args(args)
+        .args(car.args())
+        .env("RUST_LOG", "warn")
+        .output()
+        .expect("run fastrlap");
+    assert!(
+        out.status.success(),
+        "fastrlap {args:?} failed: {}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8(out.stdout).unwrap()
+}
+
+fn json(path: &Path) -> Value {
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
+}
+
+#[test]
+fn a_sweep_runs_every_seed_writes_its_table_and_chart_and_resumes() {
+    let car = TestCar::new("sweep");
+    let out = car.path("sweep");
+    let indoor_c = track("indoor-c");
+    let sweep = [
+        "sweep",
+        "--tracks",
+        &indoor_c,
+        "--seeds",
+        "0..2",
+        "--minutes",
+        "1",
+        "--jobs",
+        "2",
+        "--start-training",
+        "300",
+        "--clone-demo",
+        "50",
+        "--out",
+        out.to_str().unwrap(),
+    ];
+    let printed = fastrlap(&sweep, &car);
+    assert!(printed.contains("2 runs to do, 0 kept"), "{printed}");
+    assert!(printed.contains("| indoor-c |"), "{printed}");
+
+    let file = json(&out.join("sweep.json"));
+    assert_eq!(file["seeds"], serde_json::json!([0, 1]));
+    assert_eq!(file["runs"].as_array().unwrap().len(), 2);
+    let method: Vec<&str> = file["method"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|w| w.as_str().unwrap())
+        .collect();
+    assert!(
+        method.windows(2).any(|w| w == ["--clone-demo", "50"]),
+        "{method:?}"
+    );
+    for seed in 0..2 {
+        let dir = out.join(format!("indoor-c/seed-{seed}"));
+        let m = json(&dir.join("metrics.json"));
+        assert_eq!(m["seed"], seed);
+        assert_eq!(m["track"], "indoor-c");
+        assert!(m["updates"].as_u64().unwrap() > 0, "{m}");
+        assert!(dir.join("log.txt").is_file());
+    }
+    let table = std::fs::read_to_string(out.join("sweep.md")).unwrap();
+    assert!(table.contains("| indoor-c | 29."), "{table}");
+    let png = std::fs::read(out.join("sweep.png")).unwrap();
+    assert_eq!(&png[1..4], b"PNG");
+
+    // Again: nothing to do, the same table.
+    let printed = fastrlap(&sweep, &car);
+    assert!(printed.contains("0 runs to do, 2 kept"), "{printed}");
+    assert_eq!(
+        std::fs::read_to_string(out.join("sweep.md")).unwrap(),
+        table
+    );
+
+    // The report reads it, and a sweep against itself shows no difference.
+    let chart = car.path("report.png");
+    let report = fastrlap(
+        &[
+            "report",
+            out.to_str().unwrap(),
+            out.to_str().unwrap(),
+            "--chart",
+            chart.to_str().unwrap(),
+        ],
+        &car,
+    );
+    assert!(report.contains("| time to first lap |"), "{report}");
+    assert!(!report.contains("| 0.0"), "{report}");
+    assert!(chart.is_file());
+
+    // A run is reproducible from its recorded command line (its seed).
+    let dir = out.join("indoor-c/seed-1");
+    let command: Vec<String> = serde_json::from_value(json(&dir.join("command.json"))).unwrap();
+    let again = car.path("again");
+    let args: Vec<String> = command
+        .iter()
+        .map(|w| {
+            if w == dir.to_str().unwrap() {
+                again.to_str().unwrap().to_string()
+            } else {
+                w.clone()
+            }
+        })
+        .collect();
+    let status = Command::new(bin("fastrlap"))
+        .args(&args)
+        .env("RAYON_NUM_THREADS", "1")
+        .env("RUST_LOG", "warn")
+        .status()
+        .unwrap();
+    assert!(status.success());
+    let (a, b) = (
+        json(&dir.join("metrics.json")),
+        json(&again.join("metrics.json")),
+    );
+    for key in ["laps", "collisions_total", "updates", "demo_lap_s"] {
+        assert_eq!(a[key], b[key], "{key}");
+    }
+}
+
+#[test]
+fn a_sweep_refuses_an_unknown_track_and_bad_seeds() {
+    let car = TestCar::new("sweep-bad");
+    let out = car.path("sweep");
+    for (args, says) in [
+        (vec!["--tracks", "no-such-track"], "no-such-track"),
+        (vec!["--tracks", "indoor-c", "--seeds", "3..3"], "no seed"),
+    ] {
+        let o = Command::new(bin("fastrlap"))
+            .arg("sweep")
+            .args(&args)
+            .args(["--out", out.to_str().unwrap()])
+            .output()
+            .unwrap();
+        assert!(!o.status.success());
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(err.contains(says), "{err}");
+    }
+}
