@@ -9,6 +9,7 @@ use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
 use clap::Args;
+use fastrlap_core::config::TrainerConfig;
 use fastrlap_core::launch::{CarArgs, CommandLine};
 use fastrlap_core::messages::FEATURE_DIM;
 use fastrlap_inference::Runtime;
@@ -20,7 +21,8 @@ use fastrlap_practice::simulated::{state_of, truth_of};
 use fastrlap_sim::{CarInput, Drive, DriverKind, Scene, ScriptedDriver, Sim, SimParams};
 use fastrlap_trainer::agent::{Agent, AgentConfig};
 use fastrlap_trainer::demo::{self, DemoLap, Eyes};
-use fastrlap_trainer::replay::{Replay, Step, TransitionBuilder, sample_mixed};
+use fastrlap_trainer::guidance::DemoGuidance;
+use fastrlap_trainer::replay::{Replay, Step, TransitionBuilder};
 use rand::SeedableRng;
 
 #[derive(Args, Clone)]
@@ -48,21 +50,24 @@ pub struct Method {
     /// 8 critic minibatches and one actor step.
     #[arg(long, default_value_t = UTD)]
     pub utd: u32,
-    /// Online steps before training starts.
-    #[arg(long, default_value_t = START_TRAINING)]
-    pub start_training: u64,
-    /// Actor steps of behaviour cloning on the demo lap before practice (0: practice
-    /// starts from the untrained actor, as in the paper).
-    #[arg(long, default_value_t = 0)]
-    pub clone_demo: u32,
+    /// Online steps before training starts [default: the config's [trainer]
+    /// start_training].
+    #[arg(long)]
+    pub start_training: Option<u64>,
+    /// Actor steps of behaviour cloning on the demo lap before practice [default: the
+    /// config's [trainer] clone_demo; 0: practice starts from the untrained actor, as in
+    /// the paper].
+    #[arg(long)]
+    pub clone_demo: Option<u32>,
     /// Weight of a prior toward the demo lap's actions in the actor's loss at the first
-    /// update (their negative log-likelihood), fading to 0 over --prior-updates (0: RLPD's
-    /// loss, as in the paper).
-    #[arg(long, default_value_t = 0.0)]
-    pub demo_prior: f32,
-    /// Updates over which the demo prior fades to 0.
-    #[arg(long, default_value_t = PRIOR_UPDATES)]
-    pub prior_updates: u64,
+    /// update (their negative log-likelihood), fading to 0 over --prior-updates [default:
+    /// the config's [trainer] demo_prior; 0: RLPD's loss, as in the paper].
+    #[arg(long)]
+    pub demo_prior: Option<f32>,
+    /// Updates over which the demo prior fades to 0 [default: the config's [trainer]
+    /// prior_updates].
+    #[arg(long)]
+    pub prior_updates: Option<u64>,
     #[command(flatten)]
     pub ablations: Ablations,
     #[command(flatten)]
@@ -74,39 +79,18 @@ pub struct Method {
 }
 
 const UTD: u32 = 8;
-const START_TRAINING: u64 = 1024;
-const PRIOR_UPDATES: u64 = 2000;
 
 impl Method {
-    /// The demo prior's weight at update `n`: linearly from --demo-prior to 0.
-    pub fn prior_weight(&self, n: u64) -> f32 {
-        if self.prior_updates == 0 {
-            return 0.0;
-        }
-        self.demo_prior * (1.0 - n as f32 / self.prior_updates as f32).max(0.0)
-    }
-
-    /// The options that parse back into this method; those at their defaults are left
-    /// out, so that an older build that lacks a newer option runs the same command line.
+    /// The options that parse back into this method; those not given (and a --utd at its
+    /// default) are left out, so that an older build that lacks a newer option runs the
+    /// same command line.
     pub fn to_args(&self) -> Vec<std::ffi::OsString> {
         CommandLine::new()
             .value_opt("utd", (self.utd != UTD).then_some(self.utd))
-            .value_opt(
-                "start-training",
-                (self.start_training != START_TRAINING).then_some(self.start_training),
-            )
-            .value_opt(
-                "clone-demo",
-                (self.clone_demo != 0).then_some(self.clone_demo),
-            )
-            .value_opt(
-                "demo-prior",
-                (self.demo_prior != 0.0).then_some(self.demo_prior),
-            )
-            .value_opt(
-                "prior-updates",
-                (self.prior_updates != PRIOR_UPDATES).then_some(self.prior_updates),
-            )
+            .value_opt("start-training", self.start_training)
+            .value_opt("clone-demo", self.clone_demo)
+            .value_opt("demo-prior", self.demo_prior)
+            .value_opt("prior-updates", self.prior_updates)
             .flag("no-demo-data", self.ablations.no_demo_data)
             .flag("no-pseudo-resets", self.ablations.no_pseudo_resets)
             .flag("state-based", self.ablations.state_based)
@@ -117,6 +101,25 @@ impl Method {
             )
             .path_opt("encoder", self.encoder.as_deref())
             .build()
+    }
+
+    /// This method with every setting the config supplies filled in, for metrics.json.
+    fn resolved(&self, t: &TrainerConfig) -> Method {
+        Method {
+            start_training: Some(self.start_training.unwrap_or(t.start_training as u64)),
+            clone_demo: Some(self.clone_demo.unwrap_or(t.clone_demo)),
+            demo_prior: Some(self.demo_prior.unwrap_or(t.demo_prior)),
+            prior_updates: Some(self.prior_updates.unwrap_or(t.prior_updates)),
+            ..self.clone()
+        }
+    }
+
+    fn guidance(&self) -> DemoGuidance {
+        DemoGuidance {
+            clone_steps: self.clone_demo.unwrap_or(0),
+            prior: self.demo_prior.unwrap_or(0.0),
+            prior_updates: self.prior_updates.unwrap_or(0),
+        }
     }
 }
 
@@ -186,8 +189,15 @@ fn step_record(
 
 pub fn run(args: ExperimentArgs) -> Result<Metrics> {
     let started = Instant::now();
-    let method = &args.method;
-    let config = method.target.load()?;
+    let config = args.method.target.load()?;
+    if let Some(w) = args.method.demo_prior
+        && !(w.is_finite() && w >= 0.0)
+    {
+        bail!("--demo-prior must be a weight >= 0, not {w}");
+    }
+    let method = &args.method.resolved(&config.trainer);
+    let guidance = method.guidance();
+    let start_training = method.start_training.unwrap_or_default();
     let car = config.car(&method.target.car)?.clone();
     let track = crate::load_track(&args.track)?;
     let name = track.name.clone();
@@ -241,21 +251,7 @@ pub fn run(args: ExperimentArgs) -> Result<Metrics> {
     let mut agent = Agent::new(agent_config.clone(), args.seed);
     let mut online = Replay::new(config.trainer.replay_capacity);
     let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(args.seed ^ 0xBA7C);
-    // Behaviour cloning and the prior take the actor step's number of rows.
-    let rows = agent_config.batch_size / agent_config.utd.max(1);
-    if method.clone_demo > 0 {
-        let cloning = Instant::now();
-        let mut loss = f32::NAN;
-        for _ in 0..method.clone_demo {
-            loss = agent.clone_step(&sample_mixed(&demo, None, rows, &mut rng))?;
-        }
-        tracing::info!(
-            steps = method.clone_demo,
-            loss,
-            wall_s = cloning.elapsed().as_secs_f64(),
-            "actor cloned from the demo lap"
-        );
-    }
+    guidance.clone_actor(&mut agent, &demo, &mut rng)?;
     let mut sim = Sim::new(scene.clone(), params.clone(), args.seed.wrapping_add(1));
     let mut fsm = Practice::new(
         config.controller.clone(),
@@ -303,18 +299,11 @@ pub fn run(args: ExperimentArgs) -> Result<Metrics> {
                 lap.t_s
             );
         }
-        if n + 1 >= method.start_training && !online.is_empty() {
+        if n + 1 >= start_training && !online.is_empty() {
             credit += f64::from(method.utd) / per_update;
             while credit >= 1.0 {
                 let demo_buf = (!method.ablations.no_demo_data).then_some(&demo);
-                let batch = sample_mixed(&online, demo_buf, agent_config.batch_size, &mut rng);
-                let weight = method.prior_weight(agent.updates);
-                if let (Some(demo), true) = (demo_buf, weight > 0.0) {
-                    let prior = sample_mixed(demo, None, rows, &mut rng);
-                    agent.update_with_prior(&batch, Some((&prior, weight)))?;
-                } else {
-                    agent.update(&batch)?;
-                }
+                guidance.update(&mut agent, &online, demo_buf, &mut rng)?;
                 credit -= 1.0;
             }
         }
@@ -449,21 +438,5 @@ mod tests {
         );
         // The defaults render to nothing, so an older build takes the same line.
         assert!(parse(&[]).to_args().is_empty());
-    }
-
-    #[test]
-    fn the_prior_fades_linearly_to_nothing() {
-        let mut m = parse(&[
-            "--demo-prior".into(),
-            "2".into(),
-            "--prior-updates".into(),
-            "100".into(),
-        ]);
-        assert_eq!(m.prior_weight(0), 2.0);
-        assert_eq!(m.prior_weight(50), 1.0);
-        assert_eq!(m.prior_weight(100), 0.0);
-        assert_eq!(m.prior_weight(1000), 0.0);
-        m.prior_updates = 0;
-        assert_eq!(m.prior_weight(0), 0.0);
     }
 }

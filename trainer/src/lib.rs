@@ -10,6 +10,7 @@ pub mod conv;
 pub mod dataset;
 pub mod demo;
 pub mod fused;
+pub mod guidance;
 pub mod isa;
 pub mod keys;
 pub mod nets;

@@ -11,6 +11,7 @@ use fastrlap_inference::Runtime;
 use fastrlap_practice::checkpoints::Checkpoints;
 use fastrlap_practice::machine::Options;
 use fastrlap_trainer::agent::AgentConfig;
+use fastrlap_trainer::guidance::DemoGuidance;
 use fastrlap_trainer::serve::{self, ServeOptions};
 use fastrlap_trainer::{dataset, demo};
 
@@ -264,6 +265,8 @@ fn serve(args: fastrlap_trainer::serve::ServeArgs) -> Result<()> {
             action_range: config.controller.action_range,
             ..AgentConfig::default()
         },
+        guidance: DemoGuidance::from_config(t),
+        initial_actor: args.initial_actor,
         seed: args.seed,
     })
 }

@@ -21,7 +21,8 @@ use rand::SeedableRng;
 use zenoh::Wait;
 
 use crate::agent::{Agent, AgentConfig};
-use crate::replay::{Replay, Step, TransitionBuilder, sample_mixed};
+use crate::guidance::DemoGuidance;
+use crate::replay::{Replay, Step, TransitionBuilder};
 use crate::store::CarStore;
 
 pub struct ServeOptions {
@@ -39,6 +40,10 @@ pub struct ServeOptions {
     pub replay_capacity: usize,
     pub demo: Option<Replay>,
     pub agent: AgentConfig,
+    /// Cloning and the prior from the demo lap (off: the paper's method).
+    pub guidance: DemoGuidance,
+    /// Where to write the actor it starts from (after cloning), before it serves.
+    pub initial_actor: Option<PathBuf>,
     pub seed: u64,
 }
 
@@ -81,6 +86,11 @@ pub struct ServeArgs {
     pub threads: Option<usize>,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Write the actor it starts from (the checkpoint's, or a fresh one cloned from the
+    /// demo lap as the config's [trainer] clone_demo says) to this ONNX file before
+    /// serving: the car's first actor.
+    #[arg(long)]
+    pub initial_actor: Option<PathBuf>,
     /// Ablation: the demo's transitions without pseudo-resets (as the car practises with
     /// `fastrlap-controller --no-pseudo-resets`).
     #[arg(long)]
@@ -106,6 +116,7 @@ impl ServeArgs {
             replay_capacity: None,
             threads: None,
             seed: 0,
+            initial_actor: None,
             no_pseudo_resets: false,
             state_based: false,
         }
@@ -129,6 +140,7 @@ impl ServiceArgs for ServeArgs {
             .value_opt("replay-capacity", self.replay_capacity)
             .value_opt("threads", self.threads)
             .value("seed", self.seed)
+            .path_opt("initial-actor", self.initial_actor.as_deref())
             .flag("no-pseudo-resets", self.no_pseudo_resets)
             .flag("state-based", self.state_based)
             .build()
@@ -192,10 +204,30 @@ pub fn serve(options: ServeOptions) -> Result<()> {
     } else {
         Agent::new(options.agent.clone(), options.seed)
     };
+    // A fresh agent's actor learns the demo lap first; the cars get it at once.
+    let mut cloned = false;
+    if agent.updates == 0
+        && let Some(demo) = &options.demo
+    {
+        let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(options.seed ^ 0xC10E);
+        cloned = options
+            .guidance
+            .clone_actor(&mut agent, demo, &mut rng)?
+            .is_some();
+    }
     let mut version: u64 = std::fs::read_to_string(version_file(&options))
         .ok()
         .and_then(|t| t.trim().parse().ok())
         .unwrap_or(0);
+    if let Some(path) = &options.initial_actor {
+        let onnx = crate::export_actor(&agent, version, "the trainer's first actor");
+        // Whole or not at all: the practice supervisor starts the car when it appears.
+        let tmp = path.with_extension("onnx.part");
+        std::fs::write(&tmp, &onnx)
+            .and_then(|()| std::fs::rename(&tmp, path))
+            .with_context(|| format!("cannot write the first actor to {}", path.display()))?;
+        tracing::info!(path = %path.display(), cloned, "first actor written");
+    }
 
     // Terminates cleanly on SIGINT/SIGTERM (installs the handlers).
     let stop = iceoryx2_bb_posix::signal::SignalHandler::termination_requested;
@@ -342,13 +374,9 @@ pub fn serve(options: ServeOptions) -> Result<()> {
         });
         let owes = |updates: u64| owed.is_some_and(|o| updates < o);
         if training && (owed.is_none() || owes(agent.updates)) {
-            let batch = sample_mixed(
-                &online,
-                options.demo.as_ref(),
-                agent.config.batch_size,
-                &mut rng,
-            );
-            agent.update(&batch)?;
+            options
+                .guidance
+                .update(&mut agent, &online, options.demo.as_ref(), &mut rng)?;
         } else if !got_any {
             std::thread::sleep(Duration::from_millis(10));
         }
@@ -357,7 +385,10 @@ pub fn serve(options: ServeOptions) -> Result<()> {
             updates_at_start = agent.updates;
         }
 
-        if last_publish.elapsed() >= options.publish_every && agent.updates > published_updates {
+        if last_publish.elapsed() >= options.publish_every
+            && (agent.updates > published_updates || cloned)
+        {
+            cloned = false;
             version += 1;
             let onnx = crate::export_actor(&agent, version, "online RLPD");
             for car in &cars {
@@ -475,6 +506,7 @@ mod tests {
             replay_capacity: Some(5000),
             threads: Some(4),
             seed: 9,
+            initial_actor: Some(PathBuf::from("run/actor-initial.onnx")),
             no_pseudo_resets: true,
             state_based: true,
         };

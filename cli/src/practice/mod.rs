@@ -29,7 +29,6 @@ use fastrlap_sensors::SensorsArgs;
 use fastrlap_sim::Scene;
 use fastrlap_sim::geometry::Vec2;
 use fastrlap_sim::world::World;
-use fastrlap_trainer::agent::{Agent, AgentConfig};
 use fastrlap_trainer::serve::ServeArgs;
 use fastrlap_uplink::UplinkArgs;
 use serde::Serialize;
@@ -78,6 +77,18 @@ pub struct PracticeArgs {
     /// [trainer] start_training].
     #[arg(long)]
     pub start_training: Option<u64>,
+    /// Actor steps of behaviour cloning on the demo lap before practice [default: the
+    /// config's [trainer] clone_demo; 0: the untrained actor, as in the paper].
+    #[arg(long)]
+    pub clone_demo: Option<u32>,
+    /// Weight of a fading prior toward the demo lap's actions in the actor's loss
+    /// [default: the config's [trainer] demo_prior; 0: RLPD's loss, as in the paper].
+    #[arg(long)]
+    pub demo_prior: Option<f32>,
+    /// Updates over which the demo prior fades to 0 [default: the config's [trainer]
+    /// prior_updates].
+    #[arg(long)]
+    pub prior_updates: Option<u64>,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     #[command(flatten)]
@@ -125,8 +136,9 @@ fn check(args: &PracticeArgs) -> Result<()> {
 
 /// A demo lap from an earlier `fastrlap demo`: its recording (checked to be `car`'s) and
 /// its summary.
-/// The learning options of a practice run, as command-line words, for metrics.json.
-fn practice_method(args: &PracticeArgs) -> Vec<String> {
+/// The learning options of a practice run (`config`: the run's own, with the overrides),
+/// as command-line words, for metrics.json.
+fn practice_method(args: &PracticeArgs, config: &Config) -> Vec<String> {
     let mut words = vec![
         if args.realtime {
             "--realtime"
@@ -138,9 +150,17 @@ fn practice_method(args: &PracticeArgs) -> Vec<String> {
     if !args.realtime {
         words.extend(["--utd".to_string(), args.utd.to_string()]);
     }
-    if let Some(n) = args.start_training {
-        words.extend(["--start-training".to_string(), n.to_string()]);
-    }
+    let t = &config.trainer;
+    words.extend([
+        "--start-training".to_string(),
+        t.start_training.to_string(),
+        "--clone-demo".to_string(),
+        t.clone_demo.to_string(),
+        "--demo-prior".to_string(),
+        t.demo_prior.to_string(),
+        "--prior-updates".to_string(),
+        t.prior_updates.to_string(),
+    ]);
     words
 }
 
@@ -197,6 +217,26 @@ fn tls_files(dir: &Path, who: &str) -> fastrlap_core::config::TlsConfig {
         cert: dir.join(format!("{who}.crt")),
         key: dir.join(format!("{who}.key")),
     }
+}
+
+/// Waits until the trainer has written the actor it starts from, which the controller
+/// loads.
+fn wait_for_first_actor(supervisor: &mut Supervisor, seen: &Seen) -> Result<()> {
+    let start = Instant::now();
+    while !supervisor.plan.actor.is_file() {
+        if supervisor.check(seen)? {
+            bail!("the run ended before it started");
+        }
+        if start.elapsed() > Duration::from_secs(300) {
+            bail!(
+                "the trainer wrote no first actor ({}) within 300 s: see {}",
+                supervisor.plan.actor.display(),
+                supervisor.logs.join("fastrlap-trainer.log").display()
+            );
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    Ok(())
 }
 
 /// Waits until the encoder and the controller listen, so that the first frame is answered.
@@ -275,18 +315,9 @@ pub fn run(args: PracticeArgs) -> Result<()> {
         c.points.len(),
         checkpoints.display()
     );
-    // The trainer's first actor, the same weights its agent starts from.
-    let agent_config = AgentConfig {
-        action_range: config.controller.action_range,
-        ..AgentConfig::default()
-    };
-    let agent = Agent::new(agent_config, args.seed);
+    // The car's first actor is the one the trainer starts from (cloned from the demo lap
+    // where the config's [trainer] clone_demo says): the trainer writes it here.
     let actor = out.join("actor-initial.onnx");
-    std::fs::write(
-        &actor,
-        fastrlap_trainer::export_actor(&agent, 0, "untrained actor"),
-    )?;
-    drop(agent);
 
     let plan = Plan {
         duration_s: args.minutes * 60.0,
@@ -347,7 +378,7 @@ pub fn run(args: PracticeArgs) -> Result<()> {
             wall_s: started.elapsed().as_secs_f64(),
             ablations: args.ablations.names(),
             encoder: config.resolve(&config.encoder.model).display().to_string(),
-            method: practice_method(&args),
+            method: practice_method(&args, &config),
         },
         &seen.laps,
     );
@@ -383,13 +414,11 @@ fn practise(
     supervisor: &mut Supervisor,
     minutes: f64,
 ) -> Result<bool> {
-    for role in [
-        Role::Recorder,
-        Role::Trainer,
-        Role::Uplink,
-        Role::Encoder,
-        Role::Controller,
-    ] {
+    for role in [Role::Recorder, Role::Trainer] {
+        supervisor.start(role, seen)?;
+    }
+    wait_for_first_actor(supervisor, seen)?;
+    for role in [Role::Uplink, Role::Encoder, Role::Controller] {
         supervisor.start(role, seen)?;
     }
     wait_for_consumers(bus, supervisor, seen)?;
@@ -512,6 +541,9 @@ mod tests {
             lockstep: false,
             utd: 8,
             start_training: Some(100),
+            clone_demo: Some(300),
+            demo_prior: Some(0.5),
+            prior_updates: None,
             seed: 0,
             ablations: Ablations::default(),
             target: CarArgs::default(),
@@ -526,6 +558,8 @@ mod tests {
         assert_eq!(c.resolve(&c.uplink.spool_dir), dir.path().join("spool"));
         assert_eq!(c.resolve(&c.trainer.data_dir), dir.path().join("trainer"));
         assert_eq!(c.trainer.start_training, 100);
+        assert_eq!((c.trainer.clone_demo, c.trainer.demo_prior), (300, 0.5));
+        assert_eq!(c.trainer.prior_updates, base.trainer.prior_updates);
         assert_eq!(c.uplink.zenoh.connect, c.trainer.zenoh.listen);
         assert_ne!(c.trainer.zenoh.listen, base.trainer.zenoh.listen);
         assert!(c.resolve(&c.encoder.model).is_file());

@@ -3,6 +3,7 @@
 
 use super::*;
 use fastrlap_core::launch::CarArgs;
+use fastrlap_trainer::agent::AgentConfig;
 
 /// The services, in the order they start (the reverse of the order they stop).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
@@ -91,6 +92,7 @@ impl Plan {
                     replay_capacity: None,
                     threads: None,
                     seed,
+                    initial_actor: Some(self.actor.clone()),
                     no_pseudo_resets: ablations.no_pseudo_resets,
                     state_based: ablations.state_based,
                 }
@@ -241,6 +243,15 @@ pub(super) fn write_run_config(
     trainer.insert("data_dir".into(), here("trainer")?);
     if let Some(n) = args.start_training {
         trainer.insert("start_training".into(), toml::Value::Integer(n as i64));
+    }
+    if let Some(n) = args.clone_demo {
+        trainer.insert("clone_demo".into(), toml::Value::Integer(i64::from(n)));
+    }
+    if let Some(w) = args.demo_prior {
+        trainer.insert("demo_prior".into(), toml::Value::Float(f64::from(w)));
+    }
+    if let Some(n) = args.prior_updates {
+        trainer.insert("prior_updates".into(), toml::Value::Integer(n as i64));
     }
     trainer_zenoh.insert("listen".into(), endpoint);
     trainer_zenoh.insert("connect".into(), toml::Value::Array(vec![]));

@@ -41,7 +41,9 @@ pub struct SweepArgs {
     #[arg(long)]
     pub out: PathBuf,
     /// The fastrlap that runs each experiment [default: this one]: another build, to sweep
-    /// the commit before a change with the same command (it must know the options given).
+    /// the commit before a change with the same command. It must know the options given
+    /// and the config it reads (a config with a newer setting is refused by an older build:
+    /// give it its own with --config).
     #[arg(long)]
     pub binary: Option<PathBuf>,
     #[command(flatten)]
@@ -262,6 +264,12 @@ pub fn run(args: SweepArgs) -> Result<()> {
     }
     let started = Instant::now();
     let started_at = now_utc();
+    // What ran is the tree at the start: the folder may change while a sweep runs.
+    let commit = if args.binary.is_some() {
+        "not known (--binary)".to_string()
+    } else {
+        commit()
+    };
     let binary = match &args.binary {
         Some(b) => b.clone(),
         None => std::env::current_exe().context("cannot find this program's path")?,
@@ -338,11 +346,7 @@ pub fn run(args: SweepArgs) -> Result<()> {
         minutes: args.minutes,
         method: words(&args.method.to_args()),
         runs: runs.into_iter().map(|(r, _)| r).collect(),
-        commit: if args.binary.is_some() {
-            "not known (--binary)".to_string()
-        } else {
-            commit()
-        },
+        commit,
         binary: binary.display().to_string(),
         cpu: cpu_model(),
         cores,

@@ -397,6 +397,9 @@ fn poll_hz<'de, D: serde::Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
 fn positive_f64<'de, D: serde::Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
     checked(d, |v: &f64| v.is_finite() && *v > 0.0, "must be > 0")
 }
+fn non_negative_f32<'de, D: serde::Deserializer<'de>>(d: D) -> Result<f32, D::Error> {
+    checked(d, |v: &f32| v.is_finite() && *v >= 0.0, "must be >= 0")
+}
 fn positive_f32<'de, D: serde::Deserializer<'de>>(d: D) -> Result<f32, D::Error> {
     checked(d, |v: &f32| v.is_finite() && *v > 0.0, "must be > 0")
 }
@@ -873,6 +876,16 @@ pub struct TrainerConfig {
     pub start_training: usize,
     /// Online transitions kept (the oldest go first); `fastrlap experiment` keeps as many.
     pub replay_capacity: usize,
+    /// Actor steps of behaviour cloning on the demo lap before practice, by a trainer that
+    /// starts without a checkpoint (0: practice starts from the untrained actor, as in the
+    /// paper).
+    pub clone_demo: u32,
+    /// Weight of a prior toward the demo lap's actions in the actor's loss at the first
+    /// update (their negative log-likelihood), fading to 0 over `prior_updates` (0: RLPD's
+    /// loss, as in the paper).
+    #[serde(deserialize_with = "non_negative_f32")]
+    pub demo_prior: f32,
+    pub prior_updates: u64,
 }
 
 impl Default for TrainerConfig {
@@ -891,6 +904,9 @@ impl Default for TrainerConfig {
             publish_every_s: 2.0,
             start_training: 1024,
             replay_capacity: 100_000,
+            clone_demo: 0,
+            demo_prior: 0.0,
+            prior_updates: 2000,
         }
     }
 }
