@@ -9,10 +9,11 @@ use std::process::Command;
 use fastrlap_e2e::{TestCar, bin, track};
 use serde_json::Value;
 
-fn fastrlap(args: &[&str], car: &TestCar) -> String {
+/// `fastrlap ARGS`, with the car's --config and --car where given.
+fn fastrlap(args: &[&str], car: Option<&TestCar>) -> String {
     let out = Command::new(bin("fastrlap"))
         .args(args)
-        .args(car.args())
+        .args(car.map(TestCar::args).unwrap_or_default())
         .env("RUST_LOG", "warn")
         .output()
         .expect("run fastrlap");
@@ -51,7 +52,7 @@ fn a_sweep_runs_every_seed_writes_its_table_and_chart_and_resumes() {
         "--out",
         out.to_str().unwrap(),
     ];
-    let printed = fastrlap(&sweep, &car);
+    let printed = fastrlap(&sweep, Some(&car));
     assert!(printed.contains("2 runs to do, 0 kept"), "{printed}");
     assert!(printed.contains("| indoor-c |"), "{printed}");
 
@@ -82,12 +83,12 @@ fn a_sweep_runs_every_seed_writes_its_table_and_chart_and_resumes() {
     assert_eq!(&png[1..4], b"PNG");
 
     // Again: nothing to do, the same table.
-    let printed = fastrlap(&sweep, &car);
+    let printed = fastrlap(&sweep, Some(&car));
     assert!(printed.contains("0 runs to do, 2 kept"), "{printed}");
-    assert_eq!(
-        std::fs::read_to_string(out.join("sweep.md")).unwrap(),
-        table
-    );
+    // The same rows; the first line says when the sweep last ran.
+    let rows = |t: &str| t[t.find("| track").unwrap()..].to_string();
+    let again = std::fs::read_to_string(out.join("sweep.md")).unwrap();
+    assert_eq!(rows(&again), rows(&table));
 
     // The report reads it, and a sweep against itself shows no difference.
     let chart = car.path("report.png");
@@ -99,10 +100,17 @@ fn a_sweep_runs_every_seed_writes_its_table_and_chart_and_resumes() {
             "--chart",
             chart.to_str().unwrap(),
         ],
-        &car,
+        None,
     );
-    assert!(report.contains("| time to first lap |"), "{report}");
-    assert!(!report.contains("| 0.0"), "{report}");
+    let line = report
+        .lines()
+        .find(|l| l.starts_with("| time to first lap |"))
+        .unwrap_or_else(|| panic!("no test of the first lap in:\n{report}"));
+    let p: Vec<f64> = line
+        .split('|')
+        .filter_map(|c| c.trim().parse().ok())
+        .collect();
+    assert!(p.len() == 2 && p.iter().all(|&p| p > 0.5), "{line}");
     assert!(chart.is_file());
 
     // A run is reproducible from its recorded command line (its seed).

@@ -136,8 +136,9 @@ pub fn compare(before: &Sweep, after: &Sweep, names: (&str, &str)) -> Result<Str
         pairs.len()
     );
     type Pick = fn(&TrackFigures) -> &Vec<f64>;
-    let figures: [(&str, Pick); 4] = [
+    let figures: [(&str, Pick); 5] = [
         ("time to first lap", |f| &f.t2f),
+        ("collisions before the first lap", |f| &f.collisions_first),
         ("best lap", |f| &f.best),
         ("median of last 5 laps", |f| &f.last5),
         ("collisions in last 5 laps", |f| &f.collisions_last5),
@@ -148,7 +149,14 @@ pub fn compare(before: &Sweep, after: &Sweep, names: (&str, &str)) -> Result<Str
             .map(|(x, y)| (pick(x).clone(), pick(y).clone()))
             .collect();
         let (lower, higher) = stratified_rank_test(&strata);
-        t += &format!("| {name} | {lower:.3} | {higher:.3} |\n");
+        let p = |p: f64| {
+            if p < 1e-3 {
+                format!("{p:.1e}")
+            } else {
+                format!("{p:.3}")
+            }
+        };
+        t += &format!("| {name} | {} | {} |\n", p(lower), p(higher));
     }
     Ok(t)
 }

@@ -63,6 +63,8 @@ pub struct TrackFigures {
     pub best: Vec<f64>,
     pub last5: Vec<f64>,
     pub collisions_last5: Vec<f64>,
+    /// Collisions before the first lap ended (all of them where none did).
+    pub collisions_first: Vec<f64>,
 }
 
 fn sorted(v: impl Iterator<Item = f64>) -> Vec<f64> {
@@ -84,6 +86,11 @@ impl TrackFigures {
             best: sorted(runs.iter().map(|m| or_inf(m.best_lap_s))),
             last5: sorted(runs.iter().map(|m| or_inf(m.median_last5_s))),
             collisions_last5: sorted(runs.iter().map(|m| or_inf(m.collisions_median_last5))),
+            collisions_first: sorted(
+                runs.iter().map(|m| {
+                    f64::from(m.laps.first().map_or(m.collisions_total, |l| l.collisions))
+                }),
+            ),
         }
     }
 
@@ -154,16 +161,16 @@ pub fn table(sweep: &Sweep) -> String {
         f.started,
     );
     t += "| track | demo (s) | expert (s) | lapped | T2F median (s, x demo) | T2F worst (s, x demo) | \
-          T2F spread (s) | best median (s, x expert) | best worst (s, x expert) | median of last 5 (s) | \
-          collisions in last 5, median |\n\
-          | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |\n";
+          T2F spread (s) | collisions before the first lap, median | best median (s, x expert) | \
+          best worst (s, x expert) | median of last 5 (s) | collisions in last 5, median |\n\
+          | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |\n";
     for g in by_track(sweep) {
         let spread = match (g.t2f.first(), g.t2f.last()) {
             (Some(a), Some(b)) => format!("{}-{}", secs(*a), secs(*b)),
             _ => "-".into(),
         };
         t += &format!(
-            "| {} | {:.1} | {:.1} | {}/{} | {} | {} | {spread} | {} | {} | {} | {} |\n",
+            "| {} | {:.1} | {:.1} | {}/{} | {} | {} | {spread} | {} | {} | {} | {} | {} |\n",
             g.track,
             g.demo_s,
             g.expert_s,
@@ -171,6 +178,7 @@ pub fn table(sweep: &Sweep) -> String {
             g.seeds,
             with_ratio(TrackFigures::median(&g.t2f), g.demo_s),
             with_ratio(g.t2f.last().copied().unwrap_or(f64::NAN), g.demo_s),
+            secs(TrackFigures::median(&g.collisions_first)),
             with_ratio(TrackFigures::median(&g.best), g.expert_s),
             with_ratio(g.best.last().copied().unwrap_or(f64::NAN), g.expert_s),
             secs(TrackFigures::median(&g.last5)),
