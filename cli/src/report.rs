@@ -103,7 +103,8 @@ fn running_min(m: &Metrics, relative: bool) -> Vec<(f64, f64)> {
     pts
 }
 
-const PALETTE: [(u8, u8, u8); 8] = [
+/// Line colours of charts with one line per run or track.
+pub const PALETTE: [(u8, u8, u8); 8] = [
     (40, 90, 200),
     (200, 40, 40),
     (30, 150, 60),

@@ -8,6 +8,7 @@ use fastrlap_practice::metrics::{Metrics, median};
 use tiny_skia::Color;
 
 use super::SweepFile;
+use crate::report::PALETTE;
 
 /// A sweep as read back: its file and each run's metrics, in the file's order.
 pub struct Sweep {
@@ -99,23 +100,25 @@ impl TrackFigures {
     }
 }
 
+/// The metrics of `track`'s runs, in seed order.
+fn runs_of<'a>(sweep: &'a Sweep, track: &str) -> Vec<&'a Metrics> {
+    sweep
+        .file
+        .runs
+        .iter()
+        .zip(&sweep.runs)
+        .filter(|(r, _)| r.track == track)
+        .map(|(_, m)| m)
+        .collect()
+}
+
 /// The figures of each track of `sweep`, in its order.
 pub fn by_track(sweep: &Sweep) -> Vec<TrackFigures> {
     sweep
         .file
         .tracks
         .iter()
-        .map(|t| {
-            let runs: Vec<&Metrics> = sweep
-                .file
-                .runs
-                .iter()
-                .zip(&sweep.runs)
-                .filter(|(r, _)| &r.track == t)
-                .map(|(_, m)| m)
-                .collect();
-            TrackFigures::of(t, &runs)
-        })
+        .map(|t| TrackFigures::of(t, &runs_of(sweep, t)))
         .collect()
 }
 
@@ -198,15 +201,6 @@ fn best_by(m: &Metrics, t_min: f64) -> f64 {
         .fold(f64::INFINITY, f64::min)
 }
 
-const COLORS: [(u8, u8, u8); 6] = [
-    (40, 90, 200),
-    (200, 40, 40),
-    (30, 150, 60),
-    (150, 60, 180),
-    (230, 140, 20),
-    (20, 160, 170),
-];
-
 /// Best lap so far against practice time, per track: the median over seeds as a line and
 /// the band from the best to the worst seed (the worst at the top edge until it laps).
 pub fn chart(sweep: &Sweep, path: &Path) -> Result<()> {
@@ -225,15 +219,8 @@ pub fn chart(sweep: &Sweep, path: &Path) -> Result<()> {
     c.level(1.0, "expert", Color::from_rgba8(120, 120, 120, 255));
     let grid: Vec<f64> = (0..=400).map(|i| minutes * f64::from(i) / 400.0).collect();
     for (i, track) in sweep.file.tracks.iter().enumerate() {
-        let runs: Vec<&Metrics> = sweep
-            .file
-            .runs
-            .iter()
-            .zip(&sweep.runs)
-            .filter(|(r, _)| &r.track == track)
-            .map(|(_, m)| m)
-            .collect();
-        let (r, g, b) = COLORS[i % COLORS.len()];
+        let runs = runs_of(sweep, track);
+        let (r, g, b) = PALETTE[i % PALETTE.len()];
         let mut band = Vec::new();
         let mut line = Vec::new();
         for &t in &grid {
