@@ -54,20 +54,8 @@ pub struct Method {
     /// start_training].
     #[arg(long)]
     pub start_training: Option<u64>,
-    /// Actor steps of behaviour cloning on the demo lap before practice [default: the
-    /// config's [trainer] clone_demo; 0: practice starts from the untrained actor, as in
-    /// the paper].
-    #[arg(long)]
-    pub clone_demo: Option<u32>,
-    /// Weight of a prior toward the demo lap's actions in the actor's loss at the first
-    /// update (their negative log-likelihood), fading to 0 over --prior-updates [default:
-    /// the config's [trainer] demo_prior; 0: RLPD's loss, as in the paper].
-    #[arg(long)]
-    pub demo_prior: Option<f32>,
-    /// Updates over which the demo prior fades to 0 [default: the config's [trainer]
-    /// prior_updates].
-    #[arg(long)]
-    pub prior_updates: Option<u64>,
+    #[command(flatten)]
+    pub guidance: GuidanceArgs,
     #[command(flatten)]
     pub ablations: Ablations,
     #[command(flatten)]
@@ -88,9 +76,9 @@ impl Method {
         CommandLine::new()
             .value_opt("utd", (self.utd != UTD).then_some(self.utd))
             .value_opt("start-training", self.start_training)
-            .value_opt("clone-demo", self.clone_demo)
-            .value_opt("demo-prior", self.demo_prior)
-            .value_opt("prior-updates", self.prior_updates)
+            .value_opt("clone-demo", self.guidance.clone_demo)
+            .value_opt("demo-prior", self.guidance.demo_prior)
+            .value_opt("prior-updates", self.guidance.prior_updates)
             .flag("no-demo-data", self.ablations.no_demo_data)
             .flag("no-pseudo-resets", self.ablations.no_pseudo_resets)
             .flag("state-based", self.ablations.state_based)
@@ -105,20 +93,47 @@ impl Method {
 
     /// This method with every setting the config supplies filled in, for metrics.json.
     fn resolved(&self, t: &TrainerConfig) -> Method {
+        let g = self.guidance.over(t);
         Method {
             start_training: Some(self.start_training.unwrap_or(t.start_training as u64)),
-            clone_demo: Some(self.clone_demo.unwrap_or(t.clone_demo)),
-            demo_prior: Some(self.demo_prior.unwrap_or(t.demo_prior)),
-            prior_updates: Some(self.prior_updates.unwrap_or(t.prior_updates)),
+            guidance: GuidanceArgs {
+                clone_demo: Some(g.clone_steps),
+                demo_prior: Some(g.prior),
+                prior_updates: Some(g.prior_updates),
+            },
             ..self.clone()
         }
     }
+}
 
-    fn guidance(&self) -> DemoGuidance {
+/// The demo lap's guidance for one run, over the config's [trainer] settings; shared by
+/// `fastrlap experiment` and `fastrlap practice`.
+#[derive(Args, Clone, Debug, Default, PartialEq)]
+pub struct GuidanceArgs {
+    /// Actor steps of behaviour cloning on the demo lap before practice [default: the
+    /// config's [trainer] clone_demo; 0: practice starts from the untrained actor, as in
+    /// the paper].
+    #[arg(long)]
+    pub clone_demo: Option<u32>,
+    /// Weight of a prior toward the demo lap's actions in the actor's loss at the first
+    /// update (their negative log-likelihood), fading to 0 over --prior-updates [default:
+    /// the config's [trainer] demo_prior; 0: RLPD's loss, as in the paper].
+    #[arg(long)]
+    pub demo_prior: Option<f32>,
+    /// Updates over which the demo prior fades to 0 [default: the config's [trainer]
+    /// prior_updates].
+    #[arg(long)]
+    pub prior_updates: Option<u64>,
+}
+
+impl GuidanceArgs {
+    /// These settings where given, the config's elsewhere.
+    pub fn over(&self, t: &TrainerConfig) -> DemoGuidance {
+        let config = DemoGuidance::from_config(t);
         DemoGuidance {
-            clone_steps: self.clone_demo.unwrap_or(0),
-            prior: self.demo_prior.unwrap_or(0.0),
-            prior_updates: self.prior_updates.unwrap_or(0),
+            clone_steps: self.clone_demo.unwrap_or(config.clone_steps),
+            prior: self.demo_prior.unwrap_or(config.prior),
+            prior_updates: self.prior_updates.unwrap_or(config.prior_updates),
         }
     }
 }
@@ -190,13 +205,13 @@ fn step_record(
 pub fn run(args: ExperimentArgs) -> Result<Metrics> {
     let started = Instant::now();
     let config = args.method.target.load()?;
-    if let Some(w) = args.method.demo_prior
+    if let Some(w) = args.method.guidance.demo_prior
         && !(w.is_finite() && w >= 0.0)
     {
         bail!("--demo-prior must be a weight >= 0, not {w}");
     }
     let method = &args.method.resolved(&config.trainer);
-    let guidance = method.guidance();
+    let guidance = method.guidance.over(&config.trainer);
     let start_training = method.start_training.unwrap_or_default();
     let car = config.car(&method.target.car)?.clone();
     let track = crate::load_track(&args.track)?;

@@ -33,7 +33,7 @@ use fastrlap_trainer::serve::ServeArgs;
 use fastrlap_uplink::UplinkArgs;
 use serde::Serialize;
 
-use crate::experiment::Ablations;
+use crate::experiment::{Ablations, GuidanceArgs};
 use crate::procs::{Service, wait_for_file};
 use fastrlap_practice::laps::{LapCounter, TruthPoint};
 use fastrlap_practice::metrics::{Lap, Metrics, Run};
@@ -77,18 +77,8 @@ pub struct PracticeArgs {
     /// [trainer] start_training].
     #[arg(long)]
     pub start_training: Option<u64>,
-    /// Actor steps of behaviour cloning on the demo lap before practice [default: the
-    /// config's [trainer] clone_demo; 0: the untrained actor, as in the paper].
-    #[arg(long)]
-    pub clone_demo: Option<u32>,
-    /// Weight of a fading prior toward the demo lap's actions in the actor's loss
-    /// [default: the config's [trainer] demo_prior; 0: RLPD's loss, as in the paper].
-    #[arg(long)]
-    pub demo_prior: Option<f32>,
-    /// Updates over which the demo prior fades to 0 [default: the config's [trainer]
-    /// prior_updates].
-    #[arg(long)]
-    pub prior_updates: Option<u64>,
+    #[command(flatten)]
+    pub guidance: GuidanceArgs,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     #[command(flatten)]
@@ -541,9 +531,11 @@ mod tests {
             lockstep: false,
             utd: 8,
             start_training: Some(100),
-            clone_demo: Some(300),
-            demo_prior: Some(0.5),
-            prior_updates: None,
+            guidance: GuidanceArgs {
+                clone_demo: Some(300),
+                demo_prior: Some(0.5),
+                prior_updates: None,
+            },
             seed: 0,
             ablations: Ablations::default(),
             target: CarArgs::default(),

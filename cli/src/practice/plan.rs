@@ -244,13 +244,13 @@ pub(super) fn write_run_config(
     if let Some(n) = args.start_training {
         trainer.insert("start_training".into(), toml::Value::Integer(n as i64));
     }
-    if let Some(n) = args.clone_demo {
+    if let Some(n) = args.guidance.clone_demo {
         trainer.insert("clone_demo".into(), toml::Value::Integer(i64::from(n)));
     }
-    if let Some(w) = args.demo_prior {
+    if let Some(w) = args.guidance.demo_prior {
         trainer.insert("demo_prior".into(), toml::Value::Float(f64::from(w)));
     }
-    if let Some(n) = args.prior_updates {
+    if let Some(n) = args.guidance.prior_updates {
         trainer.insert("prior_updates".into(), toml::Value::Integer(n as i64));
     }
     trainer_zenoh.insert("listen".into(), endpoint);
