@@ -197,18 +197,18 @@ pub fn serve(options: ServeOptions) -> Result<()> {
         )
     })?;
     let checkpoint_dir = options.data_dir.join("checkpoint");
-    let mut agent = if checkpoint_dir.join("checkpoint.json").exists() {
+    let resumed = checkpoint_dir.join("checkpoint.json").exists();
+    let mut agent = if resumed {
         let a = crate::checkpoint::load(&checkpoint_dir)?;
         tracing::info!(updates = a.updates, dir = %checkpoint_dir.display(), "resumed from the checkpoint");
         a
     } else {
         Agent::new(options.agent.clone(), options.seed)
     };
-    // A fresh agent's actor learns the demo lap first; the cars get it at once.
+    // A fresh agent's actor learns the demo lap first (a resumed one has, or trained
+    // without); the cars get it at once.
     let mut cloned = false;
-    if agent.updates == 0
-        && let Some(demo) = &options.demo
-    {
+    if !resumed && let Some(demo) = &options.demo {
         let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(options.seed ^ 0xC10E);
         cloned = options
             .guidance
