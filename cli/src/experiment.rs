@@ -73,12 +73,12 @@ impl Method {
     /// default) are left out, so that an older build that lacks a newer option runs the
     /// same command line.
     pub fn to_args(&self) -> Vec<std::ffi::OsString> {
-        CommandLine::new()
-            .value_opt("utd", (self.utd != UTD).then_some(self.utd))
-            .value_opt("start-training", self.start_training)
-            .value_opt("clone-demo", self.guidance.clone_demo)
-            .value_opt("demo-prior", self.guidance.demo_prior)
-            .value_opt("prior-updates", self.guidance.prior_updates)
+        self.guidance
+            .render(
+                CommandLine::new()
+                    .value_opt("utd", (self.utd != UTD).then_some(self.utd))
+                    .value_opt("start-training", self.start_training),
+            )
             .flag("no-demo-data", self.ablations.no_demo_data)
             .flag("no-pseudo-resets", self.ablations.no_pseudo_resets)
             .flag("state-based", self.ablations.state_based)
@@ -93,14 +93,9 @@ impl Method {
 
     /// This method with every setting the config supplies filled in, for metrics.json.
     fn resolved(&self, t: &TrainerConfig) -> Method {
-        let g = self.guidance.over(t);
         Method {
             start_training: Some(self.start_training.unwrap_or(t.start_training as u64)),
-            guidance: GuidanceArgs {
-                clone_demo: Some(g.clone_steps),
-                demo_prior: Some(g.prior),
-                prior_updates: Some(g.prior_updates),
-            },
+            guidance: GuidanceArgs::given(self.guidance.over(t)),
             ..self.clone()
         }
     }
@@ -127,6 +122,22 @@ pub struct GuidanceArgs {
 }
 
 impl GuidanceArgs {
+    /// Every setting given, as `guidance` has them.
+    pub fn given(guidance: DemoGuidance) -> GuidanceArgs {
+        GuidanceArgs {
+            clone_demo: Some(guidance.clone_steps),
+            demo_prior: Some(guidance.prior),
+            prior_updates: Some(guidance.prior_updates),
+        }
+    }
+
+    /// `line` with the options given.
+    pub fn render(&self, line: CommandLine) -> CommandLine {
+        line.value_opt("clone-demo", self.clone_demo)
+            .value_opt("demo-prior", self.demo_prior)
+            .value_opt("prior-updates", self.prior_updates)
+    }
+
     /// These settings where given, the config's elsewhere.
     pub fn over(&self, t: &TrainerConfig) -> DemoGuidance {
         let config = DemoGuidance::from_config(t);

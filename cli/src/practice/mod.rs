@@ -18,7 +18,7 @@ use fastrlap_controller::ControllerArgs;
 use fastrlap_core::bus::{Bus, BusSubscriber, Topic, Wake, attach, wait};
 use fastrlap_core::config::Config;
 use fastrlap_core::launch::CarArgs;
-use fastrlap_core::launch::ServiceArgs;
+use fastrlap_core::launch::{CommandLine, ServiceArgs};
 use fastrlap_core::messages::{
     CameraFrame, DriveMode, Features, SimTruth, StepRecord, TelemetryEvent, TelemetryKind,
     TrainerProgress,
@@ -29,6 +29,7 @@ use fastrlap_sensors::SensorsArgs;
 use fastrlap_sim::Scene;
 use fastrlap_sim::geometry::Vec2;
 use fastrlap_sim::world::World;
+use fastrlap_trainer::guidance::DemoGuidance;
 use fastrlap_trainer::serve::ServeArgs;
 use fastrlap_uplink::UplinkArgs;
 use serde::Serialize;
@@ -141,16 +142,13 @@ fn practice_method(args: &PracticeArgs, config: &Config) -> Vec<String> {
         words.extend(["--utd".to_string(), args.utd.to_string()]);
     }
     let t = &config.trainer;
-    words.extend([
-        "--start-training".to_string(),
-        t.start_training.to_string(),
-        "--clone-demo".to_string(),
-        t.clone_demo.to_string(),
-        "--demo-prior".to_string(),
-        t.demo_prior.to_string(),
-        "--prior-updates".to_string(),
-        t.prior_updates.to_string(),
-    ]);
+    let line = CommandLine::new().value("start-training", t.start_training);
+    let line = GuidanceArgs::given(DemoGuidance::from_config(t)).render(line);
+    words.extend(
+        line.build()
+            .iter()
+            .map(|w| w.to_string_lossy().into_owned()),
+    );
     words
 }
 

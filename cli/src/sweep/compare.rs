@@ -5,7 +5,7 @@ use std::collections::BTreeMap;
 
 use anyhow::{Result, bail};
 
-use super::summary::{Sweep, TrackFigures, by_track};
+use super::summary::{Sweep, TrackFigures, by_track, secs};
 
 /// Midranks of `pooled` values, doubled so that ties stay integers (ties share the mean of
 /// their ranks; infinite values, no lap, tie with each other).
@@ -74,14 +74,6 @@ pub fn stratified_rank_test(strata: &[(Vec<f64>, Vec<f64>)]) -> (f64, f64) {
     let lower: f64 = null.range(..=observed).map(|(_, p)| p).sum();
     let higher: f64 = null.range(observed..).map(|(_, p)| p).sum();
     (lower.min(1.0), higher.min(1.0))
-}
-
-fn secs(v: f64) -> String {
-    if v.is_finite() {
-        format!("{v:.1}")
-    } else {
-        "none".to_string()
-    }
 }
 
 /// The comparison as markdown: medians per track before and after, and the test over

@@ -131,7 +131,8 @@ fn with_ratio(v: f64, of: f64) -> String {
     }
 }
 
-fn secs(v: f64) -> String {
+/// Seconds to a tenth, "none" for no lap (infinite).
+pub(super) fn secs(v: f64) -> String {
     if v.is_finite() {
         format!("{v:.1}")
     } else {
