@@ -157,7 +157,7 @@ fn byte_strings(file: &hdf5::File, path: &Path, name: &str) -> Result<Vec<Vec<u8
 /// Decodes a JPEG and scales the whole image to SIZE x SIZE RGB (area-averaged), as the
 /// car's camera frames are.
 pub fn decode_frame(jpeg: &[u8]) -> Result<Vec<u8>> {
-    let (rgb, w, h) = fastrlap_camera::decode_jpeg(jpeg)?;
+    let (rgb, w, h) = fastrlap_camera::decode_jpeg(jpeg, None)?;
     let mut out = vec![0u8; SIZE * SIZE * 3];
     fastrlap_camera::scale(&rgb, w, fastrlap_camera::Crop::whole(w, h), &mut out);
     Ok(out)

@@ -135,19 +135,40 @@ pub enum CameraError {
     NoGstreamer,
 }
 
-/// Decodes a JPEG to RGB: (pixels, width, height).
-pub fn decode_jpeg(jpeg: &[u8]) -> Result<(Vec<u8>, usize, usize), CameraError> {
+/// Decodes a JPEG to RGB: (pixels, width, height). With `expect`, a JPEG of another size is
+/// refused from its header, before its pixels are allocated (a corrupt header may claim
+/// up to 65535 x 65535).
+pub fn decode_jpeg(
+    jpeg: &[u8],
+    expect: Option<(usize, usize)>,
+) -> Result<(Vec<u8>, usize, usize), CameraError> {
     use zune_jpeg::JpegDecoder;
     use zune_jpeg::zune_core::colorspace::ColorSpace;
     use zune_jpeg::zune_core::options::DecoderOptions;
     let options = DecoderOptions::default().jpeg_set_out_colorspace(ColorSpace::RGB);
     let mut decoder = JpegDecoder::new_with_options(jpeg, options);
-    let pixels = decoder
-        .decode()
+    // zune-jpeg 0.4 asserts on some corrupt images (found by fuzzing: worker.rs, an
+    // upsampling buffer's length); a bad frame must not take the camera down with it.
+    let contained = |e| CameraError::Jpeg(format!("the decoder gave up on a corrupt image: {e}"));
+    decoder
+        .decode_headers()
         .map_err(|e| CameraError::Jpeg(format!("{e:?}")))?;
     let (w, h) = decoder
         .dimensions()
         .ok_or_else(|| CameraError::Jpeg("no dimensions".into()))?;
+    if let Some((width, height)) = expect
+        && (w, h) != (width, height)
+    {
+        return Err(CameraError::Size {
+            got_w: w,
+            got_h: h,
+            width,
+            height,
+        });
+    }
+    let pixels = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| decoder.decode()))
+        .map_err(|panic| contained(panic_message(&panic)))?
+        .map_err(|e| CameraError::Jpeg(format!("{e:?}")))?;
     if pixels.len() != w * h * 3 {
         return Err(CameraError::Jpeg(format!(
             "decoded to {} bytes for {w}x{h} RGB",
@@ -155,6 +176,14 @@ pub fn decode_jpeg(jpeg: &[u8]) -> Result<(Vec<u8>, usize, usize), CameraError> 
         )));
     }
     Ok((pixels, w, h))
+}
+
+fn panic_message(panic: &Box<dyn std::any::Any + Send>) -> String {
+    match (panic.downcast_ref::<String>(), panic.downcast_ref::<&str>()) {
+        (Some(s), _) => s.clone(),
+        (_, Some(s)) => s.to_string(),
+        _ => "a panic".into(),
+    }
 }
 
 /// Area-averages `crop` of a `width`-wide RGB image into the SIZE x SIZE frame `out`
@@ -263,15 +292,7 @@ impl Converter {
     pub fn frame(&mut self, buffer: &[u8], out: &mut [u8]) -> Result<(), CameraError> {
         match self.format {
             Format::Mjpeg => {
-                let (rgb, w, h) = decode_jpeg(buffer)?;
-                if (w, h) != (self.width, self.height) {
-                    return Err(CameraError::Size {
-                        got_w: w,
-                        got_h: h,
-                        width: self.width,
-                        height: self.height,
-                    });
-                }
+                let (rgb, _, _) = decode_jpeg(buffer, Some((self.width, self.height)))?;
                 self.rgb = rgb;
             }
             Format::Yuyv => {
@@ -554,6 +575,18 @@ mod tests {
         );
     }
 
+    /// A 64x48 JPEG on which zune-jpeg's decoder panics (found by the camera fuzz target;
+    /// its first three bytes are the target's format and size) is refused with an error.
+    #[test]
+    fn a_jpeg_the_decoder_panics_on_is_refused() {
+        let input = include_bytes!("../../../fuzz/regressions/camera/zune-upsampling-assertion");
+        let crop = Crop::centered_square(64, 48);
+        let mut m = Converter::new(Format::Mjpeg, 64, 48, crop).unwrap();
+        let mut out = vec![0; SIZE * SIZE * 3];
+        let e = m.frame(&input[3..], &mut out).unwrap_err();
+        assert!(e.to_string().contains("gave up on a corrupt image"), "{e}");
+    }
+
     #[test]
     fn a_replay_splits_mjpeg_recordings_and_plays_the_newest() {
         let dir = std::env::temp_dir().join(format!("fastrlap-camera-{}", std::process::id()));
@@ -569,7 +602,11 @@ mod tests {
         let replay = Replay::open(&path, Format::Mjpeg, 64, 48, 30.0).unwrap();
         assert_eq!(replay.len(), 3);
         let (buffer, at) = replay.newest();
-        assert!(decode_jpeg(buffer).is_ok());
+        assert!(decode_jpeg(buffer, Some((64, 48))).is_ok());
+        assert!(matches!(
+            decode_jpeg(buffer, Some((640, 480))),
+            Err(CameraError::Size { got_w: 64, .. })
+        ));
         assert!(at <= Instant::now());
         std::fs::write(&path, [1u8, 2, 3]).unwrap();
         let e = Replay::open(&path, Format::Yuyv, 64, 48, 30.0)

@@ -265,30 +265,38 @@ impl Recording {
         car: Option<&str>,
         images: bool,
     ) -> Result<Recording, RecordingError> {
-        let invalid = |message: String| RecordingError::Invalid {
-            path: path.to_path_buf(),
-            message,
-        };
         let bytes = std::fs::read(path).map_err(|error| RecordingError::Io {
             path: path.to_path_buf(),
             error,
         })?;
-        let stream = || {
-            mcap::MessageStream::new(&bytes)
-                .map_err(|e| invalid(format!("not a readable MCAP file: {e}")))
+        Recording::parse(&bytes, path, car, images)
+    }
+
+    /// Reads the recording of `car` from the bytes of an MCAP file; `path` only names it in
+    /// errors.
+    pub fn parse(
+        bytes: &[u8],
+        path: &std::path::Path,
+        car: Option<&str>,
+        images: bool,
+    ) -> Result<Recording, RecordingError> {
+        let invalid = |message: String| RecordingError::Invalid {
+            path: path.to_path_buf(),
+            message,
         };
         let car = match car {
             Some(c) => c.to_string(),
             None => {
                 let mut cars = std::collections::BTreeSet::new();
-                for m in stream()? {
-                    let m = m.map_err(|e| invalid(e.to_string()))?;
-                    if let Some(rest) = m.channel.topic.strip_prefix("/fastrlap/")
+                for_each_message(bytes, |topic, _, _| {
+                    if let Some(rest) = topic.strip_prefix("/fastrlap/")
                         && let Some((car, _)) = rest.split_once('/')
                     {
                         cars.insert(car.to_string());
                     }
-                }
+                    Ok(())
+                })
+                .map_err(invalid)?;
                 match cars.len() {
                     1 => cars.into_iter().next().unwrap_or_default(),
                     0 => return Err(invalid("it holds no fastrlap channels".into())),
@@ -316,29 +324,27 @@ impl Recording {
         fn json<T: JsonRecord>(data: &[u8], what: &str) -> Result<T, String> {
             serde_json::from_slice(data).map_err(|e| format!("a {what} record is malformed: {e}"))
         }
-        for m in stream()? {
-            let m = m.map_err(|e| invalid(e.to_string()))?;
-            let t = m.channel.topic.as_str();
+        for_each_message(bytes, |t, log_time, data| {
             if t == camera {
                 rec.camera_frames += 1;
                 if images {
                     rec.frames.push(
-                        decode_raw_image(&m.data, m.log_time)
-                            .map_err(|e| invalid(format!("a camera frame is malformed: {e}")))?,
+                        decode_raw_image(data, log_time)
+                            .map_err(|e| format!("a camera frame is malformed: {e}"))?,
                     );
                 }
             } else if t == state {
-                rec.states.push(json(&m.data, "state").map_err(invalid)?);
+                rec.states.push(json(data, "state")?);
             } else if t == command {
-                rec.commands
-                    .push(json(&m.data, "command").map_err(invalid)?);
+                rec.commands.push(json(data, "command")?);
             } else if t == telemetry {
-                rec.telemetry
-                    .push(json(&m.data, "telemetry").map_err(invalid)?);
+                rec.telemetry.push(json(data, "telemetry")?);
             } else if t == truth {
-                rec.truth.push(json(&m.data, "truth").map_err(invalid)?);
+                rec.truth.push(json(data, "truth")?);
             }
-        }
+            Ok(())
+        })
+        .map_err(invalid)?;
         Ok(rec)
     }
 }
@@ -394,6 +400,60 @@ impl<T: JsonRecord> Encode for Json<T> {
     fn encode(&self, buf: &mut impl BufMut) -> Result<(), Self::Error> {
         serde_json::to_writer(buf.writer(), &self.0)
     }
+}
+
+/// The most a record of a recording, or a chunk of them once decompressed, may take. mcap
+/// takes a length read from the file on trust and allocates it before reading, so a corrupt
+/// one would abort the process; the recorder's chunks close near 1 MiB (mcap's default).
+pub const MAX_RECORD_BYTES: usize = 64 << 20;
+
+/// Calls `visit` with the topic, log time and data of each message of an MCAP file, in file
+/// order. Only the records it needs (channels and messages, in chunks or not) are parsed:
+/// mcap's parser of some others panics on a corrupt one (an attachment shorter than its
+/// header, found by fuzzing).
+fn for_each_message(
+    bytes: &[u8],
+    mut visit: impl FnMut(&str, u64, &[u8]) -> Result<(), String>,
+) -> Result<(), String> {
+    use mcap::records::{Record, op};
+    use mcap::sans_io::{LinearReadEvent, LinearReader, LinearReaderOptions};
+    let unreadable = |e: mcap::McapError| format!("not a readable MCAP file: {e}");
+    let mut reader = LinearReader::new_with_options(
+        LinearReaderOptions::default().with_record_length_limit(MAX_RECORD_BYTES),
+    );
+    let mut topics = std::collections::HashMap::new();
+    let mut rest = bytes;
+    while let Some(event) = reader.next_event() {
+        match event.map_err(unreadable)? {
+            LinearReadEvent::ReadRequest(need) => {
+                let n = need.min(rest.len());
+                reader.insert(n).copy_from_slice(&rest[..n]);
+                reader.notify_read(n);
+                rest = &rest[n..];
+            }
+            LinearReadEvent::Record { opcode, data }
+                if opcode == op::CHANNEL || opcode == op::MESSAGE =>
+            {
+                match mcap::parse_record(opcode, data).map_err(unreadable)? {
+                    Record::Channel(channel) => {
+                        topics.insert(channel.id, channel.topic);
+                    }
+                    Record::Message { header, data } => {
+                        let topic = topics.get(&header.channel_id).ok_or_else(|| {
+                            format!(
+                                "message {} is on channel {}, which no record before it declares",
+                                header.sequence, header.channel_id
+                            )
+                        })?;
+                        visit(topic, header.log_time, &data)?;
+                    }
+                    _ => {}
+                }
+            }
+            LinearReadEvent::Record { .. } => {}
+        }
+    }
+    Ok(())
 }
 
 /// Foxglove's timestamp of a CLOCK_MONOTONIC (or any) time in ns.
@@ -535,6 +595,90 @@ mod tests {
         assert_eq!(props, fields, "{}", T::SCHEMA_NAME);
         let back: T = serde_json::from_value(json.clone()).expect("reads back");
         assert_eq!(serde_json::to_value(&back).expect("serialises"), json);
+    }
+
+    /// Records 8 bytes after `at`: opcode (1 byte), length (u64), content; the offset of
+    /// the first of `opcode`.
+    fn find_record(bytes: &[u8], mut at: usize, opcode: u8) -> usize {
+        while bytes[at] != opcode {
+            let len = u64::from_le_bytes(bytes[at + 1..at + 9].try_into().expect("8 bytes"));
+            at += 9 + len as usize;
+        }
+        at
+    }
+
+    /// Lengths read from a corrupt file are refused before they are allocated (the
+    /// recording fuzz target found a chunk whose records claimed 1.3e18 bytes): a chunk
+    /// that claims 2^60 bytes once decompressed, and a record in a chunk that claims 2^60.
+    #[test]
+    fn lengths_too_large_are_refused() {
+        let dir = tempfile::tempdir().expect("temporary folder");
+        let path = dir.path().join("demo.mcap");
+        let log = McapLog::create(&path, "car0").expect("recording created");
+        log.camera(0, 8, 6, &[9; 8 * 6 * 3]);
+        log.state(StateRecord::from(&VehicleState::default()));
+        log.close().expect("recording closed");
+        let mut bytes = std::fs::read(&path).expect("recording read");
+        assert!(Recording::parse(&bytes, &path, None, true).is_ok());
+        // A chunk (opcode 6) starts with two times, then its uncompressed size.
+        let chunk = find_record(&bytes, 8, 6);
+        bytes[chunk + 25..chunk + 33].copy_from_slice(&(1u64 << 60).to_le_bytes());
+        let error = Recording::parse(&bytes, &path, None, true)
+            .expect_err("a corrupt chunk size")
+            .to_string();
+        assert!(error.contains("not a readable MCAP file"), "{error}");
+
+        let mut file = std::io::Cursor::new(Vec::new());
+        let mut writer = mcap::WriteOptions::new()
+            .compression(None)
+            .create(&mut file)
+            .expect("writer");
+        let topic = channel("car0", channels::STATE);
+        let id = writer
+            .add_channel(0, &topic, "json", &Default::default())
+            .expect("channel");
+        let header = mcap::records::MessageHeader {
+            channel_id: id,
+            sequence: 0,
+            log_time: 0,
+            publish_time: 0,
+        };
+        writer
+            .write_to_known_channel(&header, b"{}")
+            .expect("message");
+        writer.finish().expect("finished");
+        drop(writer);
+        let mut bytes = file.into_inner();
+        // After the chunk's times, size, CRC, compression (empty) and records' length: its
+        // first record.
+        let first = find_record(&bytes, 8, 6) + 9 + 8 + 8 + 8 + 4 + 4 + 8;
+        bytes[first + 1..first + 9].copy_from_slice(&(1u64 << 60).to_le_bytes());
+        let error = Recording::parse(&bytes, &path, Some("car0"), true)
+            .expect_err("a corrupt record length")
+            .to_string();
+        assert!(error.contains("1152921504606846976"), "{error}");
+    }
+
+    /// A corrupt record the reader has no use for is skipped, not parsed: mcap's parser
+    /// panics on an attachment shorter than its header (found by the recording fuzz target).
+    #[test]
+    fn a_short_attachment_is_not_parsed() {
+        let dir = tempfile::tempdir().expect("temporary folder");
+        let path = dir.path().join("demo.mcap");
+        let log = McapLog::create(&path, "car0").expect("recording created");
+        log.state(StateRecord::from(&VehicleState::default()));
+        log.close().expect("recording closed");
+        let bytes = std::fs::read(&path).expect("recording read");
+        // Two times, an empty name and media type, a data length: 32 bytes, no room for the
+        // CRC after them.
+        let mut attachment = vec![0x09];
+        attachment.extend_from_slice(&32u64.to_le_bytes());
+        attachment.extend_from_slice(&[0; 32]);
+        let header_len = u64::from_le_bytes(bytes[9..17].try_into().expect("8 bytes"));
+        let after_header = 8 + 9 + header_len as usize;
+        let corrupt = [&bytes[..after_header], &attachment, &bytes[after_header..]].concat();
+        let recording = Recording::parse(&corrupt, &path, None, false).expect("read past it");
+        assert_eq!(recording.states.len(), 1);
     }
 
     #[test]

@@ -29,6 +29,20 @@ fn crc(first: u64, last: u64, payload: &[u8]) -> u32 {
 /// returned count of bytes dropped).
 pub fn read_all(path: &Path) -> io::Result<(Vec<Frame>, u64)> {
     let bytes = std::fs::read(path)?;
+    let (frames, whole) = split(&bytes);
+    let dropped = (bytes.len() - whole) as u64;
+    if dropped > 0 {
+        OpenOptions::new()
+            .write(true)
+            .open(path)?
+            .set_len(whole as u64)?;
+    }
+    Ok((frames, dropped))
+}
+
+/// The whole frames at the start of `bytes`, and how many bytes they take: reading stops
+/// at the first torn or corrupt frame.
+pub fn split(bytes: &[u8]) -> (Vec<Frame>, usize) {
     let mut frames = Vec::new();
     let mut at = 0;
     while bytes.len() - at >= FRAME_HEADER {
@@ -51,14 +65,7 @@ pub fn read_all(path: &Path) -> io::Result<(Vec<Frame>, u64)> {
         });
         at = start + len;
     }
-    let dropped = (bytes.len() - at) as u64;
-    if dropped > 0 {
-        OpenOptions::new()
-            .write(true)
-            .open(path)?
-            .set_len(at as u64)?;
-    }
-    Ok((frames, dropped))
+    (frames, at)
 }
 
 /// An open file that frames are appended to, each made durable before `append` returns.

@@ -199,8 +199,8 @@ impl EstopVerifier {
         }
         let window = ESTOP_WINDOW_S * 1000;
         if order.issued_unix_ms <= self.last_unix_ms
-            || order.issued_unix_ms + window < now_unix_ms
-            || order.issued_unix_ms > now_unix_ms + window
+            || order.issued_unix_ms.saturating_add(window) < now_unix_ms
+            || order.issued_unix_ms > now_unix_ms.saturating_add(window)
         {
             return Err(SigningError::Stale {
                 issued_unix_ms: order.issued_unix_ms,
@@ -313,6 +313,24 @@ mod tests {
             ActorSigner::load(&secret).unwrap(),
             ActorVerifier::load(&public).unwrap(),
         )
+    }
+
+    /// An order signed with a time of issue at the end of time (a trainer's broken clock)
+    /// is refused as stale, not added past u64's end.
+    #[test]
+    fn an_order_from_the_end_of_time_is_stale() {
+        let dir = tempfile::tempdir().unwrap();
+        let (signer, verifier) = pair(dir.path(), "a");
+        let mut order = signer.estop("sim", true, "test");
+        order.issued_unix_ms = u64::MAX;
+        order.signature = signer.key.sign(&estop_message(&order)).to_bytes().to_vec();
+        let mut car = EstopVerifier::new(&verifier);
+        for now in [0, unix_ms()] {
+            assert!(matches!(
+                car.verify("sim", &order, now),
+                Err(SigningError::Stale { .. })
+            ));
+        }
     }
 
     /// A signed order verifies once; a replay, a stale one, another car's, another key's,

@@ -219,7 +219,7 @@ impl StepBatch {
             ));
         }
         for (i, s) in self.steps.iter().enumerate() {
-            if s.step != self.steps[0].step + i as u64 {
+            if self.steps[0].step.checked_add(i as u64) != Some(s.step) {
                 return invalid(format!("step {} out of order in the batch", s.step));
             }
             if s.features.len() != FEATURE_DIM || s.proprio.len() != PROPRIO_DIM {
@@ -426,5 +426,9 @@ mod tests {
         b.steps[0].reward = f32::NAN;
         assert!(b.validate().is_err());
         assert!(batch(0, 0).validate().is_err());
+        // Numbers past u64's end do not wrap around to look in order.
+        let mut b = batch(0, 2);
+        (b.steps[0].step, b.steps[1].step) = (u64::MAX, 0);
+        assert!(b.validate().is_err());
     }
 }
