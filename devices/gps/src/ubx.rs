@@ -7,7 +7,7 @@ pub const NAV: u8 = 0x01;
 pub const NAV_PVT: u8 = 0x07;
 const NAV_PVT_LEN: usize = 92;
 /// Longest payload kept: receivers' messages are under 1 KiB.
-const MAX_PAYLOAD: usize = 1024;
+pub const MAX_PAYLOAD: usize = 1024;
 
 fn checksum(bytes: &[u8]) -> [u8; 2] {
     let (mut a, mut b) = (0u8, 0u8);
@@ -39,6 +39,12 @@ pub struct Decoder {
 impl Decoder {
     pub fn push(&mut self, bytes: &[u8]) {
         self.buf.extend_from_slice(bytes);
+    }
+
+    /// Bytes held for a packet not yet complete: once the complete ones are taken, fewer
+    /// than the largest frame (8 bytes of framing and `MAX_PAYLOAD`), whatever arrived.
+    pub fn pending(&self) -> usize {
+        self.buf.len()
     }
 
     pub fn clear(&mut self) {

@@ -18,7 +18,7 @@ use crate::{G, ImuWindow, SharedImu};
 
 pub const GYRO_PROC_X: u8 = 0x61;
 pub const ACCEL_PROC_X: u8 = 0x65;
-const MAX_BATCH: usize = 15;
+pub const MAX_BATCH: usize = 15;
 /// No packet for this long on an open link: the UM7 is taken as gone.
 const SILENT_AFTER: Duration = Duration::from_millis(500);
 
@@ -74,6 +74,12 @@ pub struct Decoder {
 impl Decoder {
     pub fn push(&mut self, bytes: &[u8]) {
         self.buf.extend_from_slice(bytes);
+    }
+
+    /// Bytes held for a packet not yet complete: once the complete ones are taken, fewer
+    /// than the largest packet (15 registers), whatever arrived.
+    pub fn pending(&self) -> usize {
+        self.buf.len()
     }
 
     pub fn clear(&mut self) {

@@ -81,6 +81,12 @@ impl Decoder {
         self.buf.extend_from_slice(bytes);
     }
 
+    /// Bytes held for a packet not yet complete: once the complete ones are taken, fewer
+    /// than the largest packet (6 bytes of framing and `MAX_PAYLOAD`), whatever arrived.
+    pub fn pending(&self) -> usize {
+        self.buf.len()
+    }
+
     pub fn stats(&self) -> DecodeStats {
         self.stats
     }
