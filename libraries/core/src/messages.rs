@@ -253,6 +253,11 @@ pub enum TelemetryKind {
     EstopLatched = 10,
     /// The e-stop was released on purpose. `index`: an [`EstopSource`] value.
     EstopReleased = 11,
+    /// No fresh command for the command timeout: the failsafe brakes the car. `value`: s
+    /// since the last command (vehicle time).
+    FailsafeBrake = 12,
+    /// Fresh commands again after a failsafe brake.
+    FailsafeReleased = 13,
 }
 
 impl TelemetryKind {
@@ -270,6 +275,8 @@ impl TelemetryKind {
             DeviceRecovered,
             EstopLatched,
             EstopReleased,
+            FailsafeBrake,
+            FailsafeReleased,
         ]
         .into_iter()
         .find(|k| *k as u32 == v)
@@ -288,6 +295,8 @@ impl TelemetryKind {
             TelemetryKind::DeviceRecovered => "device_recovered",
             TelemetryKind::EstopLatched => "estop_latched",
             TelemetryKind::EstopReleased => "estop_released",
+            TelemetryKind::FailsafeBrake => "failsafe_brake",
+            TelemetryKind::FailsafeReleased => "failsafe_released",
         }
     }
 }

@@ -221,6 +221,8 @@ struct Service<'a> {
     recent: VecDeque<Stamp>,
     applied: Option<Applied>,
     braking: bool,
+    /// The failsafe brakes: the last command went stale.
+    failsafe: bool,
     unknown_mode_warned: bool,
     /// The device fault being reported, if any.
     fault: Option<String>,
@@ -380,17 +382,35 @@ impl Service<'_> {
     }
 
     /// The input for the next step: the applied command, or the brakes if it is stale or
-    /// the e-stop holds.
-    fn input(&mut self) -> Input {
+    /// the e-stop holds. The failsafe's brakes (a command gone stale) are announced on the
+    /// telemetry, so that a recording shows when they came on after a fault.
+    fn input(&mut self) -> Result<Input> {
         if self.estop.latched().is_some() {
             self.applied = None;
-            return Input::Brake;
+            return Ok(Input::Brake);
         }
         let timeout = self.settings.command_timeout_ms as f64 / 1000.0;
         let now = self.vehicle.time_s();
         let fresh = self
             .applied
             .filter(|a| now - a.received_s <= timeout + 1e-9);
+        match (fresh, self.applied, self.failsafe) {
+            (None, Some(stale), false) => {
+                self.failsafe = true;
+                let since = now - stale.received_s;
+                self.telemetry(
+                    TelemetryKind::FailsafeBrake,
+                    0,
+                    since,
+                    "no fresh command: failsafe braking",
+                )?;
+            }
+            (Some(_), _, true) => {
+                self.failsafe = false;
+                self.telemetry(TelemetryKind::FailsafeReleased, 0, 0.0, "fresh commands")?;
+            }
+            _ => {}
+        }
         let brake = match fresh {
             None => true,
             Some(a) => match a.command.drive_mode() {
@@ -413,14 +433,14 @@ impl Service<'_> {
             }
         }
         self.braking = brake;
-        match fresh {
+        Ok(match fresh {
             Some(a) if !brake => Input::Drive {
                 speed: f64::from(a.command.speed),
                 steering: f64::from(a.command.steering),
                 fresh_for: (timeout - (now - a.received_s)).max(0.0),
             },
             _ => Input::Brake,
-        }
+        })
     }
 
     /// Waits until `deadline` (realtime) or until frame `seq` is answered (lockstep),
@@ -583,6 +603,7 @@ pub fn run(bus: &Bus, config: &Config, options: Options) -> Result<Summary> {
         recent: VecDeque::with_capacity(ANSWERABLE_FRAMES),
         applied: None,
         braking: true,
+        failsafe: false,
         unknown_mode_warned: false,
         fault: None,
         estop: latch,
@@ -633,7 +654,7 @@ pub fn run(bus: &Bus, config: &Config, options: Options) -> Result<Summary> {
         let input = if service.device_fault()? {
             Input::Brake
         } else {
-            service.input()
+            service.input()?
         };
         let happened = service.vehicle.step(input);
         if let Some(lap) = happened.lap_s {
