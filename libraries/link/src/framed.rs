@@ -95,8 +95,16 @@ impl FrameWriter {
         buf.extend_from_slice(&first.to_le_bytes());
         buf.extend_from_slice(&last.to_le_bytes());
         buf.extend_from_slice(payload);
-        self.file.write_all(&buf)?;
-        self.file.sync_data()?;
+        let written = self
+            .file
+            .write_all(&buf)
+            .and_then(|()| self.file.sync_data());
+        if let Err(e) = written {
+            // A full disk takes part of a frame: cut it off, so that the frames appended
+            // once there is room again are not behind a torn one, where reading stops.
+            let _ = self.file.set_len(self.len);
+            return Err(e);
+        }
         self.len += buf.len() as u64;
         Ok(())
     }

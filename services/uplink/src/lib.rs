@@ -13,6 +13,7 @@ use std::ffi::OsString;
 
 use clap::Parser;
 use fastrlap_core::launch::{CarArgs, CommandLine, ServiceArgs};
+use std::collections::VecDeque;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
@@ -138,26 +139,86 @@ impl Batcher {
     }
 }
 
-fn spool_batch(
-    spool: &mut Spool,
-    counts: &mut Counts,
-    batch: Option<(u64, u64, Vec<u8>)>,
-) -> Result<()> {
-    let Some((first, last, payload)) = batch else {
-        return Ok(());
-    };
-    match spool.append(first, last, payload) {
-        Ok(()) => {
-            counts.batches += 1;
-            Ok(())
-        }
-        Err(e @ SpoolError::Full { .. }) => {
-            counts.refused_full += last - first + 1;
-            tracing::error!(first, last, "steps refused: {e}");
-            Ok(())
-        }
-        Err(e) => Err(e.into()),
+/// Batches the spool's disk had no room for, oldest first: they wait in memory and are
+/// written once there is room again (a full disk must not stop the car's uplink, nor drop
+/// steps). Up to the spool's own limit; beyond it new batches are refused as by a full
+/// spool.
+#[derive(Default)]
+struct Unwritten {
+    batches: VecDeque<(u64, u64, Vec<u8>)>,
+    bytes: u64,
+    retry_at: Option<Instant>,
+}
+
+/// How often writing to a full disk is tried again.
+const DISK_RETRY_EVERY: Duration = Duration::from_millis(500);
+
+impl Unwritten {
+    /// The step after the last one spooled or waiting to be.
+    fn next_step(&self, spool: &Spool) -> u64 {
+        let waiting = self.batches.back().map_or(0, |b| b.1 + 1);
+        spool.next_step().max(waiting)
     }
+
+    /// Spools `batch` after the batches waiting; retries those first.
+    fn spool(
+        &mut self,
+        spool: &mut Spool,
+        counts: &mut Counts,
+        batch: Option<(u64, u64, Vec<u8>)>,
+    ) -> Result<()> {
+        if let Some(b) = batch {
+            let size = b.2.len() as u64;
+            if self.bytes + size > spool.max_bytes() {
+                counts.refused_full += b.1 - b.0 + 1;
+                tracing::error!(
+                    first = b.0,
+                    last = b.1,
+                    "steps refused: the spool's disk has been full for {} bytes of steps",
+                    self.bytes
+                );
+            } else {
+                self.bytes += size;
+                self.batches.push_back(b);
+            }
+        }
+        if self.retry_at.is_some_and(|t| Instant::now() < t) {
+            return Ok(());
+        }
+        while let Some((first, last, payload)) = self.batches.front() {
+            let (first, last, size) = (*first, *last, payload.len() as u64);
+            // A copy: the spool keeps what it wrote, and a batch the disk refused waits here.
+            match spool.append(first, last, payload.clone()) {
+                Ok(()) => counts.batches += 1,
+                Err(e @ SpoolError::Full { .. }) => {
+                    counts.refused_full += last - first + 1;
+                    tracing::error!(first, last, "steps refused: {e}");
+                }
+                Err(SpoolError::Write { path, error }) if disk_full(&error) => {
+                    if self.retry_at.is_none() {
+                        tracing::error!(
+                            "{}: the disk is full: steps wait in memory until there is room",
+                            path.display()
+                        );
+                    }
+                    self.retry_at = Some(Instant::now() + DISK_RETRY_EVERY);
+                    return Ok(());
+                }
+                Err(e) => return Err(e.into()),
+            }
+            self.batches.pop_front();
+            self.bytes -= size;
+            if self.retry_at.take().is_some() {
+                tracing::info!("the spool's disk has room again: writing the steps that waited");
+            }
+        }
+        Ok(())
+    }
+}
+
+fn disk_full(error: &std::io::Error) -> bool {
+    error.kind() == std::io::ErrorKind::StorageFull
+        || error.kind() == std::io::ErrorKind::QuotaExceeded
 }
 
 /// Runs until SIGINT/SIGTERM.
@@ -230,6 +291,7 @@ pub fn run(bus: &Bus, options: &Options) -> Result<()> {
     let mut reported = Counts::default();
     let mut acked: Option<u64> = None;
     let mut refusals = Refusals::default();
+    let mut unwritten = Unwritten::default();
 
     loop {
         health.tick();
@@ -241,7 +303,7 @@ pub fn run(bus: &Bus, options: &Options) -> Result<()> {
         while let Some(sample) = steps.receive()? {
             let r = sample.payload();
             let publisher = sample.user_header().instance;
-            let expected = spool.next_step() + batcher.steps.len() as u64;
+            let expected = unwritten.next_step(&spool) + batcher.steps.len() as u64;
             let mut step = match spool.renumbering() {
                 Some((instance, offset)) if instance == publisher => r.step + offset,
                 _ => r.step,
@@ -270,7 +332,7 @@ pub fn run(bus: &Bus, options: &Options) -> Result<()> {
             }
             if step > expected {
                 let lost = step - expected;
-                spool_batch(&mut spool, &mut counts, batcher.take())?;
+                unwritten.spool(&mut spool, &mut counts, batcher.take())?;
                 tracing::warn!(
                     lost,
                     from = expected,
@@ -287,11 +349,13 @@ pub fn run(bus: &Bus, options: &Options) -> Result<()> {
             batcher.started.get_or_insert_with(Instant::now);
             counts.steps += 1;
             if batcher.steps.len() >= batcher.size {
-                spool_batch(&mut spool, &mut counts, batcher.take())?;
+                unwritten.spool(&mut spool, &mut counts, batcher.take())?;
             }
         }
         if batcher.started.is_some_and(|t| t.elapsed() >= FLUSH_AFTER) || stopping {
-            spool_batch(&mut spool, &mut counts, batcher.take())?;
+            unwritten.spool(&mut spool, &mut counts, batcher.take())?;
+        } else if !unwritten.batches.is_empty() {
+            unwritten.spool(&mut spool, &mut counts, None)?;
         }
 
         telemetry.clear_events()?;

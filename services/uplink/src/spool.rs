@@ -168,6 +168,11 @@ impl Spool {
         self.next_step = self.next_step.max(step);
     }
 
+    /// The most bytes it holds unacknowledged.
+    pub fn max_bytes(&self) -> u64 {
+        self.max_bytes
+    }
+
     /// Bytes not yet acknowledged.
     pub fn used(&self) -> u64 {
         self.used
