@@ -255,6 +255,10 @@ pub struct Recording {
     pub commands: Vec<CommandRecord>,
     pub telemetry: Vec<TelemetryRecord>,
     pub truth: Vec<TruthRecord>,
+    /// Where the file ends in the middle of a record (a recorder killed mid-write), in
+    /// bytes: what is read is what was complete before it. Only [`Recording::salvage`]
+    /// reads such a file.
+    pub cut_at: Option<u64>,
 }
 
 impl Recording {
@@ -272,6 +276,21 @@ impl Recording {
         Recording::parse(&bytes, path, car, images)
     }
 
+    /// Reads what a recorder killed mid-write left in `path`, as [`Recording::read`] does a
+    /// whole file: every message complete before the file ends (those of a chunk cut off
+    /// are lost with it); `cut_at` says where it ended.
+    pub fn salvage(
+        path: &std::path::Path,
+        car: Option<&str>,
+        images: bool,
+    ) -> Result<Recording, RecordingError> {
+        let bytes = std::fs::read(path).map_err(|error| RecordingError::Io {
+            path: path.to_path_buf(),
+            error,
+        })?;
+        Recording::parse_from(&bytes, path, car, images, true)
+    }
+
     /// Reads the recording of `car` from the bytes of an MCAP file; `path` only names it in
     /// errors.
     pub fn parse(
@@ -279,6 +298,16 @@ impl Recording {
         path: &std::path::Path,
         car: Option<&str>,
         images: bool,
+    ) -> Result<Recording, RecordingError> {
+        Recording::parse_from(bytes, path, car, images, false)
+    }
+
+    fn parse_from(
+        bytes: &[u8],
+        path: &std::path::Path,
+        car: Option<&str>,
+        images: bool,
+        salvage: bool,
     ) -> Result<Recording, RecordingError> {
         let invalid = |message: String| RecordingError::Invalid {
             path: path.to_path_buf(),
@@ -288,7 +317,7 @@ impl Recording {
             Some(c) => c.to_string(),
             None => {
                 let mut cars = std::collections::BTreeSet::new();
-                for_each_message(bytes, |topic, _, _| {
+                for_each_message(bytes, salvage, |topic, _, _| {
                     if let Some(rest) = topic.strip_prefix("/fastrlap/")
                         && let Some((car, _)) = rest.split_once('/')
                     {
@@ -324,7 +353,7 @@ impl Recording {
         fn json<T: JsonRecord>(data: &[u8], what: &str) -> Result<T, String> {
             serde_json::from_slice(data).map_err(|e| format!("a {what} record is malformed: {e}"))
         }
-        for_each_message(bytes, |t, log_time, data| {
+        rec.cut_at = for_each_message(bytes, salvage, |t, log_time, data| {
             if t == camera {
                 rec.camera_frames += 1;
                 if images {
@@ -410,11 +439,13 @@ pub const MAX_RECORD_BYTES: usize = 64 << 20;
 /// Calls `visit` with the topic, log time and data of each message of an MCAP file, in file
 /// order. Only the records it needs (channels and messages, in chunks or not) are parsed:
 /// mcap's parser of some others panics on a corrupt one (an attachment shorter than its
-/// header, found by fuzzing).
+/// header, found by fuzzing). With `salvage`, a file that ends in the middle of a record is
+/// read up to there, and the offset where it ends returned; without, it is refused.
 fn for_each_message(
     bytes: &[u8],
+    salvage: bool,
     mut visit: impl FnMut(&str, u64, &[u8]) -> Result<(), String>,
-) -> Result<(), String> {
+) -> Result<Option<u64>, String> {
     use mcap::records::{Record, op};
     use mcap::sans_io::{LinearReadEvent, LinearReader, LinearReaderOptions};
     let unreadable = |e: mcap::McapError| format!("not a readable MCAP file: {e}");
@@ -424,7 +455,15 @@ fn for_each_message(
     let mut topics = std::collections::HashMap::new();
     let mut rest = bytes;
     while let Some(event) = reader.next_event() {
-        match event.map_err(unreadable)? {
+        let event = match event {
+            // Every byte given, and the reader wanted a record's rest: the file was cut.
+            Err(_) if salvage && rest.is_empty() => return Ok(Some(bytes.len() as u64)),
+            event => event.map_err(unreadable)?,
+        };
+        match event {
+            LinearReadEvent::ReadRequest(_) if salvage && rest.is_empty() => {
+                return Ok(Some(bytes.len() as u64));
+            }
             LinearReadEvent::ReadRequest(need) => {
                 let n = need.min(rest.len());
                 reader.insert(n).copy_from_slice(&rest[..n]);
@@ -453,7 +492,7 @@ fn for_each_message(
             LinearReadEvent::Record { .. } => {}
         }
     }
-    Ok(())
+    Ok(None)
 }
 
 /// Foxglove's timestamp of a CLOCK_MONOTONIC (or any) time in ns.
@@ -679,6 +718,37 @@ mod tests {
         let corrupt = [&bytes[..after_header], &attachment, &bytes[after_header..]].concat();
         let recording = Recording::parse(&corrupt, &path, None, false).expect("read past it");
         assert_eq!(recording.states.len(), 1);
+    }
+
+    /// A recorder killed mid-write leaves a file without its end: the reader refuses it,
+    /// the salvage reads every chunk complete before the cut.
+    #[test]
+    fn a_file_cut_off_is_salvaged_up_to_the_cut() {
+        let dir = tempfile::tempdir().expect("temporary folder");
+        let path = dir.path().join("practice.mcap");
+        let log = McapLog::create(&path, "car0").expect("recording created");
+        log.state(StateRecord::from(&VehicleState::default()));
+        log.close().expect("recording closed");
+        let whole = std::fs::read(&path).expect("recording read");
+        // The data section ends where the summary's first record (a schema, opcode 3) or
+        // the data end record (opcode 15) starts.
+        let data_end = find_record(&whole, 8, 15);
+        // In the middle of the chunk, which goes with it; after it; in the footer.
+        let chunk = find_record(&whole, 8, 6);
+        for (cut, states) in [(chunk + 60, 0), (data_end, 1), (whole.len() - 1, 1)] {
+            std::fs::write(&path, &whole[..cut]).expect("cut");
+            let error = Recording::read(&path, None, false).expect_err("cut off");
+            assert!(
+                error.to_string().contains("not a readable MCAP file"),
+                "{error}"
+            );
+            let salvaged = Recording::salvage(&path, Some("car0"), false).expect("salvaged");
+            assert_eq!(salvaged.states.len(), states, "cut at {cut}");
+            assert_eq!(salvaged.cut_at, Some(cut as u64));
+        }
+        std::fs::write(&path, &whole).expect("whole");
+        let read = Recording::salvage(&path, None, false).expect("whole file");
+        assert_eq!((read.states.len(), read.cut_at), (1, None));
     }
 
     #[test]
