@@ -103,6 +103,11 @@ pub struct PracticeArgs {
     /// trainer's access control on, as between two machines.
     #[arg(long)]
     pub tls: bool,
+    /// Connect the car's uplink to ENDPOINT (tcp/HOST:PORT, or tls/ with --tls) instead of
+    /// the trainer's own port: a proxy there stands for the WiFi between them (`fastrlap
+    /// soak` puts one). The trainer listens on its own port either way (DIR/fastrlap.toml).
+    #[arg(long, value_name = "ENDPOINT")]
+    pub link_via: Option<String>,
 }
 
 /// Refuses bad arguments before anything starts.
@@ -115,6 +120,12 @@ fn check(args: &PracticeArgs) -> Result<()> {
     }
     if args.utd == 0 {
         bail!("--utd must be at least 1");
+    }
+    if let Some(via) = &args.link_via {
+        let proto = if args.tls { "tls/" } else { "tcp/" };
+        if !via.starts_with(proto) {
+            bail!("--link-via {via}: a {proto}HOST:PORT endpoint, as the trainer's");
+        }
     }
     if args.out.join("practice.mcap").exists() || args.out.join("trainer").exists() {
         bail!(
@@ -325,6 +336,7 @@ pub fn run(args: PracticeArgs) -> Result<()> {
         logs: out.join("logs"),
         running: BTreeMap::new(),
         restarts: BTreeMap::new(),
+        recent: BTreeMap::new(),
     };
     println!(
         "practising {:.0} simulated minutes ({}); services' logs in {}",
@@ -541,6 +553,7 @@ mod tests {
             live: None,
             name: Some("run-a".into()),
             tls: false,
+            link_via: None,
         };
         let path = write_run_config(&base, &args, "run-a", dir.path()).unwrap();
         let c = Config::load(Some(&path)).unwrap();
@@ -555,6 +568,17 @@ mod tests {
         assert!(c.resolve(&c.encoder.model).is_file());
         assert!(c.trainer.zenoh.listen[0].starts_with("tcp/127.0.0.1:"));
         assert_eq!(c.trainer.zenoh.tls, None);
+
+        // Through a proxy: the car connects there, the trainer listens on its own port.
+        let via = PracticeArgs {
+            link_via: Some("tcp/127.0.0.1:9".into()),
+            ..args.clone()
+        };
+        let path = write_run_config(&base, &via, "run-a", dir.path()).unwrap();
+        let c = Config::load(Some(&path)).unwrap();
+        assert_eq!(c.uplink.zenoh.connect, ["tcp/127.0.0.1:9"]);
+        assert!(c.trainer.zenoh.listen[0].starts_with("tcp/127.0.0.1:"));
+        assert_ne!(c.trainer.zenoh.listen[0], "tcp/127.0.0.1:9");
 
         // With --tls, both ends on a tls/ port with their own certificates of the run's CA.
         let tls = PracticeArgs { tls: true, ..args };

@@ -38,8 +38,11 @@ impl Role {
     }
 }
 
-/// A service gives up after this many restarts: something is wrong beyond a crash.
-pub(super) const MAX_RESTARTS: u32 = 10;
+/// A service that needs this many restarts within [`RESTART_WINDOW`] is given up on:
+/// something is wrong beyond a crash (systemd's StartLimitBurst). Crashes further apart
+/// are restarted however many there are over hours of practice.
+pub(super) const MAX_RESTARTS: usize = 5;
+pub(super) const RESTART_WINDOW: Duration = Duration::from_secs(60);
 /// How long the last steps may take to reach the trainer after the drive.
 pub(super) const SETTLE_WITHIN: Duration = Duration::from_secs(60);
 /// Wait before a restart, as systemd's RestartSec.
@@ -228,7 +231,11 @@ pub(super) fn write_run_config(
     uplink.insert("spool_dir".into(), here("spool")?);
     uplink.insert("models_dir".into(), here("models")?);
     uplink.insert("public_key".into(), here("keys/actor.pub")?);
-    uplink_zenoh.insert("connect".into(), endpoint.clone());
+    let connect = match &args.link_via {
+        Some(via) => toml::Value::Array(vec![via.clone().into()]),
+        None => endpoint.clone(),
+    };
+    uplink_zenoh.insert("connect".into(), connect);
     uplink_zenoh.insert("listen".into(), toml::Value::Array(vec![]));
     uplink_zenoh.insert("multicast_scouting".into(), false.into());
     uplink_zenoh.remove("tls");

@@ -9,6 +9,8 @@ pub(super) struct Supervisor {
     pub(super) logs: PathBuf,
     pub(super) running: BTreeMap<Role, Service>,
     pub(super) restarts: BTreeMap<Role, u32>,
+    /// When each service was last restarted, within [`RESTART_WINDOW`].
+    pub(super) recent: BTreeMap<Role, std::collections::VecDeque<Instant>>,
 }
 
 #[derive(Serialize)]
@@ -91,10 +93,14 @@ impl Supervisor {
             }
             let n = self.restarts.entry(role).or_insert(0);
             *n += 1;
-            if *n > MAX_RESTARTS {
+            let recent = self.recent.entry(role).or_default();
+            recent.retain(|t| t.elapsed() < RESTART_WINDOW);
+            recent.push_back(Instant::now());
+            if recent.len() > MAX_RESTARTS {
                 bail!(
-                    "{} keeps exiting ({status}, {MAX_RESTARTS} restarts): see {}",
+                    "{} keeps exiting ({status}, {MAX_RESTARTS} restarts within {:?}): see {}",
                     role.binary(),
+                    RESTART_WINDOW,
                     self.logs.join(format!("{}.log", role.binary())).display()
                 );
             }
