@@ -23,6 +23,8 @@ mod practice;
 mod procs;
 mod report;
 mod runs;
+#[cfg(feature = "trainer")]
+mod soak;
 mod stack;
 mod status;
 #[cfg(feature = "trainer")]
@@ -81,6 +83,13 @@ enum Command {
     /// then autonomous practice with a live view; writes DIR/metrics.json, DIR/laps.png,
     /// DIR/paths.png and DIR/practice.mcap.
     Practice(practice::PracticeArgs),
+    #[cfg(feature = "trainer")]
+    /// Practice in real time for hours with faults injected, several at a time (services
+    /// and the trainer killed and paused, the link cut, delayed and throttled, the spool's
+    /// disk filled); proves that no step was lost or stored twice, that the failsafe braked
+    /// in time, that the recordings open and agree with the metrics, and measures memory
+    /// and descriptors over time: DIR/soak.json.
+    Soak(soak::SoakArgs),
     #[cfg(feature = "trainer")]
     /// One experiment per track and seed, as many at once as there are cores: a table of
     /// the figures over seeds per track (DIR/sweep.md) and their best lap so far in one
@@ -164,6 +173,8 @@ fn main() {
         }
         #[cfg(feature = "trainer")]
         Command::Practice(args) => practice::run(args),
+        #[cfg(feature = "trainer")]
+        Command::Soak(args) => soak::run(args),
         #[cfg(feature = "trainer")]
         Command::Sweep(args) => sweep::run(args),
         Command::Report(args) => report::run(args),
