@@ -269,11 +269,7 @@ impl Recording {
         car: Option<&str>,
         images: bool,
     ) -> Result<Recording, RecordingError> {
-        let bytes = std::fs::read(path).map_err(|error| RecordingError::Io {
-            path: path.to_path_buf(),
-            error,
-        })?;
-        Recording::parse(&bytes, path, car, images)
+        Recording::load(path, car, images, false)
     }
 
     /// Reads what a recorder killed mid-write left in `path`, as [`Recording::read`] does a
@@ -284,11 +280,20 @@ impl Recording {
         car: Option<&str>,
         images: bool,
     ) -> Result<Recording, RecordingError> {
+        Recording::load(path, car, images, true)
+    }
+
+    fn load(
+        path: &std::path::Path,
+        car: Option<&str>,
+        images: bool,
+        salvage: bool,
+    ) -> Result<Recording, RecordingError> {
         let bytes = std::fs::read(path).map_err(|error| RecordingError::Io {
             path: path.to_path_buf(),
             error,
         })?;
-        Recording::parse_from(&bytes, path, car, images, true)
+        Recording::parse_from(&bytes, path, car, images, salvage)
     }
 
     /// Reads the recording of `car` from the bytes of an MCAP file; `path` only names it in
