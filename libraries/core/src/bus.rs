@@ -56,7 +56,10 @@ pub fn wait(waitset: &WaitSet<Ipc>, timeout: Duration) -> Result<Wake, BusError>
         )
         .map_err(|e| fail("wait for events", e))?;
     Ok(match result {
-        WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt => Wake::Terminate,
+        WaitSetRunResult::TerminationRequest => Wake::Terminate,
+        // Any signal cuts the wait short (EINTR), a SIGCONT after a SIGSTOP among them; a
+        // SIGINT or SIGTERM is reported as a termination request by the next check.
+        WaitSetRunResult::Interrupt => Wake::Timeout,
         _ if woke => Wake::Data,
         _ => Wake::Timeout,
     })
@@ -346,15 +349,24 @@ impl Bus {
 
     /// Whether SIGINT or SIGTERM asked this process to stop.
     pub fn termination_requested(&self) -> bool {
-        matches!(
-            self.node.wait(Duration::ZERO),
-            Err(NodeWaitFailure::TerminationRequest | NodeWaitFailure::Interrupt)
-        )
+        loop {
+            match self.node.wait(Duration::ZERO) {
+                // A signal cut the zero-length sleep short; it need not be SIGINT or SIGTERM.
+                Err(NodeWaitFailure::Interrupt) => continue,
+                Err(NodeWaitFailure::TerminationRequest) => return true,
+                _ => return false,
+            }
+        }
     }
 
-    /// Sleeps up to `timeout`; false if termination was requested.
+    /// Sleeps up to `timeout` (less where a signal cuts it short); false if termination was
+    /// requested.
     pub fn sleep(&self, timeout: Duration) -> bool {
-        self.node.wait(timeout).is_ok()
+        match self.node.wait(timeout) {
+            Ok(()) => true,
+            Err(NodeWaitFailure::Interrupt) => !self.termination_requested(),
+            Err(_) => false,
+        }
     }
 }
 
@@ -631,6 +643,52 @@ pub fn nodes() -> Result<Vec<NodeInfo>, BusError> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    extern "C" fn ignore(_: nix::libc::c_int) {}
+
+    /// A signal other than SIGINT or SIGTERM (SIGCONT after a SIGSTOP, here SIGUSR1 with a
+    /// handler) cuts a wait short and must not read as a request to stop.
+    #[test]
+    fn a_signal_that_is_no_termination_request_does_not_stop_a_wait() {
+        use nix::sys::signal::{SaFlags, SigAction, SigHandler, SigSet, Signal, sigaction};
+        let action = SigAction::new(
+            SigHandler::Handler(ignore),
+            SaFlags::empty(),
+            SigSet::empty(),
+        );
+        // SAFETY: the handler does nothing, so it is async-signal-safe.
+        unsafe { sigaction(Signal::SIGUSR1, &action) }.unwrap();
+        let (tx, rx) = std::sync::mpsc::channel();
+        let waiter = std::thread::spawn(move || {
+            let car = format!("bus-test-{}", std::process::id());
+            let bus = Bus::open(&car, "waiter").unwrap();
+            let states = bus.subscriber::<VehicleState>().unwrap();
+            let waitset = bus.waitset().unwrap();
+            let _guard = attach(&waitset, [states.listener()]).unwrap();
+            // SAFETY: pthread_self has no preconditions.
+            tx.send(unsafe { nix::libc::pthread_self() }).unwrap();
+            let woke = wait(&waitset, Duration::from_secs(5)).unwrap();
+            let slept = bus.sleep(Duration::from_secs(5));
+            (woke, slept, bus.termination_requested())
+        });
+        let thread = rx.recv().unwrap();
+        for _ in 0..40 {
+            std::thread::sleep(Duration::from_millis(50));
+            if waiter.is_finished() {
+                break;
+            }
+            // SAFETY: the thread is not joined yet, so its id is valid; the signal has a
+            // handler. (It may have ended since the check: then nothing is delivered.)
+            unsafe { nix::libc::pthread_kill(thread, nix::libc::SIGUSR1) };
+        }
+        let (woke, slept, terminate) = waiter.join().unwrap();
+        assert_eq!(woke, Wake::Timeout);
+        assert!(
+            slept,
+            "a signal cut the sleep short, not a termination request"
+        );
+        assert!(!terminate);
+    }
 
     fn at(instance: u64, seq: u64) -> Origin {
         Origin { instance, seq }
