@@ -62,6 +62,8 @@ pub struct SoakArgs {
 /// [`QUIET_END_S`] of the drive, so that the run ends with every service up.
 const FIRST_FAULT_AFTER_S: f64 = 20.0;
 const QUIET_END_S: f64 = 45.0;
+/// Practice that drove for less than its minutes by more than this ended early.
+const SHORT_BY_S: f64 = 5.0;
 /// How often memory and descriptors are sampled.
 const SAMPLE_EVERY: Duration = Duration::from_secs(5);
 /// Size of the spool's own disk: room for what a link cut leaves unacknowledged.
@@ -87,6 +89,8 @@ struct Summary {
     seed: u64,
     minutes: f64,
     wall_s: f64,
+    /// Minutes from the car's first step to the end of practice, on the wall clock.
+    drove_min: f64,
     practice_exit: String,
     faults_total: usize,
     faults_done: usize,
@@ -322,9 +326,18 @@ pub fn run(args: SoakArgs) -> Result<()> {
         warm_up_s,
         deadline_ms,
     );
+    let drove_s = driving_since.map_or(0.0, |t| t.elapsed().as_secs_f64());
     let summary = summary.map(|mut s| {
         s.wall_s = started.elapsed().as_secs_f64();
+        s.drove_min = drove_s / 60.0;
         s.spool_disk = spool_disk;
+        // Faults stretch a run (a paused car), never shorten it.
+        if drove_s + SHORT_BY_S < args.minutes * 60.0 {
+            s.problems.push(format!(
+                "practice ended after {:.1} of {} minutes",
+                s.drove_min, args.minutes
+            ));
+        }
         s
     })?;
     std::fs::write(
@@ -440,6 +453,7 @@ fn summarise(
         seed: args.seed,
         minutes: args.minutes,
         wall_s: 0.0,
+        drove_min: 0.0,
         practice_exit: status.to_string(),
         faults_total: injected.len(),
         faults_done: done.len(),
@@ -461,8 +475,8 @@ fn summarise(
 
 fn print(s: &Summary, out: &Path) {
     println!(
-        "soak: {:.0} minutes, {} faults ({} done): {:?}",
-        s.minutes, s.faults_total, s.faults_done, s.faults_by_kind
+        "soak: {:.1} of {:.0} minutes driven, {} faults ({} done): {:?}",
+        s.drove_min, s.minutes, s.faults_total, s.faults_done, s.faults_by_kind
     );
     if let Some(st) = &s.steps {
         println!(
