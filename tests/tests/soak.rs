@@ -16,7 +16,9 @@ fn a_short_soak_loses_no_step_and_brakes_in_time() {
     let out = car.path("soak");
     let mut soak = fastrlap_e2e::spawn(
         Command::new(bin("fastrlap"))
-            .args(["soak", "--minutes", "2", "--seed", "5"])
+            // The seed's schedule pauses the controller, the encoder and the sensors, kills
+            // the sensors, the encoder and the uplink, cuts the link and fills the spool.
+            .args(["soak", "--minutes", "2", "--seed", "0"])
             .args(["--faults-per-minute", "12", "--json"])
             .args(["--track", &track("indoor-c")])
             .args(["--out", out.to_str().unwrap()])
@@ -52,6 +54,7 @@ fn a_short_soak_loses_no_step_and_brakes_in_time() {
     assert!(s["faults_done"].as_u64().unwrap() >= 5, "{s:#}");
     let kinds = s["faults_by_kind"].as_object().unwrap();
     assert!(kinds.len() >= 3, "{kinds:?}");
+    assert!(kinds.contains_key("pause"), "{kinds:?}");
     // Every recording opens, the killed recorder's up to its kill.
     let recordings = s["recordings"].as_array().unwrap();
     assert!(!recordings.is_empty());
