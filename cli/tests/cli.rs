@@ -228,12 +228,27 @@ fn mcap_counts(path: &Path) -> std::collections::BTreeMap<String, usize> {
 fn demo_records_one_lap_on_every_shipped_track() {
     for name in ["indoor-c", "indoor-b", "outdoor-d", "sim-f"] {
         let dir = tempfile::tempdir().expect("temp dir");
+        // A car of its own: the default one's topics may be another run's on this machine.
+        let car = format!("cli-demo-{}", std::process::id());
+        let config = dir.path().join("fastrlap.toml");
+        std::fs::write(
+            &config,
+            format!(
+                "[cars.{car}]\nbackend = \"sim\"\nsim_config = {:?}\n",
+                Path::new(env!("CARGO_MANIFEST_DIR")).join("../config/sim.toml")
+            ),
+        )
+        .expect("write config");
         let o = fastrlap(&[
             "demo",
             "--track",
             &track(name),
             "--out",
             dir.path().to_str().unwrap(),
+            "--config",
+            config.to_str().unwrap(),
+            "--car",
+            &car,
         ]);
         assert!(o.status.success(), "{name}: {}", stderr(&o));
         let summary: serde_json::Value = serde_json::from_slice(
@@ -259,20 +274,21 @@ fn demo_records_one_lap_on_every_shipped_track() {
             "truth",
             "truth_pose",
         ] {
-            let topic = format!("/fastrlap/sim/{channel}");
+            let topic = format!("/fastrlap/{car}/{channel}");
             assert!(
                 counts.get(&topic).is_some_and(|n| *n > 0),
                 "{name}: no {topic} in {counts:?}"
             );
         }
-        let camera = counts["/fastrlap/sim/camera"] as f64;
+        let camera = counts[&format!("/fastrlap/{car}/camera")] as f64;
         assert_eq!(camera as u64, frames);
         assert!(
             (camera - lap * 10.0).abs() <= 2.0,
             "{name}: {camera} frames for a {lap:.1} s lap"
         );
         assert_eq!(
-            counts["/fastrlap/sim/state"] as f64, camera,
+            counts[&format!("/fastrlap/{car}/state")] as f64,
+            camera,
             "a state with every frame"
         );
     }
