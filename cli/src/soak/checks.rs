@@ -204,7 +204,7 @@ pub fn recordings(
     (checks, read)
 }
 
-/// How the failsafe answered one fault that silenced the car's commands.
+/// How the car answered one fault that silenced its commands or their features.
 #[derive(Debug, Serialize)]
 pub struct Braking {
     pub fault: usize,
@@ -212,22 +212,28 @@ pub struct Braking {
     /// "within", "late", "already_braking", "missed", "unrecorded" (no recorder then) or
     /// "vehicle_down" (the simulator itself was down or paused then).
     pub outcome: &'static str,
-    /// From the fault to the failsafe's brake, ms.
+    /// From the fault to the brakes, ms.
     pub latency_ms: Option<f64>,
 }
 
-/// The failsafe's brakes after every fault that silenced the commands, from the
-/// recordings' telemetry; `deadline_ms` is the command timeout and two control periods.
+/// The brakes after every fault that silenced the controller or the encoder, from the
+/// recordings: the failsafe's (its telemetry, when the commands stop) or the controller's
+/// stop command (its watchdog, when the features stop), whichever came first.
+/// `deadline_ms`: the longer of the command timeout and the watchdog, and two control periods.
 pub fn braking(faults: &[Injected], recs: &[Recording], deadline_ms: f64) -> Vec<Braking> {
-    let mut events: Vec<(u64, bool)> = recs
+    let failsafe = recs
         .iter()
         .flat_map(|r| &r.telemetry)
         .filter_map(|t| match t.kind.as_str() {
             "failsafe_brake" => Some((t.capture_ns, true)),
             "failsafe_released" => Some((t.capture_ns, false)),
             _ => None,
-        })
-        .collect();
+        });
+    let commands = recs
+        .iter()
+        .flat_map(|r| &r.commands)
+        .map(|c| (c.capture_ns, c.mode == "stop"));
+    let mut events: Vec<(u64, bool)> = failsafe.chain(commands).collect();
     events.sort_unstable();
     let mut truth: Vec<u64> = recs
         .iter()

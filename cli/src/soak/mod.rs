@@ -193,7 +193,13 @@ pub fn run(args: SoakArgs) -> Result<()> {
     let started = Instant::now();
     let base = args.target.load()?;
     let rate_hz = base.sensors.rate_hz;
-    let deadline_ms = base.sensors.command_timeout_ms as f64 + 2000.0 / rate_hz;
+    // The failsafe's timeout (commands stopped) or the controller's watchdog (features
+    // stopped), then a period for the brakes to be applied and one for them to be seen.
+    let silence_ms = base
+        .sensors
+        .command_timeout_ms
+        .max(base.controller.watchdog_ms);
+    let deadline_ms = silence_ms as f64 + 2000.0 / rate_hz;
     let warm_up_s = args.warm_up.unwrap_or((args.minutes / 4.0).min(10.0)) * 60.0;
     let run = args.out.join("run");
     std::fs::create_dir_all(&run).with_context(|| format!("cannot create {}", run.display()))?;
