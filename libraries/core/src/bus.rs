@@ -128,7 +128,9 @@ fn fail(what: impl Into<String>, e: impl Debug) -> BusError {
 pub unsafe trait Topic: ZeroCopySend + PlacementDefault + Debug + 'static {
     /// Last part of the service name, e.g. `camera`.
     const NAME: &'static str;
-    /// Samples a new subscriber receives from before it connected.
+    /// Samples a new subscriber receives from before it connected. Fewer than `BUFFER`:
+    /// iceoryx2 hands the history over when the publisher next sends, then delivers that
+    /// sample to the same queue, so a history that fills the queue drops it.
     const HISTORY: usize;
     /// Deepest per-subscriber queue (a recorder asks for this much).
     const MAX_BUFFER: usize;
@@ -155,6 +157,7 @@ macro_rules! topic {
             const BUFFER: usize = $b;
             $(const MAX_PUBLISHERS: usize = $p; const ONE_SOURCE: bool = false;)?
         }
+        const _: () = assert!($h < $b, "a topic's history must leave room in the queue");
     };
 }
 
@@ -162,8 +165,9 @@ topic!(CameraFrame, "camera", history 1, buffer 4, max_buffer 64);
 topic!(VehicleState, "state", history 1, buffer 16, max_buffer 256);
 topic!(Command, "command", history 1, buffer 16, max_buffer 256, publishers 4);
 topic!(Features, "features", history 1, buffer 8, max_buffer 64);
-// History: a restarted uplink gets the last 25 s of steps again (it drops those it spooled).
-topic!(StepRecord, "steps", history 256, buffer 256, max_buffer 256);
+// History: a restarted uplink gets the last 19 s of steps again (it drops those it spooled);
+// the queue's other 64 places hold what is published before it drains the history.
+topic!(StepRecord, "steps", history 192, buffer 256, max_buffer 256);
 topic!(TelemetryEvent, "telemetry", history 16, buffer 256, max_buffer 256, publishers 8);
 topic!(SimTruth, "truth", history 1, buffer 16, max_buffer 256);
 topic!(ModelUpdate, "model", history 1, buffer 4, max_buffer 4);
@@ -688,6 +692,29 @@ mod tests {
             "a signal cut the sleep short, not a termination request"
         );
         assert!(!terminate);
+    }
+
+    /// A subscriber that joins once the history is full gets all of it and the sample
+    /// whose sending connected it: with a history as deep as the queue, iceoryx2 dropped
+    /// that sample (an uplink restarted after 25 s of practice lost one step).
+    #[test]
+    fn a_late_subscriber_gets_the_whole_history_and_what_follows() {
+        let car = format!("bus-history-{}", std::process::id());
+        let bus = Bus::open(&car, "history").unwrap();
+        let mut steps = bus.publisher::<StepRecord>().unwrap();
+        let total = StepRecord::HISTORY as u64 + 40;
+        for step in 0..total {
+            steps.publish(|r, _| r.step = step).unwrap();
+        }
+        let late = bus.subscriber::<StepRecord>().unwrap();
+        steps.publish(|r, _| r.step = total).unwrap();
+        steps.publish(|r, _| r.step = total + 1).unwrap();
+        let mut got = Vec::new();
+        while let Some(sample) = late.receive().unwrap() {
+            got.push(sample.payload().step);
+        }
+        let first = total - StepRecord::HISTORY as u64;
+        assert_eq!(got, (first..=total + 1).collect::<Vec<_>>());
     }
 
     fn at(instance: u64, seq: u64) -> Origin {
