@@ -394,26 +394,10 @@ impl LinkedCar {
 
 /// A batch of `car`'s steps numbered `steps`, all zeros: what a test puts on a steps key.
 pub fn zero_steps(car: &str, steps: std::ops::Range<u64>) -> fastrlap_link::wire::StepBatch {
-    let steps = steps
-        .map(|step| fastrlap_link::wire::WireStep {
-            step,
-            episode: 0,
-            frame_seq: step,
-            capture_ns: 0,
-            sensor_time_ns: 0,
-            actor_version: 0,
-            features: vec![0.0; fastrlap_core::messages::FEATURE_DIM],
-            proprio: vec![0.0; fastrlap_core::messages::PROPRIO_DIM],
-            action: [0.0; 2],
-            reward: 0.0,
-            flags: 0,
-            checkpoint: 0,
-        })
-        .collect();
     fastrlap_link::wire::StepBatch {
         car: car.to_string(),
         lost_before: 0,
-        steps,
+        steps: steps.map(fastrlap_link::wire::WireStep::zeroed).collect(),
     }
 }
 

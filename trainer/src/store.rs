@@ -177,28 +177,12 @@ impl CarStore {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use fastrlap_core::messages::{FEATURE_DIM, PROPRIO_DIM};
 
     fn batch(first: u64, n: u64, lost_before: u64) -> StepBatch {
         StepBatch {
             car: "sim".into(),
             lost_before,
-            steps: (first..first + n)
-                .map(|step| WireStep {
-                    step,
-                    episode: 0,
-                    frame_seq: step,
-                    capture_ns: 0,
-                    sensor_time_ns: 0,
-                    actor_version: 0,
-                    features: vec![0.0; FEATURE_DIM],
-                    proprio: vec![0.0; PROPRIO_DIM],
-                    action: [0.0; 2],
-                    reward: 0.0,
-                    flags: 0,
-                    checkpoint: 0,
-                })
-                .collect(),
+            steps: (first..first + n).map(WireStep::zeroed).collect(),
         }
     }
 

@@ -475,7 +475,6 @@ mod tests {
     /// A store holding each step once, one twice and a gap is counted as such.
     #[test]
     fn stored_steps_are_counted_against_the_published() {
-        use fastrlap_core::messages::{FEATURE_DIM, PROPRIO_DIM};
         use fastrlap_link::wire::WireStep;
         let dir = tempfile::tempdir().unwrap();
         std::fs::create_dir_all(dir.path().join("car")).unwrap();
@@ -484,22 +483,7 @@ mod tests {
             let batch = StepBatch {
                 car: "car".into(),
                 lost_before: 0,
-                steps: (first..first + n)
-                    .map(|step| WireStep {
-                        step,
-                        episode: 0,
-                        frame_seq: step,
-                        capture_ns: 0,
-                        sensor_time_ns: 0,
-                        actor_version: 0,
-                        features: vec![0.0; FEATURE_DIM],
-                        proprio: vec![0.0; PROPRIO_DIM],
-                        action: [0.0; 2],
-                        reward: 0.0,
-                        flags: 0,
-                        checkpoint: 0,
-                    })
-                    .collect(),
+                steps: (first..first + n).map(WireStep::zeroed).collect(),
             };
             w.append(
                 first,

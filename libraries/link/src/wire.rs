@@ -168,6 +168,27 @@ pub struct WireStep {
     pub checkpoint: u32,
 }
 
+impl WireStep {
+    /// Step `step` with every value zero and its frame numbered alike: for tests and tools
+    /// that count, store or replay steps rather than learn from them.
+    pub fn zeroed(step: u64) -> WireStep {
+        WireStep {
+            step,
+            episode: 0,
+            frame_seq: step,
+            capture_ns: 0,
+            sensor_time_ns: 0,
+            actor_version: 0,
+            features: vec![0.0; FEATURE_DIM],
+            proprio: vec![0.0; PROPRIO_DIM],
+            action: [0.0; 2],
+            reward: 0.0,
+            flags: 0,
+            checkpoint: 0,
+        }
+    }
+}
+
 impl From<&StepRecord> for WireStep {
     fn from(r: &StepRecord) -> Self {
         WireStep {
