@@ -11,7 +11,8 @@ use iceoryx2::prelude::{PlacementDefault, ZeroCopySend};
 pub const FRAME_SIZE: usize = 128;
 /// Bytes in one RGB frame.
 pub const FRAME_BYTES: usize = FRAME_SIZE * FRAME_SIZE * 3;
-/// Encoder output per step: 7 x 7 x 32.
+/// Encoder output per step: 7 x 7 x 32 (fastrlap-inference asserts that the networks'
+/// sizes agree with this and the other sizes here).
 pub const FEATURE_DIM: usize = 1568;
 
 /// Proprioception: acceleration 3, body velocity 3, angular velocity 3, goal 3, previous

@@ -16,6 +16,28 @@ use ort::ep::{ExecutionProvider as _, ExecutionProviderDispatch};
 use ort::session::{Session, builder::GraphOptimizationLevel};
 use ort::value::{Tensor, TensorElementType, ValueType};
 
+// The bus's messages (core) and the networks' tensors (onnx) are sized in two crates that
+// do not know each other; here, where the one feeds the other, a mismatch fails the build.
+const _: () = {
+    use fastrlap_core::messages::{ACTION_DIM, FEATURE_DIM, FRAME_SIZE, PROPRIO_DIM};
+    assert!(
+        FEATURES == FEATURE_DIM,
+        "the encoder's output is not a step's features"
+    );
+    assert!(
+        PROPRIO == PROPRIO_DIM,
+        "the actor's input is not a step's proprioception"
+    );
+    assert!(
+        ACTIONS == ACTION_DIM,
+        "the actor's output is not a command's action"
+    );
+    assert!(
+        IMAGE_SIZE == FRAME_SIZE,
+        "the encoder's input is not a camera frame"
+    );
+};
+
 /// The ONNX Runtime release the project is built and tested against.
 pub const ORT_VERSION: &str = "1.31.1";
 /// Environment variable naming the runtime library (also read by `ort`).
