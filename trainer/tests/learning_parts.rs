@@ -1,7 +1,7 @@
 //! The pieces of an update, checked one by one.
 
 use fastrlap_core::messages::{FEATURE_DIM, PROPRIO_DIM};
-use fastrlap_trainer::agent::policy::{bootstrap, log_one_minus_tanh_sq, squash};
+use fastrlap_trainer::agent::policy::{bootstrap, squash};
 use fastrlap_trainer::agent::{Agent, AgentConfig, Batch};
 use rand::{RngExt, SeedableRng};
 use rand_xoshiro::Xoshiro256PlusPlus;
@@ -42,17 +42,11 @@ fn the_target_is_the_reward_plus_the_discounted_smaller_of_two_heads() {
     );
 }
 
+/// The sample's log-probability: the Gaussian density minus the log-det of the squash
+/// (itself checked against a numeric derivative in fastrlap-practice, which the car runs).
 #[test]
-fn the_log_det_matches_a_numeric_derivative() {
+fn a_samples_log_probability_is_the_gaussian_less_the_log_det() {
     let d = 0.2f32;
-    for (x, prev) in [(0.1f32, 0.0f32), (-0.25, 0.1), (0.55, 0.4), (0.9, 0.5)] {
-        let analytic = log_one_minus_tanh_sq((x - prev) / d).exp();
-        let y = |x: f32| prev + d * ((x - prev) / d).tanh();
-        let h = 1e-3;
-        let numeric = (y(x + h) - y(x - h)) / (2.0 * h);
-        assert!((numeric - analytic).abs() < 2e-3, "{numeric} vs {analytic}");
-    }
-    // The sample's log-probability: Gaussian density minus the log-det.
     let (m, ls, p, e) = (
         [0.3f32, -0.2],
         [-1.0f32, -0.5],

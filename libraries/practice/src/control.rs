@@ -11,10 +11,12 @@ pub fn shifted_tanh(x: f32, prev: f32, d: f32) -> f32 {
     (prev + d * ((x - prev) / d).tanh()).clamp(-1.0, 1.0)
 }
 
-/// The pre-squash value that gives `y`, where `y` lies strictly within `d` of `prev`.
+/// The pre-squash value whose shifted tanh around `prev` is `y` (the demo's actions as the
+/// trainer's regression targets); a `y` the squash cannot reach from `prev` maps to that of
+/// the nearest one it can, 99.9% of the way to its reach, where atanh is still finite.
 pub fn inverse_shifted_tanh(y: f32, prev: f32, d: f32) -> f32 {
-    let u = ((y - prev) / d).clamp(-1.0 + 1e-6, 1.0 - 1e-6);
-    prev + d * u.atanh()
+    let reach = 0.999;
+    prev + d * ((y - prev) / d).clamp(-reach, reach).atanh()
 }
 
 /// log |dy/dx| of the shifted tanh at `x` (the scale `d` cancels): log(1 - tanh^2(u)),
@@ -124,6 +126,9 @@ mod tests {
             }
         }
         assert_eq!(shifted_tanh(0.3, 0.3, d), 0.3);
+        // Out of reach: the value of the nearest reachable action, finite.
+        let far = inverse_shifted_tanh(0.9, 0.0, d);
+        assert!(far.is_finite() && far > inverse_shifted_tanh(0.19, 0.0, d));
     }
 
     #[test]

@@ -16,6 +16,7 @@ use anyhow::{Result, bail};
 use fastrlap_onnx::nets::{
     ACTIONS, ActorWeights, Dense, FEATURES, HIDDEN, LayerNorm, PROJECTION, PROPRIO,
 };
+use fastrlap_practice::control::inverse_shifted_tanh;
 use rand::{RngExt, SeedableRng};
 use rand_distr::{Distribution, StandardNormal};
 use rand_xoshiro::Xoshiro256PlusPlus;
@@ -624,7 +625,7 @@ fn demo_likelihood(
             let (mean, log_std) = pass.gaussian(r, c);
             let raw = pass.out[r * ACTOR_OUT + ACTIONS + c];
             let prev = b.proprio[r * PROPRIO + PREV_ACTION + c];
-            let target = policy::unsquash(b.actions[r * ACTIONS + c], prev, d);
+            let target = inverse_shifted_tanh(b.actions[r * ACTIONS + c], prev, d);
             let (nll, dm, dl) = policy::gaussian_nll(target, mean, log_std);
             loss += nll * scale;
             pass.d_out[r * ACTOR_OUT + c] = dm * scale;

@@ -1,16 +1,10 @@
 //! The shifted-tanh policy of one action coordinate, forward and backward, and the
-//! regression target: plain functions of floats, so that each can be checked by hand.
-
-use std::f32::consts::LN_2;
+//! regression target: plain functions of floats, so that each can be checked by hand. The
+//! squash itself is the controller's (`fastrlap_practice::control`), so that the trainer
+//! learns the policy the car runs.
 
 use fastrlap_onnx::nets::{LOG_STD_MAX, LOG_STD_MIN};
-
-/// log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u)), finite for large |u|.
-pub fn log_one_minus_tanh_sq(u: f32) -> f32 {
-    let z = -2.0 * u;
-    let softplus = z.max(0.0) + ((-z.abs()).exp() + 1.0).ln();
-    ((-u - softplus) + LN_2) * 2.0
-}
+use fastrlap_practice::control::{shifted_tanh, shifted_tanh_log_det};
 
 /// log N(eps; 0, 1) of one coordinate, minus the log-std (the density of x = mean + std eps).
 fn gaussian(eps: f32, log_std: f32) -> f32 {
@@ -44,11 +38,9 @@ pub struct Squashed {
 
 pub fn squash(mean: f32, log_std: f32, prev: f32, eps: f32, d: f32) -> Squashed {
     let x = mean + log_std.exp() * eps;
-    let u = (x - prev) / d;
-    let action = (prev + u.tanh() * d).clamp(-1.0, 1.0);
     Squashed {
-        action,
-        log_prob: gaussian(eps, log_std) - log_one_minus_tanh_sq(u),
+        action: shifted_tanh(x, prev, d),
+        log_prob: gaussian(eps, log_std) - shifted_tanh_log_det(x, prev, d),
     }
 }
 
@@ -73,14 +65,6 @@ pub fn squash_backward(
     let d_mean = du / d;
     let d_log_std = d_mean * std * eps - d_log_prob;
     (d_mean, d_log_std * clamp_log_std_pass(raw_log_std))
-}
-
-/// The pre-squash value x whose shifted tanh around `prev` is `action`; an action the
-/// squash cannot reach from `prev` maps to that of the nearest one it can (99.9% of the way
-/// to the range's edge, where atanh is still finite).
-pub fn unsquash(action: f32, prev: f32, d: f32) -> f32 {
-    let reach = 0.999;
-    prev + d * ((action - prev) / d).clamp(-reach, reach).atanh()
 }
 
 /// -log N(x; mean, exp(log_std)) without its constant, and its gradients at the mean and
@@ -131,18 +115,6 @@ mod tests {
                 "{dl} vs {nl}"
             );
         }
-    }
-
-    #[test]
-    fn unsquash_inverts_the_squash_within_its_reach() {
-        let d = 0.2f32;
-        for (x, prev) in [(0.25f32, 0.2f32), (-0.4, -0.3), (0.0, 0.1)] {
-            let a = squash(x, -1.0, prev, 0.0, d).action;
-            assert!((unsquash(a, prev, d) - x).abs() < 1e-4, "{x} {prev}");
-        }
-        // Out of reach: the nearest reachable action's value, finite.
-        let far = unsquash(0.9, 0.0, d);
-        assert!(far.is_finite() && far > unsquash(0.19, 0.0, d));
     }
 
     #[test]
