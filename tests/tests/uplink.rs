@@ -4,7 +4,7 @@
 use std::time::{Duration, Instant};
 
 use fastrlap_controller::ControllerArgs;
-use fastrlap_core::bus::{Bus, BusPublisher, BusSubscriber, Delivery};
+use fastrlap_core::bus::{Bus, BusPublisher, BusSubscriber, Delivery, Topic};
 use fastrlap_core::messages::{StepRecord, TelemetryEvent, TelemetryKind, VehicleState};
 use fastrlap_e2e::{
     Guarded, LinkedCar, OUTDOOR_D_CHECKPOINTS, StatusWatch, stop, track, wait_for_consumers,
@@ -249,8 +249,11 @@ fn a_dropped_link_and_a_crashed_uplink_lose_nothing() {
     let sensors = l.spawn_logged(&l.car.sensors(&track("outdoor-d")));
     let session = l.session();
     let mut status = StatusWatch::new(&session);
-    status.wait_for(Duration::from_secs(90), "steps at the trainer", |s| {
-        s.cars[0].through.is_some_and(|t| t >= 50)
+    // Past the topic's history: a new subscriber then gets a full one (which, as deep as
+    // its queue, once cost the step whose sending connected it).
+    let history = <StepRecord as Topic>::HISTORY as u64;
+    status.wait_for(Duration::from_secs(180), "steps at the trainer", |s| {
+        s.cars[0].through.is_some_and(|t| t >= history + 20)
     });
 
     // kill -9 the uplink mid-run; its successor replays the spool and the topic's history.
