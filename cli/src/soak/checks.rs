@@ -368,7 +368,8 @@ pub struct Growth {
 }
 
 /// Growth per hour of each service, from samples taken after `warm_up_s` of the run and
-/// of each process's life (a restarted process warms up again).
+/// as long of each process's life: a restarted process warms up again (it touches its
+/// code's pages and fills its allocator's pools for minutes).
 pub fn growth(samples: &BTreeMap<String, Vec<Sample>>, warm_up_s: f64) -> BTreeMap<String, Growth> {
     samples
         .iter()
@@ -383,7 +384,7 @@ pub fn growth(samples: &BTreeMap<String, Vec<Sample>>, warm_up_s: f64) -> BTreeM
                 let born = life[0].t_s;
                 let warm: Vec<&&Sample> = life
                     .iter()
-                    .filter(|s| s.t_s >= warm_up_s && s.t_s - born >= warm_up_s.min(120.0))
+                    .filter(|s| s.t_s >= warm_up_s && s.t_s - born >= warm_up_s)
                     .collect();
                 if warm.len() < 3 {
                     continue;
@@ -451,13 +452,13 @@ mod tests {
     /// process is not a fall, and a warm-up's climb is not growth.
     #[test]
     fn growth_is_measured_per_process_after_warm_up() {
-        // 60 MiB, climbing 30 MiB in its first 2 minutes, then 2 MiB/h; killed at 40 min
+        // 60 MiB, climbing 30 MiB in its first 8 minutes, then 2 MiB/h; killed at 40 min
         // and restarted, with the same shape.
         let shape = |born: f64| {
             move |t: f64| {
                 let age = t - born;
                 let mib =
-                    60.0 + 30.0 * (age / 120.0).min(1.0) + 2.0 * (age - 120.0).max(0.0) / 3600.0;
+                    60.0 + 30.0 * (age / 480.0).min(1.0) + 2.0 * (age - 480.0).max(0.0) / 3600.0;
                 (mib * 1024.0) as u64
             }
         };

@@ -47,8 +47,8 @@ pub struct SoakArgs {
     /// Faults started per minute, on average (they overlap where their times do).
     #[arg(long, default_value_t = 1.0)]
     pub faults_per_minute: f64,
-    /// Minutes after which memory growth is measured (each restarted process warms up
-    /// again, for up to 2 minutes) [default: 10, or a quarter of a shorter soak].
+    /// Minutes after which memory growth is measured, from the start and from each
+    /// restart of a process [default: 10, or a quarter of a shorter soak].
     #[arg(long)]
     pub warm_up: Option<f64>,
     /// Print the summary as JSON.
