@@ -403,27 +403,18 @@ pub fn run(bus: &Bus, options: &Options) -> Result<()> {
             }
         }
 
-        let mut sent = 0;
-        for p in spool.pending_mut() {
-            if sent >= SENDS_PER_PASS {
-                break;
-            }
-            let due = p.sent.is_none_or(|t| t.elapsed() >= resend_after);
-            if !due {
-                continue;
-            }
-            if p.sent.is_some() {
+        spool.send_due(resend_after, SENDS_PER_PASS, |batch| {
+            let bytes = batch.payload.len() as u64;
+            if batch.again {
                 counts.resent += 1;
             } else {
-                counts.bytes_first_send += p.payload.len() as u64;
+                counts.bytes_first_send += bytes;
             }
-            if let Err(e) = steps_pub.put(p.payload.clone()).wait() {
-                tracing::debug!("batch {}..={} not sent: {e}", p.first, p.last);
+            counts.bytes_sent += bytes;
+            if let Err(e) = steps_pub.put(batch.payload).wait() {
+                tracing::debug!("batch {}..={} not sent: {e}", batch.first, batch.last);
             }
-            counts.bytes_sent += p.payload.len() as u64;
-            p.sent = Some(Instant::now());
-            sent += 1;
-        }
+        });
 
         while let Ok(Some(sample)) = estop_orders.try_recv() {
             let payload = sample.payload().to_bytes();
@@ -486,6 +477,7 @@ pub fn run(bus: &Bus, options: &Options) -> Result<()> {
                 acked_through = ?acked,
                 unacknowledged_batches = spool.pending_len(),
                 spool_bytes = spool.used(),
+                spool_bytes_in_memory = spool.in_memory(),
                 resent = counts.resent,
                 lost = counts.lost,
                 refused_full = counts.refused_full,
