@@ -8,9 +8,9 @@ use anyhow::{Context, Result};
 use rand::{Rng, RngExt, SeedableRng};
 use serde::Serialize;
 
+use crate::agent::params::{self, ACTOR_OUT, CRITIC_IN, ENSEMBLE};
 use crate::agent::{self, Agent, AgentConfig, Batch};
-use crate::nets::ENSEMBLE;
-use fastrlap_onnx::nets::{ACTIONS, FEATURES, HIDDEN, PROPRIO};
+use fastrlap_onnx::nets::{ACTIONS, FEATURES, HIDDEN, PROJECTION, PROPRIO};
 
 /// Training threads unless told otherwise: one per core, at most one per critic head (the
 /// unit of parallel work).
@@ -86,12 +86,11 @@ pub fn run(seconds: f64, threads: usize) -> Result<BenchReport> {
             n += 1;
         }
         let secs = start.elapsed().as_secs_f64();
-        let flops = agent::update_flops(&config);
+        let flops = update_flops(&config);
         let achieved = flops * n as f64 / secs / 1e9;
         let rate_seconds = (seconds / 10.0).clamp(0.5, 3.0);
         let peak = agent::gemm_rate(256, 256, 256, rate_seconds);
         let shaped = agent::gemm_rate(64, HIDDEN, HIDDEN, rate_seconds);
-        let (parameters_actor, parameters_critic) = Agent::parameter_counts();
         Ok(BenchReport {
             critic_updates_per_s: (n * config.utd as u64) as f64 / secs,
             actor_updates_per_s: n as f64 / secs,
@@ -99,8 +98,8 @@ pub fn run(seconds: f64, threads: usize) -> Result<BenchReport> {
             seconds: secs,
             threads,
             kernels: agent.kernels().isa().name(),
-            parameters_actor,
-            parameters_critic,
+            parameters_actor: params::actor::LEN,
+            parameters_critic: params::critic::LEN,
             flops_per_update: flops,
             achieved_gflops: achieved,
             gemm_peak_gflops: peak,
@@ -134,4 +133,35 @@ impl BenchReport {
             100.0 * self.fraction_of_peak,
         )
     }
+}
+
+/// Matrix multiply-adds (as FLOPs, 2 per multiply-add) of one full update: `utd` critic
+/// steps of `rows` rows (the actor at s', the target's projection and the two drawn target
+/// heads, every head forward and backward with the projection's weight gradients), then
+/// the actor step (actor forward and backward, every head forward and backward to the
+/// action).
+pub fn update_flops(config: &AgentConfig) -> f64 {
+    let rows = (config.batch_size / config.utd.max(1)) as f64;
+    let mm = |k: usize, n: usize| 2.0 * rows * k as f64 * n as f64;
+    let projection = mm(FEATURES, PROJECTION) + mm(PROPRIO, PROJECTION);
+    let actor_mlp = mm(2 * PROJECTION, HIDDEN) + mm(HIDDEN, HIDDEN) + mm(HIDDEN, ACTOR_OUT);
+    let head = mm(CRITIC_IN, HIDDEN) + mm(HIDDEN, HIDDEN) + mm(HIDDEN, 1);
+    // Backward: the weight gradient of each layer, and the input gradient where needed.
+    let head_backward = head + mm(HIDDEN, HIDDEN) + mm(HIDDEN, 2 * PROJECTION) + mm(HIDDEN, 1);
+    let head_to_action = mm(HIDDEN, 1) + mm(HIDDEN, HIDDEN) + mm(HIDDEN, ACTIONS);
+    let actor_backward = actor_mlp
+        + mm(HIDDEN, ACTOR_OUT)
+        + mm(HIDDEN, HIDDEN)
+        + mm(HIDDEN, 2 * PROJECTION)
+        + projection;
+    let e = ENSEMBLE as f64;
+    let critic_step = (projection + actor_mlp)
+        + projection
+        + 2.0 * head
+        + projection
+        + e * (head + head_backward)
+        + projection;
+    let actor_step =
+        projection + actor_mlp + projection + e * (head + head_to_action) + actor_backward;
+    config.utd.max(1) as f64 * critic_step + actor_step
 }

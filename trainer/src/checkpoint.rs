@@ -2,14 +2,14 @@
 //! counters beside it in JSON, so that a resumed run continues exactly where it stopped
 //! (the update noise is derived from the seed and the update count).
 
-use std::collections::HashMap;
 use std::path::Path;
 
 use anyhow::{Context, Result, bail};
-use candle_core::Tensor;
+use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 use serde::{Deserialize, Serialize};
 
-use crate::agent::{Agent, AgentConfig};
+use crate::agent::params::{self, Named};
+use crate::agent::{Agent, AgentConfig, Moments};
 
 /// The counters and settings that go beside the tensors.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -24,16 +24,122 @@ pub struct Counters {
     pub config: AgentConfig,
 }
 
-/// Every tensor a checkpoint holds, by name.
-pub(crate) fn tensors(agent: &Agent) -> candle_core::Result<HashMap<String, Tensor>> {
-    agent
-        .tensors()
-        .into_iter()
-        .map(|(name, shape, values)| {
-            let t = Tensor::from_vec(values, shape, &candle_core::Device::Cpu)?;
-            Ok((name, t))
+/// The one format written so far.
+const FORMAT: u32 = 1;
+
+/// A tensor by name, with its shape and values.
+pub type NamedTensor = (String, Vec<usize>, Vec<f32>);
+
+/// A checkpoint's tensors: the values of one by name, checked against its shape.
+pub(crate) type Lookup<'a> = dyn Fn(&str, &[usize]) -> Result<Vec<f32>> + 'a;
+
+/// Every tensor a checkpoint holds: the networks, the targets (`target.`), the
+/// log-temperature and each optimiser's moments (`<opt>.adam.<name>`, [m; v]).
+pub fn tensors(agent: &Agent) -> Vec<NamedTensor> {
+    let mut out = Vec::new();
+    let nets = [
+        (
+            "actor_opt",
+            params::actor_tensors(),
+            &agent.actor,
+            &agent.actor_opt,
+        ),
+        (
+            "critic_opt",
+            params::critic_tensors(),
+            &agent.critic,
+            &agent.critic_opt,
+        ),
+    ];
+    for (opt, tensors, values, moments) in &nets {
+        for t in tensors {
+            out.push((t.name.clone(), t.shape.clone(), t.gather(values)));
+            let mut mv = t.gather(&moments.m);
+            mv.extend(t.gather(&moments.v));
+            out.push((format!("{opt}.adam.{}", t.name), vec![mv.len()], mv));
+        }
+    }
+    for t in params::critic_tensors() {
+        out.push((
+            format!("target.{}", t.name),
+            t.shape.clone(),
+            t.gather(&agent.target),
+        ));
+    }
+    out.push(("temperature".into(), vec![1], vec![agent.log_temperature]));
+    let o = &agent.temperature_opt;
+    out.push((
+        "temperature_opt.adam.temperature".into(),
+        vec![2],
+        vec![o.m[0], o.v[0]],
+    ));
+    out
+}
+
+/// Puts back what [`tensors`] took, and each optimiser's step count (actor, critic,
+/// temperature).
+pub(crate) fn restore(agent: &mut Agent, get: &Lookup, steps: (u64, u64, u64)) -> Result<()> {
+    let restore_net = |tensors: &[Named],
+                       values: &mut Vec<f32>,
+                       moments: &mut Moments,
+                       opt: &str|
+     -> Result<()> {
+        for t in tensors {
+            t.scatter(values, &get(&t.name, &t.shape)?);
+            let mv = get(&format!("{opt}.adam.{}", t.name), &[2 * t.count()])?;
+            let (m, v) = mv.split_at(t.count());
+            t.scatter(&mut moments.m, m);
+            t.scatter(&mut moments.v, v);
+        }
+        Ok(())
+    };
+    restore_net(
+        &params::actor_tensors(),
+        &mut agent.actor,
+        &mut agent.actor_opt,
+        "actor_opt",
+    )?;
+    restore_net(
+        &params::critic_tensors(),
+        &mut agent.critic,
+        &mut agent.critic_opt,
+        "critic_opt",
+    )?;
+    for t in params::critic_tensors() {
+        t.scatter(
+            &mut agent.target,
+            &get(&format!("target.{}", t.name), &t.shape)?,
+        );
+    }
+    agent.log_temperature = get("temperature", &[1])?[0];
+    let mv = get("temperature_opt.adam.temperature", &[2])?;
+    (agent.temperature_opt.m[0], agent.temperature_opt.v[0]) = (mv[0], mv[1]);
+    (
+        agent.actor_opt.t,
+        agent.critic_opt.t,
+        agent.temperature_opt.t,
+    ) = steps;
+    Ok(())
+}
+
+/// Writes `tensors` as a safetensors file (f32, little-endian).
+pub fn write_safetensors(tensors: &[NamedTensor], path: &Path) -> Result<()> {
+    let bytes: Vec<Vec<u8>> = tensors
+        .iter()
+        .map(|(_, _, values)| values.iter().flat_map(|v| v.to_le_bytes()).collect())
+        .collect();
+    let views = tensors
+        .iter()
+        .zip(&bytes)
+        .map(|((name, shape, _), data)| {
+            Ok((
+                name.as_str(),
+                TensorView::new(Dtype::F32, shape.clone(), data)?,
+            ))
         })
-        .collect()
+        .collect::<Result<Vec<_>, safetensors::SafeTensorError>>()?;
+    safetensors::serialize_to_file(views, None, path)
+        .with_context(|| format!("cannot write {}", path.display()))
 }
 
 /// Writes `DIR/checkpoint.safetensors` and `DIR/checkpoint.json` (atomically: temp files
@@ -44,10 +150,10 @@ pub fn save(agent: &Agent, dir: &Path) -> Result<()> {
     let js = dir.join("checkpoint.json");
     let tmp_st = dir.join("checkpoint.safetensors.partial");
     let tmp_js = dir.join("checkpoint.json.partial");
-    candle_core::safetensors::save(&tensors(agent)?, &tmp_st)?;
+    write_safetensors(&tensors(agent), &tmp_st)?;
     let (actor_steps, critic_steps, temperature_steps) = agent.optimizer_steps();
     let counters = Counters {
-        format: 1,
+        format: FORMAT,
         seed: agent.seed,
         updates: agent.updates,
         actor_steps,
@@ -68,33 +174,41 @@ pub fn load(dir: &Path) -> Result<Agent> {
         &std::fs::read_to_string(&js).with_context(|| format!("cannot read {}", js.display()))?,
     )
     .with_context(|| format!("{} is not a fastrlap checkpoint", js.display()))?;
-    if counters.format != 1 {
+    if counters.format != FORMAT {
         bail!(
-            "{}: checkpoint format {} is not 1",
+            "{}: checkpoint format {} is not {FORMAT}, the one this trainer reads: resume \
+             it with the trainer that wrote it, or move the folder {} aside to start afresh",
             js.display(),
-            counters.format
+            counters.format,
+            dir.display()
         );
     }
     let st = dir.join("checkpoint.safetensors");
-    let saved = candle_core::safetensors::load(&st, &candle_core::Device::Cpu)
-        .with_context(|| format!("cannot read {}", st.display()))?;
+    let bytes = std::fs::read(&st).with_context(|| format!("cannot read {}", st.display()))?;
+    let saved = SafeTensors::deserialize(&bytes)
+        .with_context(|| format!("{} is not a safetensors file", st.display()))?;
     let get = |name: &str, shape: &[usize]| -> Result<Vec<f32>> {
         let t = saved
-            .get(name)
+            .tensor(name)
             .with_context(|| format!("{} lacks {name}", st.display()))?;
-        if t.dims() != shape {
+        if t.shape() != shape {
             bail!(
                 "{}: {name} has shape {:?}, expected {shape:?}",
                 st.display(),
-                t.dims()
+                t.shape()
             );
         }
-        t.flatten_all()?
-            .to_vec1::<f32>()
-            .with_context(|| format!("{}: {name} is not f32", st.display()))
+        if t.dtype() != Dtype::F32 {
+            bail!("{}: {name} is {:?}, not f32", st.display(), t.dtype());
+        }
+        Ok(t.data()
+            .chunks_exact(4)
+            .map(|b| f32::from_le_bytes(b.try_into().expect("4 bytes")))
+            .collect())
     };
     let mut agent = Agent::new(counters.config.clone(), counters.seed);
-    agent.restore(
+    restore(
+        &mut agent,
         &get,
         (
             counters.actor_steps,

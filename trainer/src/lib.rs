@@ -9,6 +9,7 @@ pub mod checkpoint;
 pub mod conv;
 pub mod dataset;
 pub mod demo;
+mod export;
 pub mod fused;
 pub mod guidance;
 pub mod isa;
@@ -21,23 +22,7 @@ pub mod serve;
 mod storage;
 pub mod store;
 
-use fastrlap_onnx::nets::ModelInfo;
-
-/// The actor as an ONNX model (the project's writer), with its version.
-pub fn export_actor(agent: &agent::Agent, version: u64, note: &str) -> Vec<u8> {
-    agent.actor_weights().to_onnx(&ModelInfo {
-        version,
-        description: format!(
-            "fastrlap actor, RLPD after {} updates{}",
-            agent.updates,
-            if note.is_empty() {
-                String::new()
-            } else {
-                format!("; {note}")
-            }
-        ),
-    })
-}
+pub use export::export_actor;
 
 /// Keeps candle's element-wise ops on one thread unless `CANDLE_NUM_THREADS` says otherwise.
 /// Its spinning thread pool costs more than it saves on these small tensors; the ensemble's

@@ -3,6 +3,7 @@
 use fastrlap_core::messages::{FEATURE_DIM, PROPRIO_DIM};
 use fastrlap_trainer::agent::policy::{bootstrap, squash};
 use fastrlap_trainer::agent::{Agent, AgentConfig, Batch};
+use fastrlap_trainer::checkpoint;
 use rand::{RngExt, SeedableRng};
 use rand_xoshiro::Xoshiro256PlusPlus;
 
@@ -77,9 +78,9 @@ fn a_samples_log_probability_is_the_gaussian_less_the_log_det() {
 #[test]
 fn gradients_reach_every_parameter() {
     let mut agent = Agent::new(small_config(), 2);
-    let before = agent.tensors();
+    let before = checkpoint::tensors(&agent);
     agent.update(&batch(64, 3)).unwrap();
-    for ((name, _, old), (_, _, new)) in before.iter().zip(agent.tensors()) {
+    for ((name, _, old), (_, _, new)) in before.iter().zip(checkpoint::tensors(&agent)) {
         let diff = old
             .iter()
             .zip(&new)
@@ -103,7 +104,7 @@ fn a_checkpoint_resumes_to_the_identical_next_update() {
     let ia = a.update(&next).unwrap();
     let ib = b.update(&next).unwrap();
     assert_eq!(ia, ib);
-    for ((name, _, va), (_, _, vb)) in a.tensors().iter().zip(b.tensors()) {
+    for ((name, _, va), (_, _, vb)) in checkpoint::tensors(&a).iter().zip(checkpoint::tensors(&b)) {
         assert!(va == &vb, "{name} differs after resuming");
     }
 }
@@ -127,5 +128,62 @@ fn a_corrupt_checkpoint_is_refused() {
     assert!(
         format!("{e:#}").contains("not a fastrlap checkpoint"),
         "{e:#}"
+    );
+}
+
+/// Every checkpoint before the trainer wrote its own was written by candle's safetensors
+/// writer: those load, and candle (or any safetensors reader) reads ours.
+#[test]
+fn checkpoints_written_by_candle_load_and_candle_reads_ours() {
+    use candle_core::{Device, Tensor};
+    let mut a = Agent::new(small_config(), 5);
+    a.update(&batch(64, 3)).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    checkpoint::save(&a, dir.path()).unwrap();
+    let st = dir.path().join("checkpoint.safetensors");
+    let want = checkpoint::tensors(&a);
+    let read = candle_core::safetensors::load(&st, &Device::Cpu).unwrap();
+    assert_eq!(read.len(), want.len());
+    for (name, shape, values) in &want {
+        let t = &read[name];
+        assert_eq!(t.dims(), shape, "{name}");
+        assert!(
+            &t.flatten_all().unwrap().to_vec1::<f32>().unwrap() == values,
+            "{name}"
+        );
+    }
+    let by_candle: std::collections::HashMap<String, Tensor> = want
+        .iter()
+        .map(|(name, shape, values)| {
+            let t = Tensor::from_vec(values.clone(), shape.as_slice(), &Device::Cpu).unwrap();
+            (name.clone(), t)
+        })
+        .collect();
+    candle_core::safetensors::save(&by_candle, &st).unwrap();
+    let b = checkpoint::load(dir.path()).unwrap();
+    assert_eq!(
+        (b.updates, b.optimizer_steps()),
+        (a.updates, a.optimizer_steps())
+    );
+    for ((name, _, va), (_, _, vb)) in want.iter().zip(checkpoint::tensors(&b)) {
+        let same = va.iter().zip(&vb).all(|(x, y)| x.to_bits() == y.to_bits());
+        assert!(same, "{name} differs after loading candle's file");
+    }
+}
+
+#[test]
+fn a_checkpoint_of_another_format_says_what_to_do() {
+    let a = Agent::new(small_config(), 2);
+    let dir = tempfile::tempdir().unwrap();
+    checkpoint::save(&a, dir.path()).unwrap();
+    let js = dir.path().join("checkpoint.json");
+    let text = std::fs::read_to_string(&js).unwrap();
+    assert!(text.contains("\"format\": 1"), "{text}");
+    std::fs::write(&js, text.replace("\"format\": 1", "\"format\": 2")).unwrap();
+    let e = checkpoint::load(dir.path()).err().expect("refused");
+    let e = format!("{e:#}");
+    assert!(
+        e.contains("format 2 is not 1") && e.contains("start afresh"),
+        "{e}"
     );
 }

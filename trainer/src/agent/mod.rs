@@ -13,9 +13,7 @@ pub mod params;
 pub mod policy;
 
 use anyhow::{Result, bail};
-use fastrlap_onnx::nets::{
-    ACTIONS, ActorWeights, Dense, FEATURES, HIDDEN, LayerNorm, PROJECTION, PROPRIO,
-};
+use fastrlap_onnx::nets::{ACTIONS, FEATURES, HIDDEN, PROJECTION, PROPRIO};
 use fastrlap_practice::control::inverse_shifted_tanh;
 use rand::{RngExt, SeedableRng};
 use rand_distr::{Distribution, StandardNormal};
@@ -27,7 +25,7 @@ use crate::adam::{AdamConfig, Rates};
 use crate::isa::Kernels;
 pub use kernels::gemm_rate;
 use kernels::{Activation, Mat, NormCache};
-use params::{ACTOR_OUT, CRITIC_IN, ENSEMBLE, Named, NormedDense, actor, critic, head, projection};
+use params::{ACTOR_OUT, CRITIC_IN, ENSEMBLE, NormedDense, actor, critic, head, projection};
 
 /// Index of the previous action inside the proprioception (the squash centre).
 pub const PREV_ACTION: usize = 12;
@@ -157,11 +155,12 @@ pub struct UpdateInfo {
 }
 
 /// Adam's moments for one flat buffer, and the steps taken.
+/// One optimiser's Adam moments and step count.
 #[derive(Debug, Clone)]
-struct Moments {
-    m: Vec<f32>,
-    v: Vec<f32>,
-    t: u64,
+pub(crate) struct Moments {
+    pub(crate) m: Vec<f32>,
+    pub(crate) v: Vec<f32>,
+    pub(crate) t: u64,
 }
 
 impl Moments {
@@ -641,9 +640,6 @@ fn update_rng(seed: u64, n: u64) -> Xoshiro256PlusPlus {
     Xoshiro256PlusPlus::seed_from_u64(seed ^ n.wrapping_mul(0x9E37_79B9_7F4A_7C15))
 }
 
-/// A checkpoint's tensors: the values of one by name, checked against its shape.
-pub type Lookup<'a> = dyn Fn(&str, &[usize]) -> Result<Vec<f32>> + 'a;
-
 /// Actor, critic ensemble, target critics, temperature and their optimisers, each network
 /// one flat buffer (laid out in [`params`]).
 pub struct Agent {
@@ -653,13 +649,13 @@ pub struct Agent {
     pub seed: u64,
     /// The copy of the element-wise kernels the update runs.
     kernels: Kernels,
-    actor: Vec<f32>,
-    critic: Vec<f32>,
-    target: Vec<f32>,
-    log_temperature: f32,
-    actor_opt: Moments,
-    critic_opt: Moments,
-    temperature_opt: Moments,
+    pub(crate) actor: Vec<f32>,
+    pub(crate) critic: Vec<f32>,
+    pub(crate) target: Vec<f32>,
+    pub(crate) log_temperature: f32,
+    pub(crate) actor_opt: Moments,
+    pub(crate) critic_opt: Moments,
+    pub(crate) temperature_opt: Moments,
     actor_grad: Vec<f32>,
     critic_grad: Vec<f32>,
     /// The prior's gradient, where an update has one.
@@ -1065,157 +1061,10 @@ impl Agent {
         }))
     }
 
-    /// The actor as plain weights, for the ONNX writer.
-    pub fn actor_weights(&self) -> ActorWeights {
-        use projection::*;
-        let p = &self.actor;
-        let dense = |w: params::Seg, b: params::Seg, inputs: usize, outputs: usize| Dense {
-            inputs,
-            outputs,
-            w: p[w.at(0)].to_vec(),
-            b: p[b.at(0)].to_vec(),
-        };
-        let norm = |g: params::Seg, b: params::Seg| LayerNorm {
-            gain: p[g.at(0)].to_vec(),
-            bias: p[b.at(0)].to_vec(),
-        };
-        ActorWeights {
-            feature_proj: dense(FEATURES_W, FEATURES_B, FEATURES, PROJECTION),
-            feature_norm: norm(FEATURES_GAIN, FEATURES_BIAS),
-            proprio_proj: dense(PROPRIO_W, PROPRIO_B, PROPRIO, PROJECTION),
-            proprio_norm: norm(PROPRIO_GAIN, PROPRIO_BIAS),
-            hidden1: dense(actor::W1, actor::B1, 2 * PROJECTION, HIDDEN),
-            hidden2: dense(actor::W2, actor::B2, HIDDEN, HIDDEN),
-            head: dense(actor::W3, actor::B3, HIDDEN, ACTOR_OUT),
-        }
-    }
-
-    /// Every tensor a checkpoint holds, by name: the networks, the targets
-    /// (`target.`), the log-temperature and each optimiser's moments (`<opt>.adam.<name>`,
-    /// [m; v]), with their shapes.
-    pub fn tensors(&self) -> Vec<(String, Vec<usize>, Vec<f32>)> {
-        let mut out = Vec::new();
-        let nets = [
-            (
-                "actor_opt",
-                params::actor_tensors(),
-                &self.actor,
-                &self.actor_opt,
-            ),
-            (
-                "critic_opt",
-                params::critic_tensors(),
-                &self.critic,
-                &self.critic_opt,
-            ),
-        ];
-        for (opt, tensors, values, moments) in &nets {
-            for t in tensors {
-                out.push((t.name.clone(), t.shape.clone(), t.gather(values)));
-                let mut mv = t.gather(&moments.m);
-                mv.extend(t.gather(&moments.v));
-                out.push((format!("{opt}.adam.{}", t.name), vec![mv.len()], mv));
-            }
-        }
-        for t in params::critic_tensors() {
-            out.push((
-                format!("target.{}", t.name),
-                t.shape.clone(),
-                t.gather(&self.target),
-            ));
-        }
-        out.push(("temperature".into(), vec![1], vec![self.log_temperature]));
-        let o = &self.temperature_opt;
-        out.push((
-            "temperature_opt.adam.temperature".into(),
-            vec![2],
-            vec![o.m[0], o.v[0]],
-        ));
-        out
-    }
-
     /// Steps each optimiser has taken: (actor, critic, temperature).
     pub fn optimizer_steps(&self) -> (u64, u64, u64) {
         (self.actor_opt.t, self.critic_opt.t, self.temperature_opt.t)
     }
-
-    /// Restores what [`Agent::tensors`] wrote: `get(name, shape)` gives the values of a
-    /// tensor, checked against its shape.
-    pub fn restore(&mut self, get: &Lookup, steps: (u64, u64, u64)) -> Result<()> {
-        let restore_net = |tensors: &[Named],
-                           values: &mut Vec<f32>,
-                           moments: &mut Moments,
-                           opt: &str|
-         -> Result<()> {
-            for t in tensors {
-                t.scatter(values, &get(&t.name, &t.shape)?);
-                let mv = get(&format!("{opt}.adam.{}", t.name), &[2 * t.count()])?;
-                let (m, v) = mv.split_at(t.count());
-                t.scatter(&mut moments.m, m);
-                t.scatter(&mut moments.v, v);
-            }
-            Ok(())
-        };
-        restore_net(
-            &params::actor_tensors(),
-            &mut self.actor,
-            &mut self.actor_opt,
-            "actor_opt",
-        )?;
-        restore_net(
-            &params::critic_tensors(),
-            &mut self.critic,
-            &mut self.critic_opt,
-            "critic_opt",
-        )?;
-        for t in params::critic_tensors() {
-            t.scatter(
-                &mut self.target,
-                &get(&format!("target.{}", t.name), &t.shape)?,
-            );
-        }
-        self.log_temperature = get("temperature", &[1])?[0];
-        let mv = get("temperature_opt.adam.temperature", &[2])?;
-        (self.temperature_opt.m[0], self.temperature_opt.v[0]) = (mv[0], mv[1]);
-        (self.actor_opt.t, self.critic_opt.t, self.temperature_opt.t) = steps;
-        Ok(())
-    }
-
-    /// Parameters of the actor and of the critic.
-    pub fn parameter_counts() -> (usize, usize) {
-        (actor::LEN, critic::LEN)
-    }
-}
-
-/// Matrix multiply-adds (as FLOPs, 2 per multiply-add) of one full update: `utd` critic
-/// steps of `rows` rows (the actor at s', the target's projection and the two drawn target
-/// heads, every head forward and backward with the projection's weight gradients), then
-/// the actor step (actor forward and backward, every head forward and backward to the
-/// action).
-pub fn update_flops(config: &AgentConfig) -> f64 {
-    let rows = (config.batch_size / config.utd.max(1)) as f64;
-    let mm = |k: usize, n: usize| 2.0 * rows * k as f64 * n as f64;
-    let projection = mm(FEATURES, PROJECTION) + mm(PROPRIO, PROJECTION);
-    let actor_mlp = mm(2 * PROJECTION, HIDDEN) + mm(HIDDEN, HIDDEN) + mm(HIDDEN, ACTOR_OUT);
-    let head = mm(CRITIC_IN, HIDDEN) + mm(HIDDEN, HIDDEN) + mm(HIDDEN, 1);
-    // Backward: the weight gradient of each layer, and the input gradient where needed.
-    let head_backward = head + mm(HIDDEN, HIDDEN) + mm(HIDDEN, 2 * PROJECTION) + mm(HIDDEN, 1);
-    let head_to_action = mm(HIDDEN, 1) + mm(HIDDEN, HIDDEN) + mm(HIDDEN, ACTIONS);
-    let actor_backward = actor_mlp
-        + mm(HIDDEN, ACTOR_OUT)
-        + mm(HIDDEN, HIDDEN)
-        + mm(HIDDEN, 2 * PROJECTION)
-        + projection;
-    let e = ENSEMBLE as f64;
-    let critic_step = (projection + actor_mlp)
-        + projection
-        + 2.0 * head
-        + projection
-        + e * (head + head_backward)
-        + projection;
-    let actor_step =
-        projection + actor_mlp + projection + e * (head + head_to_action) + actor_backward;
-    config.utd.max(1) as f64 * critic_step + actor_step
 }
 
 #[cfg(test)]

@@ -146,7 +146,10 @@ impl Oracle {
     /// Takes the networks, targets, temperature and optimiser state of `agent`, through
     /// the tensors a checkpoint holds.
     pub fn sync_from(&mut self, agent: &super::Agent) -> Result<()> {
-        let all = crate::checkpoint::tensors(agent)?;
+        let all = crate::checkpoint::tensors(agent)
+            .into_iter()
+            .map(|(name, shape, values)| Ok((name, Tensor::from_vec(values, shape, &Device::Cpu)?)))
+            .collect::<Result<std::collections::HashMap<_, _>>>()?;
         let get = |name: &str| -> Result<Tensor> {
             let Some(t) = all.get(name) else {
                 candle_core::bail!("the agent has no tensor {name}");
@@ -761,7 +764,7 @@ mod parity {
     impl Snapshot {
         fn of(a: &Agent) -> Snapshot {
             Snapshot {
-                tensors: a.tensors(),
+                tensors: crate::checkpoint::tensors(a),
                 steps: a.optimizer_steps(),
                 updates: a.updates,
             }
@@ -772,7 +775,7 @@ mod parity {
                 let (_, _, v) = self.tensors.iter().find(|(n, _, _)| n == name).unwrap();
                 Ok(v.clone())
             };
-            a.restore(&get, self.steps).unwrap();
+            crate::checkpoint::restore(a, &get, self.steps).unwrap();
             a.updates = self.updates;
         }
     }
@@ -844,7 +847,7 @@ mod parity {
             for k in 0..3 {
                 a.update(&batch(192, 20 + k)).unwrap();
             }
-            a.tensors()
+            crate::checkpoint::tensors(&a)
         };
         let baseline = run(Kernels::of(Isa::Baseline).unwrap());
         for kernels in Kernels::here() {
@@ -895,7 +898,11 @@ mod parity {
             stepped.temperature_step(entropy);
             stepped.updates += 1;
         }
-        assert_same_bits(&whole.tensors(), &stepped.tensors(), "the stepped agent");
+        assert_same_bits(
+            &crate::checkpoint::tensors(&whole),
+            &crate::checkpoint::tensors(&stepped),
+            "the stepped agent",
+        );
     }
 
     /// From the first draws: Adam one step ahead fails, and so does each gradient negated
