@@ -8,8 +8,9 @@ use anyhow::{Context, Result};
 use rand::{Rng, RngExt, SeedableRng};
 use serde::Serialize;
 
-use crate::agent::params::{self, ACTOR_OUT, CRITIC_IN, ENSEMBLE};
-use crate::agent::{self, Agent, AgentConfig, Batch};
+use crate::agent::{Agent, AgentConfig, Batch};
+use crate::engine;
+use crate::engine::params::{self, ACTOR_OUT, CRITIC_IN, ENSEMBLE};
 use fastrlap_onnx::nets::{ACTIONS, FEATURES, HIDDEN, PROJECTION, PROPRIO};
 
 /// Training threads unless told otherwise: one per core, at most one per critic head (the
@@ -89,8 +90,8 @@ pub fn run(seconds: f64, threads: usize) -> Result<BenchReport> {
         let flops = update_flops(&config);
         let achieved = flops * n as f64 / secs / 1e9;
         let rate_seconds = (seconds / 10.0).clamp(0.5, 3.0);
-        let peak = agent::gemm_rate(256, 256, 256, rate_seconds);
-        let shaped = agent::gemm_rate(64, HIDDEN, HIDDEN, rate_seconds);
+        let peak = engine::gemm_rate(256, 256, 256, rate_seconds);
+        let shaped = engine::gemm_rate(64, HIDDEN, HIDDEN, rate_seconds);
         Ok(BenchReport {
             critic_updates_per_s: (n * config.utd as u64) as f64 / secs,
             actor_updates_per_s: n as f64 / secs,

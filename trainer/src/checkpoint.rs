@@ -8,8 +8,8 @@ use anyhow::{Context, Result, bail};
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 use serde::{Deserialize, Serialize};
 
-use crate::agent::params::{self, Named};
 use crate::agent::{Agent, AgentConfig, Moments};
+use crate::engine::params::{self, Named};
 
 /// The counters and settings that go beside the tensors.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -5,7 +5,7 @@ use fastrlap_onnx::nets::{
 };
 
 use crate::agent::Agent;
-use crate::agent::params::{self, ACTOR_OUT, actor, projection};
+use crate::engine::params::{self, ACTOR_OUT, actor, projection};
 
 /// The actor as an ONNX model (the project's writer), with its version.
 pub fn export_actor(agent: &Agent, version: u64, note: &str) -> Vec<u8> {

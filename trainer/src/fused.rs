@@ -6,7 +6,7 @@ use candle_core::{CpuStorage, CustomOp3, InplaceOp2, Layout, Result, Shape, Tens
 
 use fastrlap_onnx::nets::LN_EPSILON;
 
-use crate::agent::kernels::{Mat, gemm};
+use crate::engine::kernels::{Mat, gemm};
 use crate::storage::{f32_values, f32_values_mut};
 
 /// Rows of width `n` of `x`, and how many rows share one set of gains (the gains are

@@ -9,6 +9,7 @@ pub mod checkpoint;
 pub mod conv;
 pub mod dataset;
 pub mod demo;
+pub mod engine;
 mod export;
 pub mod fused;
 pub mod guidance;

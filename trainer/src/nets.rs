@@ -11,8 +11,7 @@ use rand::SeedableRng;
 use rand_distr::{Distribution, Normal};
 use rand_xoshiro::Xoshiro256PlusPlus;
 
-/// Heads of the critic ensemble.
-pub const ENSEMBLE: usize = 10;
+pub use crate::engine::params::ENSEMBLE;
 
 /// Named trainable variables of a network, in a fixed order.
 #[derive(Debug, Clone, Default)]

@@ -6,14 +6,12 @@
 //! once: an update allocates nothing and builds no graph. Each critic head's forward pass,
 //! backward pass, Adam step and Polyak blend run as one task, the heads on all cores.
 
-pub(crate) mod kernels;
 #[cfg(test)]
 mod oracle;
-pub mod params;
 pub mod policy;
 
 use anyhow::{Result, bail};
-use fastrlap_onnx::nets::{ACTIONS, FEATURES, HIDDEN, PROJECTION, PROPRIO};
+use fastrlap_onnx::nets::{ACTIONS, FEATURES, PROJECTION, PROPRIO};
 use fastrlap_practice::control::inverse_shifted_tanh;
 use rand::{RngExt, SeedableRng};
 use rand_distr::{Distribution, StandardNormal};
@@ -21,11 +19,12 @@ use rand_xoshiro::Xoshiro256PlusPlus;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use crate::adam::{AdamConfig, Rates};
+use crate::adam::AdamConfig;
+use crate::engine::kernels;
+use crate::engine::params::{self, ACTOR_OUT, CRITIC_IN, ENSEMBLE, actor, critic, head};
+pub(crate) use crate::engine::passes::Moments;
+use crate::engine::passes::{ActorPass, HeadPass, ProjectionPass};
 use crate::isa::Kernels;
-pub use kernels::gemm_rate;
-use kernels::{Activation, Mat, NormCache};
-use params::{ACTOR_OUT, CRITIC_IN, ENSEMBLE, NormedDense, actor, critic, head, projection};
 
 /// Index of the previous action inside the proprioception (the squash centre).
 pub const PREV_ACTION: usize = 12;
@@ -154,393 +153,6 @@ pub struct UpdateInfo {
     pub q: f32,
 }
 
-/// Adam's moments for one flat buffer, and the steps taken.
-/// One optimiser's Adam moments and step count.
-#[derive(Debug, Clone)]
-pub(crate) struct Moments {
-    pub(crate) m: Vec<f32>,
-    pub(crate) v: Vec<f32>,
-    pub(crate) t: u64,
-}
-
-impl Moments {
-    fn new(len: usize) -> Moments {
-        Moments {
-            m: vec![0.0; len],
-            v: vec![0.0; len],
-            t: 0,
-        }
-    }
-
-    /// The constants of the next step (and counts it).
-    fn next(&mut self, config: &AdamConfig) -> Rates {
-        self.t += 1;
-        Rates::new(config, self.t)
-    }
-}
-
-/// `N` disjoint, increasing ranges of `buf`, mutably.
-fn split_mut<const N: usize>(
-    mut buf: &mut [f32],
-    ranges: [std::ops::Range<usize>; N],
-) -> [&mut [f32]; N] {
-    let mut consumed = 0;
-    ranges.map(|r| {
-        assert!(r.start >= consumed, "split_mut: ranges overlap");
-        let (_, rest) = std::mem::take(&mut buf).split_at_mut(r.start - consumed);
-        let (part, rest) = rest.split_at_mut(r.len());
-        buf = rest;
-        consumed = r.end;
-        part
-    })
-}
-
-/// One Dense -> LayerNorm -> activation layer over `rows` rows: what its backward pass
-/// keeps of the forward one, and the gradient at its pre-norm values.
-struct NormedPass {
-    k: Kernels,
-    layer: NormedDense,
-    act: Activation,
-    z: Vec<f32>,
-    xhat: Vec<f32>,
-    inv: Vec<f32>,
-    dz: Vec<f32>,
-}
-
-impl NormedPass {
-    fn new(k: Kernels, layer: NormedDense, act: Activation, rows: usize) -> NormedPass {
-        let h = rows * layer.b.len;
-        NormedPass {
-            k,
-            layer,
-            act,
-            z: vec![0.0; h],
-            xhat: vec![0.0; h],
-            inv: vec![0.0; rows],
-            dz: vec![0.0; h],
-        }
-    }
-
-    /// `out = act(layer_norm(x w + b))`, `out` with row stride `out_rs`; `net` is the block
-    /// the layer's segments index.
-    fn forward(&mut self, net: &[f32], x: Mat, out: &mut [f32], out_rs: usize) {
-        let l = self.layer;
-        kernels::dense(x, &net[l.w.at(0)], &net[l.b.at(0)], &mut self.z, l.b.len);
-        let cache = NormCache {
-            xhat: &mut self.xhat,
-            inv: &mut self.inv,
-        };
-        let (gain, bias) = (&net[l.gain.at(0)], &net[l.bias.at(0)]);
-        kernels::norm_forward(self.k, &self.z, gain, bias, self.act, cache, out, out_rs);
-    }
-
-    /// From `dy` at the activation's output (row stride `dy_rs`) and the forward's output
-    /// `y` (row stride `y_rs`) to `self.dz`, and the norm's gradients into `grad`.
-    fn backward(
-        &mut self,
-        net: &[f32],
-        dy: &[f32],
-        dy_rs: usize,
-        y: &[f32],
-        y_rs: usize,
-        grad: &mut [f32],
-    ) {
-        let l = self.layer;
-        let [dgain, dbias] = split_mut(grad, [l.gain.at(0), l.bias.at(0)]);
-        let (xhat, inv, gain) = (&self.xhat, &self.inv, &net[l.gain.at(0)]);
-        kernels::norm_backward(
-            self.k,
-            dy,
-            dy_rs,
-            y,
-            y_rs,
-            xhat,
-            inv,
-            gain,
-            self.act,
-            &mut self.dz,
-            dgain,
-            dbias,
-        );
-    }
-
-    /// The dense layer's gradients into `grad`, from its input `x` and `self.dz`.
-    fn weight_grad(&self, x: Mat, grad: &mut [f32]) {
-        let [dw, db] = split_mut(grad, [self.layer.w.at(0), self.layer.b.at(0)]);
-        kernels::dense_weight_grad(self.k, x, &self.dz, dw, db);
-    }
-}
-
-/// Buffers of one projection (features and proprioception, each Dense -> LayerNorm ->
-/// tanh) over `rows` rows, and its output: a [rows, width] block whose first 100 columns
-/// the projection writes (a critic's pass puts the action after them).
-struct ProjectionPass {
-    features: NormedPass,
-    proprio: NormedPass,
-    out: Vec<f32>,
-    width: usize,
-}
-
-impl ProjectionPass {
-    fn new(k: Kernels, rows: usize, width: usize) -> ProjectionPass {
-        ProjectionPass {
-            features: NormedPass::new(k, projection::FEATURES_LAYER, Activation::Tanh, rows),
-            proprio: NormedPass::new(k, projection::PROPRIO_LAYER, Activation::Tanh, rows),
-            out: vec![0.0; rows * width],
-            width,
-        }
-    }
-
-    fn rows(&self) -> usize {
-        self.out.len() / self.width
-    }
-
-    /// `net` is the actor's or the critic's buffer (both start with their projection).
-    fn forward(&mut self, net: &[f32], features: &[f32], proprio: &[f32]) {
-        let (rows, width) = (self.rows(), self.width);
-        let features = Mat::new(features, rows, FEATURES);
-        self.features.forward(net, features, &mut self.out, width);
-        let proprio = Mat::new(proprio, rows, PROPRIO);
-        self.proprio
-            .forward(net, proprio, &mut self.out[PROJECTION..], width);
-    }
-
-    /// Sets the columns after the projection (the action of a critic's input).
-    fn set_action(&mut self, action: &[f32]) {
-        for (row, a) in self
-            .out
-            .chunks_exact_mut(self.width)
-            .zip(action.chunks_exact(ACTIONS))
-        {
-            row[2 * PROJECTION..].copy_from_slice(a);
-        }
-    }
-
-    /// Gradients of the projection's parameters into `grad` (the network's gradient
-    /// buffer) from `dy` [rows, 100] at its output.
-    fn backward(
-        &mut self,
-        net: &[f32],
-        features: &[f32],
-        proprio: &[f32],
-        dy: &[f32],
-        grad: &mut [f32],
-    ) {
-        let (rows, width) = (self.rows(), self.width);
-        let stride = 2 * PROJECTION;
-        self.features
-            .backward(net, dy, stride, &self.out, width, grad);
-        self.features
-            .weight_grad(Mat::new(features, rows, FEATURES), grad);
-        let (dy, y) = (&dy[PROJECTION..], &self.out[PROJECTION..]);
-        self.proprio.backward(net, dy, stride, y, width, grad);
-        self.proprio
-            .weight_grad(Mat::new(proprio, rows, PROPRIO), grad);
-    }
-}
-
-/// The actor's buffers over `rows` rows.
-struct ActorPass {
-    k: Kernels,
-    projection: ProjectionPass,
-    h1: Vec<f32>,
-    h2: Vec<f32>,
-    /// [rows, 4]: mean, then the raw (unclamped) log-std.
-    out: Vec<f32>,
-    d_out: Vec<f32>,
-    dh2: Vec<f32>,
-    dh1: Vec<f32>,
-    dx: Vec<f32>,
-}
-
-impl ActorPass {
-    fn new(k: Kernels, rows: usize) -> ActorPass {
-        let h = rows * HIDDEN;
-        ActorPass {
-            k,
-            projection: ProjectionPass::new(k, rows, 2 * PROJECTION),
-            h1: vec![0.0; h],
-            h2: vec![0.0; h],
-            out: vec![0.0; rows * ACTOR_OUT],
-            d_out: vec![0.0; rows * ACTOR_OUT],
-            dh2: vec![0.0; h],
-            dh1: vec![0.0; h],
-            dx: vec![0.0; rows * 2 * PROJECTION],
-        }
-    }
-
-    fn rows(&self) -> usize {
-        self.out.len() / ACTOR_OUT
-    }
-
-    fn forward(&mut self, net: &[f32], features: &[f32], proprio: &[f32]) {
-        let rows = self.rows();
-        self.projection.forward(net, features, proprio);
-        let x = Mat::new(&self.projection.out, rows, 2 * PROJECTION);
-        kernels::dense(
-            x,
-            &net[actor::W1.at(0)],
-            &net[actor::B1.at(0)],
-            &mut self.h1,
-            HIDDEN,
-        );
-        kernels::relu(self.k, &mut self.h1);
-        let h1 = Mat::new(&self.h1, rows, HIDDEN);
-        kernels::dense(
-            h1,
-            &net[actor::W2.at(0)],
-            &net[actor::B2.at(0)],
-            &mut self.h2,
-            HIDDEN,
-        );
-        kernels::relu(self.k, &mut self.h2);
-        let h2 = Mat::new(&self.h2, rows, HIDDEN);
-        kernels::dense(
-            h2,
-            &net[actor::W3.at(0)],
-            &net[actor::B3.at(0)],
-            &mut self.out,
-            ACTOR_OUT,
-        );
-    }
-
-    /// Row `r`'s mean and clamped log-std of action coordinate `c`.
-    fn gaussian(&self, r: usize, c: usize) -> (f32, f32) {
-        let o = &self.out[r * ACTOR_OUT..(r + 1) * ACTOR_OUT];
-        (o[c], policy::clamp_log_std(o[ACTIONS + c]))
-    }
-
-    /// Gradients of every actor parameter into `grad` from `self.d_out`.
-    fn backward(&mut self, net: &[f32], features: &[f32], proprio: &[f32], grad: &mut [f32]) {
-        let rows = self.rows();
-        let [proj, dw1, db1, dw2, db2, dw3, db3] = split_mut(
-            grad,
-            [
-                0..projection::LEN,
-                actor::W1.at(0),
-                actor::B1.at(0),
-                actor::W2.at(0),
-                actor::B2.at(0),
-                actor::W3.at(0),
-                actor::B3.at(0),
-            ],
-        );
-        let h2 = Mat::new(&self.h2, rows, HIDDEN);
-        kernels::dense_weight_grad(self.k, h2, &self.d_out, dw3, db3);
-        let w3 = Mat::new(&net[actor::W3.at(0)], HIDDEN, ACTOR_OUT);
-        let d_out = Mat::new(&self.d_out, rows, ACTOR_OUT);
-        kernels::gemm(&mut self.dh2, HIDDEN, false, d_out, w3.t());
-        kernels::relu_backward(self.k, &mut self.dh2, &self.h2);
-        let h1 = Mat::new(&self.h1, rows, HIDDEN);
-        kernels::dense_weight_grad(self.k, h1, &self.dh2, dw2, db2);
-        let w2 = Mat::new(&net[actor::W2.at(0)], HIDDEN, HIDDEN);
-        let dh2 = Mat::new(&self.dh2, rows, HIDDEN);
-        kernels::gemm(&mut self.dh1, HIDDEN, false, dh2, w2.t());
-        kernels::relu_backward(self.k, &mut self.dh1, &self.h1);
-        let x = Mat::new(&self.projection.out, rows, 2 * PROJECTION);
-        kernels::dense_weight_grad(self.k, x, &self.dh1, dw1, db1);
-        let w1 = Mat::new(&net[actor::W1.at(0)], 2 * PROJECTION, HIDDEN);
-        let dh1 = Mat::new(&self.dh1, rows, HIDDEN);
-        kernels::gemm(&mut self.dx, 2 * PROJECTION, false, dh1, w1.t());
-        self.projection
-            .backward(net, features, proprio, &self.dx, proj);
-    }
-}
-
-/// One critic head's buffers over `rows` rows.
-struct HeadPass {
-    k: Kernels,
-    layer1: NormedPass,
-    a1: Vec<f32>,
-    layer2: NormedPass,
-    a2: Vec<f32>,
-    q: Vec<f32>,
-    dq: Vec<f32>,
-    da2: Vec<f32>,
-    da1: Vec<f32>,
-    /// The gradient at the input: [rows, 100] at the projection (critic steps) or
-    /// [rows, 2] at the action (actor steps).
-    dx: Vec<f32>,
-}
-
-impl HeadPass {
-    fn new(k: Kernels, rows: usize) -> HeadPass {
-        let h = rows * HIDDEN;
-        HeadPass {
-            k,
-            layer1: NormedPass::new(k, head::LAYER1, Activation::Relu, rows),
-            a1: vec![0.0; h],
-            layer2: NormedPass::new(k, head::LAYER2, Activation::Relu, rows),
-            a2: vec![0.0; h],
-            q: vec![0.0; rows],
-            dq: vec![0.0; rows],
-            da2: vec![0.0; h],
-            da1: vec![0.0; h],
-            dx: vec![0.0; rows * 2 * PROJECTION],
-        }
-    }
-
-    /// Q of this head (`h`, its block of the critic) for the [rows, 102] inputs `x`.
-    fn forward(&mut self, h: &[f32], x: &[f32]) {
-        let rows = self.q.len();
-        self.layer1
-            .forward(h, Mat::new(x, rows, CRITIC_IN), &mut self.a1, HIDDEN);
-        self.layer2
-            .forward(h, Mat::new(&self.a1, rows, HIDDEN), &mut self.a2, HIDDEN);
-        kernels::dense(
-            Mat::new(&self.a2, rows, HIDDEN),
-            &h[head::W3.at(0)],
-            &h[head::B3.at(0)],
-            &mut self.q,
-            1,
-        );
-    }
-
-    /// From `self.dq` back to the input columns `inputs` (into `self.dx`), and into the
-    /// head's gradient block `grad`: every parameter's gradient with `weights`, else (the
-    /// head held constant) only the layer norms' as a by-product.
-    fn backward(
-        &mut self,
-        h: &[f32],
-        x: &[f32],
-        grad: &mut [f32],
-        weights: bool,
-        inputs: std::ops::Range<usize>,
-    ) {
-        let rows = self.q.len();
-        kernels::outer(self.k, &mut self.da2, &self.dq, &h[head::W3.at(0)]);
-        if weights {
-            let [dw3, db3] = split_mut(grad, [head::W3.at(0), head::B3.at(0)]);
-            let a2 = Mat::new(&self.a2, rows, HIDDEN);
-            kernels::dense_weight_grad(self.k, a2, &self.dq, dw3, db3);
-        }
-        self.layer2
-            .backward(h, &self.da2, HIDDEN, &self.a2, HIDDEN, grad);
-        if weights {
-            self.layer2
-                .weight_grad(Mat::new(&self.a1, rows, HIDDEN), grad);
-        }
-        let w2 = Mat::new(&h[head::W2.at(0)], HIDDEN, HIDDEN);
-        let dz2 = Mat::new(&self.layer2.dz, rows, HIDDEN);
-        kernels::gemm(&mut self.da1, HIDDEN, false, dz2, w2.t());
-        self.layer1
-            .backward(h, &self.da1, HIDDEN, &self.a1, HIDDEN, grad);
-        if weights {
-            self.layer1.weight_grad(Mat::new(x, rows, CRITIC_IN), grad);
-        }
-        // The input's gradient: dz1 times the rows `inputs` of w1, transposed.
-        let w1 = &h[head::W1.at(0)][inputs.start * HIDDEN..inputs.end * HIDDEN];
-        let width = inputs.len();
-        kernels::gemm(
-            &mut self.dx[..rows * width],
-            width,
-            false,
-            Mat::new(&self.layer1.dz, rows, HIDDEN),
-            Mat::new(w1, width, HIDDEN).t(),
-        );
-    }
-}
-
 /// Every buffer of an update over minibatches of `rows` rows.
 struct Workspace {
     rows: usize,
@@ -577,6 +189,12 @@ impl Workspace {
     }
 }
 
+/// Row `r`'s mean and clamped log-std of action coordinate `c`, from the actor's output.
+fn gaussian(pass: &ActorPass, r: usize, c: usize) -> (f32, f32) {
+    let o = &pass.out[r * ACTOR_OUT..(r + 1) * ACTOR_OUT];
+    (o[c], policy::clamp_log_std(o[ACTIONS + c]))
+}
+
 /// Samples the policy for every row of `pass` with noise `eps`, around the previous
 /// action in `proprio`: actions into `action`, log-probabilities into `log_prob`.
 fn sample(
@@ -590,7 +208,7 @@ fn sample(
     for (r, lp) in log_prob.iter_mut().enumerate() {
         *lp = 0.0;
         for c in 0..ACTIONS {
-            let (mean, log_std) = pass.gaussian(r, c);
+            let (mean, log_std) = gaussian(pass, r, c);
             let prev = proprio[r * PROPRIO + PREV_ACTION + c];
             let s = policy::squash(mean, log_std, prev, eps[r * ACTIONS + c], d);
             action[r * ACTIONS + c] = s.action;
@@ -621,7 +239,7 @@ fn demo_likelihood(
     let scale = 1.0 / (b.n * ACTIONS) as f32;
     for r in 0..b.n {
         for c in 0..ACTIONS {
-            let (mean, log_std) = pass.gaussian(r, c);
+            let (mean, log_std) = gaussian(pass, r, c);
             let raw = pass.out[r * ACTOR_OUT + ACTIONS + c];
             let prev = b.proprio[r * PROPRIO + PREV_ACTION + c];
             let target = inverse_shifted_tanh(b.actions[r * ACTIONS + c], prev, d);
@@ -944,7 +562,7 @@ impl Agent {
         for r in 0..b.n {
             for c in 0..ACTIONS {
                 let d_action: f32 = heads.iter().map(|h| h.dx[r * ACTIONS + c]).sum();
-                let (mean, _) = actor_pass.gaussian(r, c);
+                let (mean, _) = gaussian(actor_pass, r, c);
                 let raw = actor_pass.out[r * ACTOR_OUT + ACTIONS + c];
                 let prev = b.proprio[r * PROPRIO + PREV_ACTION + c];
                 let (dm, dl) = policy::squash_backward(
@@ -1031,8 +649,8 @@ impl Agent {
         let k = self.kernels;
         let pass = self.single.get_or_insert_with(|| ActorPass::new(k, 1));
         pass.forward(&self.actor, features, proprio);
-        let (m0, l0) = pass.gaussian(0, 0);
-        let (m1, l1) = pass.gaussian(0, 1);
+        let (m0, l0) = gaussian(pass, 0, 0);
+        let (m1, l1) = gaussian(pass, 0, 1);
         Ok(([m0, m1], [l0, l1]))
     }
 

@@ -268,8 +268,8 @@ impl Oracle {
 /// and every compiled copy of the kernels gives the same bits.
 mod parity {
     use super::*;
-    use crate::agent::params::{self, Named};
     use crate::agent::{Agent, Moments, Workspace};
+    use crate::engine::params::{self, Named};
     use crate::isa::{Isa, Kernels};
     use fastrlap_onnx::nets::{HIDDEN, PROJECTION};
     use fastrlap_onnx::rounding::{ACTOR_SUMS, Bound, U, within};

@@ -1,7 +1,7 @@
 //! Where each parameter lives in a network's one flat buffer. The critic keeps each head's
 //! parameters together, so that a head's forward pass, backward pass and Adam step run as
-//! one task on one core; checkpoints and the ONNX export see the tensors as candle names
-//! and shapes them ([E, in, out] for the ensemble).
+//! one task on one core; checkpoints and the ONNX export see the tensors by name and
+//! shape ([E, in, out] for the ensemble).
 
 use std::ops::Range;
 
@@ -10,7 +10,8 @@ use rand::SeedableRng;
 use rand_distr::{Distribution, Normal};
 use rand_xoshiro::Xoshiro256PlusPlus;
 
-pub use crate::nets::ENSEMBLE;
+/// Critic heads (RLPD's ensemble, and the pre-training critic's).
+pub const ENSEMBLE: usize = 10;
 /// Width of a critic head's input: both projections and the action.
 pub const CRITIC_IN: usize = 2 * PROJECTION + ACTIONS;
 /// Width of the actor's output: mean and log-std of each action.

@@ -1,0 +1,9 @@
+//! The trainer's numerical engine: each network one flat buffer laid out by [`params`],
+//! the dense, LayerNorm and activation kernels, and the layer passes built on them. The
+//! RLPD update (`agent`) runs on it; the encoder's pre-training still runs on candle.
+
+pub(crate) mod kernels;
+pub mod params;
+pub(crate) mod passes;
+
+pub use kernels::gemm_rate;

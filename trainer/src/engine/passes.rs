@@ -1,0 +1,396 @@
+//! The layer passes of the networks' explicit forward and backward: buffers made once per
+//! batch size, every parameter addressed in a network's flat buffer through its
+//! [`params`](super::params) segments.
+
+use fastrlap_onnx::nets::{ACTIONS, FEATURES, HIDDEN, PROJECTION, PROPRIO};
+
+use super::kernels::{self, Activation, Mat, NormCache};
+use super::params::{ACTOR_OUT, CRITIC_IN, NormedDense, actor, head, projection};
+use crate::adam::{AdamConfig, Rates};
+use crate::isa::Kernels;
+
+/// Adam's moments for one flat buffer, and the steps taken.
+#[derive(Debug, Clone)]
+pub(crate) struct Moments {
+    pub(crate) m: Vec<f32>,
+    pub(crate) v: Vec<f32>,
+    pub(crate) t: u64,
+}
+
+impl Moments {
+    pub(crate) fn new(len: usize) -> Moments {
+        Moments {
+            m: vec![0.0; len],
+            v: vec![0.0; len],
+            t: 0,
+        }
+    }
+
+    /// The constants of the next step (and counts it).
+    pub(crate) fn next(&mut self, config: &AdamConfig) -> Rates {
+        self.t += 1;
+        Rates::new(config, self.t)
+    }
+}
+
+/// `N` disjoint, increasing ranges of `buf`, mutably.
+pub(crate) fn split_mut<const N: usize>(
+    mut buf: &mut [f32],
+    ranges: [std::ops::Range<usize>; N],
+) -> [&mut [f32]; N] {
+    let mut consumed = 0;
+    ranges.map(|r| {
+        assert!(r.start >= consumed, "split_mut: ranges overlap");
+        let (_, rest) = std::mem::take(&mut buf).split_at_mut(r.start - consumed);
+        let (part, rest) = rest.split_at_mut(r.len());
+        buf = rest;
+        consumed = r.end;
+        part
+    })
+}
+
+/// One Dense -> LayerNorm -> activation layer over `rows` rows: what its backward pass
+/// keeps of the forward one, and the gradient at its pre-norm values.
+pub(crate) struct NormedPass {
+    pub(crate) k: Kernels,
+    pub(crate) layer: NormedDense,
+    pub(crate) act: Activation,
+    pub(crate) z: Vec<f32>,
+    pub(crate) xhat: Vec<f32>,
+    pub(crate) inv: Vec<f32>,
+    pub(crate) dz: Vec<f32>,
+}
+
+impl NormedPass {
+    pub(crate) fn new(k: Kernels, layer: NormedDense, act: Activation, rows: usize) -> NormedPass {
+        let h = rows * layer.b.len;
+        NormedPass {
+            k,
+            layer,
+            act,
+            z: vec![0.0; h],
+            xhat: vec![0.0; h],
+            inv: vec![0.0; rows],
+            dz: vec![0.0; h],
+        }
+    }
+
+    /// `out = act(layer_norm(x w + b))`, `out` with row stride `out_rs`; `net` is the block
+    /// the layer's segments index.
+    pub(crate) fn forward(&mut self, net: &[f32], x: Mat, out: &mut [f32], out_rs: usize) {
+        let l = self.layer;
+        kernels::dense(x, &net[l.w.at(0)], &net[l.b.at(0)], &mut self.z, l.b.len);
+        let cache = NormCache {
+            xhat: &mut self.xhat,
+            inv: &mut self.inv,
+        };
+        let (gain, bias) = (&net[l.gain.at(0)], &net[l.bias.at(0)]);
+        kernels::norm_forward(self.k, &self.z, gain, bias, self.act, cache, out, out_rs);
+    }
+
+    /// From `dy` at the activation's output (row stride `dy_rs`) and the forward's output
+    /// `y` (row stride `y_rs`) to `self.dz`, and the norm's gradients into `grad`.
+    pub(crate) fn backward(
+        &mut self,
+        net: &[f32],
+        dy: &[f32],
+        dy_rs: usize,
+        y: &[f32],
+        y_rs: usize,
+        grad: &mut [f32],
+    ) {
+        let l = self.layer;
+        let [dgain, dbias] = split_mut(grad, [l.gain.at(0), l.bias.at(0)]);
+        let (xhat, inv, gain) = (&self.xhat, &self.inv, &net[l.gain.at(0)]);
+        kernels::norm_backward(
+            self.k,
+            dy,
+            dy_rs,
+            y,
+            y_rs,
+            xhat,
+            inv,
+            gain,
+            self.act,
+            &mut self.dz,
+            dgain,
+            dbias,
+        );
+    }
+
+    /// The dense layer's gradients into `grad`, from its input `x` and `self.dz`.
+    pub(crate) fn weight_grad(&self, x: Mat, grad: &mut [f32]) {
+        let [dw, db] = split_mut(grad, [self.layer.w.at(0), self.layer.b.at(0)]);
+        kernels::dense_weight_grad(self.k, x, &self.dz, dw, db);
+    }
+}
+
+/// Buffers of one projection (features and proprioception, each Dense -> LayerNorm ->
+/// tanh) over `rows` rows, and its output: a [rows, width] block whose first 100 columns
+/// the projection writes (a critic's pass puts the action after them).
+pub(crate) struct ProjectionPass {
+    pub(crate) features: NormedPass,
+    pub(crate) proprio: NormedPass,
+    pub(crate) out: Vec<f32>,
+    pub(crate) width: usize,
+}
+
+impl ProjectionPass {
+    pub(crate) fn new(k: Kernels, rows: usize, width: usize) -> ProjectionPass {
+        ProjectionPass {
+            features: NormedPass::new(k, projection::FEATURES_LAYER, Activation::Tanh, rows),
+            proprio: NormedPass::new(k, projection::PROPRIO_LAYER, Activation::Tanh, rows),
+            out: vec![0.0; rows * width],
+            width,
+        }
+    }
+
+    pub(crate) fn rows(&self) -> usize {
+        self.out.len() / self.width
+    }
+
+    /// `net` is the actor's or the critic's buffer (both start with their projection).
+    pub(crate) fn forward(&mut self, net: &[f32], features: &[f32], proprio: &[f32]) {
+        let (rows, width) = (self.rows(), self.width);
+        let features = Mat::new(features, rows, FEATURES);
+        self.features.forward(net, features, &mut self.out, width);
+        let proprio = Mat::new(proprio, rows, PROPRIO);
+        self.proprio
+            .forward(net, proprio, &mut self.out[PROJECTION..], width);
+    }
+
+    /// Sets the columns after the projection (the action of a critic's input).
+    pub(crate) fn set_action(&mut self, action: &[f32]) {
+        for (row, a) in self
+            .out
+            .chunks_exact_mut(self.width)
+            .zip(action.chunks_exact(ACTIONS))
+        {
+            row[2 * PROJECTION..].copy_from_slice(a);
+        }
+    }
+
+    /// Gradients of the projection's parameters into `grad` (the network's gradient
+    /// buffer) from `dy` [rows, 100] at its output.
+    pub(crate) fn backward(
+        &mut self,
+        net: &[f32],
+        features: &[f32],
+        proprio: &[f32],
+        dy: &[f32],
+        grad: &mut [f32],
+    ) {
+        let (rows, width) = (self.rows(), self.width);
+        let stride = 2 * PROJECTION;
+        self.features
+            .backward(net, dy, stride, &self.out, width, grad);
+        self.features
+            .weight_grad(Mat::new(features, rows, FEATURES), grad);
+        let (dy, y) = (&dy[PROJECTION..], &self.out[PROJECTION..]);
+        self.proprio.backward(net, dy, stride, y, width, grad);
+        self.proprio
+            .weight_grad(Mat::new(proprio, rows, PROPRIO), grad);
+    }
+}
+
+/// The actor's buffers over `rows` rows.
+pub(crate) struct ActorPass {
+    pub(crate) k: Kernels,
+    pub(crate) projection: ProjectionPass,
+    pub(crate) h1: Vec<f32>,
+    pub(crate) h2: Vec<f32>,
+    /// [rows, 4]: mean, then the raw (unclamped) log-std.
+    pub(crate) out: Vec<f32>,
+    pub(crate) d_out: Vec<f32>,
+    pub(crate) dh2: Vec<f32>,
+    pub(crate) dh1: Vec<f32>,
+    pub(crate) dx: Vec<f32>,
+}
+
+impl ActorPass {
+    pub(crate) fn new(k: Kernels, rows: usize) -> ActorPass {
+        let h = rows * HIDDEN;
+        ActorPass {
+            k,
+            projection: ProjectionPass::new(k, rows, 2 * PROJECTION),
+            h1: vec![0.0; h],
+            h2: vec![0.0; h],
+            out: vec![0.0; rows * ACTOR_OUT],
+            d_out: vec![0.0; rows * ACTOR_OUT],
+            dh2: vec![0.0; h],
+            dh1: vec![0.0; h],
+            dx: vec![0.0; rows * 2 * PROJECTION],
+        }
+    }
+
+    pub(crate) fn rows(&self) -> usize {
+        self.out.len() / ACTOR_OUT
+    }
+
+    pub(crate) fn forward(&mut self, net: &[f32], features: &[f32], proprio: &[f32]) {
+        let rows = self.rows();
+        self.projection.forward(net, features, proprio);
+        let x = Mat::new(&self.projection.out, rows, 2 * PROJECTION);
+        kernels::dense(
+            x,
+            &net[actor::W1.at(0)],
+            &net[actor::B1.at(0)],
+            &mut self.h1,
+            HIDDEN,
+        );
+        kernels::relu(self.k, &mut self.h1);
+        let h1 = Mat::new(&self.h1, rows, HIDDEN);
+        kernels::dense(
+            h1,
+            &net[actor::W2.at(0)],
+            &net[actor::B2.at(0)],
+            &mut self.h2,
+            HIDDEN,
+        );
+        kernels::relu(self.k, &mut self.h2);
+        let h2 = Mat::new(&self.h2, rows, HIDDEN);
+        kernels::dense(
+            h2,
+            &net[actor::W3.at(0)],
+            &net[actor::B3.at(0)],
+            &mut self.out,
+            ACTOR_OUT,
+        );
+    }
+
+    /// Gradients of every actor parameter into `grad` from `self.d_out`.
+    pub(crate) fn backward(
+        &mut self,
+        net: &[f32],
+        features: &[f32],
+        proprio: &[f32],
+        grad: &mut [f32],
+    ) {
+        let rows = self.rows();
+        let [proj, dw1, db1, dw2, db2, dw3, db3] = split_mut(
+            grad,
+            [
+                0..projection::LEN,
+                actor::W1.at(0),
+                actor::B1.at(0),
+                actor::W2.at(0),
+                actor::B2.at(0),
+                actor::W3.at(0),
+                actor::B3.at(0),
+            ],
+        );
+        let h2 = Mat::new(&self.h2, rows, HIDDEN);
+        kernels::dense_weight_grad(self.k, h2, &self.d_out, dw3, db3);
+        let w3 = Mat::new(&net[actor::W3.at(0)], HIDDEN, ACTOR_OUT);
+        let d_out = Mat::new(&self.d_out, rows, ACTOR_OUT);
+        kernels::gemm(&mut self.dh2, HIDDEN, false, d_out, w3.t());
+        kernels::relu_backward(self.k, &mut self.dh2, &self.h2);
+        let h1 = Mat::new(&self.h1, rows, HIDDEN);
+        kernels::dense_weight_grad(self.k, h1, &self.dh2, dw2, db2);
+        let w2 = Mat::new(&net[actor::W2.at(0)], HIDDEN, HIDDEN);
+        let dh2 = Mat::new(&self.dh2, rows, HIDDEN);
+        kernels::gemm(&mut self.dh1, HIDDEN, false, dh2, w2.t());
+        kernels::relu_backward(self.k, &mut self.dh1, &self.h1);
+        let x = Mat::new(&self.projection.out, rows, 2 * PROJECTION);
+        kernels::dense_weight_grad(self.k, x, &self.dh1, dw1, db1);
+        let w1 = Mat::new(&net[actor::W1.at(0)], 2 * PROJECTION, HIDDEN);
+        let dh1 = Mat::new(&self.dh1, rows, HIDDEN);
+        kernels::gemm(&mut self.dx, 2 * PROJECTION, false, dh1, w1.t());
+        self.projection
+            .backward(net, features, proprio, &self.dx, proj);
+    }
+}
+
+/// One critic head's buffers over `rows` rows.
+pub(crate) struct HeadPass {
+    pub(crate) k: Kernels,
+    pub(crate) layer1: NormedPass,
+    pub(crate) a1: Vec<f32>,
+    pub(crate) layer2: NormedPass,
+    pub(crate) a2: Vec<f32>,
+    pub(crate) q: Vec<f32>,
+    pub(crate) dq: Vec<f32>,
+    pub(crate) da2: Vec<f32>,
+    pub(crate) da1: Vec<f32>,
+    /// The gradient at the input: [rows, 100] at the projection (critic steps) or
+    /// [rows, 2] at the action (actor steps).
+    pub(crate) dx: Vec<f32>,
+}
+
+impl HeadPass {
+    pub(crate) fn new(k: Kernels, rows: usize) -> HeadPass {
+        let h = rows * HIDDEN;
+        HeadPass {
+            k,
+            layer1: NormedPass::new(k, head::LAYER1, Activation::Relu, rows),
+            a1: vec![0.0; h],
+            layer2: NormedPass::new(k, head::LAYER2, Activation::Relu, rows),
+            a2: vec![0.0; h],
+            q: vec![0.0; rows],
+            dq: vec![0.0; rows],
+            da2: vec![0.0; h],
+            da1: vec![0.0; h],
+            dx: vec![0.0; rows * 2 * PROJECTION],
+        }
+    }
+
+    /// Q of this head (`h`, its block of the critic) for the [rows, 102] inputs `x`.
+    pub(crate) fn forward(&mut self, h: &[f32], x: &[f32]) {
+        let rows = self.q.len();
+        self.layer1
+            .forward(h, Mat::new(x, rows, CRITIC_IN), &mut self.a1, HIDDEN);
+        self.layer2
+            .forward(h, Mat::new(&self.a1, rows, HIDDEN), &mut self.a2, HIDDEN);
+        kernels::dense(
+            Mat::new(&self.a2, rows, HIDDEN),
+            &h[head::W3.at(0)],
+            &h[head::B3.at(0)],
+            &mut self.q,
+            1,
+        );
+    }
+
+    /// From `self.dq` back to the input columns `inputs` (into `self.dx`), and into the
+    /// head's gradient block `grad`: every parameter's gradient with `weights`, else (the
+    /// head held constant) only the layer norms' as a by-product.
+    pub(crate) fn backward(
+        &mut self,
+        h: &[f32],
+        x: &[f32],
+        grad: &mut [f32],
+        weights: bool,
+        inputs: std::ops::Range<usize>,
+    ) {
+        let rows = self.q.len();
+        kernels::outer(self.k, &mut self.da2, &self.dq, &h[head::W3.at(0)]);
+        if weights {
+            let [dw3, db3] = split_mut(grad, [head::W3.at(0), head::B3.at(0)]);
+            let a2 = Mat::new(&self.a2, rows, HIDDEN);
+            kernels::dense_weight_grad(self.k, a2, &self.dq, dw3, db3);
+        }
+        self.layer2
+            .backward(h, &self.da2, HIDDEN, &self.a2, HIDDEN, grad);
+        if weights {
+            self.layer2
+                .weight_grad(Mat::new(&self.a1, rows, HIDDEN), grad);
+        }
+        let w2 = Mat::new(&h[head::W2.at(0)], HIDDEN, HIDDEN);
+        let dz2 = Mat::new(&self.layer2.dz, rows, HIDDEN);
+        kernels::gemm(&mut self.da1, HIDDEN, false, dz2, w2.t());
+        self.layer1
+            .backward(h, &self.da1, HIDDEN, &self.a1, HIDDEN, grad);
+        if weights {
+            self.layer1.weight_grad(Mat::new(x, rows, CRITIC_IN), grad);
+        }
+        // The input's gradient: dz1 times the rows `inputs` of w1, transposed.
+        let w1 = &h[head::W1.at(0)][inputs.start * HIDDEN..inputs.end * HIDDEN];
+        let width = inputs.len();
+        kernels::gemm(
+            &mut self.dx[..rows * width],
+            width,
+            false,
+            Mat::new(&self.layer1.dz, rows, HIDDEN),
+            Mat::new(w1, width, HIDDEN).t(),
+        );
+    }
+}
