@@ -8,7 +8,8 @@ use anyhow::{Context, Result, bail};
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 use serde::{Deserialize, Serialize};
 
-use crate::agent::{Agent, AgentConfig, Moments};
+use crate::agent::{Agent, AgentConfig};
+use crate::engine::adam::Moments;
 use crate::engine::params::{self, Named};
 
 /// The counters and settings that go beside the tensors.

@@ -19,10 +19,9 @@ use rand_xoshiro::Xoshiro256PlusPlus;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use crate::adam::AdamConfig;
+use crate::engine::adam::{AdamConfig, Moments};
 use crate::engine::kernels;
 use crate::engine::params::{self, ACTOR_OUT, CRITIC_IN, ENSEMBLE, actor, critic, head};
-pub(crate) use crate::engine::passes::Moments;
 use crate::engine::passes::{ActorPass, HeadPass, ProjectionPass};
 use crate::isa::Kernels;
 

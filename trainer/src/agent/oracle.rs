@@ -9,7 +9,8 @@ use rand_distr::{Distribution, StandardNormal};
 use rand_xoshiro::Xoshiro256PlusPlus;
 
 use super::{AgentConfig, Batch, PREV_ACTION, update_rng};
-use crate::adam::{Adam, AdamConfig};
+use crate::adam::Adam;
+use crate::engine::adam::AdamConfig;
 use crate::nets::{Actor, Critic, ENSEMBLE, Init};
 
 /// Rows `from..to` of a batch, copied.
@@ -268,7 +269,8 @@ impl Oracle {
 /// and every compiled copy of the kernels gives the same bits.
 mod parity {
     use super::*;
-    use crate::agent::{Agent, Moments, Workspace};
+    use crate::agent::{Agent, Workspace};
+    use crate::engine::adam::Moments;
     use crate::engine::params::{self, Named};
     use crate::isa::{Isa, Kernels};
     use fastrlap_onnx::nets::{HIDDEN, PROJECTION};

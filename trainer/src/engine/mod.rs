@@ -1,7 +1,8 @@
 //! The trainer's numerical engine: each network one flat buffer laid out by [`params`],
-//! the dense, LayerNorm and activation kernels, and the layer passes built on them. The
+//! the dense, LayerNorm and activation kernels, the layer passes built on them, and Adam. The
 //! RLPD update (`agent`) runs on it; the encoder's pre-training still runs on candle.
 
+pub mod adam;
 pub(crate) mod kernels;
 pub mod params;
 pub(crate) mod passes;

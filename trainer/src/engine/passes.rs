@@ -6,32 +6,7 @@ use fastrlap_onnx::nets::{ACTIONS, FEATURES, HIDDEN, PROJECTION, PROPRIO};
 
 use super::kernels::{self, Activation, Mat, NormCache};
 use super::params::{ACTOR_OUT, CRITIC_IN, NormedDense, actor, head, projection};
-use crate::adam::{AdamConfig, Rates};
 use crate::isa::Kernels;
-
-/// Adam's moments for one flat buffer, and the steps taken.
-#[derive(Debug, Clone)]
-pub(crate) struct Moments {
-    pub(crate) m: Vec<f32>,
-    pub(crate) v: Vec<f32>,
-    pub(crate) t: u64,
-}
-
-impl Moments {
-    pub(crate) fn new(len: usize) -> Moments {
-        Moments {
-            m: vec![0.0; len],
-            v: vec![0.0; len],
-            t: 0,
-        }
-    }
-
-    /// The constants of the next step (and counts it).
-    pub(crate) fn next(&mut self, config: &AdamConfig) -> Rates {
-        self.t += 1;
-        Rates::new(config, self.t)
-    }
-}
 
 /// `N` disjoint, increasing ranges of `buf`, mutably.
 pub(crate) fn split_mut<const N: usize>(

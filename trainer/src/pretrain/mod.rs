@@ -22,9 +22,10 @@ use serde::{Deserialize, Serialize};
 
 use fastrlap_practice::START_ACTION;
 
-use crate::adam::{Adam, AdamConfig};
+use crate::adam::Adam;
 use crate::conv::TrainableEncoder;
 use crate::dataset::{Drive, MODE_RECOVER, Manifest};
+use crate::engine::adam::AdamConfig;
 use crate::nets::{Actor, Critic, ENSEMBLE, Init, Value};
 
 mod inputs;
