@@ -28,6 +28,10 @@ impl Default for AdamConfig {
 pub(crate) struct Rates {
     beta1: f32,
     beta2: f32,
+    /// 1 - beta1 and 1 - beta2, from the f64 betas: in f32 arithmetic 1 - 0.999f32 is
+    /// 0.000999987, which would shrink v by 1.3e-5 of itself and grow every step by half that.
+    one_minus_beta1: f32,
+    one_minus_beta2: f32,
     /// lr * sqrt(1 - beta2^t) / (1 - beta1^t)
     lr_t: f32,
     /// eps * sqrt(1 - beta2^t), so that the correction is exact.
@@ -42,6 +46,8 @@ impl Rates {
         Rates {
             beta1: c.beta1 as f32,
             beta2: c.beta2 as f32,
+            one_minus_beta1: (1.0 - c.beta1) as f32,
+            one_minus_beta2: (1.0 - c.beta2) as f32,
             lr_t: (c.lr * bc2 / bc1) as f32,
             eps_t: (c.eps * bc2) as f32,
         }
@@ -50,9 +56,8 @@ impl Rates {
     /// The moments' update from a gradient.
     #[inline(always)]
     pub(crate) fn moments(&self, m: &mut f32, v: &mut f32, g: f32) {
-        let (b1, b2) = (self.beta1, self.beta2);
-        *m = b1 * *m + (1.0 - b1) * g;
-        *v = b2 * *v + (1.0 - b2) * g * g;
+        *m = self.beta1 * *m + self.one_minus_beta1 * g;
+        *v = self.beta2 * *v + self.one_minus_beta2 * g * g;
     }
 
     /// The parameter's move from the updated moments.
