@@ -246,12 +246,7 @@ pub fn layer_norm_act(x: &Tensor, gain: &Tensor, bias: &Tensor, act: Activation)
         x.contiguous()?
             .apply_op3(&gain.contiguous()?, &bias.contiguous()?, LayerNormOp(act))
     } else {
-        let y = crate::nets::layer_norm_composed(x, gain, bias)?;
-        match act {
-            Activation::Identity => Ok(y),
-            Activation::Relu => y.relu(),
-            Activation::Tanh => y.tanh(),
-        }
+        crate::nets::Ops::Composed.norm_act(x, gain, bias, act)
     }
 }
 
@@ -428,7 +423,7 @@ pub fn dense(x: &Tensor, w: &Tensor, b: &Tensor) -> Result<Tensor> {
         x.contiguous()?
             .apply_op3(&w.contiguous()?, &b.contiguous()?, DenseOp)
     } else {
-        x.matmul(w)?.broadcast_add(b)
+        crate::nets::Ops::Composed.dense(x, w, b)
     }
 }
 

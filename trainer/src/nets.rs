@@ -28,17 +28,66 @@ impl Params {
     }
 }
 
-/// Seeded LeCun-normal initialisation (std 1/sqrt(fan_in)), as flax does for Dense.
+/// How the layers compute.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Ops {
+    /// The fused ops of `fused` with their hand-written backward passes, on the CPU (the
+    /// pre-training's, for speed).
+    Fused,
+    /// candle's own ops and autograd only: the parity oracle's, so that a bug in a
+    /// hand-written pass cannot hide in the reference the engine is checked against.
+    Composed,
+}
+
+impl Ops {
+    /// `x @ w + b` (per ensemble head for x [E, B, in]).
+    pub(crate) fn dense(self, x: &Tensor, w: &Tensor, b: &Tensor) -> Result<Tensor> {
+        match self {
+            Ops::Fused => dense(x, w, b),
+            Ops::Composed => x.matmul(w)?.broadcast_add(b),
+        }
+    }
+
+    /// LayerNorm over the last axis, then `act`.
+    pub(crate) fn norm_act(
+        self,
+        x: &Tensor,
+        gain: &Tensor,
+        bias: &Tensor,
+        act: Activation,
+    ) -> Result<Tensor> {
+        match self {
+            Ops::Fused => layer_norm_act(x, gain, bias, act),
+            Ops::Composed => {
+                let y = layer_norm_composed(x, gain, bias)?;
+                match act {
+                    Activation::Identity => Ok(y),
+                    Activation::Relu => y.relu(),
+                    Activation::Tanh => y.tanh(),
+                }
+            }
+        }
+    }
+}
+
+/// Seeded LeCun-normal initialisation (std 1/sqrt(fan_in)), as flax does for Dense, of
+/// layers that compute with `ops`.
 pub struct Init {
     rng: Xoshiro256PlusPlus,
     device: Device,
+    ops: Ops,
 }
 
 impl Init {
     pub fn new(seed: u64, device: &Device) -> Init {
+        Init::with_ops(seed, device, Ops::Fused)
+    }
+
+    pub fn with_ops(seed: u64, device: &Device, ops: Ops) -> Init {
         Init {
             rng: Xoshiro256PlusPlus::seed_from_u64(seed),
             device: device.clone(),
+            ops,
         }
     }
 
@@ -59,6 +108,7 @@ impl Init {
 pub struct Linear {
     pub w: Var,
     pub b: Var,
+    ops: Ops,
 }
 
 impl Linear {
@@ -75,11 +125,12 @@ impl Linear {
                 init.normal(&[inputs, outputs], inputs)?,
             ),
             b: p.add(format!("{name}.b"), init.constant(&[outputs], 0.0)?),
+            ops: init.ops,
         })
     }
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        dense(x, self.w.as_tensor(), self.b.as_tensor())
+        self.ops.dense(x, self.w.as_tensor(), self.b.as_tensor())
     }
 }
 
@@ -98,6 +149,7 @@ pub fn layer_norm_composed(x: &Tensor, gain: &Tensor, bias: &Tensor) -> Result<T
 pub struct Norm {
     pub gain: Var,
     pub bias: Var,
+    ops: Ops,
 }
 
 impl Norm {
@@ -105,12 +157,14 @@ impl Norm {
         Ok(Norm {
             gain: p.add(format!("{name}.gain"), init.constant(shape, 1.0)?),
             bias: p.add(format!("{name}.bias"), init.constant(shape, 0.0)?),
+            ops: init.ops,
         })
     }
 
-    /// LayerNorm then `act`, as one op.
+    /// LayerNorm then `act`.
     pub fn forward(&self, x: &Tensor, act: Activation) -> Result<Tensor> {
-        layer_norm_act(x, self.gain.as_tensor(), self.bias.as_tensor(), act)
+        self.ops
+            .norm_act(x, self.gain.as_tensor(), self.bias.as_tensor(), act)
     }
 }
 
@@ -217,6 +271,7 @@ impl Value {
 pub struct EnsembleLinear {
     pub w: Var,
     pub b: Var,
+    ops: Ops,
 }
 
 impl EnsembleLinear {
@@ -236,12 +291,13 @@ impl EnsembleLinear {
                 format!("{name}.b"),
                 init.constant(&[ENSEMBLE, 1, outputs], 0.0)?,
             ),
+            ops: init.ops,
         })
     }
 
     /// [E, B, in] -> [E, B, out], one batched matmul for all heads.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        dense(x, self.w.as_tensor(), self.b.as_tensor())
+        self.ops.dense(x, self.w.as_tensor(), self.b.as_tensor())
     }
 }
 
@@ -305,9 +361,10 @@ impl Critic {
             }
         };
         let pr = &self.projection;
-        let lin = |x: &Tensor, l: &Linear| dense(x, &w(&l.w), &w(&l.b));
-        let ens = |x: &Tensor, l: &EnsembleLinear| dense(x, &w(&l.w), &w(&l.b));
-        let norm = |x: &Tensor, n: &Norm, act| layer_norm_act(x, &w(&n.gain), &w(&n.bias), act);
+        let ops = self.head.ops;
+        let lin = |x: &Tensor, l: &Linear| ops.dense(x, &w(&l.w), &w(&l.b));
+        let ens = |x: &Tensor, l: &EnsembleLinear| ops.dense(x, &w(&l.w), &w(&l.b));
+        let norm = |x: &Tensor, n: &Norm, act| ops.norm_act(x, &w(&n.gain), &w(&n.bias), act);
         let f = norm(
             &lin(features, &pr.features)?,
             &pr.features_norm,
@@ -332,7 +389,7 @@ impl Critic {
     /// A copy with its own variables (the target network).
     pub fn duplicate(&self) -> Result<Critic> {
         let device = self.head.w.device().clone();
-        let copy = Critic::new(&mut Init::new(0, &device))?;
+        let copy = Critic::new(&mut Init::with_ops(0, &device, self.head.ops))?;
         for ((_, dst), (_, src)) in copy.params.0.iter().zip(&self.params.0) {
             dst.set(src.as_tensor())?;
         }

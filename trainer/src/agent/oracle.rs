@@ -1,17 +1,84 @@
-//! The update as candle's autograd computes it, from the networks in `nets`: the oracle
-//! the explicit passes are checked against, step by step.
+//! The update as candle's autograd computes it, from candle's own ops only: the networks of
+//! `nets` composed from matmuls and element-wise ops (no fused op and no hand-written
+//! backward), Adam as the textbook writes it, the Polyak blend as tensor arithmetic. The
+//! oracle the explicit passes are checked against, step by step.
 
 use candle_core::backprop::GradStore;
-use candle_core::{Device, Result, Tensor, Var};
+use candle_core::{DType, Device, Result, Tensor, Var};
 use fastrlap_onnx::nets::{ACTIONS, FEATURES, PROPRIO};
 use rand::RngExt;
 use rand_distr::{Distribution, StandardNormal};
 use rand_xoshiro::Xoshiro256PlusPlus;
 
 use super::{AgentConfig, Batch, PREV_ACTION, update_rng};
-use crate::adam::Adam;
 use crate::engine::adam::AdamConfig;
-use crate::nets::{Actor, Critic, ENSEMBLE, Init};
+use crate::nets::{Actor, Critic, ENSEMBLE, Init, Ops, Params};
+
+/// Adam in candle's tensor ops with the bias-corrected moments of the textbook, sharing
+/// neither the engine's fused step nor its folded constants.
+pub struct TextbookAdam {
+    config: AdamConfig,
+    params: Vec<(String, Var)>,
+    /// Per parameter, [m; v] flattened (a checkpoint's layout).
+    moments: Vec<Tensor>,
+    t: u64,
+}
+
+impl TextbookAdam {
+    pub fn new(params: &Params, config: AdamConfig) -> Result<TextbookAdam> {
+        let moments = params
+            .0
+            .iter()
+            .map(|(_, v)| Tensor::zeros(2 * v.elem_count(), DType::F32, v.device()))
+            .collect::<Result<_>>()?;
+        Ok(TextbookAdam {
+            config,
+            params: params.0.clone(),
+            moments,
+            t: 0,
+        })
+    }
+
+    /// One step with the gradients in `grads`; parameters without a gradient stay put.
+    pub fn step(&mut self, grads: &GradStore) -> Result<()> {
+        self.t += 1;
+        let c = self.config;
+        let t = self.t as i32;
+        let (bc1, bc2) = (1.0 - c.beta1.powi(t), 1.0 - c.beta2.powi(t));
+        for ((_, var), mv) in self.params.iter().zip(&mut self.moments) {
+            let Some(g) = grads.get(var.as_tensor()) else {
+                continue;
+            };
+            let g = g.flatten_all()?;
+            let n = g.dims1()?;
+            let m = ((mv.narrow(0, 0, n)? * c.beta1)? + (&g * (1.0 - c.beta1))?)?;
+            let v = ((mv.narrow(0, n, n)? * c.beta2)? + (g.sqr()? * (1.0 - c.beta2))?)?;
+            let m_hat = (&m / bc1)?;
+            let v_hat = (&v / bc2)?;
+            let step = ((m_hat / (v_hat.sqrt()? + c.eps)?)? * c.lr)?;
+            var.set(&(var.as_tensor() - step.reshape(var.shape())?)?)?;
+            *mv = Tensor::cat(&[&m, &v], 0)?;
+        }
+        Ok(())
+    }
+
+    /// Takes the moments (`adam.NAME`, [m; v]) and the step count.
+    pub fn restore(&mut self, get: &dyn Fn(&str) -> Result<Tensor>, t: u64) -> Result<()> {
+        for ((name, _), mv) in self.params.iter().zip(&mut self.moments) {
+            let saved = get(&format!("adam.{name}"))?;
+            if saved.dims() != mv.dims() {
+                candle_core::bail!(
+                    "adam.{name} has shape {:?}, expected {:?}",
+                    saved.dims(),
+                    mv.dims()
+                );
+            }
+            *mv = saved.copy()?;
+        }
+        self.t = t;
+        Ok(())
+    }
+}
 
 /// Rows `from..to` of a batch, copied.
 fn rows(b: &Batch, from: usize, to: usize) -> Batch {
@@ -106,9 +173,9 @@ pub struct Oracle {
     pub critic: Critic,
     pub target: Critic,
     pub log_temperature: Var,
-    pub actor_opt: Adam,
-    pub critic_opt: Adam,
-    pub temperature_opt: Adam,
+    pub actor_opt: TextbookAdam,
+    pub critic_opt: TextbookAdam,
+    pub temperature_opt: TextbookAdam,
     pub updates: u64,
     pub rng: Xoshiro256PlusPlus,
 }
@@ -116,7 +183,7 @@ pub struct Oracle {
 impl Oracle {
     pub fn new(config: AgentConfig, seed: u64) -> Result<Oracle> {
         let device = Device::Cpu;
-        let mut init = Init::new(seed, &device);
+        let mut init = Init::with_ops(seed, &device, Ops::Composed);
         let actor = Actor::new(&mut init)?;
         let critic = Critic::new(&mut init)?;
         let target = critic.duplicate()?;
@@ -128,12 +195,11 @@ impl Oracle {
             lr: config.lr,
             ..AdamConfig::default()
         };
-        let temperature_params =
-            crate::nets::Params(vec![("temperature".into(), log_temperature.clone())]);
+        let temperature_params = Params(vec![("temperature".into(), log_temperature.clone())]);
         Ok(Oracle {
-            actor_opt: Adam::new(&actor.params, adam)?,
-            critic_opt: Adam::new(&critic.params, adam)?,
-            temperature_opt: Adam::new(&temperature_params, adam)?,
+            actor_opt: TextbookAdam::new(&actor.params, adam)?,
+            critic_opt: TextbookAdam::new(&critic.params, adam)?,
+            temperature_opt: TextbookAdam::new(&temperature_params, adam)?,
             config,
             actor,
             critic,
@@ -227,7 +293,7 @@ impl Oracle {
         self.critic_opt.step(&grads)?;
         let tau = self.config.tau;
         for ((_, t), (_, c)) in self.target.params.0.iter().zip(&self.critic.params.0) {
-            crate::fused::polyak(t.as_tensor(), c.as_tensor(), tau)?;
+            t.set(&((t.as_tensor() * (1.0 - tau))? + (c.as_tensor() * tau)?)?)?;
         }
         Ok((
             loss.to_scalar::<f32>()?,
