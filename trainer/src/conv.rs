@@ -1,94 +1,31 @@
 //! The conv encoder in training (pre-training only: online it is frozen and runs on the
-//! car). Activations are NHWC so that each layer's im2col rows feed the next layer without
-//! a transpose; each 3x3 stride-2 VALID conv is one fused op (im2col and gemm per image,
-//! images split over the cores), with its backward computing the input's gradient only
-//! where something upstream needs it (never for the frames).
+//! car), on candle's variables: each conv one op whose forward and backward are the
+//! engine's ([`crate::engine::conv`]).
 
 use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor, Var, bail};
 use fastrlap_onnx::nets::{
     CONV_FILTERS, CONV_LAYERS, Conv, ENCODER_CHANNELS, EncoderWeights, IMAGE_SIZE,
 };
-use rayon::prelude::*;
 
-use crate::fused::matmul;
+use crate::engine::conv::{self as engine, Geometry};
 use crate::nets::Params;
 use crate::storage::f32_values;
 
 const K: usize = Conv::KERNEL;
-const S: usize = Conv::STRIDE;
 
-/// Shapes of one conv: input [n, h, h, c] -> output [n, o, o, f].
-#[derive(Debug, Clone, Copy)]
-struct Geometry {
-    n: usize,
-    h: usize,
-    c: usize,
-    f: usize,
-    o: usize,
-}
-
-impl Geometry {
-    fn of(lx: &Layout, lw: &Layout) -> Result<Geometry> {
-        match (lx.dims(), lw.dims()) {
-            ([n, h, w, c], [kc, f]) if h == w && *kc == K * K * c && *h >= K => Ok(Geometry {
-                n: *n,
-                h: *h,
-                c: *c,
-                f: *f,
-                o: Conv::out_size(*h),
-            }),
-            (x, w) => bail!("conv: input {x:?} (NHWC, square) does not match weights {w:?}"),
-        }
-    }
-
-    fn rows(&self) -> usize {
-        self.o * self.o
-    }
-
-    fn cols(&self) -> usize {
-        K * K * self.c
-    }
-
-    fn image(&self) -> usize {
-        self.h * self.h * self.c
-    }
-
-    /// Images per parallel chunk.
-    fn chunk(&self) -> usize {
-        self.n.div_ceil(rayon::current_num_threads().max(1)).max(1)
-    }
-}
-
-/// One image [h, h, c] -> rows [o * o, 9 c], columns ordered (dr, dc, channel).
-fn im2col(g: &Geometry, x: &[f32], out: &mut [f32]) {
-    let (h, c, o) = (g.h, g.c, g.o);
-    for r in 0..o {
-        for q in 0..o {
-            let row = &mut out[(r * o + q) * g.cols()..(r * o + q + 1) * g.cols()];
-            for dr in 0..K {
-                let src = ((r * S + dr) * h + q * S) * c;
-                row[dr * K * c..(dr + 1) * K * c].copy_from_slice(&x[src..src + K * c]);
-            }
-        }
-    }
-}
-
-/// The adjoint of [`im2col`]: adds the rows' gradients back onto the image's pixels.
-fn col2im_add(g: &Geometry, cols: &[f32], dx: &mut [f32]) {
-    let (h, c, o) = (g.h, g.c, g.o);
-    for r in 0..o {
-        for q in 0..o {
-            let row = &cols[(r * o + q) * g.cols()..(r * o + q + 1) * g.cols()];
-            for dr in 0..K {
-                let dst = ((r * S + dr) * h + q * S) * c;
-                for (d, v) in dx[dst..dst + K * c]
-                    .iter_mut()
-                    .zip(&row[dr * K * c..(dr + 1) * K * c])
-                {
-                    *d += v;
-                }
-            }
-        }
+/// The geometry of input `lx` (NHWC, square) and weights `lw` ([9 C, F]).
+fn geometry(lx: &Layout, lw: &Layout) -> Result<Geometry> {
+    let g = match (lx.dims(), lw.dims()) {
+        ([n, h, w, c], [kc, f]) if h == w && *kc == K * K * c => Geometry::new(*n, *h, *c, *f),
+        _ => None,
+    };
+    match g {
+        Some(g) => Ok(g),
+        None => bail!(
+            "conv: input {:?} (NHWC, square, at least {K} wide) does not match weights {:?}",
+            lx.dims(),
+            lw.dims()
+        ),
     }
 }
 
@@ -112,30 +49,12 @@ impl CustomOp3 for ConvOp {
         let x = f32_values(s1, l1, "conv: input")?;
         let w = f32_values(s2, l2, "conv: weights")?;
         let b = f32_values(s3, l3, "conv: bias")?;
-        let g = Geometry::of(l1, l2)?;
+        let g = geometry(l1, l2)?;
         if b.len() != g.f {
             bail!("conv: {} biases for {} filters", b.len(), g.f);
         }
-        let out_image = g.rows() * g.f;
-        let mut y = vec![0.0f32; g.n * out_image];
-        let chunk = g.chunk();
-        y.par_chunks_mut(chunk * out_image)
-            .zip(x.par_chunks(chunk * g.image()))
-            .for_each(|(ys, xs)| {
-                let mut cols = vec![0.0f32; g.rows() * g.cols()];
-                for (yi, xi) in ys
-                    .chunks_exact_mut(out_image)
-                    .zip(xs.chunks_exact(g.image()))
-                {
-                    im2col(&g, xi, &mut cols);
-                    matmul(g.rows(), g.f, g.cols(), yi, &cols, g.cols(), 1, w, g.f, 1);
-                    for row in yi.chunks_exact_mut(g.f) {
-                        for (v, bias) in row.iter_mut().zip(b) {
-                            *v += bias;
-                        }
-                    }
-                }
-            });
+        let mut y = vec![0.0f32; g.n * g.out_image()];
+        engine::forward(&g, x, w, b, &mut y);
         Ok((CpuStorage::F32(y), Shape::from((g.n, g.o, g.o, g.f))))
     }
 
@@ -185,76 +104,11 @@ impl CustomOp3 for ConvGrad {
         let x = f32_values(s1, l1, "conv: input")?;
         let w = f32_values(s2, l2, "conv: weights")?;
         let dy = f32_values(s3, l3, "conv: gradient")?;
-        let g = Geometry::of(l1, l2)?;
-        let out_image = g.rows() * g.f;
-        let nw = g.cols() * g.f;
-        let chunk = g.chunk();
-        let mut dx = vec![0.0f32; if self.want_dx { x.len() } else { 0 }];
-        // Per chunk of images: its share of dw and db, summed afterwards.
-        let work = |xs: &[f32], dys: &[f32], dxs: Option<&mut [f32]>| {
-            let mut dw = vec![0.0f32; nw];
-            let mut db = vec![0.0f32; g.f];
-            let mut cols = vec![0.0f32; g.rows() * g.cols()];
-            let mut part = vec![0.0f32; nw];
-            let mut dxs = dxs;
-            for (i, (xi, dyi)) in xs
-                .chunks_exact(g.image())
-                .zip(dys.chunks_exact(out_image))
-                .enumerate()
-            {
-                im2col(&g, xi, &mut cols);
-                // dw += cols^T dy
-                matmul(
-                    g.cols(),
-                    g.f,
-                    g.rows(),
-                    &mut part,
-                    &cols,
-                    1,
-                    g.cols(),
-                    dyi,
-                    g.f,
-                    1,
-                );
-                for (a, p) in dw.iter_mut().zip(&part) {
-                    *a += p;
-                }
-                for row in dyi.chunks_exact(g.f) {
-                    for (d, v) in db.iter_mut().zip(row) {
-                        *d += v;
-                    }
-                }
-                if let Some(dxs) = dxs.as_deref_mut() {
-                    // dcols = dy w^T, then back onto the pixels.
-                    matmul(g.rows(), g.cols(), g.f, &mut cols, dyi, g.f, 1, w, 1, g.f);
-                    col2im_add(&g, &cols, &mut dxs[i * g.image()..(i + 1) * g.image()]);
-                }
-            }
-            (dw, db)
-        };
-        let parts: Vec<(Vec<f32>, Vec<f32>)> = if self.want_dx {
-            x.par_chunks(chunk * g.image())
-                .zip(dy.par_chunks(chunk * out_image))
-                .zip(dx.par_chunks_mut(chunk * g.image()))
-                .map(|((xs, dys), dxs)| work(xs, dys, Some(dxs)))
-                .collect()
-        } else {
-            x.par_chunks(chunk * g.image())
-                .zip(dy.par_chunks(chunk * out_image))
-                .map(|(xs, dys)| work(xs, dys, None))
-                .collect()
-        };
-        let mut out = dx;
-        let mut dw = vec![0.0f32; nw];
-        let mut db = vec![0.0f32; g.f];
-        for (pw, pb) in parts {
-            for (a, p) in dw.iter_mut().zip(&pw) {
-                *a += p;
-            }
-            for (a, p) in db.iter_mut().zip(&pb) {
-                *a += p;
-            }
-        }
+        let g = geometry(l1, l2)?;
+        let mut out = vec![0.0f32; if self.want_dx { x.len() } else { 0 }];
+        let (mut dw, mut db) = (vec![0.0f32; g.cols() * g.f], vec![0.0f32; g.f]);
+        let dx = self.want_dx.then_some(out.as_mut_slice());
+        engine::backward(&g, x, w, dy, dx, &mut dw, &mut db);
         out.extend_from_slice(&dw);
         out.extend_from_slice(&db);
         let len = out.len();

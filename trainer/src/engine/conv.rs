@@ -1,0 +1,209 @@
+//! The encoder's 3x3 stride-2 VALID convolution over flat NHWC slices: per image one
+//! im2col and one gemm, the images split over the cores. Activations are NHWC so that each
+//! layer's im2col rows feed the next without a transpose; the backward computes the
+//! input's gradient only where something upstream needs it (never for the frames).
+
+use fastrlap_onnx::nets::Conv;
+use rayon::prelude::*;
+
+use super::kernels::{Mat, gemm};
+
+const K: usize = Conv::KERNEL;
+const S: usize = Conv::STRIDE;
+
+/// Shapes of one conv: input [n, h, h, c], weights [9 c, f] (rows ordered (dr, dc,
+/// channel)), bias [f] -> output [n, o, o, f].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Geometry {
+    pub n: usize,
+    pub h: usize,
+    pub c: usize,
+    pub f: usize,
+    pub o: usize,
+}
+
+impl Geometry {
+    /// `None` where the image is smaller than the kernel.
+    pub fn new(n: usize, h: usize, c: usize, f: usize) -> Option<Geometry> {
+        (h >= K).then(|| Geometry {
+            n,
+            h,
+            c,
+            f,
+            o: Conv::out_size(h),
+        })
+    }
+
+    fn rows(&self) -> usize {
+        self.o * self.o
+    }
+
+    /// Columns of an image's im2col rows, and rows of the weights.
+    pub fn cols(&self) -> usize {
+        K * K * self.c
+    }
+
+    /// Values of one input image.
+    pub fn image(&self) -> usize {
+        self.h * self.h * self.c
+    }
+
+    /// Values of one output image.
+    pub fn out_image(&self) -> usize {
+        self.rows() * self.f
+    }
+
+    /// Panics unless the images, weights and outputs have this geometry's sizes.
+    fn check(&self, x: &[f32], w: &[f32], y: &[f32]) {
+        let sizes = (x.len(), w.len(), y.len());
+        let want = (
+            self.n * self.image(),
+            self.cols() * self.f,
+            self.n * self.out_image(),
+        );
+        assert_eq!(
+            sizes, want,
+            "conv: (input, weights, output) sizes for {self:?}"
+        );
+    }
+
+    /// Images per parallel chunk.
+    fn chunk(&self) -> usize {
+        self.n.div_ceil(rayon::current_num_threads().max(1)).max(1)
+    }
+}
+
+/// One image [h, h, c] -> rows [o * o, 9 c], columns ordered (dr, dc, channel).
+fn im2col(g: &Geometry, x: &[f32], out: &mut [f32]) {
+    let (h, c, o) = (g.h, g.c, g.o);
+    for r in 0..o {
+        for q in 0..o {
+            let row = &mut out[(r * o + q) * g.cols()..(r * o + q + 1) * g.cols()];
+            for dr in 0..K {
+                let src = ((r * S + dr) * h + q * S) * c;
+                row[dr * K * c..(dr + 1) * K * c].copy_from_slice(&x[src..src + K * c]);
+            }
+        }
+    }
+}
+
+/// The adjoint of [`im2col`]: adds the rows' gradients back onto the image's pixels.
+fn col2im_add(g: &Geometry, cols: &[f32], dx: &mut [f32]) {
+    let (h, c, o) = (g.h, g.c, g.o);
+    for r in 0..o {
+        for q in 0..o {
+            let row = &cols[(r * o + q) * g.cols()..(r * o + q + 1) * g.cols()];
+            for dr in 0..K {
+                let dst = ((r * S + dr) * h + q * S) * c;
+                for (d, v) in dx[dst..dst + K * c]
+                    .iter_mut()
+                    .zip(&row[dr * K * c..(dr + 1) * K * c])
+                {
+                    *d += v;
+                }
+            }
+        }
+    }
+}
+
+/// `y = conv(x, w) + b`.
+pub fn forward(g: &Geometry, x: &[f32], w: &[f32], b: &[f32], y: &mut [f32]) {
+    g.check(x, w, y);
+    assert_eq!(b.len(), g.f, "conv: {} biases for {} filters", b.len(), g.f);
+    let out_image = g.out_image();
+    y.par_chunks_mut(g.chunk() * out_image)
+        .zip(x.par_chunks(g.chunk() * g.image()))
+        .for_each(|(ys, xs)| {
+            let mut cols = vec![0.0f32; g.rows() * g.cols()];
+            for (yi, xi) in ys
+                .chunks_exact_mut(out_image)
+                .zip(xs.chunks_exact(g.image()))
+            {
+                im2col(g, xi, &mut cols);
+                let cols = Mat::new(&cols, g.rows(), g.cols());
+                gemm(yi, g.f, false, cols, Mat::new(w, g.cols(), g.f));
+                for row in yi.chunks_exact_mut(g.f) {
+                    for (v, bias) in row.iter_mut().zip(b) {
+                        *v += bias;
+                    }
+                }
+            }
+        });
+}
+
+/// The gradients of [`forward`] from `dy` at its output: `dw` and `db` (overwritten), and
+/// `dx` (overwritten) where given.
+pub fn backward(
+    g: &Geometry,
+    x: &[f32],
+    w: &[f32],
+    dy: &[f32],
+    dx: Option<&mut [f32]>,
+    dw: &mut [f32],
+    db: &mut [f32],
+) {
+    g.check(x, w, dy);
+    assert!(
+        dw.len() == w.len() && db.len() == g.f && dx.as_ref().is_none_or(|d| d.len() == x.len())
+    );
+    let (out_image, chunk, nw) = (g.out_image(), g.chunk(), dw.len());
+    // Per chunk of images: its share of dw and db, summed afterwards.
+    let work = |xs: &[f32], dys: &[f32], mut dxs: Option<&mut [f32]>| {
+        let mut dw = vec![0.0f32; nw];
+        let mut db = vec![0.0f32; g.f];
+        let mut cols = vec![0.0f32; g.rows() * g.cols()];
+        for (i, (xi, dyi)) in xs
+            .chunks_exact(g.image())
+            .zip(dys.chunks_exact(out_image))
+            .enumerate()
+        {
+            im2col(g, xi, &mut cols);
+            // dw += cols^T dy
+            let cols_t = Mat::new(&cols, g.rows(), g.cols()).t();
+            gemm(&mut dw, g.f, true, cols_t, Mat::new(dyi, g.rows(), g.f));
+            for row in dyi.chunks_exact(g.f) {
+                for (d, v) in db.iter_mut().zip(row) {
+                    *d += v;
+                }
+            }
+            if let Some(dxs) = dxs.as_deref_mut() {
+                // dcols = dy w^T, then back onto the pixels.
+                let w_t = Mat::new(w, g.cols(), g.f).t();
+                gemm(
+                    &mut cols,
+                    g.cols(),
+                    false,
+                    Mat::new(dyi, g.rows(), g.f),
+                    w_t,
+                );
+                col2im_add(g, &cols, &mut dxs[i * g.image()..(i + 1) * g.image()]);
+            }
+        }
+        (dw, db)
+    };
+    let parts: Vec<(Vec<f32>, Vec<f32>)> = match dx {
+        Some(dx) => {
+            dx.fill(0.0);
+            x.par_chunks(chunk * g.image())
+                .zip(dy.par_chunks(chunk * out_image))
+                .zip(dx.par_chunks_mut(chunk * g.image()))
+                .map(|((xs, dys), dxs)| work(xs, dys, Some(dxs)))
+                .collect()
+        }
+        None => x
+            .par_chunks(chunk * g.image())
+            .zip(dy.par_chunks(chunk * out_image))
+            .map(|(xs, dys)| work(xs, dys, None))
+            .collect(),
+    };
+    dw.fill(0.0);
+    db.fill(0.0);
+    for (pw, pb) in parts {
+        for (a, p) in dw.iter_mut().zip(&pw) {
+            *a += p;
+        }
+        for (a, p) in db.iter_mut().zip(&pb) {
+            *a += p;
+        }
+    }
+}
