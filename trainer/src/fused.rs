@@ -1,12 +1,13 @@
-//! Fused CPU kernels for the hot spots of an update: LayerNorm forward and backward in one
-//! pass each (composed from tensor ops it is a dozen allocations and broadcast reductions,
-//! and most of the backward time), and the Polyak blend of the target critics in place.
+//! Fused CPU ops for candle's graph in the pre-training: LayerNorm and its activation
+//! forward and backward on the engine's kernels (composed from tensor ops it is a dozen
+//! allocations and broadcast reductions, and most of the backward time), the dense layer,
+//! and the Polyak blend of the target critics in place.
 
 use candle_core::{CpuStorage, CustomOp3, InplaceOp2, Layout, Result, Shape, Tensor, bail};
 
-use fastrlap_onnx::nets::LN_EPSILON;
-
-use crate::engine::kernels::{Mat, gemm};
+pub use crate::engine::Activation;
+use crate::engine::kernels::{self, Mat, NormCache, gemm};
+use crate::isa::Kernels;
 use crate::storage::{f32_values, f32_values_mut};
 
 /// Rows of width `n` of `x`, and how many rows share one set of gains (the gains are
@@ -27,32 +28,6 @@ fn geometry(x: &[f32], g: &[f32], n: usize) -> Result<(usize, usize)> {
     Ok((rows, rows / groups))
 }
 
-/// Sum of `f(i)` over 0..n in eight lanes, so that the compiler vectorises it.
-#[inline(always)]
-fn lanes_sum(n: usize, f: impl Fn(usize) -> f32) -> f32 {
-    let mut lanes = [0.0f32; 8];
-    let full = n - n % 8;
-    let mut i = 0;
-    while i < full {
-        for (k, lane) in lanes.iter_mut().enumerate() {
-            *lane += f(i + k);
-        }
-        i += 8;
-    }
-    let mut total: f32 = lanes.iter().sum();
-    for j in full..n {
-        total += f(j);
-    }
-    total
-}
-
-fn row_stats(row: &[f32]) -> (f32, f32) {
-    let n = row.len();
-    let mean = lanes_sum(n, |i| row[i]) / n as f32;
-    let var = lanes_sum(n, |i| (row[i] - mean) * (row[i] - mean)) / n as f32;
-    (mean, 1.0 / (var + LN_EPSILON).sqrt())
-}
-
 /// Runs `f(group, rows of that group)` for each group of `rows_per_group` rows of width
 /// `n` in `out`, on all cores when there are several groups (the ensemble's heads).
 fn per_group(
@@ -69,39 +44,6 @@ fn per_group(
             .for_each(|(g, c)| f(g, c));
     } else {
         f(0, out);
-    }
-}
-
-/// What follows a layer norm.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Activation {
-    Identity,
-    Relu,
-    Tanh,
-}
-
-impl Activation {
-    fn apply(self, z: f32) -> f32 {
-        match self {
-            Activation::Identity => z,
-            Activation::Relu => z.max(0.0),
-            Activation::Tanh => z.tanh(),
-        }
-    }
-
-    /// d act / dz, from z and act(z).
-    fn slope(self, z: f32, y: f32) -> f32 {
-        match self {
-            Activation::Identity => 1.0,
-            Activation::Relu => {
-                if z > 0.0 {
-                    1.0
-                } else {
-                    0.0
-                }
-            }
-            Activation::Tanh => 1.0 - y * y,
-        }
     }
 }
 
@@ -127,22 +69,21 @@ impl CustomOp3 for LayerNormOp {
         let b = f32_values(s3, l3, "layer norm: bias")?;
         let n = *l1.dims().last().unwrap_or(&0);
         let (_, rows_per_group) = geometry(x, g, n)?;
-        let act = self.0;
+        let (k, act) = (Kernels::chosen(), self.0);
         let mut y = vec![0.0f32; x.len()];
         per_group(&mut y, rows_per_group, n, |group, out| {
-            let (gr, br) = (
+            let rows = out.len() / n;
+            let xs = &x[group * rows * n..(group + 1) * rows * n];
+            let (gains, biases) = (
                 &g[group * n..(group + 1) * n],
                 &b[group * n..(group + 1) * n],
             );
-            let rows_here = out.len() / n;
-            for (k, yr) in out.chunks_exact_mut(n).enumerate() {
-                let r = group * rows_here + k;
-                let row = &x[r * n..(r + 1) * n];
-                let (mean, inv) = row_stats(row);
-                for i in 0..n {
-                    yr[i] = act.apply((row[i] - mean) * inv * gr[i] + br[i]);
-                }
-            }
+            let (mut xhat, mut inv) = (vec![0.0f32; xs.len()], vec![0.0f32; rows]);
+            let cache = NormCache {
+                xhat: &mut xhat,
+                inv: &mut inv,
+            };
+            kernels::norm_forward(k, xs, gains, biases, act, cache, out, n);
         });
         Ok((CpuStorage::F32(y), l1.shape().clone()))
     }
@@ -191,38 +132,28 @@ impl CustomOp3 for LayerNormGrad {
         let (b, dy) = f32_values(s3, l3, "layer norm: bias and gradient")?.split_at(g.len());
         let n = *l1.dims().last().unwrap_or(&0);
         let (_, rows_per_group) = geometry(x, g, n)?;
-        let act = self.0;
+        let (k, act) = (Kernels::chosen(), self.0);
         // [dx, dgain, dbias], each split by group so that groups run in parallel.
         use rayon::prelude::*;
         let mut out = vec![0.0f32; x.len() + 2 * g.len()];
         let (dx_all, rest) = out.split_at_mut(x.len());
         let (dg_all, db_all) = rest.split_at_mut(g.len());
+        // The forward pass again, for what its backward needs (candle keeps only y).
         let work = |group: usize, dx: &mut [f32], dgk: &mut [f32], dbk: &mut [f32]| {
-            let (gk, bk) = (
+            let span = group * rows_per_group * n..(group + 1) * rows_per_group * n;
+            let (xs, dys) = (&x[span.clone()], &dy[span]);
+            let (gains, biases) = (
                 &g[group * n..(group + 1) * n],
                 &b[group * n..(group + 1) * n],
             );
-            let mut xhat = vec![0.0f32; n];
-            let mut dxhat = vec![0.0f32; n];
-            for k in 0..rows_per_group {
-                let r = group * rows_per_group + k;
-                let row = &x[r * n..(r + 1) * n];
-                let dyr = &dy[r * n..(r + 1) * n];
-                let (mean, inv) = row_stats(row);
-                for i in 0..n {
-                    xhat[i] = (row[i] - mean) * inv;
-                    let z = xhat[i] * gk[i] + bk[i];
-                    let dz = dyr[i] * act.slope(z, act.apply(z));
-                    dxhat[i] = dz * gk[i];
-                    dgk[i] += dz * xhat[i];
-                    dbk[i] += dz;
-                }
-                let m1 = lanes_sum(n, |i| dxhat[i]) / n as f32;
-                let m2 = lanes_sum(n, |i| dxhat[i] * xhat[i]) / n as f32;
-                for (i, d) in dx[k * n..(k + 1) * n].iter_mut().enumerate() {
-                    *d = inv * (dxhat[i] - m1 - xhat[i] * m2);
-                }
-            }
+            let (mut xhat, mut inv) = (vec![0.0f32; xs.len()], vec![0.0f32; rows_per_group]);
+            let mut y = vec![0.0f32; xs.len()];
+            let cache = NormCache {
+                xhat: &mut xhat,
+                inv: &mut inv,
+            };
+            kernels::norm_forward(k, xs, gains, biases, act, cache, &mut y, n);
+            kernels::norm_backward(k, dys, n, &y, n, &xhat, &inv, gains, act, dx, dgk, dbk);
         };
         if g.len() > n {
             dx_all
@@ -505,14 +436,13 @@ mod tests {
             let x = random_var(0.5, 2.0, &xs);
             let g = random_var(1.0, 0.3, &gs);
             let b = random_var(0.0, 0.3, &gs);
-            for act in [Activation::Identity, Activation::Relu, Activation::Tanh] {
+            for act in [Activation::Relu, Activation::Tanh] {
                 let fused =
                     layer_norm_act(x.as_tensor(), g.as_tensor(), b.as_tensor(), act).unwrap();
                 let composed =
                     crate::nets::layer_norm_composed(x.as_tensor(), g.as_tensor(), b.as_tensor())
                         .unwrap();
                 let composed = match act {
-                    Activation::Identity => composed,
                     Activation::Relu => composed.relu().unwrap(),
                     Activation::Tanh => composed.tanh().unwrap(),
                 };

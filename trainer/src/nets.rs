@@ -61,7 +61,6 @@ impl Ops {
             Ops::Composed => {
                 let y = layer_norm_composed(x, gain, bias)?;
                 match act {
-                    Activation::Identity => Ok(y),
                     Activation::Relu => y.relu(),
                     Activation::Tanh => y.tanh(),
                 }

@@ -9,4 +9,4 @@ pub(crate) mod kernels;
 pub mod params;
 pub(crate) mod passes;
 
-pub use kernels::gemm_rate;
+pub use kernels::{Activation, gemm_rate};
