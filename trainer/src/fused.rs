@@ -214,23 +214,11 @@ impl CustomOp3 for DenseOp {
         if b.len() != heads * outputs {
             bail!("dense: {} biases for {heads} x {outputs} outputs", b.len());
         }
-        let mut y = Vec::with_capacity(heads * rows * outputs);
-        for e in 0..heads {
-            let be = &b[e * outputs..(e + 1) * outputs];
-            for _ in 0..rows {
-                y.extend_from_slice(be);
-            }
-        }
+        let mut y = vec![0.0f32; heads * rows * outputs];
         let work = |e: usize, ye: &mut [f32]| {
-            let xe = &x[e * rows * inputs..(e + 1) * rows * inputs];
+            let xe = Mat::new(&x[e * rows * inputs..(e + 1) * rows * inputs], rows, inputs);
             let we = &w[e * inputs * outputs..(e + 1) * inputs * outputs];
-            gemm(
-                ye,
-                outputs,
-                true,
-                Mat::new(xe, rows, inputs),
-                Mat::new(we, inputs, outputs),
-            );
+            kernels::dense(xe, we, &b[e * outputs..(e + 1) * outputs], ye, outputs);
         };
         if heads > 1 {
             use rayon::prelude::*;
@@ -271,31 +259,6 @@ impl CustomOp3 for DenseOp {
 /// cores.
 struct DenseGrad;
 
-/// C = A B for row-major slices with explicit strides: `lhs`/`rhs` strides are (row,
-/// column) of the matrices as multiplied.
-#[allow(clippy::too_many_arguments)]
-pub(crate) fn matmul(
-    m: usize,
-    n: usize,
-    k: usize,
-    dst: &mut [f32],
-    lhs: &[f32],
-    lhs_rs: usize,
-    lhs_cs: usize,
-    rhs: &[f32],
-    rhs_rs: usize,
-    rhs_cs: usize,
-) {
-    assert_eq!(dst.len(), m * n, "matmul: the product is {m} x {n}");
-    gemm(
-        dst,
-        n,
-        false,
-        Mat::with_strides(lhs, m, k, lhs_rs, lhs_cs),
-        Mat::with_strides(rhs, k, n, rhs_rs, rhs_cs),
-    );
-}
-
 impl CustomOp3 for DenseGrad {
     fn name(&self) -> &'static str {
         "fused-dense-grad"
@@ -320,18 +283,14 @@ impl CustomOp3 for DenseGrad {
         let mut out = vec![0.0f32; heads * (sx + sw + outputs)];
         let (dx_all, rest) = out.split_at_mut(heads * sx);
         let (dw_all, db_all) = rest.split_at_mut(heads * sw);
+        let k = Kernels::chosen();
         let work = |e: usize, dx: &mut [f32], dw: &mut [f32], db: &mut [f32]| {
-            let xe = &x[e * sx..(e + 1) * sx];
-            let we = &w[e * sw..(e + 1) * sw];
+            let xe = Mat::new(&x[e * sx..(e + 1) * sx], rows, inputs);
+            let we = Mat::new(&w[e * sw..(e + 1) * sw], inputs, outputs);
             let dye = &dy[e * rows * outputs..(e + 1) * rows * outputs];
-            // dx = dy w^T; dw = x^T dy; db = column sums of dy.
-            matmul(rows, inputs, outputs, dx, dye, outputs, 1, we, 1, outputs);
-            matmul(inputs, outputs, rows, dw, xe, 1, inputs, dye, outputs, 1);
-            for row in dye.chunks_exact(outputs) {
-                for (d, g) in db.iter_mut().zip(row) {
-                    *d += g;
-                }
-            }
+            // dx = dy w^T; dw = x^T dy and db the column sums of dy.
+            gemm(dx, inputs, false, Mat::new(dye, rows, outputs), we.t());
+            kernels::dense_weight_grad(k, xe, dye, dw, db);
         };
         if heads > 1 {
             dx_all
