@@ -33,13 +33,26 @@ struct Cli {
     command: Command,
 }
 
+/// The update `bench` measures.
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum BenchTarget {
+    /// The online RLPD update.
+    Rlpd,
+    /// The encoder's goal-conditioned IQL pre-training.
+    Pretrain,
+}
+
 #[derive(Subcommand)]
 enum Command {
-    /// Updates per second at the release's configuration (batch 512, UTD 8, 10 critics) on
-    /// random data, with the matrix FLOPs of an update and the rate this machine multiplies
-    /// matrices at. FASTRLAP_KERNELS=baseline|avx2|avx512 runs another copy of the
+    /// Updates per second on random data: of RLPD at the release's configuration (batch
+    /// 512, UTD 8, 10 critics), with the matrix FLOPs of an update and the rate this machine
+    /// multiplies matrices at; or of the encoder's IQL pre-training at its defaults (batch
+    /// 64, 128x128 frames). FASTRLAP_KERNELS=baseline|avx2|avx512 runs another copy of the
     /// element-wise kernels than the CPU's best.
     Bench {
+        /// What to measure.
+        #[arg(value_enum, default_value_t = BenchTarget::Rlpd)]
+        target: BenchTarget,
         /// Seconds to measure (after a warm-up).
         #[arg(long, default_value_t = 20.0)]
         seconds: f64,
@@ -271,14 +284,19 @@ fn serve(args: fastrlap_trainer::serve::ServeArgs) -> Result<()> {
     })
 }
 
-fn bench(seconds: f64, json: bool, threads: Option<usize>) -> Result<()> {
+fn bench(target: BenchTarget, seconds: f64, json: bool, threads: Option<usize>) -> Result<()> {
     let threads = threads.unwrap_or_else(fastrlap_trainer::bench::default_threads);
-    let report = fastrlap_trainer::bench::run(seconds, threads)?;
-    if json {
-        println!("{}", serde_json::to_string(&report)?);
-    } else {
-        println!("{}", report.text());
-    }
+    let (text, json_text) = match target {
+        BenchTarget::Rlpd => {
+            let report = fastrlap_trainer::bench::run(seconds, threads)?;
+            (report.text(), serde_json::to_string(&report)?)
+        }
+        BenchTarget::Pretrain => {
+            let report = fastrlap_trainer::pretrain::bench(seconds, threads)?;
+            (report.text(), serde_json::to_string(&report)?)
+        }
+    };
+    println!("{}", if json { json_text } else { text });
     Ok(())
 }
 
@@ -289,10 +307,11 @@ fn main() {
     // A bad FASTRLAP_KERNELS is refused here, before an agent would fall back silently.
     let result = fastrlap_trainer::isa::Kernels::from_env().and_then(|_| match cli.command {
         Command::Bench {
+            target,
             seconds,
             json,
             threads,
-        } => bench(seconds, json, threads),
+        } => bench(target, seconds, json, threads),
         Command::Serve(args) => serve(args),
         Command::Keygen(args) => fastrlap_trainer::keys::keygen(args),
         Command::Enroll(args) => fastrlap_trainer::keys::enroll(args),

@@ -28,9 +28,11 @@ use crate::dataset::{Drive, MODE_RECOVER, Manifest};
 use crate::engine::adam::AdamConfig;
 use crate::nets::{Actor, Critic, ENSEMBLE, Init, Value};
 
+mod bench;
 mod inputs;
 mod learner;
 mod relabel;
+pub use bench::{PretrainBenchReport, bench};
 use inputs::*;
 use learner::*;
 use relabel::*;

@@ -1,0 +1,90 @@
+//! `fastrlap-trainer bench pretrain`: IQL updates per second of the encoder's pre-training
+//! at its defaults, on random frames of the car's size (the update's cost does not depend
+//! on what the frames show).
+
+use std::time::Instant;
+
+use super::*;
+
+/// What the pre-training bench measured.
+#[derive(Debug, Clone, Serialize)]
+pub struct PretrainBenchReport {
+    pub updates_per_s: f64,
+    pub updates: u64,
+    pub seconds: f64,
+    pub threads: usize,
+    /// Transitions per update.
+    pub batch: usize,
+}
+
+impl PretrainBenchReport {
+    pub fn text(&self) -> String {
+        format!(
+            "IQL pre-training (batch {}, {ENSEMBLE} critics, the {}x{} encoder) on {} threads: \
+             {:.2} updates/s ({} updates in {:.1} s)",
+            self.batch,
+            IMAGE_SIZE,
+            IMAGE_SIZE,
+            self.threads,
+            self.updates_per_s,
+            self.updates,
+            self.seconds
+        )
+    }
+}
+
+fn random_batch(n: usize, rng: &mut impl Rng, device: &Device) -> Result<Batch> {
+    let mut uniform = |len: usize, lo: f32, hi: f32| -> Vec<f32> {
+        (0..len).map(|_| rng.random_range(lo..hi)).collect()
+    };
+    let shape = (n, IMAGE_SIZE, IMAGE_SIZE, ENCODER_CHANNELS);
+    let px = n * IMAGE_SIZE * IMAGE_SIZE * ENCODER_CHANNELS;
+    let actions = uniform(n * ACTIONS, -0.9, 0.9);
+    Ok(Batch {
+        frames: Tensor::from_vec(uniform(px, 0.0, 1.0), shape, device)?,
+        next_frames: Tensor::from_vec(uniform(px, 0.0, 1.0), shape, device)?,
+        proprio: Tensor::from_vec(uniform(n * PROPRIO, -1.0, 1.0), (n, PROPRIO), device)?,
+        next_proprio: Tensor::from_vec(uniform(n * PROPRIO, -1.0, 1.0), (n, PROPRIO), device)?,
+        unsquashed: Tensor::from_vec(
+            actions.iter().map(|a| a.atanh()).collect(),
+            (n, ACTIONS),
+            device,
+        )?,
+        actions: Tensor::from_vec(actions, (n, ACTIONS), device)?,
+        rewards: Tensor::from_vec(uniform(n, -1.0, 1.0), n, device)?,
+    })
+}
+
+/// Runs the bench on `threads` threads for `seconds` (after two warm-up updates).
+pub fn bench(seconds: f64, threads: usize) -> Result<PretrainBenchReport> {
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .context("cannot start the training threads")?;
+    pool.install(|| {
+        let config = PretrainConfig::default();
+        let device = Device::Cpu;
+        let mut learner = Learner::new(config.clone(), &device)?;
+        let mut rng = Xoshiro256PlusPlus::seed_from_u64(1);
+        let batches = (0..2)
+            .map(|_| random_batch(config.batch, &mut rng, &device))
+            .collect::<Result<Vec<_>>>()?;
+        for b in &batches {
+            learner.update(b, &mut rng)?;
+        }
+        let start = Instant::now();
+        let mut n = 0u64;
+        while start.elapsed().as_secs_f64() < seconds {
+            learner.update(&batches[n as usize % batches.len()], &mut rng)?;
+            n += 1;
+        }
+        let secs = start.elapsed().as_secs_f64();
+        Ok(PretrainBenchReport {
+            updates_per_s: n as f64 / secs,
+            updates: n,
+            seconds: secs,
+            threads,
+            batch: config.batch,
+        })
+    })
+}
