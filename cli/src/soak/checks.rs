@@ -330,23 +330,40 @@ pub fn metrics(run: &Path, recs: &[Recording]) -> Result<MetricsCheck> {
 pub struct Sample {
     pub t_s: f64,
     pub pid: u32,
-    pub rss_kib: u64,
+    pub memory: Resident,
     pub fds: u64,
 }
 
-/// A process's resident memory (KiB) and open descriptors, from /proc.
-pub fn sample(pid: u32) -> Option<(u64, u64)> {
+/// A process's resident memory, KiB: in all, and of it the anonymous pages (its heap: where
+/// a leak shows) and the shared ones (the bus's segments, a fixed size, resident as they
+/// are touched); the rest are mapped files (its code).
+#[derive(Debug, Clone, Copy, Default, Serialize)]
+pub struct Resident {
+    pub rss_kib: u64,
+    pub anon_kib: u64,
+    pub shmem_kib: u64,
+}
+
+/// A process's resident memory and open descriptors, from /proc.
+pub fn sample(pid: u32) -> Option<(Resident, u64)> {
     let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
-    let rss = status
-        .lines()
-        .find_map(|l| l.strip_prefix("VmRSS:"))?
-        .trim()
-        .trim_end_matches("kB")
-        .trim()
-        .parse()
-        .ok()?;
+    let field = |name: &str| -> Option<u64> {
+        status
+            .lines()
+            .find_map(|l| l.strip_prefix(name))?
+            .trim()
+            .trim_end_matches("kB")
+            .trim()
+            .parse()
+            .ok()
+    };
+    let memory = Resident {
+        rss_kib: field("VmRSS:")?,
+        anon_kib: field("RssAnon:")?,
+        shmem_kib: field("RssShmem:")?,
+    };
     let fds = std::fs::read_dir(format!("/proc/{pid}/fd")).ok()?.count() as u64;
-    Some((rss, fds))
+    Some((memory, fds))
 }
 
 /// A service's memory and descriptors over the run.
@@ -360,6 +377,9 @@ pub struct Growth {
     /// Least-squares slope of resident memory after warm-up, each process on its own,
     /// weighted by how long it was sampled; null when none lived past warm-up for long.
     pub rss_mib_per_h: Option<f64>,
+    /// The same for its anonymous pages, and for its shared ones (see [`Resident`]).
+    pub anon_mib_per_h: Option<f64>,
+    pub shmem_mib_per_h: Option<f64>,
     pub fds_min: u64,
     pub fds_max: u64,
     pub fds_per_h: Option<f64>,
@@ -379,7 +399,8 @@ pub fn growth(samples: &BTreeMap<String, Vec<Sample>>, warm_up_s: f64) -> BTreeM
             for s in v {
                 by_pid.entry(s.pid).or_default().push(s);
             }
-            let (mut rss_w, mut fds_w, mut span_total) = (0.0, 0.0, 0.0);
+            let (mut rss_w, mut anon_w, mut shmem_w) = (0.0, 0.0, 0.0);
+            let (mut fds_w, mut span_total) = (0.0, 0.0);
             for life in by_pid.values() {
                 let born = life[0].t_s;
                 let warm: Vec<&&Sample> = life
@@ -401,11 +422,13 @@ pub fn growth(samples: &BTreeMap<String, Vec<Sample>>, warm_up_s: f64) -> BTreeM
                     let sxx: f64 = warm.iter().map(|s| (s.t_s - mx).powi(2)).sum();
                     sxy / sxx * 3600.0
                 };
-                rss_w += slope(&|s| s.rss_kib as f64 / 1024.0) * span;
+                rss_w += slope(&|s| s.memory.rss_kib as f64 / 1024.0) * span;
+                anon_w += slope(&|s| s.memory.anon_kib as f64 / 1024.0) * span;
+                shmem_w += slope(&|s| s.memory.shmem_kib as f64 / 1024.0) * span;
                 fds_w += slope(&|s| s.fds as f64) * span;
                 span_total += span;
             }
-            let mib = |s: &Sample| s.rss_kib as f64 / 1024.0;
+            let mib = |s: &Sample| s.memory.rss_kib as f64 / 1024.0;
             let after: Vec<&Sample> = v.iter().filter(|s| s.t_s >= warm_up_s).collect();
             let fds = if after.is_empty() {
                 v.iter().collect()
@@ -421,6 +444,8 @@ pub fn growth(samples: &BTreeMap<String, Vec<Sample>>, warm_up_s: f64) -> BTreeM
                     rss_mib_last: mib(&v[v.len() - 1]),
                     rss_mib_max: v.iter().map(mib).fold(0.0, f64::max),
                     rss_mib_per_h: (span_total > 0.0).then(|| rss_w / span_total),
+                    anon_mib_per_h: (span_total > 0.0).then(|| anon_w / span_total),
+                    shmem_mib_per_h: (span_total > 0.0).then(|| shmem_w / span_total),
                     fds_min: fds.iter().map(|s| s.fds).min().unwrap_or(0),
                     fds_max: fds.iter().map(|s| s.fds).max().unwrap_or(0),
                     fds_per_h: (span_total > 0.0).then(|| fds_w / span_total),
@@ -435,17 +460,21 @@ pub fn growth(samples: &BTreeMap<String, Vec<Sample>>, warm_up_s: f64) -> BTreeM
 mod tests {
     use super::*;
 
-    fn samples(pid: u32, from_s: f64, to_s: f64, rss_kib: impl Fn(f64) -> u64) -> Vec<Sample> {
+    fn samples(pid: u32, from_s: f64, to_s: f64, memory: impl Fn(f64) -> Resident) -> Vec<Sample> {
         (0..)
             .map(|i| from_s + 5.0 * i as f64)
             .take_while(|t| *t <= to_s)
             .map(|t_s| Sample {
                 t_s,
                 pid,
-                rss_kib: rss_kib(t_s),
+                memory: memory(t_s),
                 fds: 12,
             })
             .collect()
+    }
+
+    fn kib(mib: f64) -> u64 {
+        (mib * 1024.0) as u64
     }
 
     /// Growth is each process's own slope after warm-up: a restart's fresh (smaller)
@@ -459,7 +488,11 @@ mod tests {
                 let age = t - born;
                 let mib =
                     60.0 + 30.0 * (age / 480.0).min(1.0) + 2.0 * (age - 480.0).max(0.0) / 3600.0;
-                (mib * 1024.0) as u64
+                Resident {
+                    rss_kib: kib(mib),
+                    anon_kib: kib(mib - 20.0),
+                    shmem_kib: kib(5.0),
+                }
             }
         };
         let mut v = samples(1, 0.0, 2400.0, shape(0.0));
@@ -469,8 +502,33 @@ mod tests {
         assert_eq!(g.instances, 2);
         let per_h = g.rss_mib_per_h.unwrap();
         assert!((per_h - 2.0).abs() < 0.6, "{per_h}");
+        assert!((g.anon_mib_per_h.unwrap() - per_h).abs() < 0.01, "{g:?}");
+        assert!(g.shmem_mib_per_h.unwrap().abs() < 0.01, "{g:?}");
         assert_eq!((g.fds_min, g.fds_max), (12, 12));
         assert!(g.fds_per_h.unwrap().abs() < 1e-9);
+    }
+
+    /// The bus's shared memory becoming resident as it is touched is told apart from a
+    /// growing heap.
+    #[test]
+    fn shared_pages_touched_are_told_apart_from_the_heap() {
+        // 4 MiB of the bus's segments touched over the first 40 minutes; the heap flat.
+        let memory = |t: f64| {
+            let shmem = 4.0 * (t / 2400.0).min(1.0);
+            Resident {
+                rss_kib: kib(30.0 + shmem),
+                anon_kib: kib(10.0),
+                shmem_kib: kib(shmem),
+            }
+        };
+        let g = growth(
+            &BTreeMap::from([("svc".to_string(), samples(1, 0.0, 7200.0, memory))]),
+            600.0,
+        );
+        let g = &g["svc"];
+        assert!(g.rss_mib_per_h.unwrap() > 1.0, "{g:?}");
+        assert!(g.anon_mib_per_h.unwrap().abs() < 0.01, "{g:?}");
+        assert!((g.shmem_mib_per_h.unwrap() - g.rss_mib_per_h.unwrap()).abs() < 0.01);
     }
 
     /// A store holding each step once, one twice and a gap is counted as such.

@@ -258,11 +258,11 @@ pub fn run(args: SoakArgs) -> Result<()> {
                 .map(|(k, p)| (k.clone(), *p))
                 .chain([("fastrlap-practice".to_string(), practice_pid)]);
             for (service, pid) in all {
-                if let Some((rss_kib, fds)) = checks::sample(pid) {
+                if let Some((memory, fds)) = checks::sample(pid) {
                     samples.entry(service).or_default().push(checks::Sample {
                         t_s,
                         pid,
-                        rss_kib,
+                        memory,
                         fds,
                     });
                 }
@@ -479,6 +479,10 @@ fn summarise(
     })
 }
 
+fn per_h(slope: Option<f64>) -> String {
+    slope.map_or("-".into(), |r| format!("{r:+.2}"))
+}
+
 fn print(s: &Summary, out: &Path) {
     println!(
         "soak: {:.1} of {:.0} minutes driven, {} faults ({} done): {:?}",
@@ -506,12 +510,14 @@ fn print(s: &Summary, out: &Path) {
     );
     for (service, g) in &s.memory {
         println!(
-            "{service:>20}: {} process(es), RSS {:.1} -> {:.1} MiB (max {:.1}), {} MiB/h; fds {}..{}",
+            "{service:>20}: {} process(es), RSS {:.1} -> {:.1} MiB (max {:.1}), {} MiB/h (anonymous {}, shared {}); fds {}..{}",
             g.instances,
             g.rss_mib_first,
             g.rss_mib_last,
             g.rss_mib_max,
-            g.rss_mib_per_h.map_or("-".into(), |r| format!("{r:+.2}")),
+            per_h(g.rss_mib_per_h),
+            per_h(g.anon_mib_per_h),
+            per_h(g.shmem_mib_per_h),
             g.fds_min,
             g.fds_max
         );
