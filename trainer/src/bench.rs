@@ -64,13 +64,32 @@ pub fn random_batch(n: usize, rng: &mut impl Rng) -> Batch {
     }
 }
 
-/// Runs the bench on `threads` threads for `seconds` (after a warm-up).
-pub fn run(seconds: f64, threads: usize) -> Result<BenchReport> {
-    let pool = rayon::ThreadPoolBuilder::new()
+/// The thread pool a bench trains on.
+pub(crate) fn pool(threads: usize) -> Result<rayon::ThreadPool> {
+    rayon::ThreadPoolBuilder::new()
         .num_threads(threads)
         .build()
-        .context("cannot start the training threads")?;
-    pool.install(|| {
+        .context("cannot start the training threads")
+}
+
+/// Calls `step` with 0, 1, 2, ... until `seconds` have passed (at least once): how many
+/// calls, and the seconds they took.
+pub(crate) fn repeat_for(
+    seconds: f64,
+    mut step: impl FnMut(usize) -> Result<()>,
+) -> Result<(u64, f64)> {
+    let start = Instant::now();
+    let mut n = 0u64;
+    while start.elapsed().as_secs_f64() < seconds {
+        step(n as usize)?;
+        n += 1;
+    }
+    Ok((n, start.elapsed().as_secs_f64()))
+}
+
+/// Runs the bench on `threads` threads for `seconds` (after a warm-up).
+pub fn run(seconds: f64, threads: usize) -> Result<BenchReport> {
+    pool(threads)?.install(|| {
         let config = AgentConfig::default();
         let mut agent = Agent::new(config.clone(), 0);
         let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(1);
@@ -80,13 +99,9 @@ pub fn run(seconds: f64, threads: usize) -> Result<BenchReport> {
         for b in &batches {
             agent.update(b)?;
         }
-        let start = Instant::now();
-        let mut n = 0u64;
-        while start.elapsed().as_secs_f64() < seconds {
-            agent.update(&batches[n as usize % batches.len()])?;
-            n += 1;
-        }
-        let secs = start.elapsed().as_secs_f64();
+        let (n, secs) = repeat_for(seconds, |i| {
+            agent.update(&batches[i % batches.len()]).map(drop)
+        })?;
         let flops = update_flops(&config);
         let achieved = flops * n as f64 / secs / 1e9;
         let rate_seconds = (seconds / 10.0).clamp(0.5, 3.0);

@@ -2,8 +2,6 @@
 //! at its defaults, on random frames of the car's size (the update's cost does not depend
 //! on what the frames show).
 
-use std::time::Instant;
-
 use super::*;
 
 /// What the pre-training bench measured.
@@ -57,11 +55,7 @@ fn random_batch(n: usize, rng: &mut impl Rng, device: &Device) -> Result<Batch> 
 
 /// Runs the bench on `threads` threads for `seconds` (after two warm-up updates).
 pub fn bench(seconds: f64, threads: usize) -> Result<PretrainBenchReport> {
-    let pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(threads)
-        .build()
-        .context("cannot start the training threads")?;
-    pool.install(|| {
+    crate::bench::pool(threads)?.install(|| {
         let config = PretrainConfig::default();
         let device = Device::Cpu;
         let mut learner = Learner::new(config.clone(), &device)?;
@@ -72,13 +66,11 @@ pub fn bench(seconds: f64, threads: usize) -> Result<PretrainBenchReport> {
         for b in &batches {
             learner.update(b, &mut rng)?;
         }
-        let start = Instant::now();
-        let mut n = 0u64;
-        while start.elapsed().as_secs_f64() < seconds {
-            learner.update(&batches[n as usize % batches.len()], &mut rng)?;
-            n += 1;
-        }
-        let secs = start.elapsed().as_secs_f64();
+        let (n, secs) = crate::bench::repeat_for(seconds, |i| {
+            learner
+                .update(&batches[i % batches.len()], &mut rng)
+                .map(drop)
+        })?;
         Ok(PretrainBenchReport {
             updates_per_s: n as f64 / secs,
             updates: n,
