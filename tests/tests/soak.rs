@@ -79,4 +79,12 @@ fn a_short_soak_loses_no_step_and_brakes_in_time() {
             "{service}: {memory:?}"
         );
     }
+    // Every sample is kept beside the summary, one JSON object a line.
+    let log = std::fs::read_to_string(out.join("memory.jsonl")).expect("memory.jsonl");
+    let uplink = log
+        .lines()
+        .map(|l| serde_json::from_str::<Value>(l).expect("memory.jsonl is JSON lines"))
+        .filter(|v| v["service"] == "fastrlap-uplink")
+        .count() as u64;
+    assert_eq!(uplink, memory["fastrlap-uplink"]["samples"], "{log}");
 }

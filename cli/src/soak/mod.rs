@@ -37,8 +37,8 @@ pub struct SoakArgs {
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Folder for the soak: the practice run (DIR/run), its log (DIR/practice.log), the
-    /// faults as they happened (DIR/faults.jsonl) and the summary (DIR/soak.json). Must not
-    /// exist yet.
+    /// faults as they happened (DIR/faults.jsonl), every memory sample (DIR/memory.jsonl)
+    /// and the summary (DIR/soak.json). Must not exist yet.
     #[arg(long, default_value = "soak")]
     pub out: PathBuf,
     /// Track file.
@@ -244,6 +244,7 @@ pub fn run(args: SoakArgs) -> Result<()> {
     let mut driving_since: Option<Instant> = None;
     let mut next_fault: Option<Instant> = None;
     let mut journal = std::fs::File::create(args.out.join("faults.jsonl"))?;
+    let mut memory_log = std::fs::File::create(args.out.join("memory.jsonl"))?;
     let status = loop {
         if let Some(status) = practice.try_wait()? {
             break status;
@@ -259,12 +260,18 @@ pub fn run(args: SoakArgs) -> Result<()> {
                 .chain([("fastrlap-practice".to_string(), practice_pid)]);
             for (service, pid) in all {
                 if let Some((memory, fds)) = checks::sample(pid) {
-                    samples.entry(service).or_default().push(checks::Sample {
+                    let sample = checks::Sample {
                         t_s,
                         pid,
                         memory,
                         fds,
-                    });
+                    };
+                    // Every sample kept, so that a slope can be traced to the faults
+                    // around it.
+                    use std::io::Write;
+                    let line = serde_json::json!({ "service": service, "sample": sample });
+                    writeln!(memory_log, "{line}")?;
+                    samples.entry(service).or_default().push(sample);
                 }
             }
         }
