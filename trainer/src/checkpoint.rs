@@ -184,39 +184,46 @@ pub fn load(dir: &Path) -> Result<Agent> {
             dir.display()
         );
     }
-    let st = dir.join("checkpoint.safetensors");
-    let bytes = std::fs::read(&st).with_context(|| format!("cannot read {}", st.display()))?;
+    let mut agent = Agent::new(counters.config.clone(), counters.seed);
+    let steps = (
+        counters.actor_steps,
+        counters.critic_steps,
+        counters.temperature_steps,
+    );
+    read_safetensors(&dir.join("checkpoint.safetensors"), |get| {
+        restore(&mut agent, get, steps)
+    })?;
+    agent.updates = counters.updates;
+    Ok(agent)
+}
+
+/// Reads the safetensors file `path` and hands `take` its tensors by name, each checked
+/// to be f32 of the shape asked for.
+pub(crate) fn read_safetensors<T>(
+    path: &Path,
+    take: impl FnOnce(&Lookup) -> Result<T>,
+) -> Result<T> {
+    let bytes = std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
     let saved = SafeTensors::deserialize(&bytes)
-        .with_context(|| format!("{} is not a safetensors file", st.display()))?;
+        .with_context(|| format!("{} is not a safetensors file", path.display()))?;
     let get = |name: &str, shape: &[usize]| -> Result<Vec<f32>> {
         let t = saved
             .tensor(name)
-            .with_context(|| format!("{} lacks {name}", st.display()))?;
+            .with_context(|| format!("{} lacks {name}", path.display()))?;
         if t.shape() != shape {
             bail!(
                 "{}: {name} has shape {:?}, expected {shape:?}",
-                st.display(),
+                path.display(),
                 t.shape()
             );
         }
         if t.dtype() != Dtype::F32 {
-            bail!("{}: {name} is {:?}, not f32", st.display(), t.dtype());
+            bail!("{}: {name} is {:?}, not f32", path.display(), t.dtype());
         }
         Ok(t.data()
             .chunks_exact(4)
             .map(|b| f32::from_le_bytes(b.try_into().expect("4 bytes")))
             .collect())
     };
-    let mut agent = Agent::new(counters.config.clone(), counters.seed);
-    restore(
-        &mut agent,
-        &get,
-        (
-            counters.actor_steps,
-            counters.critic_steps,
-            counters.temperature_steps,
-        ),
-    )?;
-    agent.updates = counters.updates;
-    Ok(agent)
+    take(&get)
 }

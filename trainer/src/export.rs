@@ -42,8 +42,8 @@ pub fn actor_weights(agent: &Agent) -> ActorWeights {
         feature_norm: norm(FEATURES_GAIN, FEATURES_BIAS),
         proprio_proj: dense(PROPRIO_W, PROPRIO_B, PROPRIO, PROJECTION),
         proprio_norm: norm(PROPRIO_GAIN, PROPRIO_BIAS),
-        hidden1: dense(actor::W1, actor::B1, 2 * PROJECTION, HIDDEN),
-        hidden2: dense(actor::W2, actor::B2, HIDDEN, HIDDEN),
-        head: dense(actor::W3, actor::B3, HIDDEN, ACTOR_OUT),
+        hidden1: dense(actor::MLP.w1, actor::MLP.b1, 2 * PROJECTION, HIDDEN),
+        hidden2: dense(actor::MLP.w2, actor::MLP.b2, HIDDEN, HIDDEN),
+        head: dense(actor::MLP.w3, actor::MLP.b3, HIDDEN, ACTOR_OUT),
     }
 }

@@ -7,7 +7,7 @@
 //! backward pass, Adam step and Polyak blend run as one task, the heads on all cores.
 
 #[cfg(test)]
-mod oracle;
+pub(crate) mod oracle;
 pub mod policy;
 
 use anyhow::{Result, bail};
@@ -22,7 +22,7 @@ use serde::{Deserialize, Serialize};
 use crate::engine::adam::{AdamConfig, Moments};
 use crate::engine::kernels;
 use crate::engine::params::{self, ACTOR_OUT, CRITIC_IN, ENSEMBLE, actor, critic, head};
-use crate::engine::passes::{ActorPass, HeadPass, ProjectionPass};
+use crate::engine::passes::{HeadPass, MlpPass, ProjectionPass};
 use crate::isa::Kernels;
 
 /// Index of the previous action inside the proprioception (the squash centre).
@@ -159,7 +159,7 @@ struct Workspace {
     action: Vec<f32>,
     log_prob: Vec<f32>,
     y: Vec<f32>,
-    actor: ActorPass,
+    actor: MlpPass,
     critic: ProjectionPass,
     target: ProjectionPass,
     heads: Vec<HeadPass>,
@@ -177,7 +177,7 @@ impl Workspace {
             action: vec![0.0; rows * ACTIONS],
             log_prob: vec![0.0; rows],
             y: vec![0.0; rows],
-            actor: ActorPass::new(k, rows),
+            actor: MlpPass::new(k, actor::MLP, rows),
             critic: ProjectionPass::new(k, rows, CRITIC_IN),
             target: ProjectionPass::new(k, rows, CRITIC_IN),
             heads: (0..ENSEMBLE).map(|_| HeadPass::new(k, rows)).collect(),
@@ -189,7 +189,7 @@ impl Workspace {
 }
 
 /// Row `r`'s mean and clamped log-std of action coordinate `c`, from the actor's output.
-fn gaussian(pass: &ActorPass, r: usize, c: usize) -> (f32, f32) {
+fn gaussian(pass: &MlpPass, r: usize, c: usize) -> (f32, f32) {
     let o = &pass.out[r * ACTOR_OUT..(r + 1) * ACTOR_OUT];
     (o[c], policy::clamp_log_std(o[ACTIONS + c]))
 }
@@ -197,7 +197,7 @@ fn gaussian(pass: &ActorPass, r: usize, c: usize) -> (f32, f32) {
 /// Samples the policy for every row of `pass` with noise `eps`, around the previous
 /// action in `proprio`: actions into `action`, log-probabilities into `log_prob`.
 fn sample(
-    pass: &ActorPass,
+    pass: &MlpPass,
     proprio: &[f32],
     eps: &[f32],
     d: f32,
@@ -223,14 +223,14 @@ fn sample(
 /// the nearest one inside.
 fn demo_likelihood(
     k: Kernels,
-    pass: &mut Option<ActorPass>,
+    pass: &mut Option<MlpPass>,
     actor: &[f32],
     b: Rows,
     d: f32,
     grad: &mut [f32],
 ) -> f32 {
     if pass.as_ref().is_none_or(|p| p.rows() != b.n) {
-        *pass = Some(ActorPass::new(k, b.n));
+        *pass = Some(MlpPass::new(k, actor::MLP, b.n));
     }
     let pass = pass.as_mut().expect("made above");
     pass.forward(actor, b.features, b.proprio);
@@ -281,8 +281,8 @@ pub struct Agent {
     /// that a run resumed from a checkpoint draws the same noise.
     rng: Xoshiro256PlusPlus,
     work: Option<Workspace>,
-    single: Option<ActorPass>,
-    cloning: Option<ActorPass>,
+    single: Option<MlpPass>,
+    cloning: Option<MlpPass>,
 }
 
 impl Agent {
@@ -498,7 +498,7 @@ impl Agent {
         for pass in heads.iter() {
             kernels::add(k, d_input, &pass.dx);
         }
-        critic_in.backward(proj_p, b.features, b.proprio, d_input, proj_g);
+        critic_in.backward(proj_p, b.features, b.proprio, d_input, proj_g, None);
         rates.step_and_blend(k, proj_p, proj_m, proj_v, proj_g, proj_t, tau);
         let n = (ENSEMBLE * b.n) as f32;
         (squares / n, q_sum / n)
@@ -646,7 +646,9 @@ impl Agent {
             );
         }
         let k = self.kernels;
-        let pass = self.single.get_or_insert_with(|| ActorPass::new(k, 1));
+        let pass = self
+            .single
+            .get_or_insert_with(|| MlpPass::new(k, actor::MLP, 1));
         pass.forward(&self.actor, features, proprio);
         let (m0, l0) = gaussian(pass, 0, 0);
         let (m1, l1) = gaussian(pass, 0, 1);

@@ -333,7 +333,7 @@ impl Oracle {
 /// the same weights, moments, batch and noise give the same losses, gradients and steps,
 /// within bounds that follow from float32 arithmetic and hold for any order of summation;
 /// and every compiled copy of the kernels gives the same bits.
-mod parity {
+pub(crate) mod parity {
     use super::*;
     use crate::agent::{Agent, Workspace};
     use crate::engine::adam::Moments;
@@ -423,7 +423,7 @@ mod parity {
 
     /// How far one compared tensor came from the oracle's: the largest difference relative
     /// to the oracle's largest magnitude, and the largest fraction of its bound it used.
-    struct Gap {
+    pub(crate) struct Gap {
         what: String,
         relative: f64,
         used: f64,
@@ -431,14 +431,14 @@ mod parity {
 
     /// Every comparison of a step: the gaps, and what broke its bound.
     #[derive(Default)]
-    struct Checks {
+    pub(crate) struct Checks {
         gaps: Vec<Gap>,
-        failures: Vec<String>,
+        pub(crate) failures: Vec<String>,
     }
 
     impl Checks {
         /// `ours` against `oracle`, element `i` within `bound(i)`.
-        fn compare(
+        pub(crate) fn compare(
             &mut self,
             what: &str,
             ours: &[f32],
@@ -464,7 +464,7 @@ mod parity {
         }
 
         /// `other`'s gaps and failures, its gaps' names after `prefix`.
-        fn absorb(&mut self, prefix: &str, other: Checks) {
+        pub(crate) fn absorb(&mut self, prefix: &str, other: Checks) {
             let renamed = other.gaps.into_iter().map(|g| Gap {
                 what: format!("{prefix}: {}", g.what),
                 ..g
@@ -473,11 +473,11 @@ mod parity {
             self.failures.extend(other.failures);
         }
 
-        fn scalar(&mut self, what: &str, ours: f32, oracle: f32, bound: f64) {
+        pub(crate) fn scalar(&mut self, what: &str, ours: f32, oracle: f32, bound: f64) {
             self.compare(what, &[ours], &[oracle], |_| bound);
         }
 
-        fn result(&self) -> std::result::Result<(), String> {
+        pub(crate) fn result(&self) -> std::result::Result<(), String> {
             if self.failures.is_empty() {
                 Ok(())
             } else {
@@ -485,14 +485,14 @@ mod parity {
             }
         }
 
-        fn assert_ok(&self) {
+        pub(crate) fn assert_ok(&self) {
             if let Err(e) = self.result() {
                 panic!("{e}");
             }
         }
 
         /// The gaps as a table (shown by `cargo test -- --nocapture`).
-        fn print(&self, title: &str) {
+        pub(crate) fn print(&self, title: &str) {
             eprintln!(
                 "{title}\n  {:<40} {:>12} {:>12}",
                 "tensor", "max rel.", "of bound"
@@ -503,9 +503,10 @@ mod parity {
         }
     }
 
-    /// Each element's bound of a gradient, its terms' size the tensor's largest.
-    fn gradient_bound(name: &str, rows: usize, oracle: &[f32]) -> Vec<f64> {
-        let bound = Bound::for_outputs(gradient_sums(name, rows), oracle);
+    /// Each element's bound of a gradient behind `sums` sums, its terms' size the
+    /// tensor's largest.
+    fn gradient_bound(sums: usize, oracle: &[f32]) -> Vec<f64> {
+        let bound = Bound::for_outputs(sums, oracle);
         oracle.iter().map(|g| bound.allowed(*g)).collect()
     }
 
@@ -562,29 +563,31 @@ mod parity {
         }
     }
 
-    fn values(t: &Tensor) -> Vec<f32> {
+    pub(crate) fn values(t: &Tensor) -> Vec<f32> {
         t.flatten_all().unwrap().to_vec1().unwrap()
     }
 
-    fn max_abs(v: impl IntoIterator<Item = f32>) -> f64 {
+    pub(crate) fn max_abs(v: impl IntoIterator<Item = f32>) -> f64 {
         v.into_iter().fold(0.0f64, |m, x| m.max(f64::from(x.abs())))
     }
 
     /// The target critics: before a step, and ours and the oracle's after it.
-    struct Targets<'a> {
-        before: &'a [f32],
-        ours: &'a [f32],
-        oracle: &'a [(String, Var)],
+    pub(crate) struct Targets<'a> {
+        pub(crate) before: &'a [f32],
+        pub(crate) ours: &'a [f32],
+        pub(crate) oracle: &'a [(String, Var)],
     }
 
     /// A network's gradients and parameters after one step from the same state, whose
-    /// moments before the step were `moments`: each gradient against the oracle's, then
-    /// each parameter (and target critic, given `polyak`) against the oracle's.
+    /// moments before the step were `moments`: each gradient (behind `sums(name)` sums)
+    /// against the oracle's, then each parameter (and target critic, given `polyak`)
+    /// against the oracle's. The step's learning rate and Polyak rate are RLPD's defaults,
+    /// which the pre-training's share.
     #[allow(clippy::too_many_arguments)]
-    fn check_network(
+    pub(crate) fn check_network(
         checks: &mut Checks,
         tensors: &[Named],
-        rows: usize,
+        sums: &dyn Fn(&str) -> usize,
         grad: &[f32],
         o_grads: &GradStore,
         moments: &Moments,
@@ -602,7 +605,7 @@ mod parity {
                     .get(var.as_tensor())
                     .unwrap_or_else(|| panic!("the oracle has no gradient for {name}")),
             );
-            let dg = gradient_bound(name, rows, &o_grad);
+            let dg = gradient_bound(sums(name), &o_grad);
             checks.compare(&format!("d {name}"), &t_named.gather(grad), &o_grad, |i| {
                 dg[i]
             });
@@ -700,7 +703,7 @@ mod parity {
         check_network(
             &mut checks,
             &tensors,
-            MINI,
+            &|name| gradient_sums(name, MINI),
             &ours.critic_grad,
             &o_grads,
             &moments,
@@ -748,7 +751,7 @@ mod parity {
         check_network(
             &mut checks,
             &tensors,
-            MINI,
+            &|name| gradient_sums(name, MINI),
             &ours.actor_grad,
             &o_grads,
             &moments,

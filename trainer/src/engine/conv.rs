@@ -7,6 +7,7 @@ use fastrlap_onnx::nets::Conv;
 use rayon::prelude::*;
 
 use super::kernels::{Mat, gemm};
+use super::params::encoder;
 
 const K: usize = Conv::KERNEL;
 const S: usize = Conv::STRIDE;
@@ -204,6 +205,95 @@ pub fn backward(
         }
         for (a, p) in db.iter_mut().zip(&pb) {
             *a += p;
+        }
+    }
+}
+
+/// The encoder's layers (conv, then ReLU, each) over `n` NHWC images: what the backward
+/// pass keeps of the forward one. The last layer's output is the features, flattened NHWC.
+pub(crate) struct EncoderPass {
+    layers: Vec<Geometry>,
+    /// Each layer's output after its ReLU.
+    acts: Vec<Vec<f32>>,
+    /// The gradient at the current layer's output, and at its input.
+    dy: Vec<f32>,
+    dx: Vec<f32>,
+}
+
+impl EncoderPass {
+    pub(crate) fn new(n: usize) -> EncoderPass {
+        use fastrlap_onnx::nets::{CONV_FILTERS, CONV_LAYERS, IMAGE_SIZE};
+        let mut h = IMAGE_SIZE;
+        let layers: Vec<Geometry> = (0..CONV_LAYERS)
+            .map(|l| {
+                let g = Geometry::new(n, h, encoder::channels(l), CONV_FILTERS)
+                    .expect("the encoder's images are larger than its kernel");
+                h = g.o;
+                g
+            })
+            .collect();
+        let acts = layers
+            .iter()
+            .map(|g| vec![0.0; g.n * g.out_image()])
+            .collect();
+        let largest = layers
+            .iter()
+            .map(|g| g.n * g.out_image())
+            .max()
+            .unwrap_or(0);
+        EncoderPass {
+            layers,
+            acts,
+            dy: vec![0.0; largest],
+            dx: vec![0.0; largest],
+        }
+    }
+
+    /// The features [n, 1568] of `frames` [n, 128, 128, 9].
+    pub(crate) fn forward(&mut self, net: &[f32], frames: &[f32]) -> &[f32] {
+        for l in 0..self.layers.len() {
+            let (w, b) = encoder::layer(l);
+            let (done, rest) = self.acts.split_at_mut(l);
+            let x = done.last().map_or(frames, |a| a.as_slice());
+            let y = &mut rest[0];
+            forward(&self.layers[l], x, &net[w.at(0)], &net[b.at(0)], y);
+            for v in y.iter_mut() {
+                *v = v.max(0.0);
+            }
+        }
+        self.features()
+    }
+
+    pub(crate) fn features(&self) -> &[f32] {
+        self.acts.last().expect("the encoder has layers")
+    }
+
+    /// Every parameter's gradient into `grad` from `d_features` at the output of the last
+    /// [`EncoderPass::forward`] on `frames`.
+    pub(crate) fn backward(
+        &mut self,
+        net: &[f32],
+        frames: &[f32],
+        d_features: &[f32],
+        grad: &mut [f32],
+    ) {
+        let top = self.layers.len() - 1;
+        self.dy[..d_features.len()].copy_from_slice(d_features);
+        for l in (0..=top).rev() {
+            let g = self.layers[l];
+            let size = g.n * g.out_image();
+            let (dy, y) = (&mut self.dy[..size], &self.acts[l]);
+            for (d, y) in dy.iter_mut().zip(y) {
+                if *y <= 0.0 {
+                    *d = 0.0;
+                }
+            }
+            let (w, b) = encoder::layer(l);
+            let [dw, db] = super::passes::split_mut(grad, [w.at(0), b.at(0)]);
+            let x = if l == 0 { frames } else { &self.acts[l - 1] };
+            let dx = (l > 0).then(|| &mut self.dx[..g.n * g.image()]);
+            backward(&g, x, &net[w.at(0)], dy, dx, dw, db);
+            std::mem::swap(&mut self.dy, &mut self.dx);
         }
     }
 }

@@ -83,19 +83,158 @@ pub mod projection {
     };
 }
 
-/// The actor after its projection: 100 -> 256 -> 256 -> 4.
+/// A network of a projection then 100 -> 256 (ReLU) -> 256 (ReLU) -> `out`: where its
+/// layers lie after the projection.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Mlp {
+    pub w1: Seg,
+    pub b1: Seg,
+    pub w2: Seg,
+    pub b2: Seg,
+    pub w3: Seg,
+    pub b3: Seg,
+    pub out: usize,
+}
+
+impl Mlp {
+    const fn new(out: usize) -> Mlp {
+        let w1 = Seg {
+            at: projection::LEN,
+            len: 2 * PROJECTION * HIDDEN,
+        };
+        let b1 = w1.then(HIDDEN);
+        let w2 = b1.then(HIDDEN * HIDDEN);
+        let b2 = w2.then(HIDDEN);
+        let w3 = b2.then(HIDDEN * out);
+        let b3 = w3.then(out);
+        Mlp {
+            w1,
+            b1,
+            w2,
+            b2,
+            w3,
+            b3,
+            out,
+        }
+    }
+
+    /// Values of the whole network's buffer.
+    pub const fn values(&self) -> usize {
+        self.b3.end()
+    }
+}
+
+/// The actor: mean and log-std of each action.
 pub mod actor {
     use super::*;
-    pub const W1: Seg = Seg {
-        at: projection::LEN,
-        len: 2 * PROJECTION * HIDDEN,
-    };
-    pub const B1: Seg = W1.then(HIDDEN);
-    pub const W2: Seg = B1.then(HIDDEN * HIDDEN);
-    pub const B2: Seg = W2.then(HIDDEN);
-    pub const W3: Seg = B2.then(HIDDEN * ACTOR_OUT);
-    pub const B3: Seg = W3.then(ACTOR_OUT);
-    pub const LEN: usize = B3.end();
+    pub const MLP: Mlp = Mlp::new(ACTOR_OUT);
+    pub const LEN: usize = MLP.values();
+}
+
+/// The state value V(s, g) of the encoder's pre-training: the actor's shape, one output.
+pub mod value {
+    use super::*;
+    pub const MLP: Mlp = Mlp::new(1);
+    pub const LEN: usize = MLP.values();
+}
+
+/// The conv encoder being pre-trained: per layer its weights [9 c, f] (rows ordered (dr,
+/// dc, channel)) and its biases [f], layer after layer.
+pub mod encoder {
+    use super::*;
+    use fastrlap_onnx::nets::{CONV_FILTERS, CONV_LAYERS, Conv, ENCODER_CHANNELS, EncoderWeights};
+
+    /// Input channels of layer `l`.
+    pub const fn channels(l: usize) -> usize {
+        if l == 0 {
+            ENCODER_CHANNELS
+        } else {
+            CONV_FILTERS
+        }
+    }
+
+    /// Layer `l`'s weights and biases.
+    pub const fn layer(l: usize) -> (Seg, Seg) {
+        let mut w = Seg::first(Conv::KERNEL * Conv::KERNEL * channels(0) * CONV_FILTERS);
+        let mut b = w.then(CONV_FILTERS);
+        let mut i = 0;
+        while i < l {
+            w = b.then(Conv::KERNEL * Conv::KERNEL * channels(i + 1) * CONV_FILTERS);
+            b = w.then(CONV_FILTERS);
+            i += 1;
+        }
+        (w, b)
+    }
+
+    pub const LEN: usize = layer(CONV_LAYERS - 1).1.end();
+
+    /// Index of weight (filter `o`, input `i`, row `dr`, column `dc`) in a layer of `c`
+    /// inputs and `f` filters: in the exported form ([f][c][3][3]) and here.
+    fn indices(c: usize, f: usize, o: usize, i: usize, dr: usize, dc: usize) -> (usize, usize) {
+        const K: usize = Conv::KERNEL;
+        (
+            ((o * c + i) * K + dr) * K + dc,
+            ((dr * K + dc) * c + i) * f + o,
+        )
+    }
+
+    /// The buffer of the exported weights; `None` unless they have this architecture.
+    pub fn from_weights(weights: &EncoderWeights) -> Option<Vec<f32>> {
+        let fits = weights.convs.len() == CONV_LAYERS
+            && weights.convs.iter().enumerate().all(|(l, c)| {
+                c.inputs == channels(l) && c.outputs == CONV_FILTERS && c.b.len() == CONV_FILTERS
+            });
+        if !fits {
+            return None;
+        }
+        let mut buf = vec![0.0f32; LEN];
+        for (l, conv) in weights.convs.iter().enumerate() {
+            let (w, b) = layer(l);
+            let dst = &mut buf[w.at(0)];
+            let (c, f) = (conv.inputs, conv.outputs);
+            for o in 0..f {
+                for i in 0..c {
+                    for dr in 0..Conv::KERNEL {
+                        for dc in 0..Conv::KERNEL {
+                            let (from, to) = indices(c, f, o, i, dr, dc);
+                            dst[to] = conv.w[from];
+                        }
+                    }
+                }
+            }
+            buf[b.at(0)].copy_from_slice(&conv.b);
+        }
+        Some(buf)
+    }
+
+    /// The exported form of `buf`.
+    pub fn to_weights(buf: &[f32]) -> EncoderWeights {
+        let convs = (0..CONV_LAYERS)
+            .map(|l| {
+                let (w, b) = layer(l);
+                let src = &buf[w.at(0)];
+                let (c, f) = (channels(l), CONV_FILTERS);
+                let mut out = vec![0.0f32; w.len];
+                for o in 0..f {
+                    for i in 0..c {
+                        for dr in 0..Conv::KERNEL {
+                            for dc in 0..Conv::KERNEL {
+                                let (to, from) = indices(c, f, o, i, dr, dc);
+                                out[to] = src[from];
+                            }
+                        }
+                    }
+                }
+                Conv {
+                    inputs: c,
+                    outputs: f,
+                    w: out,
+                    b: buf[b.at(0)].to_vec(),
+                }
+            })
+            .collect();
+        EncoderWeights { convs }
+    }
 }
 
 /// One critic head, relative to the head's block: 102 -> 256 (LN, ReLU) -> 256 (LN, ReLU)
@@ -237,10 +376,44 @@ fn projection_tensors(net: &str, out: &mut Vec<Named>) {
 
 /// The actor's tensors in the order they are created (and drawn at initialisation).
 pub fn actor_tensors() -> Vec<Named> {
+    mlp_tensors("actor", actor::MLP)
+}
+
+/// The pre-training value's tensors in the order they are created.
+pub fn value_tensors() -> Vec<Named> {
+    mlp_tensors("value", value::MLP)
+}
+
+/// The encoder's tensors, `encoder.conv<l>.w` and `.b`.
+pub fn encoder_tensors() -> Vec<Named> {
+    use fastrlap_onnx::nets::{CONV_FILTERS, CONV_LAYERS, Conv};
+    (0..CONV_LAYERS)
+        .flat_map(|l| {
+            let (w, b) = encoder::layer(l);
+            let one = |name: String, shape: Vec<usize>, seg: Seg| Named {
+                name,
+                shape,
+                seg,
+                base: 0,
+                pieces: 1,
+                stride: 0,
+                // Drawn by the exported encoder's own initialisation, not here.
+                fill: Fill::Zeros,
+            };
+            let rows = Conv::KERNEL * Conv::KERNEL * encoder::channels(l);
+            [
+                one(format!("encoder.conv{l}.w"), vec![rows, CONV_FILTERS], w),
+                one(format!("encoder.conv{l}.b"), vec![CONV_FILTERS], b),
+            ]
+        })
+        .collect()
+}
+
+fn mlp_tensors(net: &str, mlp: Mlp) -> Vec<Named> {
     let mut out = Vec::new();
-    projection_tensors("actor", &mut out);
+    projection_tensors(net, &mut out);
     let one = |name: &str, shape: Vec<usize>, seg: Seg, fill: Fill| Named {
-        name: format!("actor.{name}"),
+        name: format!("{net}.{name}"),
         shape,
         seg,
         base: 0,
@@ -253,24 +426,24 @@ pub fn actor_tensors() -> Vec<Named> {
         one(
             "hidden1.w",
             vec![input, HIDDEN],
-            actor::W1,
+            mlp.w1,
             Fill::Normal { fan_in: input },
         ),
-        one("hidden1.b", vec![HIDDEN], actor::B1, Fill::Zeros),
+        one("hidden1.b", vec![HIDDEN], mlp.b1, Fill::Zeros),
         one(
             "hidden2.w",
             vec![HIDDEN, HIDDEN],
-            actor::W2,
+            mlp.w2,
             Fill::Normal { fan_in: HIDDEN },
         ),
-        one("hidden2.b", vec![HIDDEN], actor::B2, Fill::Zeros),
+        one("hidden2.b", vec![HIDDEN], mlp.b2, Fill::Zeros),
         one(
             "head.w",
-            vec![HIDDEN, ACTOR_OUT],
-            actor::W3,
+            vec![HIDDEN, mlp.out],
+            mlp.w3,
             Fill::Normal { fan_in: HIDDEN },
         ),
-        one("head.b", vec![ACTOR_OUT], actor::B3, Fill::Zeros),
+        one("head.b", vec![mlp.out], mlp.b3, Fill::Zeros),
     ]);
     out
 }
@@ -318,24 +491,26 @@ pub fn critic_tensors() -> Vec<Named> {
 /// creation order from one generator.
 pub fn initial(seed: u64) -> (Vec<f32>, Vec<f32>) {
     let mut rng = Xoshiro256PlusPlus::seed_from_u64(seed);
-    let mut fill = |tensors: &[Named], len: usize| {
-        let mut buf = vec![0.0f32; len];
-        for t in tensors {
-            let values: Vec<f32> = match t.fill {
-                Fill::Normal { fan_in } => {
-                    let n = Normal::new(0.0f32, 1.0 / (fan_in as f32).sqrt()).expect("finite std");
-                    (0..t.count()).map(|_| n.sample(&mut rng)).collect()
-                }
-                Fill::Zeros => vec![0.0; t.count()],
-                Fill::Ones => vec![1.0; t.count()],
-            };
-            t.scatter(&mut buf, &values);
-        }
-        buf
-    };
-    let actor = fill(&actor_tensors(), actor::LEN);
-    let critic = fill(&critic_tensors(), critic::LEN);
+    let actor = draw(&mut rng, &actor_tensors(), actor::LEN);
+    let critic = draw(&mut rng, &critic_tensors(), critic::LEN);
     (actor, critic)
+}
+
+/// A buffer of `len` with `tensors` initialised in order from `rng`.
+pub fn draw(rng: &mut Xoshiro256PlusPlus, tensors: &[Named], len: usize) -> Vec<f32> {
+    let mut buf = vec![0.0f32; len];
+    for t in tensors {
+        let values: Vec<f32> = match t.fill {
+            Fill::Normal { fan_in } => {
+                let n = Normal::new(0.0f32, 1.0 / (fan_in as f32).sqrt()).expect("finite std");
+                (0..t.count()).map(|_| n.sample(rng)).collect()
+            }
+            Fill::Zeros => vec![0.0; t.count()],
+            Fill::Ones => vec![1.0; t.count()],
+        };
+        t.scatter(&mut buf, &values);
+    }
+    buf
 }
 
 #[cfg(test)]
@@ -348,6 +523,8 @@ mod tests {
         for (tensors, len) in [
             (actor_tensors(), actor::LEN),
             (critic_tensors(), critic::LEN),
+            (value_tensors(), value::LEN),
+            (encoder_tensors(), encoder::LEN),
         ] {
             let mut owner = vec![0u8; len];
             for t in &tensors {
@@ -360,6 +537,17 @@ mod tests {
             }
             assert!(owner.iter().all(|&o| o == 1));
         }
+    }
+
+    /// The exported encoder's weights come back as they went in.
+    #[test]
+    fn encoder_weights_round_trip() {
+        let weights = fastrlap_onnx::nets::EncoderWeights::random(3);
+        let buf = encoder::from_weights(&weights).unwrap();
+        assert_eq!(encoder::to_weights(&buf), weights);
+        let mut fewer = weights.clone();
+        fewer.convs.pop();
+        assert!(encoder::from_weights(&fewer).is_none());
     }
 
     #[test]

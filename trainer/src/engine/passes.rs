@@ -5,7 +5,7 @@
 use fastrlap_onnx::nets::{ACTIONS, FEATURES, HIDDEN, PROJECTION, PROPRIO};
 
 use super::kernels::{self, Activation, Mat, NormCache};
-use super::params::{ACTOR_OUT, CRITIC_IN, NormedDense, actor, head, projection};
+use super::params::{CRITIC_IN, Mlp, NormedDense, head, projection};
 use crate::isa::Kernels;
 
 /// `N` disjoint, increasing ranges of `buf`, mutably.
@@ -146,7 +146,8 @@ impl ProjectionPass {
     }
 
     /// Gradients of the projection's parameters into `grad` (the network's gradient
-    /// buffer) from `dy` [rows, 100] at its output.
+    /// buffer) from `dy` [rows, 100] at its output, and the features' gradient into
+    /// `d_features` [rows, 1568] where given (an encoder being trained).
     pub(crate) fn backward(
         &mut self,
         net: &[f32],
@@ -154,6 +155,7 @@ impl ProjectionPass {
         proprio: &[f32],
         dy: &[f32],
         grad: &mut [f32],
+        d_features: Option<&mut [f32]>,
     ) {
         let (rows, width) = (self.rows(), self.width);
         let stride = 2 * PROJECTION;
@@ -161,6 +163,11 @@ impl ProjectionPass {
             .backward(net, dy, stride, &self.out, width, grad);
         self.features
             .weight_grad(Mat::new(features, rows, FEATURES), grad);
+        if let Some(d_features) = d_features {
+            let w = Mat::new(&net[projection::FEATURES_W.at(0)], FEATURES, PROJECTION);
+            let dz = Mat::new(&self.features.dz, rows, PROJECTION);
+            kernels::gemm(d_features, FEATURES, false, dz, w.t());
+        }
         let (dy, y) = (&dy[PROJECTION..], &self.out[PROJECTION..]);
         self.proprio.backward(net, dy, stride, y, width, grad);
         self.proprio
@@ -168,13 +175,14 @@ impl ProjectionPass {
     }
 }
 
-/// The actor's buffers over `rows` rows.
-pub(crate) struct ActorPass {
+/// The buffers of an [`Mlp`] network (the actor, the value) over `rows` rows.
+pub(crate) struct MlpPass {
     pub(crate) k: Kernels,
+    pub(crate) mlp: Mlp,
     pub(crate) projection: ProjectionPass,
     pub(crate) h1: Vec<f32>,
     pub(crate) h2: Vec<f32>,
-    /// [rows, 4]: mean, then the raw (unclamped) log-std.
+    /// [rows, out]; the actor's: mean, then the raw (unclamped) log-std.
     pub(crate) out: Vec<f32>,
     pub(crate) d_out: Vec<f32>,
     pub(crate) dh2: Vec<f32>,
@@ -182,16 +190,17 @@ pub(crate) struct ActorPass {
     pub(crate) dx: Vec<f32>,
 }
 
-impl ActorPass {
-    pub(crate) fn new(k: Kernels, rows: usize) -> ActorPass {
+impl MlpPass {
+    pub(crate) fn new(k: Kernels, mlp: Mlp, rows: usize) -> MlpPass {
         let h = rows * HIDDEN;
-        ActorPass {
+        MlpPass {
             k,
+            mlp,
             projection: ProjectionPass::new(k, rows, 2 * PROJECTION),
             h1: vec![0.0; h],
             h2: vec![0.0; h],
-            out: vec![0.0; rows * ACTOR_OUT],
-            d_out: vec![0.0; rows * ACTOR_OUT],
+            out: vec![0.0; rows * mlp.out],
+            d_out: vec![0.0; rows * mlp.out],
             dh2: vec![0.0; h],
             dh1: vec![0.0; h],
             dx: vec![0.0; rows * 2 * PROJECTION],
@@ -199,41 +208,23 @@ impl ActorPass {
     }
 
     pub(crate) fn rows(&self) -> usize {
-        self.out.len() / ACTOR_OUT
+        self.out.len() / self.mlp.out
     }
 
     pub(crate) fn forward(&mut self, net: &[f32], features: &[f32], proprio: &[f32]) {
-        let rows = self.rows();
+        let (rows, l) = (self.rows(), self.mlp);
         self.projection.forward(net, features, proprio);
         let x = Mat::new(&self.projection.out, rows, 2 * PROJECTION);
-        kernels::dense(
-            x,
-            &net[actor::W1.at(0)],
-            &net[actor::B1.at(0)],
-            &mut self.h1,
-            HIDDEN,
-        );
+        kernels::dense(x, &net[l.w1.at(0)], &net[l.b1.at(0)], &mut self.h1, HIDDEN);
         kernels::relu(self.k, &mut self.h1);
         let h1 = Mat::new(&self.h1, rows, HIDDEN);
-        kernels::dense(
-            h1,
-            &net[actor::W2.at(0)],
-            &net[actor::B2.at(0)],
-            &mut self.h2,
-            HIDDEN,
-        );
+        kernels::dense(h1, &net[l.w2.at(0)], &net[l.b2.at(0)], &mut self.h2, HIDDEN);
         kernels::relu(self.k, &mut self.h2);
         let h2 = Mat::new(&self.h2, rows, HIDDEN);
-        kernels::dense(
-            h2,
-            &net[actor::W3.at(0)],
-            &net[actor::B3.at(0)],
-            &mut self.out,
-            ACTOR_OUT,
-        );
+        kernels::dense(h2, &net[l.w3.at(0)], &net[l.b3.at(0)], &mut self.out, l.out);
     }
 
-    /// Gradients of every actor parameter into `grad` from `self.d_out`.
+    /// Gradients of every parameter into `grad` from `self.d_out`.
     pub(crate) fn backward(
         &mut self,
         net: &[f32],
@@ -241,38 +232,38 @@ impl ActorPass {
         proprio: &[f32],
         grad: &mut [f32],
     ) {
-        let rows = self.rows();
+        let (rows, l) = (self.rows(), self.mlp);
         let [proj, dw1, db1, dw2, db2, dw3, db3] = split_mut(
             grad,
             [
                 0..projection::LEN,
-                actor::W1.at(0),
-                actor::B1.at(0),
-                actor::W2.at(0),
-                actor::B2.at(0),
-                actor::W3.at(0),
-                actor::B3.at(0),
+                l.w1.at(0),
+                l.b1.at(0),
+                l.w2.at(0),
+                l.b2.at(0),
+                l.w3.at(0),
+                l.b3.at(0),
             ],
         );
         let h2 = Mat::new(&self.h2, rows, HIDDEN);
         kernels::dense_weight_grad(self.k, h2, &self.d_out, dw3, db3);
-        let w3 = Mat::new(&net[actor::W3.at(0)], HIDDEN, ACTOR_OUT);
-        let d_out = Mat::new(&self.d_out, rows, ACTOR_OUT);
+        let w3 = Mat::new(&net[l.w3.at(0)], HIDDEN, l.out);
+        let d_out = Mat::new(&self.d_out, rows, l.out);
         kernels::gemm(&mut self.dh2, HIDDEN, false, d_out, w3.t());
         kernels::relu_backward(self.k, &mut self.dh2, &self.h2);
         let h1 = Mat::new(&self.h1, rows, HIDDEN);
         kernels::dense_weight_grad(self.k, h1, &self.dh2, dw2, db2);
-        let w2 = Mat::new(&net[actor::W2.at(0)], HIDDEN, HIDDEN);
+        let w2 = Mat::new(&net[l.w2.at(0)], HIDDEN, HIDDEN);
         let dh2 = Mat::new(&self.dh2, rows, HIDDEN);
         kernels::gemm(&mut self.dh1, HIDDEN, false, dh2, w2.t());
         kernels::relu_backward(self.k, &mut self.dh1, &self.h1);
         let x = Mat::new(&self.projection.out, rows, 2 * PROJECTION);
         kernels::dense_weight_grad(self.k, x, &self.dh1, dw1, db1);
-        let w1 = Mat::new(&net[actor::W1.at(0)], 2 * PROJECTION, HIDDEN);
+        let w1 = Mat::new(&net[l.w1.at(0)], 2 * PROJECTION, HIDDEN);
         let dh1 = Mat::new(&self.dh1, rows, HIDDEN);
         kernels::gemm(&mut self.dx, 2 * PROJECTION, false, dh1, w1.t());
         self.projection
-            .backward(net, features, proprio, &self.dx, proj);
+            .backward(net, features, proprio, &self.dx, proj, None);
     }
 }
 

@@ -31,38 +31,31 @@ impl PretrainBenchReport {
     }
 }
 
-fn random_batch(n: usize, rng: &mut impl Rng, device: &Device) -> Result<Batch> {
+fn random_batch(n: usize, rng: &mut impl Rng) -> Batch {
     let mut uniform = |len: usize, lo: f32, hi: f32| -> Vec<f32> {
         (0..len).map(|_| rng.random_range(lo..hi)).collect()
     };
-    let shape = (n, IMAGE_SIZE, IMAGE_SIZE, ENCODER_CHANNELS);
-    let px = n * IMAGE_SIZE * IMAGE_SIZE * ENCODER_CHANNELS;
     let actions = uniform(n * ACTIONS, -0.9, 0.9);
-    Ok(Batch {
-        frames: Tensor::from_vec(uniform(px, 0.0, 1.0), shape, device)?,
-        next_frames: Tensor::from_vec(uniform(px, 0.0, 1.0), shape, device)?,
-        proprio: Tensor::from_vec(uniform(n * PROPRIO, -1.0, 1.0), (n, PROPRIO), device)?,
-        next_proprio: Tensor::from_vec(uniform(n * PROPRIO, -1.0, 1.0), (n, PROPRIO), device)?,
-        unsquashed: Tensor::from_vec(
-            actions.iter().map(|a| a.atanh()).collect(),
-            (n, ACTIONS),
-            device,
-        )?,
-        actions: Tensor::from_vec(actions, (n, ACTIONS), device)?,
-        rewards: Tensor::from_vec(uniform(n, -1.0, 1.0), n, device)?,
-    })
+    Batch {
+        frames: uniform(n * FRAME_VALUES, 0.0, 1.0),
+        next_frames: uniform(n * FRAME_VALUES, 0.0, 1.0),
+        proprio: uniform(n * PROPRIO, -1.0, 1.0),
+        next_proprio: uniform(n * PROPRIO, -1.0, 1.0),
+        unsquashed: Batch::unsquash(&actions),
+        actions,
+        rewards: uniform(n, -1.0, 1.0),
+    }
 }
 
 /// Runs the bench on `threads` threads for `seconds` (after two warm-up updates).
 pub fn bench(seconds: f64, threads: usize) -> Result<PretrainBenchReport> {
     crate::bench::pool(threads)?.install(|| {
         let config = PretrainConfig::default();
-        let device = Device::Cpu;
-        let mut learner = Learner::new(config.clone(), &device)?;
+        let mut learner = Learner::new(config.clone());
         let mut rng = Xoshiro256PlusPlus::seed_from_u64(1);
-        let batches = (0..2)
-            .map(|_| random_batch(config.batch, &mut rng, &device))
-            .collect::<Result<Vec<_>>>()?;
+        let batches: Vec<Batch> = (0..2)
+            .map(|_| random_batch(config.batch, &mut rng))
+            .collect();
         for b in &batches {
             learner.update(b, &mut rng)?;
         }

@@ -65,26 +65,64 @@ impl Inputs<'_> {
     }
 }
 
-/// A training batch as tensors.
+/// A training batch, row-major.
 pub(super) struct Batch {
-    pub(super) frames: Tensor,
-    pub(super) next_frames: Tensor,
-    pub(super) proprio: Tensor,
-    pub(super) next_proprio: Tensor,
-    pub(super) actions: Tensor,
+    /// [n, 128, 128, 9] NHWC, /255.
+    pub(super) frames: Vec<f32>,
+    pub(super) next_frames: Vec<f32>,
+    pub(super) proprio: Vec<f32>,
+    pub(super) next_proprio: Vec<f32>,
+    pub(super) actions: Vec<f32>,
     /// atanh of the actions (clipped inside (-1, 1)): the policy's Gaussian lives there.
-    pub(super) unsquashed: Tensor,
-    pub(super) rewards: Tensor,
+    pub(super) unsquashed: Vec<f32>,
+    pub(super) rewards: Vec<f32>,
 }
 
-pub(super) fn build_batch(inputs: &Inputs, samples: &[Sample], device: &Device) -> Result<Batch> {
+/// Values of one stacked observation.
+pub(super) const FRAME_VALUES: usize = IMAGE_SIZE * IMAGE_SIZE * ENCODER_CHANNELS;
+
+impl Batch {
+    pub(super) fn len(&self) -> usize {
+        self.rewards.len()
+    }
+
+    /// Refuses a batch whose columns do not hold `len()` rows of the networks' widths.
+    pub(super) fn check(&self) -> Result<()> {
+        let n = self.len();
+        for (what, values, width) in [
+            ("frames", &self.frames, FRAME_VALUES),
+            ("next_frames", &self.next_frames, FRAME_VALUES),
+            ("proprio", &self.proprio, PROPRIO),
+            ("next_proprio", &self.next_proprio, PROPRIO),
+            ("actions", &self.actions, ACTIONS),
+            ("unsquashed", &self.unsquashed, ACTIONS),
+        ] {
+            if values.len() != n * width {
+                bail!(
+                    "batch: {what} has {} values, expected {n} rows of {width}",
+                    values.len()
+                );
+            }
+        }
+        Ok(())
+    }
+
+    /// The Gaussian's value of each action: atanh, the actions clipped inside (-1, 1).
+    pub(super) fn unsquash(actions: &[f32]) -> Vec<f32> {
+        actions
+            .iter()
+            .map(|a| a.clamp(-0.999, 0.999).atanh())
+            .collect()
+    }
+}
+
+pub(super) fn build_batch(inputs: &Inputs, samples: &[Sample]) -> Batch {
     let n = samples.len();
-    let px = IMAGE_SIZE * IMAGE_SIZE * ENCODER_CHANNELS;
-    let mut frames = vec![0.0f32; n * px];
-    let mut next_frames = vec![0.0f32; n * px];
+    let mut frames = vec![0.0f32; n * FRAME_VALUES];
+    let mut next_frames = vec![0.0f32; n * FRAME_VALUES];
     frames
-        .par_chunks_mut(px)
-        .zip(next_frames.par_chunks_mut(px))
+        .par_chunks_mut(FRAME_VALUES)
+        .zip(next_frames.par_chunks_mut(FRAME_VALUES))
         .zip(samples)
         .for_each(|((f, nf), s)| {
             let d = &inputs.drives[s.drive];
@@ -104,23 +142,15 @@ pub(super) fn build_batch(inputs: &Inputs, samples: &[Sample], device: &Device) 
         actions.extend_from_slice(&inputs.action(d, s.i));
         rewards.push(inputs.reward(d, s.i, goal));
     }
-    let shape = (n, IMAGE_SIZE, IMAGE_SIZE, ENCODER_CHANNELS);
-    Ok(Batch {
-        frames: Tensor::from_vec(frames, shape, device)?,
-        next_frames: Tensor::from_vec(next_frames, shape, device)?,
-        proprio: Tensor::from_vec(proprio, (n, PROPRIO), device)?,
-        next_proprio: Tensor::from_vec(next_proprio, (n, PROPRIO), device)?,
-        unsquashed: Tensor::from_vec(
-            actions
-                .iter()
-                .map(|a| a.clamp(-0.999, 0.999).atanh())
-                .collect(),
-            (n, ACTIONS),
-            device,
-        )?,
-        actions: Tensor::from_vec(actions, (n, ACTIONS), device)?,
-        rewards: Tensor::from_vec(rewards, n, device)?,
-    })
+    Batch {
+        frames,
+        next_frames,
+        proprio,
+        next_proprio,
+        unsquashed: Batch::unsquash(&actions),
+        actions,
+        rewards,
+    }
 }
 
 pub(super) fn inputs_for<'a>(

@@ -1,14 +1,23 @@
-//! The IQL learner: encoder, critics, value and policy with their optimisers, and one
-//! update (expectile value loss, critic loss through the encoder, advantage-weighted policy).
+//! The IQL learner on the engine: encoder, critic ensemble, target, value and policy, each
+//! one flat buffer with its Adam moments, and one update written out as explicit passes
+//! (expectile value loss, critic loss through the encoder, advantage-weighted policy).
 
 use super::*;
+use crate::checkpoint::{Lookup, NamedTensor};
+use crate::engine::adam::{AdamConfig, Moments};
+use crate::engine::conv::EncoderPass;
+use crate::engine::kernels;
+use crate::engine::params::{
+    self, CRITIC_IN, ENSEMBLE, Named, actor, critic, encoder, head, value,
+};
+use crate::engine::passes::{HeadPass, MlpPass, ProjectionPass};
+use crate::isa::Kernels;
+use fastrlap_onnx::nets::{FEATURES, PROJECTION};
 
-/// IQL's asymmetric squared loss: |tau - 1(u < 0)| u^2, averaged.
-pub fn expectile_loss(u: &Tensor, tau: f64) -> candle_core::Result<Tensor> {
-    let below = u.lt(0.0)?.to_dtype(DType::F32)?;
-    // weight = tau + (1 - 2 tau) * below
-    let weight = ((below * (1.0 - 2.0 * tau))? + tau)?;
-    (weight * u.sqr()?)?.mean_all()
+/// IQL's asymmetric squared loss |tau - 1(u < 0)| u^2 of one residual, and its gradient.
+pub(super) fn expectile(u: f32, tau: f32) -> (f32, f32) {
+    let w = if u < 0.0 { 1.0 - tau } else { tau };
+    (w * u * u, 2.0 * w * u)
 }
 
 /// Where a relabelled goal came from.
@@ -28,185 +37,360 @@ pub struct Losses {
     pub mean_v: f32,
 }
 
+/// One network's parameters, Adam moments and gradient.
+pub(super) struct Net {
+    pub(super) params: Vec<f32>,
+    pub(super) opt: Moments,
+    pub(super) grad: Vec<f32>,
+}
+
+impl Net {
+    fn new(params: Vec<f32>) -> Net {
+        let len = params.len();
+        Net {
+            params,
+            opt: Moments::new(len),
+            grad: vec![0.0; len],
+        }
+    }
+
+    fn step(&mut self, k: Kernels, adam: &AdamConfig) {
+        let rates = self.opt.next(adam);
+        rates.step(
+            k,
+            &mut self.params,
+            &mut self.opt.m,
+            &mut self.opt.v,
+            &self.grad,
+        );
+    }
+}
+
+/// Every buffer of an update over batches of `rows`.
+struct Workspace {
+    rows: usize,
+    encoder: EncoderPass,
+    next_encoder: EncoderPass,
+    next_value: MlpPass,
+    value: MlpPass,
+    actor: MlpPass,
+    critic: ProjectionPass,
+    target: ProjectionPass,
+    heads: Vec<HeadPass>,
+    target_heads: Vec<HeadPass>,
+    y: Vec<f32>,
+    qt: Vec<f32>,
+    d_input: Vec<f32>,
+    d_features: Vec<f32>,
+}
+
+impl Workspace {
+    fn new(k: Kernels, rows: usize) -> Workspace {
+        Workspace {
+            rows,
+            encoder: EncoderPass::new(rows),
+            next_encoder: EncoderPass::new(rows),
+            next_value: MlpPass::new(k, value::MLP, rows),
+            value: MlpPass::new(k, value::MLP, rows),
+            actor: MlpPass::new(k, actor::MLP, rows),
+            critic: ProjectionPass::new(k, rows, CRITIC_IN),
+            target: ProjectionPass::new(k, rows, CRITIC_IN),
+            heads: (0..ENSEMBLE).map(|_| HeadPass::new(k, rows)).collect(),
+            target_heads: (0..2).map(|_| HeadPass::new(k, rows)).collect(),
+            y: vec![0.0; rows],
+            qt: vec![0.0; rows],
+            d_input: vec![0.0; rows * 2 * PROJECTION],
+            d_features: vec![0.0; rows * FEATURES],
+        }
+    }
+}
+
 /// The networks and their optimisers.
 pub struct Learner {
     pub config: PretrainConfig,
-    pub encoder: TrainableEncoder,
-    pub critic: Critic,
-    pub target: Critic,
-    pub value: Value,
-    pub actor: Actor,
-    pub(super) encoder_opt: Adam,
-    pub(super) critic_opt: Adam,
-    pub(super) value_opt: Adam,
-    pub(super) actor_opt: Adam,
+    kernels: Kernels,
+    pub(super) encoder: Net,
+    pub(super) critic: Net,
+    pub(super) target: Vec<f32>,
+    pub(super) value: Net,
+    pub(super) actor: Net,
     pub step: u64,
+    work: Option<Workspace>,
 }
 
-pub(super) fn gaussian_log_prob(
-    u: &Tensor,
-    mean: &Tensor,
-    log_std: &Tensor,
-) -> candle_core::Result<Tensor> {
-    let z = ((u - mean)? / log_std.exp()?)?;
-    let per = ((z.sqr()? * -0.5)? - log_std)? - 0.5 * (2.0 * std::f64::consts::PI).ln();
-    per?.sum(D::Minus1)
+/// Block `e` of the critic's heads.
+fn block(e: usize) -> std::ops::Range<usize> {
+    critic::HEADS + e * head::LEN..critic::HEADS + (e + 1) * head::LEN
 }
 
 impl Learner {
-    pub fn new(config: PretrainConfig, device: &Device) -> Result<Learner> {
-        let encoder =
-            TrainableEncoder::from_weights(&EncoderWeights::random(config.encoder_seed), device)?;
-        let mut init = Init::new(config.seed, device);
-        let critic = Critic::new(&mut init)?;
-        let target = critic.duplicate()?;
-        let value = Value::new(&mut init)?;
-        let actor = Actor::new(&mut init)?;
-        let adam = AdamConfig {
-            lr: config.lr,
-            ..AdamConfig::default()
-        };
-        Ok(Learner {
-            encoder_opt: Adam::new(&encoder.params, adam)?,
-            critic_opt: Adam::new(&critic.params, adam)?,
-            value_opt: Adam::new(&value.params, adam)?,
-            actor_opt: Adam::new(&actor.params, adam)?,
+    /// The encoder from the exported form's random initialisation of `encoder_seed`; the
+    /// critic, value and actor drawn in that order from `seed`.
+    pub fn new(config: PretrainConfig) -> Learner {
+        let weights = EncoderWeights::random(config.encoder_seed);
+        let encoder = encoder::from_weights(&weights).expect("the exported encoder's shape");
+        let mut rng = Xoshiro256PlusPlus::seed_from_u64(config.seed);
+        let critic = params::draw(&mut rng, &params::critic_tensors(), critic::LEN);
+        let value = params::draw(&mut rng, &params::value_tensors(), value::LEN);
+        let actor = params::draw(&mut rng, &params::actor_tensors(), actor::LEN);
+        Learner {
             config,
-            encoder,
-            critic,
-            target,
-            value,
-            actor,
+            kernels: Kernels::chosen(),
+            encoder: Net::new(encoder),
+            target: critic.clone(),
+            critic: Net::new(critic),
+            value: Net::new(value),
+            actor: Net::new(actor),
             step: 0,
-        })
+            work: None,
+        }
+    }
+
+    /// Runs the update on `kernels` from now on (every copy computes the same bits).
+    #[cfg(test)]
+    pub(super) fn set_kernels(&mut self, kernels: Kernels) {
+        self.kernels = kernels;
+        self.work = None;
+    }
+
+    #[cfg(test)]
+    pub(super) fn nets_mut(&mut self) -> [&mut Net; 4] {
+        [
+            &mut self.encoder,
+            &mut self.critic,
+            &mut self.value,
+            &mut self.actor,
+        ]
+    }
+
+    /// The encoder in its exported form.
+    pub fn encoder_weights(&self) -> EncoderWeights {
+        encoder::to_weights(&self.encoder.params)
     }
 
     pub(super) fn update(&mut self, b: &Batch, rng: &mut impl Rng) -> Result<Losses> {
+        b.check()?;
+        let (n, k) = (b.len(), self.kernels);
+        if self.work.as_ref().is_none_or(|w| w.rows != n) {
+            self.work = Some(Workspace::new(k, n));
+        }
         let c = &self.config;
-        let features = self.encoder.forward(&b.frames)?;
-        let next_features = self.encoder.forward(&b.next_frames)?.detach();
-        let frozen = features.detach();
-
-        // Q(s, a, g) -> r + gamma V(s', g); the encoder learns from this loss alone.
-        let next_v = self
-            .value
-            .forward(&next_features, &b.next_proprio)?
-            .detach();
-        let y = (&b.rewards + (next_v * c.gamma)?)?;
-        let q = self.critic.forward(&features, &b.proprio, &b.actions)?;
-        let critic_loss = q.broadcast_sub(&y.unsqueeze(0)?)?.sqr()?.mean_all()?;
-
-        // V(s, g) -> expectile of the target critic (the lower of two random heads).
-        let qt = self
-            .target
-            .forward(&frozen, &b.proprio, &b.actions)?
-            .detach();
+        let adam = AdamConfig {
+            lr: c.lr,
+            ..AdamConfig::default()
+        };
+        let (gamma, tau, expectile_tau, temperature) = (
+            c.gamma as f32,
+            c.tau as f32,
+            c.expectile as f32,
+            c.temperature as f32,
+        );
         let i = rng.random_range(0..ENSEMBLE);
         let j = (i + 1 + rng.random_range(0..ENSEMBLE - 1)) % ENSEMBLE;
-        let qt = qt.get(i)?.minimum(&qt.get(j)?)?;
-        let v = self.value.forward(&frozen, &b.proprio)?;
-        let value_loss = expectile_loss(&(&qt - &v)?, c.expectile)?;
+        let Learner {
+            encoder: enc,
+            critic: cri,
+            target,
+            value: val,
+            actor: act,
+            work,
+            ..
+        } = self;
+        let w = work.as_mut().expect("made above");
+
+        // Features of both frames; the next ones only feed the bootstrap.
+        rayon::join(
+            || w.encoder.forward(&enc.params, &b.frames),
+            || w.next_encoder.forward(&enc.params, &b.next_frames),
+        );
+        let features = w.encoder.features();
+        let next_features = w.next_encoder.features();
+
+        // Forwards, all from the parameters before this update's steps.
+        rayon::join(
+            || {
+                w.next_value
+                    .forward(&val.params, next_features, &b.next_proprio)
+            },
+            || {
+                rayon::join(
+                    || w.value.forward(&val.params, features, &b.proprio),
+                    || w.actor.forward(&act.params, features, &b.proprio),
+                )
+            },
+        );
+        for ((y, r), v) in w.y.iter_mut().zip(&b.rewards).zip(&w.next_value.out) {
+            *y = r + v * gamma;
+        }
+        w.target.forward(target, features, &b.proprio);
+        w.target.set_action(&b.actions);
+        {
+            let (ti, tj) = w.target_heads.split_at_mut(1);
+            let x = &w.target.out;
+            rayon::join(
+                || ti[0].forward(&target[block(i)], x),
+                || tj[0].forward(&target[block(j)], x),
+            );
+        }
+        for (r, qt) in w.qt.iter_mut().enumerate() {
+            *qt = w.target_heads[0].q[r].min(w.target_heads[1].q[r]);
+        }
+
+        // V(s, g) -> the expectile of the target's Q.
+        let inv_n = 1.0 / n as f32;
+        let (mut value_loss, mut v_sum) = (0.0f32, 0.0f32);
+        for ((d, v), qt) in w.value.d_out.iter_mut().zip(&w.value.out).zip(&w.qt) {
+            let (loss, grad) = expectile(qt - v, expectile_tau);
+            value_loss += loss * inv_n;
+            v_sum += v;
+            *d = -grad * inv_n;
+        }
 
         // Advantage-weighted regression onto the dataset's actions (before the squashing).
-        let weights = ((&qt - v.detach())? * c.temperature)?
-            .exp()?
-            .clamp(0.0, 100.0)?;
-        let (mean, log_std) = self.actor.forward(&frozen, &b.proprio)?;
-        let log_prob = gaussian_log_prob(&b.unsquashed, &mean, &log_std)?;
-        let actor_loss = (weights * log_prob)?.mean_all()?.neg()?;
-
-        // The three graphs share no parameters: one backward pass serves all optimisers.
-        let total = ((&critic_loss + &value_loss)? + &actor_loss)?;
-        let grads = total.backward()?;
-        self.encoder_opt.step(&grads)?;
-        self.critic_opt.step(&grads)?;
-        self.value_opt.step(&grads)?;
-        self.actor_opt.step(&grads)?;
-        for ((_, t), (_, s)) in self.target.params.0.iter().zip(&self.critic.params.0) {
-            crate::fused::polyak(t.as_tensor(), s.as_tensor(), self.config.tau)?;
+        let mut actor_loss = 0.0f32;
+        let half_log_2pi = 0.5 * (2.0 * std::f32::consts::PI).ln();
+        for r in 0..n {
+            let weight = ((w.qt[r] - w.value.out[r]) * temperature)
+                .exp()
+                .clamp(0.0, 100.0);
+            let out = &w.actor.out[r * ACTOR_OUT..(r + 1) * ACTOR_OUT];
+            let d_out = &mut w.actor.d_out[r * ACTOR_OUT..(r + 1) * ACTOR_OUT];
+            for a in 0..ACTIONS {
+                let (mean, raw) = (out[a], out[ACTIONS + a]);
+                let log_std = crate::agent::policy::clamp_log_std(raw);
+                let (nll, dm, dl) = crate::agent::policy::gaussian_nll(
+                    b.unsquashed[r * ACTIONS + a],
+                    mean,
+                    log_std,
+                );
+                actor_loss += weight * (nll + half_log_2pi) * inv_n;
+                d_out[a] = weight * dm * inv_n;
+                d_out[ACTIONS + a] =
+                    weight * dl * inv_n * crate::agent::policy::clamp_log_std_pass(raw);
+            }
         }
+        rayon::join(
+            || {
+                w.value
+                    .backward(&val.params, features, &b.proprio, &mut val.grad);
+                val.step(k, &adam);
+            },
+            || {
+                w.actor
+                    .backward(&act.params, features, &b.proprio, &mut act.grad);
+                act.step(k, &adam);
+            },
+        );
+
+        // Q(s, a, g) -> r + gamma V(s', g), each head on its own core; the encoder learns
+        // from this loss alone.
+        w.critic.forward(&cri.params, features, &b.proprio);
+        w.critic.set_action(&b.actions);
+        let rates = cri.opt.next(&adam);
+        let scale = 2.0 / (ENSEMBLE * n) as f32;
+        let (proj_p, heads_p) = cri.params.split_at_mut(critic::HEADS);
+        let (proj_g, heads_g) = cri.grad.split_at_mut(critic::HEADS);
+        let (proj_m, heads_m) = cri.opt.m.split_at_mut(critic::HEADS);
+        let (proj_v, heads_v) = cri.opt.v.split_at_mut(critic::HEADS);
+        let (proj_t, heads_t) = target.split_at_mut(critic::HEADS);
+        let (x, y) = (&w.critic.out, &w.y);
+        let squares: f32 = w
+            .heads
+            .par_iter_mut()
+            .zip(heads_p.par_chunks_mut(head::LEN))
+            .zip(heads_g.par_chunks_mut(head::LEN))
+            .zip(heads_m.par_chunks_mut(head::LEN))
+            .zip(heads_v.par_chunks_mut(head::LEN))
+            .zip(heads_t.par_chunks_mut(head::LEN))
+            .map(|(((((pass, p), g), m), v), t)| {
+                pass.forward(p, x);
+                let mut squares = 0.0f32;
+                for ((dq, q), y) in pass.dq.iter_mut().zip(&pass.q).zip(y) {
+                    let diff = q - y;
+                    squares += diff * diff;
+                    *dq = diff * scale;
+                }
+                pass.backward(p, x, g, true, 0..2 * PROJECTION);
+                rates.step_and_blend(k, p, m, v, g, t, tau);
+                squares
+            })
+            .sum();
+        w.d_input.fill(0.0);
+        for pass in &w.heads {
+            kernels::add(k, &mut w.d_input, &pass.dx);
+        }
+        w.critic.backward(
+            proj_p,
+            features,
+            &b.proprio,
+            &w.d_input,
+            proj_g,
+            Some(&mut w.d_features),
+        );
+        rates.step_and_blend(k, proj_p, proj_m, proj_v, proj_g, proj_t, tau);
+
+        w.encoder
+            .backward(&enc.params, &b.frames, &w.d_features, &mut enc.grad);
+        enc.step(k, &adam);
         self.step += 1;
         Ok(Losses {
             step: self.step,
-            critic: critic_loss.to_scalar()?,
-            value: value_loss.to_scalar()?,
-            actor: actor_loss.to_scalar()?,
-            mean_v: v.mean_all()?.to_scalar()?,
+            critic: squares / (ENSEMBLE * n) as f32,
+            value: value_loss,
+            actor: actor_loss,
+            mean_v: v_sum * inv_n,
         })
     }
 
-    pub(super) fn named_tensors(&self) -> std::collections::HashMap<String, Tensor> {
-        let mut map = std::collections::HashMap::new();
-        let nets = [
-            &self.encoder.params,
-            &self.critic.params,
-            &self.value.params,
-            &self.actor.params,
-        ];
-        for p in nets {
-            for (name, v) in &p.0 {
-                map.insert(name.clone(), v.as_tensor().clone());
+    /// The networks, the optimiser moments (`<net>_opt.adam.<name>`, [m; v]) and the
+    /// target (`target.`), by name: the checkpoint's tensors.
+    pub(super) fn tensors(&self) -> Vec<NamedTensor> {
+        let mut out = Vec::new();
+        for (opt, tensors, net) in self.nets() {
+            for t in tensors {
+                out.push((t.name.clone(), t.shape.clone(), t.gather(&net.params)));
+                let mut mv = t.gather(&net.opt.m);
+                mv.extend(t.gather(&net.opt.v));
+                out.push((format!("{opt}.adam.{}", t.name), vec![mv.len()], mv));
             }
         }
-        for (name, v) in &self.target.params.0 {
-            map.insert(format!("target.{name}"), v.as_tensor().clone());
+        for t in params::critic_tensors() {
+            let values = t.gather(&self.target);
+            out.push((format!("target.{}", t.name), t.shape, values));
         }
-        for (prefix, opt) in [
-            ("encoder_opt", &self.encoder_opt),
-            ("critic_opt", &self.critic_opt),
-            ("value_opt", &self.value_opt),
-            ("actor_opt", &self.actor_opt),
-        ] {
-            for (name, t) in opt.state() {
-                map.insert(format!("{prefix}.{name}"), t);
-            }
-        }
-        map
+        out
     }
 
-    pub(super) fn restore(
-        &mut self,
-        saved: &std::collections::HashMap<String, Tensor>,
-        step: u64,
-    ) -> Result<()> {
-        let get = |name: &str| -> candle_core::Result<Tensor> {
-            saved
-                .get(name)
-                .cloned()
-                .ok_or_else(|| candle_core::Error::Msg(format!("the checkpoint lacks {name}")))
-        };
-        let restore = |name: &str, v: &candle_core::Var| -> Result<()> {
-            let t = get(name)?;
-            if t.dims() != v.dims() {
-                bail!(
-                    "checkpoint: {name} has shape {:?}, expected {:?}",
-                    t.dims(),
-                    v.dims()
-                );
+    fn nets(&self) -> [(&'static str, Vec<Named>, &Net); 4] {
+        [
+            ("encoder_opt", params::encoder_tensors(), &self.encoder),
+            ("critic_opt", params::critic_tensors(), &self.critic),
+            ("value_opt", params::value_tensors(), &self.value),
+            ("actor_opt", params::actor_tensors(), &self.actor),
+        ]
+    }
+
+    /// Puts back what [`Learner::tensors`] took, `step` updates in.
+    pub(super) fn restore(&mut self, get: &Lookup, step: u64) -> Result<()> {
+        let nets = [
+            ("encoder_opt", params::encoder_tensors(), &mut self.encoder),
+            ("critic_opt", params::critic_tensors(), &mut self.critic),
+            ("value_opt", params::value_tensors(), &mut self.value),
+            ("actor_opt", params::actor_tensors(), &mut self.actor),
+        ];
+        for (opt, tensors, net) in nets {
+            for t in &tensors {
+                t.scatter(&mut net.params, &get(&t.name, &t.shape)?);
+                let mv = get(&format!("{opt}.adam.{}", t.name), &[2 * t.count()])?;
+                let (m, v) = mv.split_at(t.count());
+                t.scatter(&mut net.opt.m, m);
+                t.scatter(&mut net.opt.v, v);
             }
-            v.set(&t)?;
-            Ok(())
-        };
-        for p in [
-            &self.encoder.params,
-            &self.critic.params,
-            &self.value.params,
-            &self.actor.params,
-        ] {
-            for (name, v) in &p.0 {
-                restore(name, v)?;
-            }
+            net.opt.t = step;
         }
-        for (name, v) in &self.target.params.0 {
-            restore(&format!("target.{name}"), v)?;
-        }
-        for (prefix, opt) in [
-            ("encoder_opt", &mut self.encoder_opt),
-            ("critic_opt", &mut self.critic_opt),
-            ("value_opt", &mut self.value_opt),
-            ("actor_opt", &mut self.actor_opt),
-        ] {
-            opt.restore(&|n| get(&format!("{prefix}.{n}")), step)?;
+        for t in params::critic_tensors() {
+            let values = get(&format!("target.{}", t.name), &t.shape)?;
+            t.scatter(&mut self.target, &values);
         }
         self.step = step;
         Ok(())

@@ -7,7 +7,6 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
-use candle_core::{D, DType, Device, Tensor};
 use fastrlap_core::config::ControllerConfig;
 use fastrlap_core::messages::VehicleState;
 use fastrlap_onnx::nets::{
@@ -22,15 +21,14 @@ use serde::{Deserialize, Serialize};
 
 use fastrlap_practice::START_ACTION;
 
-use crate::adam::Adam;
-use crate::conv::TrainableEncoder;
 use crate::dataset::{Drive, MODE_RECOVER, Manifest};
-use crate::engine::adam::AdamConfig;
-use crate::nets::{Actor, Critic, ENSEMBLE, Init, Value};
+use crate::engine::params::{ACTOR_OUT, ENSEMBLE};
 
 mod bench;
 mod inputs;
 mod learner;
+#[cfg(test)]
+mod oracle;
 mod relabel;
 pub use bench::{PretrainBenchReport, bench};
 use inputs::*;
@@ -114,7 +112,7 @@ const STATE: &str = "state.json";
 fn save(work: &Path, learner: &Learner, state: &RunState) -> Result<()> {
     std::fs::create_dir_all(work).with_context(|| format!("cannot create {}", work.display()))?;
     let tmp = work.join(format!("{CHECKPOINT}.partial"));
-    candle_core::safetensors::save(&learner.named_tensors(), &tmp)?;
+    crate::checkpoint::write_safetensors(&learner.tensors(), &tmp)?;
     let tmp_state = work.join(format!("{STATE}.partial"));
     std::fs::write(&tmp_state, serde_json::to_string_pretty(state)?)?;
     std::fs::rename(&tmp, work.join(CHECKPOINT))?;
@@ -172,7 +170,6 @@ pub fn loss_chart(state: &RunState, path: &Path) -> Result<()> {
 /// Runs (or resumes) pre-training, writing checkpoints as it goes, then exports the encoder.
 /// `on_step` sees each logged loss point (the progress bar).
 pub fn run(opts: &PretrainOptions, mut on_step: impl FnMut(&RunState)) -> Result<RunState> {
-    let device = Device::Cpu;
     let manifest = crate::dataset::manifest(&opts.data)?;
     let mut state = if opts.resume {
         let path = opts.work.join(STATE);
@@ -212,12 +209,10 @@ pub fn run(opts: &PretrainOptions, mut on_step: impl FnMut(&RunState)) -> Result
     };
     // Checked what it can before reading gigabytes of frames.
     let (manifest, drives) = crate::dataset::load(&opts.data)?;
-    let mut learner = Learner::new(state.config.clone(), &device)?;
+    let mut learner = Learner::new(state.config.clone());
     if opts.resume {
         let path = opts.work.join(CHECKPOINT);
-        let saved = candle_core::safetensors::load(&path, &device)
-            .with_context(|| format!("cannot read {}", path.display()))?;
-        learner.restore(&saved, state.step)?;
+        crate::checkpoint::read_safetensors(&path, |get| learner.restore(get, state.step))?;
         tracing::info!(step = state.step, "resumed");
     }
     let inputs = inputs_for(&manifest, &drives, &opts.controller);
@@ -247,7 +242,7 @@ pub fn run(opts: &PretrainOptions, mut on_step: impl FnMut(&RunState)) -> Result
         let samples: Vec<Sample> = (0..state.config.batch)
             .map(|_| relabeller.sample(&mut rng))
             .collect();
-        let batch = build_batch(&inputs, &samples, &device)?;
+        let batch = build_batch(&inputs, &samples);
         let l = learner.update(&batch, &mut rng)?;
         if !(l.critic.is_finite() && l.value.is_finite()) {
             bail!("step {}: the losses diverged ({l:?})", learner.step);
@@ -291,8 +286,7 @@ fn export(
     state: &RunState,
     manifest: &Manifest,
 ) -> Result<()> {
-    let weights = learner.encoder.to_weights()?;
-    crate::conv::check_architecture(&weights)?;
+    let weights = learner.encoder_weights();
     let description = format!(
         "fastrlap encoder, goal-conditioned IQL pre-training: {} steps of batch {} on {} \
          ({} drives, {} steps, source {}), seed {}",
@@ -425,15 +419,16 @@ mod tests {
     }
 
     #[test]
-    fn expectile_loss_matches_a_hand_computation() {
-        let u = Tensor::new(&[2.0f32, -1.0, 0.5, -3.0], &Device::Cpu).unwrap();
+    fn expectile_matches_a_hand_computation() {
+        let u = [2.0f32, -1.0, 0.5, -3.0];
+        let mean = |tau: f32| u.iter().map(|u| expectile(*u, tau).0).sum::<f32>() / 4.0;
         // tau 0.7: positives weigh 0.7, negatives 0.3.
         let want = (0.7 * 4.0 + 0.3 * 1.0 + 0.7 * 0.25 + 0.3 * 9.0) / 4.0;
-        let got: f32 = expectile_loss(&u, 0.7).unwrap().to_scalar().unwrap();
-        assert!((got - want as f32).abs() < 1e-6, "{got} vs {want}");
-        // tau 0.5 is half the mean squared error.
-        let got: f32 = expectile_loss(&u, 0.5).unwrap().to_scalar().unwrap();
-        assert!((got - 0.5 * (4.0 + 1.0 + 0.25 + 9.0) / 4.0).abs() < 1e-6);
+        assert!((mean(0.7) - want).abs() < 1e-6, "{} vs {want}", mean(0.7));
+        // tau 0.5 is half the mean squared error, its gradient the residual.
+        assert!((mean(0.5) - 0.5 * (4.0 + 1.0 + 0.25 + 9.0) / 4.0).abs() < 1e-6);
+        assert_eq!(expectile(-3.0, 0.5).1, -3.0);
+        assert!((expectile(2.0, 0.7).1 - 2.8).abs() < 1e-6);
     }
 
     /// A run stopped after its checkpoint and resumed ends with the weights of a run that
