@@ -473,6 +473,40 @@ mod parity {
         }
     }
 
+    /// A checkpoint written by candle's safetensors writer, as every pre-training
+    /// checkpoint before the engine was (the same names and shapes, which the checks above
+    /// hold the oracle's networks to), resumes tensor for tensor.
+    #[test]
+    fn a_checkpoint_candle_wrote_resumes() {
+        let mut ours = learner(8);
+        for k in 0..2 {
+            let mut rng = Xoshiro256PlusPlus::seed_from_u64(k);
+            ours.update(&batch(ROWS, k), &mut rng).unwrap();
+        }
+        let by_candle: std::collections::HashMap<String, Tensor> = ours
+            .tensors()
+            .into_iter()
+            .map(|(name, shape, values)| {
+                let t = Tensor::from_slice(&values, shape.as_slice(), &Device::Cpu).unwrap();
+                (name, t)
+            })
+            .collect();
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("checkpoint.safetensors");
+        candle_core::safetensors::save(&by_candle, &path).unwrap();
+        let mut back = learner(9);
+        crate::checkpoint::read_safetensors(&path, |get| back.restore(get, ours.step)).unwrap();
+        assert_eq!(back.step, 2);
+        for ((name, _, a), (_, _, b)) in back.tensors().iter().zip(ours.tensors()) {
+            assert!(a.iter().zip(&b).all(|(x, y)| x.to_bits() == y.to_bits()), "{name}");
+        }
+        // And both go on alike.
+        let mut rng = Xoshiro256PlusPlus::seed_from_u64(5);
+        let a = ours.update(&batch(ROWS, 5), &mut rng.clone()).unwrap();
+        let b = back.update(&batch(ROWS, 5), &mut rng).unwrap();
+        assert_eq!(a, b);
+    }
+
     /// Adam one step ahead fails the checks, and so does each network's deepest and
     /// shallowest gradient negated.
     #[test]
