@@ -157,8 +157,6 @@ pub fn parse_driver(s: &str) -> Result<DriverKind, String> {
 static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 fn main() {
-    #[cfg(feature = "trainer")]
-    fastrlap_trainer::single_threaded_elementwise();
     fastrlap_core::logging::init();
     let cli = Cli::parse();
     let result = match cli.command {

@@ -15,9 +15,8 @@ use fastrlap_trainer::guidance::DemoGuidance;
 use fastrlap_trainer::serve::{self, ServeOptions};
 use fastrlap_trainer::{dataset, demo};
 
-// Pre-training (candle) allocates and frees large temporaries every step; the system
-// allocator hands them back to the kernel each time, and the page faults cost a fifth of a
-// step.
+// Pre-training builds each batch's frames anew (75 MB a step); the system allocator hands
+// them back to the kernel each time, and the page faults would cost a share of every step.
 #[global_allocator]
 static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
@@ -301,7 +300,6 @@ fn bench(target: BenchTarget, seconds: f64, json: bool, threads: Option<usize>) 
 }
 
 fn main() {
-    fastrlap_trainer::single_threaded_elementwise();
     fastrlap_core::logging::init();
     let cli = Cli::parse();
     // A bad FASTRLAP_KERNELS is refused here, before an agent would fall back silently.

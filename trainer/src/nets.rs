@@ -1,9 +1,10 @@
-//! The actor and the critic ensemble in candle, built from differentiable ops only
-//! (candle's own LayerNorm has no backward), with the ensemble's heads as batched matmuls.
+//! The actor, the critic ensemble and the pre-training's value in candle's own ops and
+//! autograd only (candle's LayerNorm has no backward: it is composed here), the ensemble's
+//! heads as batched matmuls: the networks of the parity oracles, so that a bug in the
+//! engine's hand-written passes cannot hide in the reference it is checked against.
 
-use candle_core::{D, DType, Device, Result, Tensor, Var};
+use candle_core::{D, Device, Result, Tensor, Var};
 
-use crate::fused::{Activation, dense, layer_norm_act};
 use fastrlap_onnx::nets::{
     ACTIONS, FEATURES, HIDDEN, LN_EPSILON, LOG_STD_MAX, LOG_STD_MIN, PROJECTION, PROPRIO,
 };
@@ -28,65 +29,24 @@ impl Params {
     }
 }
 
-/// How the layers compute.
+/// What follows a layer norm.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Ops {
-    /// The fused ops of `fused` with their hand-written backward passes, on the CPU (the
-    /// pre-training's, for speed).
-    Fused,
-    /// candle's own ops and autograd only: the parity oracle's, so that a bug in a
-    /// hand-written pass cannot hide in the reference the engine is checked against.
-    Composed,
+enum Activation {
+    Relu,
+    Tanh,
 }
 
-impl Ops {
-    /// `x @ w + b` (per ensemble head for x [E, B, in]).
-    pub(crate) fn dense(self, x: &Tensor, w: &Tensor, b: &Tensor) -> Result<Tensor> {
-        match self {
-            Ops::Fused => dense(x, w, b),
-            Ops::Composed => x.matmul(w)?.broadcast_add(b),
-        }
-    }
-
-    /// LayerNorm over the last axis, then `act`.
-    pub(crate) fn norm_act(
-        self,
-        x: &Tensor,
-        gain: &Tensor,
-        bias: &Tensor,
-        act: Activation,
-    ) -> Result<Tensor> {
-        match self {
-            Ops::Fused => layer_norm_act(x, gain, bias, act),
-            Ops::Composed => {
-                let y = layer_norm_composed(x, gain, bias)?;
-                match act {
-                    Activation::Relu => y.relu(),
-                    Activation::Tanh => y.tanh(),
-                }
-            }
-        }
-    }
-}
-
-/// Seeded LeCun-normal initialisation (std 1/sqrt(fan_in)), as flax does for Dense, of
-/// layers that compute with `ops`.
+/// Seeded LeCun-normal initialisation (std 1/sqrt(fan_in)), as flax does for Dense.
 pub struct Init {
     rng: Xoshiro256PlusPlus,
     device: Device,
-    ops: Ops,
 }
 
 impl Init {
     pub fn new(seed: u64, device: &Device) -> Init {
-        Init::with_ops(seed, device, Ops::Fused)
-    }
-
-    pub fn with_ops(seed: u64, device: &Device, ops: Ops) -> Init {
         Init {
             rng: Xoshiro256PlusPlus::seed_from_u64(seed),
             device: device.clone(),
-            ops,
         }
     }
 
@@ -107,7 +67,6 @@ impl Init {
 pub struct Linear {
     pub w: Var,
     pub b: Var,
-    ops: Ops,
 }
 
 impl Linear {
@@ -124,18 +83,30 @@ impl Linear {
                 init.normal(&[inputs, outputs], inputs)?,
             ),
             b: p.add(format!("{name}.b"), init.constant(&[outputs], 0.0)?),
-            ops: init.ops,
         })
     }
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        self.ops.dense(x, self.w.as_tensor(), self.b.as_tensor())
+        dense(x, self.w.as_tensor(), self.b.as_tensor())
     }
 }
 
-/// Layer normalisation over the last axis, from differentiable ops (devices without the
-/// fused kernel, and the reference the kernel is tested against).
-pub fn layer_norm_composed(x: &Tensor, gain: &Tensor, bias: &Tensor) -> Result<Tensor> {
+/// `x @ w + b` (per ensemble head for x [E, B, in]).
+fn dense(x: &Tensor, w: &Tensor, b: &Tensor) -> Result<Tensor> {
+    x.matmul(w)?.broadcast_add(b)
+}
+
+/// LayerNorm over the last axis, then `act`.
+fn norm_act(x: &Tensor, gain: &Tensor, bias: &Tensor, act: Activation) -> Result<Tensor> {
+    let y = layer_norm(x, gain, bias)?;
+    match act {
+        Activation::Relu => y.relu(),
+        Activation::Tanh => y.tanh(),
+    }
+}
+
+/// Layer normalisation over the last axis, from differentiable ops.
+fn layer_norm(x: &Tensor, gain: &Tensor, bias: &Tensor) -> Result<Tensor> {
     let mean = x.mean_keepdim(D::Minus1)?;
     let centred = x.broadcast_sub(&mean)?;
     let var = centred.sqr()?.mean_keepdim(D::Minus1)?;
@@ -148,7 +119,6 @@ pub fn layer_norm_composed(x: &Tensor, gain: &Tensor, bias: &Tensor) -> Result<T
 pub struct Norm {
     pub gain: Var,
     pub bias: Var,
-    ops: Ops,
 }
 
 impl Norm {
@@ -156,14 +126,12 @@ impl Norm {
         Ok(Norm {
             gain: p.add(format!("{name}.gain"), init.constant(shape, 1.0)?),
             bias: p.add(format!("{name}.bias"), init.constant(shape, 0.0)?),
-            ops: init.ops,
         })
     }
 
     /// LayerNorm then `act`.
-    pub fn forward(&self, x: &Tensor, act: Activation) -> Result<Tensor> {
-        self.ops
-            .norm_act(x, self.gain.as_tensor(), self.bias.as_tensor(), act)
+    fn forward(&self, x: &Tensor, act: Activation) -> Result<Tensor> {
+        norm_act(x, self.gain.as_tensor(), self.bias.as_tensor(), act)
     }
 }
 
@@ -270,7 +238,6 @@ impl Value {
 pub struct EnsembleLinear {
     pub w: Var,
     pub b: Var,
-    ops: Ops,
 }
 
 impl EnsembleLinear {
@@ -290,13 +257,7 @@ impl EnsembleLinear {
                 format!("{name}.b"),
                 init.constant(&[ENSEMBLE, 1, outputs], 0.0)?,
             ),
-            ops: init.ops,
         })
-    }
-
-    /// [E, B, in] -> [E, B, out], one batched matmul for all heads.
-    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        self.ops.dense(x, self.w.as_tensor(), self.b.as_tensor())
     }
 }
 
@@ -360,10 +321,9 @@ impl Critic {
             }
         };
         let pr = &self.projection;
-        let ops = self.head.ops;
-        let lin = |x: &Tensor, l: &Linear| ops.dense(x, &w(&l.w), &w(&l.b));
-        let ens = |x: &Tensor, l: &EnsembleLinear| ops.dense(x, &w(&l.w), &w(&l.b));
-        let norm = |x: &Tensor, n: &Norm, act| ops.norm_act(x, &w(&n.gain), &w(&n.bias), act);
+        let lin = |x: &Tensor, l: &Linear| dense(x, &w(&l.w), &w(&l.b));
+        let ens = |x: &Tensor, l: &EnsembleLinear| dense(x, &w(&l.w), &w(&l.b));
+        let norm = |x: &Tensor, n: &Norm, act| norm_act(x, &w(&n.gain), &w(&n.bias), act);
         let f = norm(
             &lin(features, &pr.features)?,
             &pr.features_norm,
@@ -388,20 +348,10 @@ impl Critic {
     /// A copy with its own variables (the target network).
     pub fn duplicate(&self) -> Result<Critic> {
         let device = self.head.w.device().clone();
-        let copy = Critic::new(&mut Init::with_ops(0, &device, self.head.ops))?;
+        let copy = Critic::new(&mut Init::new(0, &device))?;
         for ((_, dst), (_, src)) in copy.params.0.iter().zip(&self.params.0) {
             dst.set(src.as_tensor())?;
         }
         Ok(copy)
     }
-}
-
-/// Every parameter in creation order must be float32 (checked when loading checkpoints).
-pub fn check_dtype(p: &Params) -> Result<()> {
-    for (name, v) in &p.0 {
-        if v.dtype() != DType::F32 {
-            candle_core::bail!("{name} is {:?}, expected f32", v.dtype());
-        }
-    }
-    Ok(())
 }

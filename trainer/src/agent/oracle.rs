@@ -12,7 +12,7 @@ use rand_xoshiro::Xoshiro256PlusPlus;
 
 use super::{AgentConfig, Batch, PREV_ACTION, update_rng};
 use crate::engine::adam::AdamConfig;
-use crate::nets::{Actor, Critic, ENSEMBLE, Init, Ops, Params};
+use crate::nets::{Actor, Critic, ENSEMBLE, Init, Params};
 
 /// Adam in candle's tensor ops with the bias-corrected moments of the textbook, sharing
 /// neither the engine's fused step nor its folded constants.
@@ -183,7 +183,7 @@ pub struct Oracle {
 impl Oracle {
     pub fn new(config: AgentConfig, seed: u64) -> Result<Oracle> {
         let device = Device::Cpu;
-        let mut init = Init::with_ops(seed, &device, Ops::Composed);
+        let mut init = Init::new(seed, &device);
         let actor = Actor::new(&mut init)?;
         let critic = Critic::new(&mut init)?;
         let target = critic.duplicate()?;

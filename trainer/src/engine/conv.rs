@@ -297,3 +297,88 @@ impl EncoderPass {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::engine::params::encoder;
+    use fastrlap_onnx::nets::{
+        CONV_FILTERS, CONV_OUT, ENCODER_CHANNELS, EncoderWeights, IMAGE_SIZE,
+    };
+    use fastrlap_onnx::rounding::{Bound, ENCODER_SUMS};
+    use rand::{RngExt, SeedableRng};
+    use rand_xoshiro::Xoshiro256PlusPlus;
+
+    fn uniform(n: usize, lo: f32, hi: f32, seed: u64) -> Vec<f32> {
+        let mut rng = Xoshiro256PlusPlus::seed_from_u64(seed);
+        (0..n).map(|_| rng.random_range(lo..hi)).collect()
+    }
+
+    /// The pre-training's encoder computes what the exported model's reference does.
+    #[test]
+    fn the_encoder_matches_the_reference_encoder() {
+        let weights = EncoderWeights::random(5);
+        let net = encoder::from_weights(&weights).unwrap();
+        let (n, per) = (2, ENCODER_CHANNELS * IMAGE_SIZE * IMAGE_SIZE);
+        let frames = uniform(n * per, 0.0, 1.0, 1);
+        // The reference reads NCHW; training NHWC.
+        let mut nhwc = vec![0.0f32; frames.len()];
+        for i in 0..n {
+            for ch in 0..ENCODER_CHANNELS {
+                for p in 0..IMAGE_SIZE * IMAGE_SIZE {
+                    nhwc[(i * IMAGE_SIZE * IMAGE_SIZE + p) * ENCODER_CHANNELS + ch] =
+                        frames[(i * ENCODER_CHANNELS + ch) * IMAGE_SIZE * IMAGE_SIZE + p];
+                }
+            }
+        }
+        let mut pass = EncoderPass::new(n);
+        let features = pass.forward(&net, &nhwc).to_vec();
+        let (o, f) = (CONV_OUT, CONV_FILTERS);
+        for (i, row) in features.chunks_exact(o * o * f).enumerate() {
+            let want = weights.forward(&frames[i * per..(i + 1) * per]);
+            // The reference flattens [F][7][7]; training flattens [7][7][F].
+            let ours: Vec<f32> = (0..f)
+                .flat_map(|k| (0..o * o).map(move |p| row[p * f + k]))
+                .collect();
+            let bound = Bound::for_outputs(ENCODER_SUMS, &want);
+            if let Err(e) = bound.check(&ours, &want) {
+                panic!("training's encoder vs the reference: {e}");
+            }
+        }
+    }
+
+    /// The backward pass against central differences of `sum(probe * conv(x, w, b))`, in
+    /// f64 from f32 steps.
+    #[test]
+    fn gradients_match_finite_differences() {
+        let (n, h, c, f) = (3, 9, 2, 3);
+        let g = Geometry::new(n, h, c, f).unwrap();
+        let x = uniform(n * g.image(), -1.0, 1.0, 2);
+        let w = uniform(g.cols() * f, -1.0, 1.0, 3);
+        let b = uniform(f, -1.0, 1.0, 4);
+        let probe = uniform(n * g.out_image(), -1.0, 1.0, 5);
+        let loss = |x: &[f32], w: &[f32], b: &[f32]| -> f64 {
+            let mut y = vec![0.0f32; n * g.out_image()];
+            forward(&g, x, w, b, &mut y);
+            y.iter().zip(&probe).map(|(y, p)| f64::from(y * p)).sum()
+        };
+        let (mut dx, mut dw, mut db) = (vec![0.0; x.len()], vec![0.0; w.len()], vec![0.0; f]);
+        backward(&g, &x, &w, &probe, Some(&mut dx), &mut dw, &mut db);
+        let inputs = [x, w, b];
+        for (which, grad) in [dx, dw, db].iter().enumerate() {
+            for k in (0..grad.len()).step_by(7) {
+                let bumped = |d: f32| {
+                    let mut v = inputs.clone();
+                    v[which][k] += d;
+                    loss(&v[0], &v[1], &v[2])
+                };
+                let numeric = (bumped(1e-2) - bumped(-1e-2)) / 2e-2;
+                let analytic = f64::from(grad[k]);
+                assert!(
+                    (numeric - analytic).abs() < 1e-3 * (1.0 + numeric.abs()),
+                    "input {which}, element {k}: {numeric} vs {analytic}"
+                );
+            }
+        }
+    }
+}

@@ -13,7 +13,7 @@ use super::*;
 use crate::agent::oracle::TextbookAdam;
 use crate::engine::adam::AdamConfig;
 use crate::engine::params::{self, encoder};
-use crate::nets::{Actor, Critic, Init, Ops, Params, Value};
+use crate::nets::{Actor, Critic, Init, Params, Value};
 
 /// The encoder's layers as candle variables, in the engine's layout (w [9 c, f], rows
 /// ordered (dr, dc, channel)) so that names, shapes and gradients compare one to one.
@@ -114,7 +114,7 @@ struct Oracle {
 impl Oracle {
     fn new(config: PretrainConfig) -> candle_core::Result<Oracle> {
         let device = Device::Cpu;
-        let mut init = Init::with_ops(config.seed, &device, Ops::Composed);
+        let mut init = Init::new(config.seed, &device);
         let encoder = Encoder::new(&device)?;
         let critic = Critic::new(&mut init)?;
         let target = critic.duplicate()?;
@@ -498,7 +498,10 @@ mod parity {
         crate::checkpoint::read_safetensors(&path, |get| back.restore(get, ours.step)).unwrap();
         assert_eq!(back.step, 2);
         for ((name, _, a), (_, _, b)) in back.tensors().iter().zip(ours.tensors()) {
-            assert!(a.iter().zip(&b).all(|(x, y)| x.to_bits() == y.to_bits()), "{name}");
+            assert!(
+                a.iter().zip(&b).all(|(x, y)| x.to_bits() == y.to_bits()),
+                "{name}"
+            );
         }
         // And both go on alike.
         let mut rng = Xoshiro256PlusPlus::seed_from_u64(5);
