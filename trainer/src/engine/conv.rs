@@ -107,21 +107,54 @@ fn col2im_add(g: &Geometry, cols: &[f32], dx: &mut [f32]) {
     }
 }
 
+/// Buffers the passes keep from call to call, one set per chunk of images: a fresh
+/// megabyte-sized im2col buffer every call costs a round of page faults each time.
+#[derive(Debug, Default)]
+pub struct Scratch {
+    cols: Vec<Vec<f32>>,
+    dw: Vec<Vec<f32>>,
+    db: Vec<Vec<f32>>,
+}
+
+impl Scratch {
+    /// One set for each chunk of `g`'s images, of `g`'s sizes.
+    fn fit(&mut self, g: &Geometry) {
+        let chunks = g.n.div_ceil(g.chunk());
+        let fit = |v: &mut Vec<Vec<f32>>, len: usize| {
+            v.resize_with(chunks, Vec::new);
+            for b in v.iter_mut() {
+                b.resize(len, 0.0);
+            }
+        };
+        fit(&mut self.cols, g.rows() * g.cols());
+        fit(&mut self.dw, g.cols() * g.f);
+        fit(&mut self.db, g.f);
+    }
+}
+
 /// `y = conv(x, w) + b`.
-pub fn forward(g: &Geometry, x: &[f32], w: &[f32], b: &[f32], y: &mut [f32]) {
+pub fn forward(
+    g: &Geometry,
+    x: &[f32],
+    w: &[f32],
+    b: &[f32],
+    y: &mut [f32],
+    scratch: &mut Scratch,
+) {
     g.check(x, w, y);
     assert_eq!(b.len(), g.f, "conv: {} biases for {} filters", b.len(), g.f);
     let out_image = g.out_image();
+    scratch.fit(g);
     y.par_chunks_mut(g.chunk() * out_image)
         .zip(x.par_chunks(g.chunk() * g.image()))
-        .for_each(|(ys, xs)| {
-            let mut cols = vec![0.0f32; g.rows() * g.cols()];
+        .zip(scratch.cols.par_iter_mut())
+        .for_each(|((ys, xs), cols)| {
             for (yi, xi) in ys
                 .chunks_exact_mut(out_image)
                 .zip(xs.chunks_exact(g.image()))
             {
-                im2col(g, xi, &mut cols);
-                let cols = Mat::new(&cols, g.rows(), g.cols());
+                im2col(g, xi, cols);
+                let cols = Mat::new(cols, g.rows(), g.cols());
                 gemm(yi, g.f, false, cols, Mat::new(w, g.cols(), g.f));
                 for row in yi.chunks_exact_mut(g.f) {
                     for (v, bias) in row.iter_mut().zip(b) {
@@ -134,6 +167,7 @@ pub fn forward(g: &Geometry, x: &[f32], w: &[f32], b: &[f32], y: &mut [f32]) {
 
 /// The gradients of [`forward`] from `dy` at its output: `dw` and `db` (overwritten), and
 /// `dx` (overwritten) where given.
+#[allow(clippy::too_many_arguments)]
 pub fn backward(
     g: &Geometry,
     x: &[f32],
@@ -142,26 +176,37 @@ pub fn backward(
     dx: Option<&mut [f32]>,
     dw: &mut [f32],
     db: &mut [f32],
+    scratch: &mut Scratch,
 ) {
     g.check(x, w, dy);
     assert!(
         dw.len() == w.len() && db.len() == g.f && dx.as_ref().is_none_or(|d| d.len() == x.len())
     );
-    let (out_image, chunk, nw) = (g.out_image(), g.chunk(), dw.len());
+    let (out_image, chunk) = (g.out_image(), g.chunk());
+    scratch.fit(g);
+    let Scratch {
+        cols,
+        dw: dw_parts,
+        db: db_parts,
+    } = scratch;
+    let bufs = cols
+        .par_iter_mut()
+        .zip(dw_parts.par_iter_mut())
+        .zip(db_parts.par_iter_mut());
     // Per chunk of images: its share of dw and db, summed afterwards.
-    let work = |xs: &[f32], dys: &[f32], mut dxs: Option<&mut [f32]>| {
-        let mut dw = vec![0.0f32; nw];
-        let mut db = vec![0.0f32; g.f];
-        let mut cols = vec![0.0f32; g.rows() * g.cols()];
+    let work = |xs: &[f32], dys: &[f32], mut dxs: Option<&mut [f32]>, bufs| {
+        let ((cols, dw), db): ((&mut Vec<f32>, &mut Vec<f32>), &mut Vec<f32>) = bufs;
+        dw.fill(0.0);
+        db.fill(0.0);
         for (i, (xi, dyi)) in xs
             .chunks_exact(g.image())
             .zip(dys.chunks_exact(out_image))
             .enumerate()
         {
-            im2col(g, xi, &mut cols);
+            im2col(g, xi, cols);
             // dw += cols^T dy
-            let cols_t = Mat::new(&cols, g.rows(), g.cols()).t();
-            gemm(&mut dw, g.f, true, cols_t, Mat::new(dyi, g.rows(), g.f));
+            let cols_t = Mat::new(cols, g.rows(), g.cols()).t();
+            gemm(dw, g.f, true, cols_t, Mat::new(dyi, g.rows(), g.f));
             for row in dyi.chunks_exact(g.f) {
                 for (d, v) in db.iter_mut().zip(row) {
                     *d += v;
@@ -170,40 +215,33 @@ pub fn backward(
             if let Some(dxs) = dxs.as_deref_mut() {
                 // dcols = dy w^T, then back onto the pixels.
                 let w_t = Mat::new(w, g.cols(), g.f).t();
-                gemm(
-                    &mut cols,
-                    g.cols(),
-                    false,
-                    Mat::new(dyi, g.rows(), g.f),
-                    w_t,
-                );
-                col2im_add(g, &cols, &mut dxs[i * g.image()..(i + 1) * g.image()]);
+                gemm(cols, g.cols(), false, Mat::new(dyi, g.rows(), g.f), w_t);
+                col2im_add(g, cols, &mut dxs[i * g.image()..(i + 1) * g.image()]);
             }
         }
-        (dw, db)
     };
-    let parts: Vec<(Vec<f32>, Vec<f32>)> = match dx {
+    match dx {
         Some(dx) => {
             dx.fill(0.0);
             x.par_chunks(chunk * g.image())
                 .zip(dy.par_chunks(chunk * out_image))
                 .zip(dx.par_chunks_mut(chunk * g.image()))
-                .map(|((xs, dys), dxs)| work(xs, dys, Some(dxs)))
-                .collect()
+                .zip(bufs)
+                .for_each(|(((xs, dys), dxs), bufs)| work(xs, dys, Some(dxs), bufs));
         }
         None => x
             .par_chunks(chunk * g.image())
             .zip(dy.par_chunks(chunk * out_image))
-            .map(|(xs, dys)| work(xs, dys, None))
-            .collect(),
-    };
+            .zip(bufs)
+            .for_each(|((xs, dys), bufs)| work(xs, dys, None, bufs)),
+    }
     dw.fill(0.0);
     db.fill(0.0);
-    for (pw, pb) in parts {
-        for (a, p) in dw.iter_mut().zip(&pw) {
+    for (pw, pb) in dw_parts.iter().zip(db_parts.iter()) {
+        for (a, p) in dw.iter_mut().zip(pw) {
             *a += p;
         }
-        for (a, p) in db.iter_mut().zip(&pb) {
+        for (a, p) in db.iter_mut().zip(pb) {
             *a += p;
         }
     }
@@ -218,6 +256,7 @@ pub(crate) struct EncoderPass {
     /// The gradient at the current layer's output, and at its input.
     dy: Vec<f32>,
     dx: Vec<f32>,
+    scratch: Scratch,
 }
 
 impl EncoderPass {
@@ -246,6 +285,7 @@ impl EncoderPass {
             acts,
             dy: vec![0.0; largest],
             dx: vec![0.0; largest],
+            scratch: Scratch::default(),
         }
     }
 
@@ -256,7 +296,8 @@ impl EncoderPass {
             let (done, rest) = self.acts.split_at_mut(l);
             let x = done.last().map_or(frames, |a| a.as_slice());
             let y = &mut rest[0];
-            forward(&self.layers[l], x, &net[w.at(0)], &net[b.at(0)], y);
+            let (g, scratch) = (&self.layers[l], &mut self.scratch);
+            forward(g, x, &net[w.at(0)], &net[b.at(0)], y, scratch);
             for v in y.iter_mut() {
                 *v = v.max(0.0);
             }
@@ -283,16 +324,15 @@ impl EncoderPass {
             let g = self.layers[l];
             let size = g.n * g.out_image();
             let (dy, y) = (&mut self.dy[..size], &self.acts[l]);
+            // A select, not a branch, so that it vectorises.
             for (d, y) in dy.iter_mut().zip(y) {
-                if *y <= 0.0 {
-                    *d = 0.0;
-                }
+                *d = if *y > 0.0 { *d } else { 0.0 };
             }
             let (w, b) = encoder::layer(l);
             let [dw, db] = super::passes::split_mut(grad, [w.at(0), b.at(0)]);
             let x = if l == 0 { frames } else { &self.acts[l - 1] };
             let dx = (l > 0).then(|| &mut self.dx[..g.n * g.image()]);
-            backward(&g, x, &net[w.at(0)], dy, dx, dw, db);
+            backward(&g, x, &net[w.at(0)], dy, dx, dw, db, &mut self.scratch);
             std::mem::swap(&mut self.dy, &mut self.dx);
         }
     }
@@ -359,11 +399,12 @@ mod tests {
         let probe = uniform(n * g.out_image(), -1.0, 1.0, 5);
         let loss = |x: &[f32], w: &[f32], b: &[f32]| -> f64 {
             let mut y = vec![0.0f32; n * g.out_image()];
-            forward(&g, x, w, b, &mut y);
+            forward(&g, x, w, b, &mut y, &mut Scratch::default());
             y.iter().zip(&probe).map(|(y, p)| f64::from(y * p)).sum()
         };
         let (mut dx, mut dw, mut db) = (vec![0.0; x.len()], vec![0.0; w.len()], vec![0.0; f]);
-        backward(&g, &x, &w, &probe, Some(&mut dx), &mut dw, &mut db);
+        let scratch = &mut Scratch::default();
+        backward(&g, &x, &w, &probe, Some(&mut dx), &mut dw, &mut db, scratch);
         let inputs = [x, w, b];
         for (which, grad) in [dx, dw, db].iter().enumerate() {
             for k in (0..grad.len()).step_by(7) {
