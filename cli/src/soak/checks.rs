@@ -380,6 +380,14 @@ pub struct Growth {
     /// The same for its anonymous pages, and for its shared ones (see [`Resident`]).
     pub anon_mib_per_h: Option<f64>,
     pub shmem_mib_per_h: Option<f64>,
+    /// The trend of resident memory, and of the anonymous pages, after warm-up: the
+    /// Theil-Sen slope (the median of the slopes between pairs of samples), weighted as
+    /// above. A buffer held for seconds (a burst after the link comes back) moves a
+    /// least-squares slope over a short life by megabytes an hour; it does not move the
+    /// median, while memory that is never given back (a leak, a ratchet) does. The soak
+    /// judges growth by this one.
+    pub rss_trend_mib_per_h: Option<f64>,
+    pub anon_trend_mib_per_h: Option<f64>,
     pub fds_min: u64,
     pub fds_max: u64,
     pub fds_per_h: Option<f64>,
@@ -400,6 +408,7 @@ pub fn growth(samples: &BTreeMap<String, Vec<Sample>>, warm_up_s: f64) -> BTreeM
                 by_pid.entry(s.pid).or_default().push(s);
             }
             let (mut rss_w, mut anon_w, mut shmem_w) = (0.0, 0.0, 0.0);
+            let (mut rss_trend_w, mut anon_trend_w) = (0.0, 0.0);
             let (mut fds_w, mut span_total) = (0.0, 0.0);
             for life in by_pid.values() {
                 let born = life[0].t_s;
@@ -424,6 +433,8 @@ pub fn growth(samples: &BTreeMap<String, Vec<Sample>>, warm_up_s: f64) -> BTreeM
                 };
                 rss_w += slope(&|s| s.memory.rss_kib as f64 / 1024.0) * span;
                 anon_w += slope(&|s| s.memory.anon_kib as f64 / 1024.0) * span;
+                rss_trend_w += theil_sen(&warm, |s| s.memory.rss_kib) * span;
+                anon_trend_w += theil_sen(&warm, |s| s.memory.anon_kib) * span;
                 shmem_w += slope(&|s| s.memory.shmem_kib as f64 / 1024.0) * span;
                 fds_w += slope(&|s| s.fds as f64) * span;
                 span_total += span;
@@ -446,6 +457,8 @@ pub fn growth(samples: &BTreeMap<String, Vec<Sample>>, warm_up_s: f64) -> BTreeM
                     rss_mib_per_h: (span_total > 0.0).then(|| rss_w / span_total),
                     anon_mib_per_h: (span_total > 0.0).then(|| anon_w / span_total),
                     shmem_mib_per_h: (span_total > 0.0).then(|| shmem_w / span_total),
+                    rss_trend_mib_per_h: (span_total > 0.0).then(|| rss_trend_w / span_total),
+                    anon_trend_mib_per_h: (span_total > 0.0).then(|| anon_trend_w / span_total),
                     fds_min: fds.iter().map(|s| s.fds).min().unwrap_or(0),
                     fds_max: fds.iter().map(|s| s.fds).max().unwrap_or(0),
                     fds_per_h: (span_total > 0.0).then(|| fds_w / span_total),
@@ -454,6 +467,32 @@ pub fn growth(samples: &BTreeMap<String, Vec<Sample>>, warm_up_s: f64) -> BTreeM
             )
         })
         .collect()
+}
+
+/// The Theil-Sen slope of `kib(sample)` over `samples`, MiB per hour: the median of the
+/// slopes between every pair (of at most 400 samples evenly spread over them).
+fn theil_sen(samples: &[&&Sample], kib: impl Fn(&Sample) -> u64) -> f64 {
+    const MOST: usize = 400;
+    let step = samples.len().div_ceil(MOST).max(1);
+    let points: Vec<(f64, f64)> = samples
+        .iter()
+        .step_by(step)
+        .map(|s| (s.t_s, kib(s) as f64 / 1024.0))
+        .collect();
+    let mut slopes: Vec<f64> = Vec::with_capacity(points.len() * points.len() / 2);
+    for (i, a) in points.iter().enumerate() {
+        for b in &points[i + 1..] {
+            if b.0 > a.0 {
+                slopes.push((b.1 - a.1) / (b.0 - a.0));
+            }
+        }
+    }
+    if slopes.is_empty() {
+        return 0.0;
+    }
+    let mid = slopes.len() / 2;
+    let (_, median, _) = slopes.select_nth_unstable_by(mid, f64::total_cmp);
+    *median * 3600.0
 }
 
 #[cfg(test)]
@@ -529,6 +568,40 @@ mod tests {
         assert!(g.rss_mib_per_h.unwrap() > 1.0, "{g:?}");
         assert!(g.anon_mib_per_h.unwrap().abs() < 0.01, "{g:?}");
         assert!((g.shmem_mib_per_h.unwrap() - g.rss_mib_per_h.unwrap()).abs() < 0.01);
+    }
+
+    /// Buffers held for seconds and given back (bursts after the link comes back) are not
+    /// growth, though a least-squares slope over a short life says they are; memory never
+    /// given back is, and the trend sees it.
+    #[test]
+    fn bursts_given_back_are_not_growth_and_a_leak_is() {
+        // 6 MiB of heap for 40 minutes with a burst of +7 MiB for 10 s every 4 minutes,
+        // and one of a minute at its end.
+        let bursts = |t: f64| {
+            let burst = t % 240.0 >= 230.0 || t >= 2340.0;
+            let anon = 6.0 + if burst { 7.0 } else { 0.0 };
+            Resident {
+                rss_kib: kib(anon + 20.0),
+                anon_kib: kib(anon),
+                shmem_kib: kib(1.0),
+            }
+        };
+        let v = samples(1, 0.0, 2400.0, bursts);
+        let g = &growth(&BTreeMap::from([("svc".to_string(), v)]), 600.0)["svc"];
+        assert!(g.rss_mib_per_h.unwrap() > 1.0, "{g:?}");
+        assert!(g.rss_trend_mib_per_h.unwrap().abs() < 0.01, "{g:?}");
+        assert!(g.anon_trend_mib_per_h.unwrap().abs() < 0.01, "{g:?}");
+        // The same with 2 MiB/h that stays.
+        let leak = |t: f64| {
+            let mut r = bursts(t);
+            r.anon_kib += kib(2.0 * t / 3600.0);
+            r.rss_kib += kib(2.0 * t / 3600.0);
+            r
+        };
+        let v = samples(1, 0.0, 2400.0, leak);
+        let g = &growth(&BTreeMap::from([("svc".to_string(), v)]), 600.0)["svc"];
+        let trend = g.anon_trend_mib_per_h.unwrap();
+        assert!((trend - 2.0).abs() < 0.1, "{g:?}");
     }
 
     /// A store holding each step once, one twice and a gap is counted as such.

@@ -107,8 +107,8 @@ struct Summary {
     metrics: Option<checks::MetricsCheck>,
     /// What failed; empty when everything held.
     problems: Vec<String>,
-    /// Onboard services' memory grew under 1 MiB/h and their descriptors stayed flat
-    /// (null: no process lived long enough past warm-up to tell).
+    /// Onboard services' memory trended under 1 MiB/h (`rss_trend_mib_per_h`) and their
+    /// descriptors stayed flat (null: no process lived long enough past warm-up to tell).
     memory_flat: Option<bool>,
 }
 
@@ -452,7 +452,7 @@ fn summarise(
         .collect();
     let memory_flat = onboard
         .iter()
-        .map(|g| Some(g.rss_mib_per_h? < 1.0 && g.fds_per_h?.abs() < 1.0))
+        .map(|g| Some(g.rss_trend_mib_per_h? < 1.0 && g.fds_per_h?.abs() < 1.0))
         .collect::<Option<Vec<bool>>>()
         .filter(|v| !v.is_empty())
         .map(|v| v.iter().all(|ok| *ok));
@@ -517,11 +517,13 @@ fn print(s: &Summary, out: &Path) {
     );
     for (service, g) in &s.memory {
         println!(
-            "{service:>20}: {} process(es), RSS {:.1} -> {:.1} MiB (max {:.1}), {} MiB/h (anonymous {}, shared {}); fds {}..{}",
+            "{service:>20}: {} process(es), RSS {:.1} -> {:.1} MiB (max {:.1}), trend {} MiB/h (anonymous {}); least squares {} MiB/h (anonymous {}, shared {}); fds {}..{}",
             g.instances,
             g.rss_mib_first,
             g.rss_mib_last,
             g.rss_mib_max,
+            per_h(g.rss_trend_mib_per_h),
+            per_h(g.anon_trend_mib_per_h),
             per_h(g.rss_mib_per_h),
             per_h(g.anon_mib_per_h),
             per_h(g.shmem_mib_per_h),
