@@ -20,9 +20,8 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::engine::adam::{AdamConfig, Moments};
-use crate::engine::kernels;
 use crate::engine::params::{self, ACTOR_OUT, CRITIC_IN, ENSEMBLE, actor, critic, head};
-use crate::engine::passes::{HeadPass, MlpPass, ProjectionPass};
+use crate::engine::passes::{CriticStep, HeadPass, MlpPass, ProjectionPass, regress_critic};
 use crate::isa::Kernels;
 
 /// Index of the previous action inside the proprioception (the squash centre).
@@ -463,43 +462,24 @@ impl Agent {
             *y = policy::bootstrap(b.rewards[r], b.masks[r], qi, qj, gamma);
         }
 
-        let rates = critic_opt.next(&adam);
-        let scale = 2.0 / (ENSEMBLE * b.n) as f32;
-        let (proj_p, heads_p) = critic.split_at_mut(critic::HEADS);
-        let (proj_g, heads_g) = critic_grad.split_at_mut(critic::HEADS);
-        let (proj_m, heads_m) = critic_opt.m.split_at_mut(critic::HEADS);
-        let (proj_v, heads_v) = critic_opt.v.split_at_mut(critic::HEADS);
-        let (proj_t, heads_t) = target.split_at_mut(critic::HEADS);
-        let x = &critic_in.out;
-        let y = &*y;
-        let (squares, q_sum) = heads
-            .par_iter_mut()
-            .zip(heads_p.par_chunks_mut(head::LEN))
-            .zip(heads_g.par_chunks_mut(head::LEN))
-            .zip(heads_m.par_chunks_mut(head::LEN))
-            .zip(heads_v.par_chunks_mut(head::LEN))
-            .zip(heads_t.par_chunks_mut(head::LEN))
-            .map(|(((((pass, p), g), m), v), t)| {
-                pass.forward(p, x);
-                let (mut squares, mut q_sum) = (0.0f32, 0.0f32);
-                for ((dq, q), y) in pass.dq.iter_mut().zip(&pass.q).zip(y) {
-                    let diff = q - y;
-                    squares += diff * diff;
-                    q_sum += q;
-                    *dq = diff * scale;
-                }
-                pass.backward(p, x, g, true, 0..2 * PROJECTION);
-                rates.step_and_blend(k, p, m, v, g, t, tau);
-                (squares, q_sum)
-            })
-            .reduce(|| (0.0, 0.0), |a, b| (a.0 + b.0, a.1 + b.1));
-
-        d_input.fill(0.0);
-        for pass in heads.iter() {
-            kernels::add(k, d_input, &pass.dx);
-        }
-        critic_in.backward(proj_p, b.features, b.proprio, d_input, proj_g, None);
-        rates.step_and_blend(k, proj_p, proj_m, proj_v, proj_g, proj_t, tau);
+        let net = CriticStep {
+            params: critic,
+            grad: critic_grad,
+            opt: critic_opt,
+            target,
+        };
+        let (squares, q_sum) = regress_critic(
+            k,
+            net,
+            &adam,
+            tau,
+            critic_in,
+            heads,
+            d_input,
+            (b.features, b.proprio),
+            y,
+            None,
+        );
         let n = (ENSEMBLE * b.n) as f32;
         (squares / n, q_sum / n)
     }

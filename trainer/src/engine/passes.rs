@@ -4,8 +4,11 @@
 
 use fastrlap_onnx::nets::{ACTIONS, FEATURES, HIDDEN, PROJECTION, PROPRIO};
 
+use rayon::prelude::*;
+
+use super::adam::{AdamConfig, Moments};
 use super::kernels::{self, Activation, Mat, NormCache};
-use super::params::{CRITIC_IN, Mlp, NormedDense, head, projection};
+use super::params::{CRITIC_IN, Mlp, NormedDense, critic, head, projection};
 use crate::isa::Kernels;
 
 /// `N` disjoint, increasing ranges of `buf`, mutably.
@@ -359,4 +362,69 @@ impl HeadPass {
             Mat::new(w1, width, HIDDEN).t(),
         );
     }
+}
+
+/// A critic's buffers for one Adam step: its parameters, gradient and moments, and the
+/// target it is blended into.
+pub(crate) struct CriticStep<'a> {
+    pub(crate) params: &'a mut [f32],
+    pub(crate) grad: &'a mut [f32],
+    pub(crate) opt: &'a mut Moments,
+    pub(crate) target: &'a mut [f32],
+}
+
+/// The critic ensemble's regression onto `y`, from the inputs `input` holds (its
+/// projection's forward pass done and the action set): each head's forward pass, squared
+/// error, backward pass, Adam step and Polyak blend run as one task, the heads on all
+/// cores; then the projection's backward pass (into `d_features` as well, where given) and
+/// step. Returns the sums over heads and rows of the squared errors and of Q.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn regress_critic(
+    k: Kernels,
+    net: CriticStep,
+    adam: &AdamConfig,
+    tau: f32,
+    input: &mut ProjectionPass,
+    heads: &mut [HeadPass],
+    d_input: &mut [f32],
+    (features, proprio): (&[f32], &[f32]),
+    y: &[f32],
+    d_features: Option<&mut [f32]>,
+) -> (f32, f32) {
+    let rates = net.opt.next(adam);
+    let scale = 2.0 / (heads.len() * y.len()) as f32;
+    let (proj_p, heads_p) = net.params.split_at_mut(critic::HEADS);
+    let (proj_g, heads_g) = net.grad.split_at_mut(critic::HEADS);
+    let (proj_m, heads_m) = net.opt.m.split_at_mut(critic::HEADS);
+    let (proj_v, heads_v) = net.opt.v.split_at_mut(critic::HEADS);
+    let (proj_t, heads_t) = net.target.split_at_mut(critic::HEADS);
+    let x = &input.out;
+    let (squares, q_sum) = heads
+        .par_iter_mut()
+        .zip(heads_p.par_chunks_mut(head::LEN))
+        .zip(heads_g.par_chunks_mut(head::LEN))
+        .zip(heads_m.par_chunks_mut(head::LEN))
+        .zip(heads_v.par_chunks_mut(head::LEN))
+        .zip(heads_t.par_chunks_mut(head::LEN))
+        .map(|(((((pass, p), g), m), v), t)| {
+            pass.forward(p, x);
+            let (mut squares, mut q_sum) = (0.0f32, 0.0f32);
+            for ((dq, q), y) in pass.dq.iter_mut().zip(&pass.q).zip(y) {
+                let diff = q - y;
+                squares += diff * diff;
+                q_sum += q;
+                *dq = diff * scale;
+            }
+            pass.backward(p, x, g, true, 0..2 * PROJECTION);
+            rates.step_and_blend(k, p, m, v, g, t, tau);
+            (squares, q_sum)
+        })
+        .reduce(|| (0.0, 0.0), |a, b| (a.0 + b.0, a.1 + b.1));
+    d_input.fill(0.0);
+    for pass in heads.iter() {
+        kernels::add(k, d_input, &pass.dx);
+    }
+    input.backward(proj_p, features, proprio, d_input, proj_g, d_features);
+    rates.step_and_blend(k, proj_p, proj_m, proj_v, proj_g, proj_t, tau);
+    (squares, q_sum)
 }

@@ -31,7 +31,8 @@ impl PretrainBenchReport {
     }
 }
 
-fn random_batch(n: usize, rng: &mut impl Rng) -> Batch {
+/// `n` transitions of uniform noise in the inputs' ranges.
+pub(super) fn random_batch(n: usize, rng: &mut impl Rng) -> Batch {
     let mut uniform = |len: usize, lo: f32, hi: f32| -> Vec<f32> {
         (0..len).map(|_| rng.random_range(lo..hi)).collect()
     };

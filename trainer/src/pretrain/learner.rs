@@ -6,11 +6,10 @@ use super::*;
 use crate::checkpoint::{Lookup, NamedTensor};
 use crate::engine::adam::{AdamConfig, Moments};
 use crate::engine::conv::EncoderPass;
-use crate::engine::kernels;
 use crate::engine::params::{
     self, CRITIC_IN, ENSEMBLE, Named, actor, critic, encoder, head, value,
 };
-use crate::engine::passes::{HeadPass, MlpPass, ProjectionPass};
+use crate::engine::passes::{CriticStep, HeadPass, MlpPass, ProjectionPass, regress_critic};
 use crate::isa::Kernels;
 use fastrlap_onnx::nets::{FEATURES, PROJECTION};
 
@@ -286,49 +285,24 @@ impl Learner {
         // from this loss alone.
         w.critic.forward(&cri.params, features, &b.proprio);
         w.critic.set_action(&b.actions);
-        let rates = cri.opt.next(&adam);
-        let scale = 2.0 / (ENSEMBLE * n) as f32;
-        let (proj_p, heads_p) = cri.params.split_at_mut(critic::HEADS);
-        let (proj_g, heads_g) = cri.grad.split_at_mut(critic::HEADS);
-        let (proj_m, heads_m) = cri.opt.m.split_at_mut(critic::HEADS);
-        let (proj_v, heads_v) = cri.opt.v.split_at_mut(critic::HEADS);
-        let (proj_t, heads_t) = target.split_at_mut(critic::HEADS);
-        let (x, y) = (&w.critic.out, &w.y);
-        let squares: f32 = w
-            .heads
-            .par_iter_mut()
-            .zip(heads_p.par_chunks_mut(head::LEN))
-            .zip(heads_g.par_chunks_mut(head::LEN))
-            .zip(heads_m.par_chunks_mut(head::LEN))
-            .zip(heads_v.par_chunks_mut(head::LEN))
-            .zip(heads_t.par_chunks_mut(head::LEN))
-            .map(|(((((pass, p), g), m), v), t)| {
-                pass.forward(p, x);
-                let mut squares = 0.0f32;
-                for ((dq, q), y) in pass.dq.iter_mut().zip(&pass.q).zip(y) {
-                    let diff = q - y;
-                    squares += diff * diff;
-                    *dq = diff * scale;
-                }
-                pass.backward(p, x, g, true, 0..2 * PROJECTION);
-                rates.step_and_blend(k, p, m, v, g, t, tau);
-                squares
-            })
-            .sum();
-        w.d_input.fill(0.0);
-        for pass in &w.heads {
-            kernels::add(k, &mut w.d_input, &pass.dx);
-        }
-        w.critic.backward(
-            proj_p,
-            features,
-            &b.proprio,
-            &w.d_input,
-            proj_g,
+        let net = CriticStep {
+            params: &mut cri.params,
+            grad: &mut cri.grad,
+            opt: &mut cri.opt,
+            target,
+        };
+        let (squares, _) = regress_critic(
+            k,
+            net,
+            &adam,
+            tau,
+            &mut w.critic,
+            &mut w.heads,
+            &mut w.d_input,
+            (features, &b.proprio),
+            &w.y,
             Some(&mut w.d_features),
         );
-        rates.step_and_blend(k, proj_p, proj_m, proj_v, proj_g, proj_t, tau);
-
         w.encoder
             .backward(&enc.params, &b.frames, &w.d_features, &mut enc.grad);
         enc.step(k, &adam);

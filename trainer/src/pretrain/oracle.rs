@@ -276,20 +276,7 @@ mod parity {
     }
 
     fn batch(n: usize, seed: u64) -> Batch {
-        let mut rng = Xoshiro256PlusPlus::seed_from_u64(seed);
-        let mut v = |len: usize, lo: f32, hi: f32| -> Vec<f32> {
-            (0..len).map(|_| rng.random_range(lo..hi)).collect()
-        };
-        let actions = v(n * ACTIONS, -0.95, 0.95);
-        Batch {
-            frames: v(n * FRAME_VALUES, 0.0, 1.0),
-            next_frames: v(n * FRAME_VALUES, 0.0, 1.0),
-            proprio: v(n * PROPRIO, -1.0, 1.0),
-            next_proprio: v(n * PROPRIO, -1.0, 1.0),
-            unsquashed: Batch::unsquash(&actions),
-            actions,
-            rewards: v(n, -1.0, 2.0),
-        }
+        super::super::bench::random_batch(n, &mut Xoshiro256PlusPlus::seed_from_u64(seed))
     }
 
     /// Deliberate bugs an update can be given, to show that the bounds catch them.
