@@ -86,9 +86,9 @@ impl ActorInbox {
         }
     }
 
-    /// Checks a payload from the actor key and, if it is a newer actor the trainer signed
-    /// for this car, writes it (temporary file, sync, rename) and returns it.
-    pub fn accept(&mut self, payload: &[u8]) -> Result<Accepted> {
+    /// Checks a payload from the actor key: a newer actor than the last one written,
+    /// signed by the trainer for this car.
+    pub fn verify(&self, payload: &[u8]) -> Result<ActorRelease> {
         let release: ActorRelease = wire::decode(Kind::Actor, payload)?;
         if release.car != self.car {
             bail!(
@@ -114,6 +114,19 @@ impl ActorInbox {
             &release.sha256,
             &signature,
         )?;
+        Ok(release)
+    }
+
+    /// Writes a verified actor (temporary file, sync, rename), unless a newer one has been
+    /// written since, and returns it.
+    pub fn install(&mut self, release: ActorRelease) -> Result<Accepted> {
+        if release.version <= self.version {
+            bail!(
+                "version {} is not newer than version {}",
+                release.version,
+                self.version
+            );
+        }
         let path = self.dir.join(file_name(release.version));
         let tmp = self
             .dir
@@ -153,9 +166,11 @@ mod tests {
         let mut inbox = ActorInbox::new("sim", &models, &public).unwrap();
         let enc = |r: &ActorRelease| wire::encode(Kind::Actor, r, false);
 
-        let ok = inbox
-            .accept(&enc(&signer.release("sim", 3, b"model three")))
-            .unwrap();
+        let accept = |inbox: &mut ActorInbox, payload: &[u8]| {
+            let release = inbox.verify(payload)?;
+            inbox.install(release)
+        };
+        let ok = accept(&mut inbox, &enc(&signer.release("sim", 3, b"model three"))).unwrap();
         assert_eq!(std::fs::read(&ok.path).unwrap(), b"model three");
 
         let mut flipped = signer.release("sim", 4, b"model four");
@@ -171,17 +186,23 @@ mod tests {
             (b"garbage, not a release".to_vec(), "bad magic"),
         ];
         for (payload, why) in refused {
-            let e = format!("{:#}", inbox.accept(&payload).unwrap_err());
+            let e = format!("{:#}", accept(&mut inbox, &payload).unwrap_err());
             assert!(e.contains(why), "{why}: {e}");
         }
         assert_eq!(inbox.version(), 3);
         let files: Vec<_> = std::fs::read_dir(&models).unwrap().collect();
         assert_eq!(files.len(), 1, "nothing else was written");
-        for v in 4..=9 {
-            inbox
-                .accept(&enc(&signer.release("sim", v, b"model")))
-                .unwrap();
+        // Verifying writes nothing; an actor verified before a newer one was written is
+        // not written after it.
+        let five = inbox
+            .verify(&enc(&signer.release("sim", 5, b"model")))
+            .unwrap();
+        assert_eq!(std::fs::read_dir(&models).unwrap().count(), 1);
+        for v in 6..=9 {
+            accept(&mut inbox, &enc(&signer.release("sim", v, b"model"))).unwrap();
         }
+        let e = format!("{:#}", inbox.install(five).unwrap_err());
+        assert!(e.contains("not newer"), "{e}");
         let mut kept: Vec<u64> = std::fs::read_dir(&models)
             .unwrap()
             .filter_map(|e| parse_version(&e.unwrap().file_name().to_string_lossy()))

@@ -26,8 +26,8 @@ use fastrlap_core::messages::{
 };
 use fastrlap_link::signing::{EstopVerifier, unix_ms};
 use fastrlap_link::wire::{
-    self, Ack, EstopOrder, Kind, Refusals, StepBatch, TelemetryBatch, TrainerStatus, WireStep,
-    WireTelemetry,
+    self, Ack, ActorRelease, EstopOrder, Kind, Refusals, StepBatch, TelemetryBatch, TrainerStatus,
+    WireStep, WireTelemetry,
 };
 use fastrlap_link::{keys, session};
 use zenoh::Wait;
@@ -439,9 +439,31 @@ pub fn run(bus: &Bus, options: &Options) -> Result<()> {
             }
         }
 
+        // Actors that queued while the link was slow arrive together: each is checked,
+        // and only the newest is written and handed to the controller, which would
+        // otherwise load every one in turn.
+        let mut newest: Option<ActorRelease> = None;
         while let Ok(Some(sample)) = actors.try_recv() {
-            let payload = sample.payload().to_bytes();
-            match inbox.accept(&payload) {
+            match inbox.verify(&sample.payload().to_bytes()) {
+                Ok(release) => {
+                    let (keep, skipped) = newer_of(newest.take(), release);
+                    if let Some(version) = skipped {
+                        tracing::info!(
+                            version,
+                            newer = keep.version,
+                            "actor skipped: a newer one came with it"
+                        );
+                    }
+                    newest = Some(keep);
+                }
+                Err(e) => {
+                    tracing::warn!(key = %keys::actor(car), "refused an actor, keeping version {}: {e:#}", inbox.version());
+                    health.error(format!("refused an actor: {e:#}"));
+                }
+            }
+        }
+        if let Some(release) = newest {
+            match inbox.install(release) {
                 Ok(accepted) => {
                     let path = accepted.path.display().to_string();
                     models.publish(|m, stamp| {
@@ -454,8 +476,11 @@ pub fn run(bus: &Bus, options: &Options) -> Result<()> {
                     health.set_model_version(accepted.version);
                 }
                 Err(e) => {
-                    tracing::warn!(key = %keys::actor(car), "refused an actor, keeping version {}: {e:#}", inbox.version());
-                    health.error(format!("refused an actor: {e:#}"));
+                    tracing::warn!(
+                        "cannot install an actor, keeping version {}: {e:#}",
+                        inbox.version()
+                    );
+                    health.error(format!("cannot install an actor: {e:#}"));
                 }
             }
         }
@@ -501,6 +526,15 @@ pub fn run(bus: &Bus, options: &Options) -> Result<()> {
     }
 }
 
+/// Of an actor kept so far and one more, the newer, and the version of the other.
+fn newer_of(kept: Option<ActorRelease>, release: ActorRelease) -> (ActorRelease, Option<u64>) {
+    match kept {
+        Some(k) if k.version >= release.version => (k, Some(release.version)),
+        Some(k) => (release, Some(k.version)),
+        None => (release, None),
+    }
+}
+
 /// The models folder and public key of `options`, resolved against the config file.
 pub fn resolve_paths(config: &fastrlap_core::config::Config) -> (PathBuf, PathBuf, PathBuf) {
     let u = &config.uplink;
@@ -523,6 +557,24 @@ pub fn key_hint(path: &std::path::Path) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Of actors that arrive together the newest is kept, whatever their order.
+    #[test]
+    fn of_actors_arriving_together_the_newest_is_kept() {
+        let release = |version| ActorRelease {
+            car: "sim".into(),
+            version,
+            onnx: Vec::new(),
+            sha256: [0; 32],
+            signature: Vec::new(),
+        };
+        let (kept, skipped) = newer_of(None, release(4));
+        assert_eq!((kept.version, skipped), (4, None));
+        let (kept, skipped) = newer_of(Some(kept), release(6));
+        assert_eq!((kept.version, skipped), (6, Some(4)));
+        let (kept, skipped) = newer_of(Some(kept), release(5));
+        assert_eq!((kept.version, skipped), (6, Some(5)));
+    }
 
     /// The command line a launcher renders parses back into the same arguments.
     #[test]
