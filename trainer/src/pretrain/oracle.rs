@@ -460,6 +460,26 @@ mod parity {
         }
     }
 
+    /// An update from the state of a real pre-training run (its checkpoint's folder in
+    /// FASTRLAP_PARITY_CHECKPOINT): `cargo test -p fastrlap-trainer --lib
+    /// from_a_checkpoint -- --ignored --nocapture`.
+    #[test]
+    #[ignore = "needs a pre-training checkpoint: FASTRLAP_PARITY_CHECKPOINT=DIR"]
+    fn an_update_from_a_checkpoint_matches_autograd() {
+        let dir = std::path::PathBuf::from(
+            std::env::var_os("FASTRLAP_PARITY_CHECKPOINT").expect("FASTRLAP_PARITY_CHECKPOINT"),
+        );
+        let state: RunState =
+            serde_json::from_str(&std::fs::read_to_string(dir.join(STATE)).unwrap()).unwrap();
+        let mut ours = Learner::new(state.config.clone());
+        let path = dir.join(CHECKPOINT);
+        crate::checkpoint::read_safetensors(&path, |get| ours.restore(get, state.step)).unwrap();
+        let mut o = oracle(&ours);
+        let checks = check_update(&mut ours, &mut o, 13, Mutation::None);
+        checks.print(&format!("from {} at step {}", dir.display(), state.step));
+        checks.assert_ok();
+    }
+
     /// A checkpoint written by candle's safetensors writer, as every pre-training
     /// checkpoint before the engine was (the same names and shapes, which the checks above
     /// hold the oracle's networks to), resumes tensor for tensor.
