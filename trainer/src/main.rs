@@ -94,7 +94,8 @@ struct PretrainArgs {
     #[arg(long)]
     data: PathBuf,
     /// Gradient steps in all (a resumed run continues up to this many; the shipped encoder
-    /// took 6,000, about 50 minutes on two cores).
+    /// took 6,000: about 11 minutes of updates on two cores at the 9.5 updates/s that
+    /// `fastrlap-trainer bench pretrain` measured on an AMD EPYC).
     #[arg(long, default_value_t = 6_000)]
     steps: u64,
     /// Folder for encoder.onnx and encoder.md.
