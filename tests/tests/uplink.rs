@@ -179,12 +179,14 @@ fn the_trainer_gets_every_step_and_the_car_drives_its_signed_actors() {
     for r in [flipped, unsigned, other.release(&name, forged, &onnx)] {
         put(keys::actor(&name), wire::encode(Kind::Actor, &r, false));
     }
+    // Both: an actor the trainer sent before the forged ones were read can be loaded first.
     let loaded_before = w.loaded_versions().len();
+    let refusals = || l.log("fastrlap-uplink").matches("refused an actor").count();
     watch_for(
         &mut w,
         Duration::from_secs(60),
-        "another genuine actor",
-        |w| w.loaded_versions().len() > loaded_before,
+        "the forged actors refused and another genuine one loaded",
+        |w| w.loaded_versions().len() > loaded_before && refusals() >= 6,
     );
     for (child, n) in [
         (&mut trainer, "trainer"),
