@@ -53,20 +53,9 @@ pub fn tensors(agent: &Agent) -> Vec<NamedTensor> {
         ),
     ];
     for (opt, tensors, values, moments) in &nets {
-        for t in tensors {
-            out.push((t.name.clone(), t.shape.clone(), t.gather(values)));
-            let mut mv = t.gather(&moments.m);
-            mv.extend(t.gather(&moments.v));
-            out.push((format!("{opt}.adam.{}", t.name), vec![mv.len()], mv));
-        }
+        push_net(&mut out, opt, tensors, values, moments);
     }
-    for t in params::critic_tensors() {
-        out.push((
-            format!("target.{}", t.name),
-            t.shape.clone(),
-            t.gather(&agent.target),
-        ));
-    }
+    push_target(&mut out, &agent.target);
     out.push(("temperature".into(), vec![1], vec![agent.log_temperature]));
     let o = &agent.temperature_opt;
     out.push((
@@ -80,38 +69,23 @@ pub fn tensors(agent: &Agent) -> Vec<NamedTensor> {
 /// Puts back what [`tensors`] took, and each optimiser's step count (actor, critic,
 /// temperature).
 pub(crate) fn restore(agent: &mut Agent, get: &Lookup, steps: (u64, u64, u64)) -> Result<()> {
-    let restore_net = |tensors: &[Named],
-                       values: &mut Vec<f32>,
-                       moments: &mut Moments,
-                       opt: &str|
-     -> Result<()> {
-        for t in tensors {
-            t.scatter(values, &get(&t.name, &t.shape)?);
-            let mv = get(&format!("{opt}.adam.{}", t.name), &[2 * t.count()])?;
-            let (m, v) = mv.split_at(t.count());
-            t.scatter(&mut moments.m, m);
-            t.scatter(&mut moments.v, v);
-        }
-        Ok(())
-    };
+    let actor = params::actor_tensors();
     restore_net(
-        &params::actor_tensors(),
+        get,
+        "actor_opt",
+        &actor,
         &mut agent.actor,
         &mut agent.actor_opt,
-        "actor_opt",
     )?;
+    let critic = params::critic_tensors();
     restore_net(
-        &params::critic_tensors(),
+        get,
+        "critic_opt",
+        &critic,
         &mut agent.critic,
         &mut agent.critic_opt,
-        "critic_opt",
     )?;
-    for t in params::critic_tensors() {
-        t.scatter(
-            &mut agent.target,
-            &get(&format!("target.{}", t.name), &t.shape)?,
-        );
-    }
+    restore_target(get, &mut agent.target)?;
     agent.log_temperature = get("temperature", &[1])?[0];
     let mv = get("temperature_opt.adam.temperature", &[2])?;
     (agent.temperature_opt.m[0], agent.temperature_opt.v[0]) = (mv[0], mv[1]);
@@ -120,6 +94,57 @@ pub(crate) fn restore(agent: &mut Agent, get: &Lookup, steps: (u64, u64, u64)) -
         agent.critic_opt.t,
         agent.temperature_opt.t,
     ) = steps;
+    Ok(())
+}
+
+/// One network's tensors (`tensors` of `values`) and its optimiser's moments
+/// (`<opt>.adam.<name>`, [m; v]) into `out`.
+pub(crate) fn push_net(
+    out: &mut Vec<NamedTensor>,
+    opt: &str,
+    tensors: &[Named],
+    values: &[f32],
+    moments: &Moments,
+) {
+    for t in tensors {
+        out.push((t.name.clone(), t.shape.clone(), t.gather(values)));
+        let mut mv = t.gather(&moments.m);
+        mv.extend(t.gather(&moments.v));
+        out.push((format!("{opt}.adam.{}", t.name), vec![mv.len()], mv));
+    }
+}
+
+/// A critic's target network (`target.<name>`) into `out`.
+pub(crate) fn push_target(out: &mut Vec<NamedTensor>, target: &[f32]) {
+    for t in params::critic_tensors() {
+        let values = t.gather(target);
+        out.push((format!("target.{}", t.name), t.shape, values));
+    }
+}
+
+/// Puts back what [`push_net`] took.
+pub(crate) fn restore_net(
+    get: &Lookup,
+    opt: &str,
+    tensors: &[Named],
+    values: &mut [f32],
+    moments: &mut Moments,
+) -> Result<()> {
+    for t in tensors {
+        t.scatter(values, &get(&t.name, &t.shape)?);
+        let mv = get(&format!("{opt}.adam.{}", t.name), &[2 * t.count()])?;
+        let (m, v) = mv.split_at(t.count());
+        t.scatter(&mut moments.m, m);
+        t.scatter(&mut moments.v, v);
+    }
+    Ok(())
+}
+
+/// Puts back what [`push_target`] took.
+pub(crate) fn restore_target(get: &Lookup, target: &mut [f32]) -> Result<()> {
+    for t in params::critic_tensors() {
+        t.scatter(target, &get(&format!("target.{}", t.name), &t.shape)?);
+    }
     Ok(())
 }
 

@@ -21,7 +21,9 @@ use serde::{Deserialize, Serialize};
 
 use crate::engine::adam::{AdamConfig, Moments};
 use crate::engine::params::{self, ACTOR_OUT, CRITIC_IN, ENSEMBLE, actor, critic, head};
-use crate::engine::passes::{CriticStep, HeadPass, MlpPass, ProjectionPass, regress_critic};
+use crate::engine::passes::{
+    CriticStep, HeadPass, MlpPass, ProjectionPass, regress_critic, target_pair,
+};
 use crate::isa::Kernels;
 
 /// Index of the previous action inside the proprioception (the squash centre).
@@ -448,15 +450,7 @@ impl Agent {
         );
         target_in.set_action(action);
         critic_in.set_action(b.actions);
-        let block = |e: usize| critic::HEADS + e * head::LEN..critic::HEADS + (e + 1) * head::LEN;
-        {
-            let (ti, tj) = target_heads.split_at_mut(1);
-            let x = &target_in.out;
-            rayon::join(
-                || ti[0].forward(&target[block(i)], x),
-                || tj[0].forward(&target[block(j)], x),
-            );
-        }
+        target_pair(target_heads, target, &target_in.out, (i, j));
         for (r, y) in y.iter_mut().enumerate() {
             let (qi, qj) = (target_heads[0].q[r], target_heads[1].q[r]);
             *y = policy::bootstrap(b.rewards[r], b.masks[r], qi, qj, gamma);

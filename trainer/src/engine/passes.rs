@@ -364,6 +364,22 @@ impl HeadPass {
     }
 }
 
+/// Q of the two target heads `i` and `j` of `target` for the inputs `x`, into `pair`'s
+/// two passes, side by side.
+pub(crate) fn target_pair(
+    pair: &mut [HeadPass],
+    target: &[f32],
+    x: &[f32],
+    (i, j): (usize, usize),
+) {
+    let block = |e: usize| critic::HEADS + e * head::LEN..critic::HEADS + (e + 1) * head::LEN;
+    let (pi, pj) = pair.split_at_mut(1);
+    rayon::join(
+        || pi[0].forward(&target[block(i)], x),
+        || pj[0].forward(&target[block(j)], x),
+    );
+}
+
 /// A critic's buffers for one Adam step: its parameters, gradient and moments, and the
 /// target it is blended into.
 pub(crate) struct CriticStep<'a> {

@@ -3,13 +3,13 @@
 //! (expectile value loss, critic loss through the encoder, advantage-weighted policy).
 
 use super::*;
-use crate::checkpoint::{Lookup, NamedTensor};
+use crate::checkpoint::{self, Lookup, NamedTensor};
 use crate::engine::adam::{AdamConfig, Moments};
 use crate::engine::conv::EncoderPass;
-use crate::engine::params::{
-    self, CRITIC_IN, ENSEMBLE, Named, actor, critic, encoder, head, value,
+use crate::engine::params::{self, CRITIC_IN, ENSEMBLE, Named, actor, critic, encoder, value};
+use crate::engine::passes::{
+    CriticStep, HeadPass, MlpPass, ProjectionPass, regress_critic, target_pair,
 };
-use crate::engine::passes::{CriticStep, HeadPass, MlpPass, ProjectionPass, regress_critic};
 use crate::isa::Kernels;
 use fastrlap_onnx::nets::{FEATURES, PROJECTION};
 
@@ -65,6 +65,18 @@ impl Net {
     }
 }
 
+/// A network's named tensors.
+type Tensors = fn() -> Vec<Named>;
+
+/// Each network's optimiser's name in a checkpoint and its tensors: the encoder, the
+/// critic, the value, the actor.
+const NETS: [(&str, Tensors); 4] = [
+    ("encoder_opt", params::encoder_tensors),
+    ("critic_opt", params::critic_tensors),
+    ("value_opt", params::value_tensors),
+    ("actor_opt", params::actor_tensors),
+];
+
 /// Every buffer of an update over batches of `rows`.
 struct Workspace {
     rows: usize,
@@ -117,11 +129,6 @@ pub struct Learner {
     work: Option<Workspace>,
 }
 
-/// Block `e` of the critic's heads.
-fn block(e: usize) -> std::ops::Range<usize> {
-    critic::HEADS + e * head::LEN..critic::HEADS + (e + 1) * head::LEN
-}
-
 impl Learner {
     /// The encoder from the exported form's random initialisation of `encoder_seed`; the
     /// critic, value and actor drawn in that order from `seed`.
@@ -152,7 +159,7 @@ impl Learner {
         self.work = None;
     }
 
-    #[cfg(test)]
+    /// The networks in [`NETS`]'s order.
     pub(super) fn nets_mut(&mut self) -> [&mut Net; 4] {
         [
             &mut self.encoder,
@@ -223,14 +230,7 @@ impl Learner {
         }
         w.target.forward(target, features, &b.proprio);
         w.target.set_action(&b.actions);
-        {
-            let (ti, tj) = w.target_heads.split_at_mut(1);
-            let x = &w.target.out;
-            rayon::join(
-                || ti[0].forward(&target[block(i)], x),
-                || tj[0].forward(&target[block(j)], x),
-            );
-        }
+        target_pair(&mut w.target_heads, target, &w.target.out, (i, j));
         for (r, qt) in w.qt.iter_mut().enumerate() {
             *qt = w.target_heads[0].q[r].min(w.target_heads[1].q[r]);
         }
@@ -320,52 +320,21 @@ impl Learner {
     /// target (`target.`), by name: the checkpoint's tensors.
     pub(super) fn tensors(&self) -> Vec<NamedTensor> {
         let mut out = Vec::new();
-        for (opt, tensors, net) in self.nets() {
-            for t in tensors {
-                out.push((t.name.clone(), t.shape.clone(), t.gather(&net.params)));
-                let mut mv = t.gather(&net.opt.m);
-                mv.extend(t.gather(&net.opt.v));
-                out.push((format!("{opt}.adam.{}", t.name), vec![mv.len()], mv));
-            }
+        let nets = [&self.encoder, &self.critic, &self.value, &self.actor];
+        for ((opt, tensors), net) in NETS.iter().zip(nets) {
+            checkpoint::push_net(&mut out, opt, &tensors(), &net.params, &net.opt);
         }
-        for t in params::critic_tensors() {
-            let values = t.gather(&self.target);
-            out.push((format!("target.{}", t.name), t.shape, values));
-        }
+        checkpoint::push_target(&mut out, &self.target);
         out
-    }
-
-    fn nets(&self) -> [(&'static str, Vec<Named>, &Net); 4] {
-        [
-            ("encoder_opt", params::encoder_tensors(), &self.encoder),
-            ("critic_opt", params::critic_tensors(), &self.critic),
-            ("value_opt", params::value_tensors(), &self.value),
-            ("actor_opt", params::actor_tensors(), &self.actor),
-        ]
     }
 
     /// Puts back what [`Learner::tensors`] took, `step` updates in.
     pub(super) fn restore(&mut self, get: &Lookup, step: u64) -> Result<()> {
-        let nets = [
-            ("encoder_opt", params::encoder_tensors(), &mut self.encoder),
-            ("critic_opt", params::critic_tensors(), &mut self.critic),
-            ("value_opt", params::value_tensors(), &mut self.value),
-            ("actor_opt", params::actor_tensors(), &mut self.actor),
-        ];
-        for (opt, tensors, net) in nets {
-            for t in &tensors {
-                t.scatter(&mut net.params, &get(&t.name, &t.shape)?);
-                let mv = get(&format!("{opt}.adam.{}", t.name), &[2 * t.count()])?;
-                let (m, v) = mv.split_at(t.count());
-                t.scatter(&mut net.opt.m, m);
-                t.scatter(&mut net.opt.v, v);
-            }
+        for ((opt, tensors), net) in NETS.iter().zip(self.nets_mut()) {
+            checkpoint::restore_net(get, opt, &tensors(), &mut net.params, &mut net.opt)?;
             net.opt.t = step;
         }
-        for t in params::critic_tensors() {
-            let values = get(&format!("target.{}", t.name), &t.shape)?;
-            t.scatter(&mut self.target, &values);
-        }
+        checkpoint::restore_target(get, &mut self.target)?;
         self.step = step;
         Ok(())
     }
