@@ -6,8 +6,9 @@
 use fastrlap_onnx::nets::Conv;
 use rayon::prelude::*;
 
-use super::kernels::{Mat, gemm};
+use super::kernels::{self, Mat, gemm};
 use super::params::encoder;
+use crate::isa::Kernels;
 
 const K: usize = Conv::KERNEL;
 const S: usize = Conv::STRIDE;
@@ -250,6 +251,7 @@ pub fn backward(
 /// The encoder's layers (conv, then ReLU, each) over `n` NHWC images: what the backward
 /// pass keeps of the forward one. The last layer's output is the features, flattened NHWC.
 pub(crate) struct EncoderPass {
+    k: Kernels,
     layers: Vec<Geometry>,
     /// Each layer's output after its ReLU.
     acts: Vec<Vec<f32>>,
@@ -260,7 +262,7 @@ pub(crate) struct EncoderPass {
 }
 
 impl EncoderPass {
-    pub(crate) fn new(n: usize) -> EncoderPass {
+    pub(crate) fn new(k: Kernels, n: usize) -> EncoderPass {
         use fastrlap_onnx::nets::{CONV_FILTERS, CONV_LAYERS, IMAGE_SIZE};
         let mut h = IMAGE_SIZE;
         let layers: Vec<Geometry> = (0..CONV_LAYERS)
@@ -281,6 +283,7 @@ impl EncoderPass {
             .max()
             .unwrap_or(0);
         EncoderPass {
+            k,
             layers,
             acts,
             dy: vec![0.0; largest],
@@ -298,9 +301,7 @@ impl EncoderPass {
             let y = &mut rest[0];
             let (g, scratch) = (&self.layers[l], &mut self.scratch);
             forward(g, x, &net[w.at(0)], &net[b.at(0)], y, scratch);
-            for v in y.iter_mut() {
-                *v = v.max(0.0);
-            }
+            kernels::relu(self.k, y);
         }
         self.features()
     }
@@ -324,10 +325,7 @@ impl EncoderPass {
             let g = self.layers[l];
             let size = g.n * g.out_image();
             let (dy, y) = (&mut self.dy[..size], &self.acts[l]);
-            // A select, not a branch, so that it vectorises.
-            for (d, y) in dy.iter_mut().zip(y) {
-                *d = if *y > 0.0 { *d } else { 0.0 };
-            }
+            kernels::relu_backward(self.k, dy, y);
             let (w, b) = encoder::layer(l);
             let [dw, db] = super::passes::split_mut(grad, [w.at(0), b.at(0)]);
             let x = if l == 0 { frames } else { &self.acts[l - 1] };
@@ -371,7 +369,7 @@ mod tests {
                 }
             }
         }
-        let mut pass = EncoderPass::new(n);
+        let mut pass = EncoderPass::new(Kernels::chosen(), n);
         let features = pass.forward(&net, &nhwc).to_vec();
         let (o, f) = (CONV_OUT, CONV_FILTERS);
         for (i, row) in features.chunks_exact(o * o * f).enumerate() {

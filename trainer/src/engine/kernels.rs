@@ -171,12 +171,11 @@ dispatched! {
 }
 
 dispatched! {
-    /// `d *= relu'(y)` for `y` a ReLU's output.
+    /// `d *= relu'(y)` for `y` a ReLU's output (a select, not a branch, so that it
+    /// vectorises).
     pub fn relu_backward(d: &mut [f32], y: &[f32]) {
         for (d, y) in d.iter_mut().zip(y) {
-            if *y <= 0.0 {
-                *d = 0.0;
-            }
+            *d = if *y > 0.0 { *d } else { 0.0 };
         }
     }
 }

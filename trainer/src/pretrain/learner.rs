@@ -99,8 +99,8 @@ impl Workspace {
     fn new(k: Kernels, rows: usize) -> Workspace {
         Workspace {
             rows,
-            encoder: EncoderPass::new(rows),
-            next_encoder: EncoderPass::new(rows),
+            encoder: EncoderPass::new(k, rows),
+            next_encoder: EncoderPass::new(k, rows),
             next_value: MlpPass::new(k, value::MLP, rows),
             value: MlpPass::new(k, value::MLP, rows),
             actor: MlpPass::new(k, actor::MLP, rows),
