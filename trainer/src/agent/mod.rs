@@ -92,23 +92,17 @@ impl Batch {
 
     /// Refuses a batch whose columns do not hold `len()` rows of the networks' widths.
     fn check(&self) -> Result<()> {
-        let n = self.len();
-        for (what, values, width) in [
-            ("features", &self.features, FEATURES),
-            ("proprio", &self.proprio, PROPRIO),
-            ("actions", &self.actions, ACTIONS),
-            ("next_features", &self.next_features, FEATURES),
-            ("next_proprio", &self.next_proprio, PROPRIO),
-            ("masks", &self.masks, 1),
-        ] {
-            if values.len() != n * width {
-                bail!(
-                    "batch: {what} has {} values, expected {n} rows of {width}",
-                    values.len()
-                );
-            }
-        }
-        Ok(())
+        crate::engine::check_columns(
+            self.len(),
+            &[
+                ("features", &self.features, FEATURES),
+                ("proprio", &self.proprio, PROPRIO),
+                ("actions", &self.actions, ACTIONS),
+                ("next_features", &self.next_features, FEATURES),
+                ("next_proprio", &self.next_proprio, PROPRIO),
+                ("masks", &self.masks, 1),
+            ],
+        )
     }
 
     /// Rows `from..to`, borrowed.

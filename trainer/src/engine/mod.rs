@@ -10,3 +10,17 @@ pub mod params;
 pub(crate) mod passes;
 
 pub use kernels::gemm_rate;
+
+/// Refuses a batch unless each of its `columns` (name, values, width) holds `rows` rows of
+/// its width.
+pub(crate) fn check_columns(rows: usize, columns: &[(&str, &[f32], usize)]) -> anyhow::Result<()> {
+    for &(what, values, width) in columns {
+        if values.len() != rows * width {
+            anyhow::bail!(
+                "batch: {what} has {} values, expected {rows} rows of {width}",
+                values.len()
+            );
+        }
+    }
+    Ok(())
+}

@@ -88,23 +88,17 @@ impl Batch {
 
     /// Refuses a batch whose columns do not hold `len()` rows of the networks' widths.
     pub(super) fn check(&self) -> Result<()> {
-        let n = self.len();
-        for (what, values, width) in [
-            ("frames", &self.frames, FRAME_VALUES),
-            ("next_frames", &self.next_frames, FRAME_VALUES),
-            ("proprio", &self.proprio, PROPRIO),
-            ("next_proprio", &self.next_proprio, PROPRIO),
-            ("actions", &self.actions, ACTIONS),
-            ("unsquashed", &self.unsquashed, ACTIONS),
-        ] {
-            if values.len() != n * width {
-                bail!(
-                    "batch: {what} has {} values, expected {n} rows of {width}",
-                    values.len()
-                );
-            }
-        }
-        Ok(())
+        crate::engine::check_columns(
+            self.len(),
+            &[
+                ("frames", &self.frames, FRAME_VALUES),
+                ("next_frames", &self.next_frames, FRAME_VALUES),
+                ("proprio", &self.proprio, PROPRIO),
+                ("next_proprio", &self.next_proprio, PROPRIO),
+                ("actions", &self.actions, ACTIONS),
+                ("unsquashed", &self.unsquashed, ACTIONS),
+            ],
+        )
     }
 
     /// The Gaussian's value of each action: atanh, the actions clipped inside (-1, 1).
