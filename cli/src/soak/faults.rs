@@ -96,9 +96,10 @@ pub const SERVICES: [&str; 6] = [
     "fastrlap-trainer",
 ];
 
-/// Draws the next fault; `spool`: whether the spool's disk can be filled.
-pub fn draw(rng: &mut Xoshiro256PlusPlus, spool: bool) -> Fault {
-    let service = SERVICES[rng.random_range(0..SERVICES.len())].to_string();
+/// Draws the next fault; `spool`: whether the spool's disk can be filled; `services`: those
+/// it may kill or pause (at least one).
+pub fn draw(rng: &mut Xoshiro256PlusPlus, spool: bool, services: &[&str]) -> Fault {
+    let service = services[rng.random_range(0..services.len())].to_string();
     let mut s = |lo: f64, hi: f64| (rng.random_range(lo..hi) * 10.0).round() / 10.0;
     let pick = s(0.0, 1.0);
     match pick {
@@ -292,14 +293,26 @@ mod tests {
     fn the_schedule_is_the_seeds_and_draws_every_kind() {
         let faults = |seed| {
             let mut rng = Xoshiro256PlusPlus::seed_from_u64(seed);
-            (0..200).map(|_| draw(&mut rng, true)).collect::<Vec<_>>()
+            (0..200)
+                .map(|_| draw(&mut rng, true, &SERVICES))
+                .collect::<Vec<_>>()
         };
         assert_eq!(faults(3), faults(3));
         assert_ne!(faults(3), faults(4));
         let kinds: std::collections::BTreeSet<_> = faults(3).iter().map(Fault::kind).collect();
         assert_eq!(kinds.len(), 6, "{kinds:?}");
         let mut rng = Xoshiro256PlusPlus::seed_from_u64(3);
-        assert!((0..200).all(|_| draw(&mut rng, false).kind() != "spool_full"));
+        assert!((0..200).all(|_| draw(&mut rng, false, &SERVICES).kind() != "spool_full"));
+        let spared = ["fastrlap-sensors", "fastrlap-uplink"];
+        let mut rng = Xoshiro256PlusPlus::seed_from_u64(3);
+        let named: std::collections::BTreeSet<_> = (0..200)
+            .filter_map(|_| draw(&mut rng, true, &spared).service().map(str::to_string))
+            .collect();
+        assert_eq!(
+            named,
+            spared.iter().map(|s| s.to_string()).collect(),
+            "only the services given are stopped"
+        );
     }
 
     /// A signal goes only to the binary named: not to a pid that is something else now.

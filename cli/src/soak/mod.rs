@@ -51,6 +51,12 @@ pub struct SoakArgs {
     /// restart of a process [default: 10, or a quarter of a shorter soak].
     #[arg(long)]
     pub warm_up: Option<f64>,
+    /// Services never killed or paused (comma-separated, as `services.json` names them:
+    /// fastrlap-sensors, fastrlap-encoder, fastrlap-controller, fastrlap-uplink,
+    /// fastrlap-recorder, fastrlap-trainer), so that one of them lives the whole soak and
+    /// its memory is measured over one long life; the link and spool faults go on.
+    #[arg(long, value_delimiter = ',')]
+    pub spare: Vec<String>,
     /// Print the summary as JSON.
     #[arg(long)]
     pub json: bool,
@@ -95,6 +101,8 @@ struct Summary {
     faults_total: usize,
     faults_done: usize,
     faults_by_kind: BTreeMap<String, usize>,
+    /// Services the schedule never killed or paused (`--spare`).
+    spared: Vec<String>,
     spool_disk: String,
     steps: Option<checks::Steps>,
     braking_deadline_ms: f64,
@@ -124,6 +132,22 @@ fn check(args: &SoakArgs) -> Result<()> {
     }
     if args.warm_up.is_some_and(|w| !(w.is_finite() && w >= 0.0)) {
         bail!("--warm-up must be a number of minutes");
+    }
+    if let Some(unknown) = args
+        .spare
+        .iter()
+        .find(|s| !faults::SERVICES.contains(&s.as_str()))
+    {
+        bail!(
+            "--spare: no service {unknown:?} to spare; the soak stops {}",
+            faults::SERVICES.join(", ")
+        );
+    }
+    if faults::SERVICES
+        .iter()
+        .all(|s| args.spare.iter().any(|x| x == s))
+    {
+        bail!("--spare names every service: the soak would have none left to kill or pause");
     }
     if args.out.exists() {
         bail!("{} exists: give the soak a new --out", args.out.display());
@@ -226,13 +250,22 @@ pub fn run(args: SoakArgs) -> Result<()> {
     let practice_pid = practice.pid().unwrap_or(0);
     proxy.forward_to(trainer_addr(&run, &mut practice)?);
     eprintln!(
-        "soak: practising {} minutes on the clock with faults ({} a minute, seed {}); log {}",
+        "soak: practising {} minutes on the clock with faults ({} a minute, seed {}{}); log {}",
         args.minutes,
         args.faults_per_minute,
         args.seed,
+        if args.spare.is_empty() {
+            String::new()
+        } else {
+            format!(", sparing {}", args.spare.join(", "))
+        },
         log_path.display()
     );
 
+    let stoppable: Vec<&str> = faults::SERVICES
+        .into_iter()
+        .filter(|s| !args.spare.iter().any(|x| x == s))
+        .collect();
     let mut rng = Xoshiro256PlusPlus::seed_from_u64(args.seed);
     // Exponential gaps: faults at random, `faults_per_minute` on average.
     let mean_gap_s = 60.0 / args.faults_per_minute;
@@ -294,7 +327,7 @@ pub fn run(args: SoakArgs) -> Result<()> {
             next_fault = Some(now + Duration::from_secs_f64(gap(&mut rng)));
             // Cut short where it would run into the quiet end.
             let room_s = left_s - QUIET_END_S - 15.0;
-            let fault = faults::draw(&mut rng, spool.is_some()).at_most(room_s);
+            let fault = faults::draw(&mut rng, spool.is_some(), &stoppable).at_most(room_s);
             if room_s >= 1.0 {
                 let undo =
                     faults::inject(&fault, |s| pids.get(s).copied(), &proxy, spool.as_ref())?;
@@ -471,6 +504,7 @@ fn summarise(
         faults_total: injected.len(),
         faults_done: done.len(),
         faults_by_kind,
+        spared: args.spare.clone(),
         spool_disk: String::new(),
         steps,
         braking_deadline_ms: deadline_ms,
@@ -495,6 +529,9 @@ fn print(s: &Summary, out: &Path) {
         "soak: {:.1} of {:.0} minutes driven, {} faults ({} done): {:?}",
         s.drove_min, s.minutes, s.faults_total, s.faults_done, s.faults_by_kind
     );
+    if !s.spared.is_empty() {
+        println!("spared (never killed or paused): {}", s.spared.join(", "));
+    }
     if let Some(st) = &s.steps {
         println!(
             "steps: {} published, {} stored, {} lost, {} stored twice{}",
