@@ -32,6 +32,9 @@ pub enum BenchCommand {
     /// Bytes per second one car puts on its zenoh steps key: real features, batched and
     /// encoded as the uplink sends them.
     Link(crate::bench_link::LinkBenchArgs),
+    /// The controller's heap as new actors replace the old (a new ONNX Runtime session each,
+    /// the old dropped), loaded in a loop: whether a session leaves memory behind.
+    ActorSwap(crate::bench_swap::ActorSwapArgs),
     /// The publishing side of `bench bus` (started by it).
     #[command(hide = true)]
     BusPeer(BusPeerArgs),
@@ -78,6 +81,7 @@ pub fn run(cmd: BenchCommand) -> Result<()> {
         BenchCommand::Loop(args) => bench_loop(args),
         BenchCommand::Link(args) => crate::bench_link::run(args),
         BenchCommand::Camera(args) => crate::bench_camera::run(args),
+        BenchCommand::ActorSwap(args) => crate::bench_swap::run(args),
     }
 }
 

@@ -6,6 +6,7 @@ mod bench;
 mod bench_bus;
 mod bench_camera;
 mod bench_link;
+mod bench_swap;
 mod car;
 #[cfg(feature = "trainer")]
 mod charts;
@@ -22,6 +23,7 @@ mod picture;
 mod practice;
 mod procs;
 mod report;
+mod resident;
 mod runs;
 #[cfg(feature = "trainer")]
 mod soak;

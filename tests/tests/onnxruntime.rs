@@ -54,6 +54,31 @@ fn the_loop_runs_on_onnxruntime_1_20_and_1_31() {
     }
 }
 
+/// A new actor replaces the old one every few seconds of practice, each with a session of
+/// its own: a session given up must leave nothing behind, on either release. A session holds
+/// the actor's 0.7 MB of weights; the heap swings by megabytes between sessions, which the
+/// trend (Theil-Sen over the swaps) does not follow.
+#[test]
+fn an_actor_replaced_leaves_no_memory_behind_on_onnxruntime_1_20_and_1_31() {
+    for version in ["1.20.1", "1.31.1"] {
+        let car = TestCar::new("swap");
+        use_onnxruntime(&car, version, "[\"cpu\"]");
+        let out = car.fastrlap(&["bench", "actor-swap"], &["--swaps", "600", "--json"]);
+        let r: serde_json::Value = serde_json::from_str(&out).expect("JSON");
+        let trend = r["anon_trend_kib_per_1000"].as_f64().expect("trend");
+        let (warm, last) = (r["anon_mib_warm"].as_f64(), r["anon_mib_last"].as_f64());
+        assert!(
+            trend < 2000.0,
+            "ONNX Runtime {version}: the heap trends up {trend:.0} KiB per 1,000 actors: {out}"
+        );
+        assert!(
+            last.unwrap() < warm.unwrap() + 16.0,
+            "ONNX Runtime {version}: {out}"
+        );
+        assert!(r["library"].as_str().unwrap().ends_with(version), "{out}");
+    }
+}
+
 #[test]
 fn a_requested_provider_the_library_lacks_stops_the_service_naming_it() {
     for provider in ["cuda", "tensorrt"] {

@@ -13,6 +13,7 @@ use fastrlap_practice::metrics::Metrics;
 use serde::Serialize;
 
 use super::Injected;
+use crate::resident::{Resident, theil_sen};
 
 /// Every step the controller published against what the trainer stored.
 #[derive(Debug, Serialize)]
@@ -334,38 +335,6 @@ pub struct Sample {
     pub fds: u64,
 }
 
-/// A process's resident memory, KiB: in all, and of it the anonymous pages (its heap: where
-/// a leak shows) and the shared ones (the bus's segments, a fixed size, resident as they
-/// are touched); the rest are mapped files (its code).
-#[derive(Debug, Clone, Copy, Default, Serialize)]
-pub struct Resident {
-    pub rss_kib: u64,
-    pub anon_kib: u64,
-    pub shmem_kib: u64,
-}
-
-/// A process's resident memory and open descriptors, from /proc.
-pub fn sample(pid: u32) -> Option<(Resident, u64)> {
-    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
-    let field = |name: &str| -> Option<u64> {
-        status
-            .lines()
-            .find_map(|l| l.strip_prefix(name))?
-            .trim()
-            .trim_end_matches("kB")
-            .trim()
-            .parse()
-            .ok()
-    };
-    let memory = Resident {
-        rss_kib: field("VmRSS:")?,
-        anon_kib: field("RssAnon:")?,
-        shmem_kib: field("RssShmem:")?,
-    };
-    let fds = std::fs::read_dir(format!("/proc/{pid}/fd")).ok()?.count() as u64;
-    Some((memory, fds))
-}
-
 /// A service's memory and descriptors over the run.
 #[derive(Debug, Serialize)]
 pub struct Growth {
@@ -433,8 +402,8 @@ pub fn growth(samples: &BTreeMap<String, Vec<Sample>>, warm_up_s: f64) -> BTreeM
                 };
                 rss_w += slope(&|s| s.memory.rss_kib as f64 / 1024.0) * span;
                 anon_w += slope(&|s| s.memory.anon_kib as f64 / 1024.0) * span;
-                rss_trend_w += theil_sen(&warm, |s| s.memory.rss_kib) * span;
-                anon_trend_w += theil_sen(&warm, |s| s.memory.anon_kib) * span;
+                rss_trend_w += trend_per_h(&warm, |s| s.memory.rss_kib) * span;
+                anon_trend_w += trend_per_h(&warm, |s| s.memory.anon_kib) * span;
                 shmem_w += slope(&|s| s.memory.shmem_kib as f64 / 1024.0) * span;
                 fds_w += slope(&|s| s.fds as f64) * span;
                 span_total += span;
@@ -471,28 +440,12 @@ pub fn growth(samples: &BTreeMap<String, Vec<Sample>>, warm_up_s: f64) -> BTreeM
 
 /// The Theil-Sen slope of `kib(sample)` over `samples`, MiB per hour: the median of the
 /// slopes between every pair (of at most 400 samples evenly spread over them).
-fn theil_sen(samples: &[&&Sample], kib: impl Fn(&Sample) -> u64) -> f64 {
-    const MOST: usize = 400;
-    let step = samples.len().div_ceil(MOST).max(1);
+fn trend_per_h(samples: &[&&Sample], kib: impl Fn(&Sample) -> u64) -> f64 {
     let points: Vec<(f64, f64)> = samples
         .iter()
-        .step_by(step)
         .map(|s| (s.t_s, kib(s) as f64 / 1024.0))
         .collect();
-    let mut slopes: Vec<f64> = Vec::with_capacity(points.len() * points.len() / 2);
-    for (i, a) in points.iter().enumerate() {
-        for b in &points[i + 1..] {
-            if b.0 > a.0 {
-                slopes.push((b.1 - a.1) / (b.0 - a.0));
-            }
-        }
-    }
-    if slopes.is_empty() {
-        return 0.0;
-    }
-    let mid = slopes.len() / 2;
-    let (_, median, _) = slopes.select_nth_unstable_by(mid, f64::total_cmp);
-    *median * 3600.0
+    theil_sen(&points) * 3600.0
 }
 
 #[cfg(test)]

@@ -292,7 +292,7 @@ pub fn run(args: SoakArgs) -> Result<()> {
                 .map(|(k, p)| (k.clone(), *p))
                 .chain([("fastrlap-practice".to_string(), practice_pid)]);
             for (service, pid) in all {
-                if let Some((memory, fds)) = checks::sample(pid) {
+                if let Some((memory, fds)) = crate::resident::sample(pid) {
                     let sample = checks::Sample {
                         t_s,
                         pid,
