@@ -10,8 +10,9 @@ use serde::Serialize;
 
 use crate::agent::{Agent, AgentConfig, Batch};
 use crate::engine;
-use crate::engine::params::{self, ACTOR_OUT, CRITIC_IN, ENSEMBLE};
-use fastrlap_onnx::nets::{ACTIONS, FEATURES, HIDDEN, PROJECTION, PROPRIO};
+use crate::engine::params::{self, ENSEMBLE};
+use fastrlap_onnx::arch::{ACTOR, CRITIC_HEAD, Layer, PROJECTED, PROJECTIONS};
+use fastrlap_onnx::nets::{ACTIONS, FEATURES, HIDDEN, PROPRIO};
 
 /// Training threads unless told otherwise: one per core, at most one per critic head (the
 /// unit of parallel work).
@@ -159,17 +160,17 @@ impl BenchReport {
 pub fn update_flops(config: &AgentConfig) -> f64 {
     let rows = (config.batch_size / config.utd.max(1)) as f64;
     let mm = |k: usize, n: usize| 2.0 * rows * k as f64 * n as f64;
-    let projection = mm(FEATURES, PROJECTION) + mm(PROPRIO, PROJECTION);
-    let actor_mlp = mm(2 * PROJECTION, HIDDEN) + mm(HIDDEN, HIDDEN) + mm(HIDDEN, ACTOR_OUT);
-    let head = mm(CRITIC_IN, HIDDEN) + mm(HIDDEN, HIDDEN) + mm(HIDDEN, 1);
-    // Backward: the weight gradient of each layer, and the input gradient where needed.
-    let head_backward = head + mm(HIDDEN, HIDDEN) + mm(HIDDEN, 2 * PROJECTION) + mm(HIDDEN, 1);
-    let head_to_action = mm(HIDDEN, 1) + mm(HIDDEN, HIDDEN) + mm(HIDDEN, ACTIONS);
-    let actor_backward = actor_mlp
-        + mm(HIDDEN, ACTOR_OUT)
-        + mm(HIDDEN, HIDDEN)
-        + mm(HIDDEN, 2 * PROJECTION)
-        + projection;
+    let forward = |layers: &[Layer]| layers.iter().map(|l| mm(l.inputs, l.outputs)).sum::<f64>();
+    let projection = forward(&PROJECTIONS);
+    let actor_mlp = forward(&ACTOR);
+    let head = forward(&CRITIC_HEAD);
+    // Backward: the weight gradient of each layer (as many as its forward), and the input
+    // gradient where needed: a head's to the projections (its critic step) or to the action
+    // (the actor step), the actor's to its projections.
+    let (first, rest) = (&CRITIC_HEAD[0], &CRITIC_HEAD[1..]);
+    let head_backward = head + forward(rest) + mm(first.outputs, PROJECTED);
+    let head_to_action = forward(rest) + mm(first.outputs, ACTIONS);
+    let actor_backward = actor_mlp + forward(&ACTOR) + projection;
     let e = ENSEMBLE as f64;
     let critic_step = (projection + actor_mlp)
         + projection

@@ -5,9 +5,8 @@
 
 use candle_core::{D, Device, Result, Tensor, Var};
 
-use fastrlap_onnx::nets::{
-    ACTIONS, FEATURES, HIDDEN, LN_EPSILON, LOG_STD_MAX, LOG_STD_MIN, PROJECTION, PROPRIO,
-};
+use fastrlap_onnx::arch::{self, CRITIC_HEAD, Layer, PROJECTIONS};
+use fastrlap_onnx::nets::{ACTIONS, LN_EPSILON, LOG_STD_MAX, LOG_STD_MIN};
 use rand::SeedableRng;
 use rand_distr::{Distribution, Normal};
 use rand_xoshiro::Xoshiro256PlusPlus;
@@ -70,13 +69,9 @@ pub struct Linear {
 }
 
 impl Linear {
-    fn new(
-        p: &mut Params,
-        name: &str,
-        init: &mut Init,
-        inputs: usize,
-        outputs: usize,
-    ) -> Result<Linear> {
+    /// Layer `l` of network `net`: `NET.LAYER.w` and `.b`.
+    fn new(p: &mut Params, net: &str, init: &mut Init, l: &Layer) -> Result<Linear> {
+        let (name, inputs, outputs) = (format!("{net}.{}", l.name), l.inputs, l.outputs);
         Ok(Linear {
             w: p.add(
                 format!("{name}.w"),
@@ -122,7 +117,9 @@ pub struct Norm {
 }
 
 impl Norm {
-    fn new(p: &mut Params, name: &str, init: &Init, shape: &[usize]) -> Result<Norm> {
+    /// The layer norm after layer `l` of network `net`: `NET.NORM.gain` and `.bias`.
+    fn new(p: &mut Params, net: &str, l: &Layer, init: &Init, shape: &[usize]) -> Result<Norm> {
+        let name = format!("{net}.{}", l.norm.expect("a layer with a norm"));
         Ok(Norm {
             gain: p.add(format!("{name}.gain"), init.constant(shape, 1.0)?),
             bias: p.add(format!("{name}.bias"), init.constant(shape, 0.0)?),
@@ -146,11 +143,12 @@ pub struct Projection {
 
 impl Projection {
     fn new(p: &mut Params, name: &str, init: &mut Init) -> Result<Projection> {
+        let [f, pr] = &PROJECTIONS;
         Ok(Projection {
-            features: Linear::new(p, &format!("{name}.features"), init, FEATURES, PROJECTION)?,
-            features_norm: Norm::new(p, &format!("{name}.features_norm"), init, &[PROJECTION])?,
-            proprio: Linear::new(p, &format!("{name}.proprio"), init, PROPRIO, PROJECTION)?,
-            proprio_norm: Norm::new(p, &format!("{name}.proprio_norm"), init, &[PROJECTION])?,
+            features: Linear::new(p, name, init, f)?,
+            features_norm: Norm::new(p, name, f, init, &[f.outputs])?,
+            proprio: Linear::new(p, name, init, pr)?,
+            proprio_norm: Norm::new(p, name, pr, init, &[pr.outputs])?,
         })
     }
 
@@ -179,11 +177,12 @@ pub struct Actor {
 impl Actor {
     pub fn new(init: &mut Init) -> Result<Actor> {
         let mut p = Params::default();
+        let [h1, h2, head] = &arch::ACTOR;
         Ok(Actor {
             projection: Projection::new(&mut p, "actor.projection", init)?,
-            hidden1: Linear::new(&mut p, "actor.hidden1", init, 2 * PROJECTION, HIDDEN)?,
-            hidden2: Linear::new(&mut p, "actor.hidden2", init, HIDDEN, HIDDEN)?,
-            head: Linear::new(&mut p, "actor.head", init, HIDDEN, 2 * ACTIONS)?,
+            hidden1: Linear::new(&mut p, "actor", init, h1)?,
+            hidden2: Linear::new(&mut p, "actor", init, h2)?,
+            head: Linear::new(&mut p, "actor", init, head)?,
             params: p,
         })
     }
@@ -215,11 +214,12 @@ pub struct Value {
 impl Value {
     pub fn new(init: &mut Init) -> Result<Value> {
         let mut p = Params::default();
+        let [h1, h2, head] = &arch::VALUE;
         Ok(Value {
             projection: Projection::new(&mut p, "value.projection", init)?,
-            hidden1: Linear::new(&mut p, "value.hidden1", init, 2 * PROJECTION, HIDDEN)?,
-            hidden2: Linear::new(&mut p, "value.hidden2", init, HIDDEN, HIDDEN)?,
-            head: Linear::new(&mut p, "value.head", init, HIDDEN, 1)?,
+            hidden1: Linear::new(&mut p, "value", init, h1)?,
+            hidden2: Linear::new(&mut p, "value", init, h2)?,
+            head: Linear::new(&mut p, "value", init, head)?,
             params: p,
         })
     }
@@ -241,13 +241,9 @@ pub struct EnsembleLinear {
 }
 
 impl EnsembleLinear {
-    fn new(
-        p: &mut Params,
-        name: &str,
-        init: &mut Init,
-        inputs: usize,
-        outputs: usize,
-    ) -> Result<EnsembleLinear> {
+    /// Layer `l` of every head of network `net`: `NET.LAYER.w` and `.b`.
+    fn new(p: &mut Params, net: &str, init: &mut Init, l: &Layer) -> Result<EnsembleLinear> {
+        let (name, inputs, outputs) = (format!("{net}.{}", l.name), l.inputs, l.outputs);
         Ok(EnsembleLinear {
             w: p.add(
                 format!("{name}.w"),
@@ -276,14 +272,14 @@ pub struct Critic {
 impl Critic {
     pub fn new(init: &mut Init) -> Result<Critic> {
         let mut p = Params::default();
-        let input = 2 * PROJECTION + ACTIONS;
+        let [h1, h2, head] = &CRITIC_HEAD;
         Ok(Critic {
             projection: Projection::new(&mut p, "critic.projection", init)?,
-            hidden1: EnsembleLinear::new(&mut p, "critic.hidden1", init, input, HIDDEN)?,
-            norm1: Norm::new(&mut p, "critic.norm1", init, &[ENSEMBLE, 1, HIDDEN])?,
-            hidden2: EnsembleLinear::new(&mut p, "critic.hidden2", init, HIDDEN, HIDDEN)?,
-            norm2: Norm::new(&mut p, "critic.norm2", init, &[ENSEMBLE, 1, HIDDEN])?,
-            head: EnsembleLinear::new(&mut p, "critic.head", init, HIDDEN, 1)?,
+            hidden1: EnsembleLinear::new(&mut p, "critic", init, h1)?,
+            norm1: Norm::new(&mut p, "critic", h1, init, &[ENSEMBLE, 1, h1.outputs])?,
+            hidden2: EnsembleLinear::new(&mut p, "critic", init, h2)?,
+            norm2: Norm::new(&mut p, "critic", h2, init, &[ENSEMBLE, 1, h2.outputs])?,
+            head: EnsembleLinear::new(&mut p, "critic", init, head)?,
             params: p,
         })
     }

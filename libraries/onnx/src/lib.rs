@@ -2,6 +2,7 @@
 //! encoder and the actor), with reference forward passes to check exports against and the
 //! float32 bound within which two computations of them agree.
 
+pub mod arch;
 pub mod graph;
 pub mod nets;
 pub mod rounding;

@@ -6,6 +6,7 @@ use rand::SeedableRng;
 use rand_distr::{Distribution, Normal};
 use rand_xoshiro::Xoshiro256PlusPlus;
 
+use crate::arch::{self, Activation, Layer, PROJECTIONS};
 use crate::graph::{Dim, GraphBuilder, Metadata};
 
 /// Frames stacked per observation (oldest first).
@@ -194,15 +195,9 @@ pub struct EncoderWeights {
 impl EncoderWeights {
     pub fn random(seed: u64) -> EncoderWeights {
         let mut rng = Xoshiro256PlusPlus::seed_from_u64(seed);
-        let convs = (0..CONV_LAYERS)
-            .map(|i| {
-                let cin = if i == 0 {
-                    ENCODER_CHANNELS
-                } else {
-                    CONV_FILTERS
-                };
-                Conv::random(cin, CONV_FILTERS, &mut rng)
-            })
+        let convs = crate::arch::ENCODER
+            .iter()
+            .map(|l| Conv::random(l.inputs, l.outputs, &mut rng))
             .collect();
         EncoderWeights { convs }
     }
@@ -268,47 +263,68 @@ pub struct ActorWeights {
     pub head: Dense,
 }
 
-fn relu(v: Vec<f32>) -> Vec<f32> {
-    v.into_iter().map(|x| x.max(0.0)).collect()
+fn activate(v: Vec<f32>, a: Activation) -> Vec<f32> {
+    match a {
+        Activation::Identity => v,
+        Activation::Relu => v.into_iter().map(|x| x.max(0.0)).collect(),
+        Activation::Tanh => v.into_iter().map(f32::tanh).collect(),
+    }
 }
 
 impl ActorWeights {
     pub fn random(seed: u64) -> ActorWeights {
         let mut rng = Xoshiro256PlusPlus::seed_from_u64(seed);
+        let mut dense = |l: &Layer| Dense::random(l.inputs, l.outputs, &mut rng);
+        let [features, proprio] = &PROJECTIONS;
+        let [hidden1, hidden2, head] = &arch::ACTOR;
         ActorWeights {
-            feature_proj: Dense::random(FEATURES, PROJECTION, &mut rng),
-            feature_norm: LayerNorm::identity(PROJECTION),
-            proprio_proj: Dense::random(PROPRIO, PROJECTION, &mut rng),
-            proprio_norm: LayerNorm::identity(PROJECTION),
-            hidden1: Dense::random(2 * PROJECTION, HIDDEN, &mut rng),
-            hidden2: Dense::random(HIDDEN, HIDDEN, &mut rng),
-            head: Dense::random(HIDDEN, 2 * ACTIONS, &mut rng),
+            feature_proj: dense(features),
+            feature_norm: LayerNorm::identity(features.outputs),
+            proprio_proj: dense(proprio),
+            proprio_norm: LayerNorm::identity(proprio.outputs),
+            hidden1: dense(hidden1),
+            hidden2: dense(hidden2),
+            head: dense(head),
         }
+    }
+
+    /// The trunk's layers with their shapes and activations (after the projections).
+    fn trunk(&self) -> [(&Layer, &Dense); 3] {
+        let [hidden1, hidden2, head] = &arch::ACTOR;
+        [
+            (hidden1, &self.hidden1),
+            (hidden2, &self.hidden2),
+            (head, &self.head),
+        ]
     }
 
     pub fn to_onnx(&self, info: &ModelInfo) -> Vec<u8> {
         let mut g = GraphBuilder::new("fastrlap_actor");
         let f = g.input(names::FEATURES, &[Dim::Batch, Dim::Fixed(FEATURES as i64)]);
         let p = g.input(names::PROPRIO, &[Dim::Batch, Dim::Fixed(PROPRIO as i64)]);
-        let project = |g: &mut GraphBuilder, x: &str, d: &Dense, n: &LayerNorm| {
+        let activate = |g: &mut GraphBuilder, y: String, a: Activation| match a {
+            Activation::Identity => y,
+            Activation::Relu => g.op("Relu", &[&y], vec![]),
+            Activation::Tanh => g.op("Tanh", &[&y], vec![]),
+        };
+        let project = |g: &mut GraphBuilder, x: &str, l: &Layer, d: &Dense, n: &LayerNorm| {
             let y = g.dense(x, &d.w, &d.b, d.inputs, d.outputs);
             let y = g.layer_norm(&y, &n.gain, &n.bias, crate::nets::LN_EPSILON);
-            g.op("Tanh", &[&y], vec![])
+            activate(g, y, l.activation)
         };
-        let fe = project(&mut g, &f, &self.feature_proj, &self.feature_norm);
-        let pe = project(&mut g, &p, &self.proprio_proj, &self.proprio_norm);
-        let x = g.op(
+        let [features, proprio] = &PROJECTIONS;
+        let fe = project(&mut g, &f, features, &self.feature_proj, &self.feature_norm);
+        let pe = project(&mut g, &p, proprio, &self.proprio_proj, &self.proprio_norm);
+        let mut x = g.op(
             "Concat",
             &[&fe, &pe],
             vec![crate::graph::attr_int("axis", 1)],
         );
-        let mut x = x;
-        for d in [&self.hidden1, &self.hidden2] {
+        for (l, d) in self.trunk() {
             let y = g.dense(&x, &d.w, &d.b, d.inputs, d.outputs);
-            x = g.op("Relu", &[&y], vec![]);
+            x = activate(&mut g, y, l.activation);
         }
-        let h = &self.head;
-        let out = g.dense(&x, &h.w, &h.b, h.inputs, h.outputs);
+        let out = x;
         let mean = g.columns(&out, 0, ACTIONS as i64);
         let log_std = g.columns(&out, ACTIONS as i64, 2 * ACTIONS as i64);
         let log_std = g.clip(&log_std, LOG_STD_MIN, LOG_STD_MAX);
@@ -320,19 +336,21 @@ impl ActorWeights {
 
     /// One observation -> (mean, log_std).
     pub fn forward(&self, features: &[f32], proprio: &[f32]) -> ([f32; ACTIONS], [f32; ACTIONS]) {
-        let tanh = |v: Vec<f32>| v.into_iter().map(f32::tanh).collect::<Vec<_>>();
-        let fe = tanh(
+        let [fl, pl] = &PROJECTIONS;
+        let fe = activate(
             self.feature_norm
                 .forward(&self.feature_proj.forward(features)),
+            fl.activation,
         );
-        let pe = tanh(
+        let pe = activate(
             self.proprio_norm
                 .forward(&self.proprio_proj.forward(proprio)),
+            pl.activation,
         );
-        let x: Vec<f32> = fe.into_iter().chain(pe).collect();
-        let x = relu(self.hidden1.forward(&x));
-        let x = relu(self.hidden2.forward(&x));
-        let out = self.head.forward(&x);
+        let mut out: Vec<f32> = fe.into_iter().chain(pe).collect();
+        for (l, d) in self.trunk() {
+            out = activate(d.forward(&out), l.activation);
+        }
         let mut mean = [0.0; ACTIONS];
         let mut log_std = [0.0; ACTIONS];
         for k in 0..ACTIONS {

@@ -263,14 +263,11 @@ pub(crate) struct EncoderPass {
 
 impl EncoderPass {
     pub(crate) fn new(k: Kernels, n: usize) -> EncoderPass {
-        use fastrlap_onnx::nets::{CONV_FILTERS, CONV_LAYERS, IMAGE_SIZE};
-        let mut h = IMAGE_SIZE;
-        let layers: Vec<Geometry> = (0..CONV_LAYERS)
+        let layers: Vec<Geometry> = fastrlap_onnx::arch::ENCODER
+            .iter()
             .map(|l| {
-                let g = Geometry::new(n, h, encoder::channels(l), CONV_FILTERS)
-                    .expect("the encoder's images are larger than its kernel");
-                h = g.o;
-                g
+                Geometry::new(n, l.side, l.inputs, l.outputs)
+                    .expect("the encoder's images are larger than its kernel")
             })
             .collect();
         let acts = layers

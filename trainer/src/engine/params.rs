@@ -1,11 +1,12 @@
-//! Where each parameter lives in a network's one flat buffer. The critic keeps each head's
-//! parameters together, so that a head's forward pass, backward pass and Adam step run as
-//! one task on one core; checkpoints and the ONNX export see the tensors by name and
-//! shape ([E, in, out] for the ensemble).
+//! Where each parameter lives in a network's one flat buffer, laid out from the networks'
+//! shapes (`fastrlap_onnx::arch`). The critic keeps each head's parameters together, so that
+//! a head's forward pass, backward pass and Adam step run as one task on one core;
+//! checkpoints and the ONNX export see the tensors by name and shape ([E, in, out] for the
+//! ensemble).
 
 use std::ops::Range;
 
-use fastrlap_onnx::nets::{ACTIONS, FEATURES, HIDDEN, PROJECTION, PROPRIO};
+use fastrlap_onnx::arch::{self, Activation, CRITIC_HEAD, Layer, PROJECTIONS};
 use rand::SeedableRng;
 use rand_distr::{Distribution, Normal};
 use rand_xoshiro::Xoshiro256PlusPlus;
@@ -13,9 +14,43 @@ use rand_xoshiro::Xoshiro256PlusPlus;
 /// Critic heads (RLPD's ensemble, and the pre-training critic's).
 pub const ENSEMBLE: usize = 10;
 /// Width of a critic head's input: both projections and the action.
-pub const CRITIC_IN: usize = 2 * PROJECTION + ACTIONS;
+pub const CRITIC_IN: usize = CRITIC_HEAD[0].inputs;
 /// Width of the actor's output: mean and log-std of each action.
-pub const ACTOR_OUT: usize = 2 * ACTIONS;
+pub const ACTOR_OUT: usize = arch::ACTOR[2].outputs;
+
+/// Whether layer `l` is `inputs` -> `outputs`, with a norm or not, then `activation`.
+const fn is(l: Layer, inputs: usize, outputs: usize, norm: bool, activation: Activation) -> bool {
+    l.inputs == inputs
+        && l.outputs == outputs
+        && l.norm.is_some() == norm
+        && l.activation as u8 == activation as u8
+}
+
+// The passes are written for these layers: a network changed in `arch` that they do not
+// follow fails to build here rather than giving wrong gradients.
+const _: () = {
+    use Activation::{Identity, Relu, Tanh};
+    use fastrlap_onnx::nets::{ACTIONS, FEATURES, HIDDEN, PROJECTION, PROPRIO};
+    assert!(is(PROJECTIONS[0], FEATURES, PROJECTION, true, Tanh));
+    assert!(is(PROJECTIONS[1], PROPRIO, PROJECTION, true, Tanh));
+    let mut i = 0;
+    while i < 2 {
+        let (net, out) = [(arch::ACTOR, 2 * ACTIONS), (arch::VALUE, 1)][i];
+        assert!(is(net[0], 2 * PROJECTION, HIDDEN, false, Relu));
+        assert!(is(net[1], HIDDEN, HIDDEN, false, Relu));
+        assert!(is(net[2], HIDDEN, out, false, Identity));
+        i += 1;
+    }
+    assert!(is(
+        CRITIC_HEAD[0],
+        2 * PROJECTION + ACTIONS,
+        HIDDEN,
+        true,
+        Relu
+    ));
+    assert!(is(CRITIC_HEAD[1], HIDDEN, HIDDEN, true, Relu));
+    assert!(is(CRITIC_HEAD[2], HIDDEN, 1, false, Identity));
+};
 
 /// A run of values in a flat buffer.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -25,10 +60,6 @@ pub struct Seg {
 }
 
 impl Seg {
-    const fn first(len: usize) -> Seg {
-        Seg { at: 0, len }
-    }
-
     /// The segment of `len` right after this one.
     const fn then(self, len: usize) -> Seg {
         Seg {
@@ -47,7 +78,8 @@ impl Seg {
     }
 }
 
-/// A dense layer followed by a layer norm: where its weight, bias, gain and norm bias lie.
+/// A dense layer (and its layer norm, if it has one): where its weight, bias, gain and norm
+/// bias lie; the norm's are empty without one.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct NormedDense {
     pub w: Seg,
@@ -56,37 +88,59 @@ pub struct NormedDense {
     pub bias: Seg,
 }
 
-/// One input projection (image features and proprioception, each Dense -> LayerNorm ->
-/// tanh), at the start of the actor's and of the critic's buffer.
-pub mod projection {
-    use super::*;
-    pub const FEATURES_W: Seg = Seg::first(FEATURES * PROJECTION);
-    pub const FEATURES_B: Seg = FEATURES_W.then(PROJECTION);
-    pub const FEATURES_GAIN: Seg = FEATURES_B.then(PROJECTION);
-    pub const FEATURES_BIAS: Seg = FEATURES_GAIN.then(PROJECTION);
-    pub const PROPRIO_W: Seg = FEATURES_BIAS.then(PROPRIO * PROJECTION);
-    pub const PROPRIO_B: Seg = PROPRIO_W.then(PROJECTION);
-    pub const PROPRIO_GAIN: Seg = PROPRIO_B.then(PROJECTION);
-    pub const PROPRIO_BIAS: Seg = PROPRIO_GAIN.then(PROJECTION);
-    pub const LEN: usize = PROPRIO_BIAS.end();
-    pub const FEATURES_LAYER: NormedDense = NormedDense {
-        w: FEATURES_W,
-        b: FEATURES_B,
-        gain: FEATURES_GAIN,
-        bias: FEATURES_BIAS,
-    };
-    pub const PROPRIO_LAYER: NormedDense = NormedDense {
-        w: PROPRIO_W,
-        b: PROPRIO_B,
-        gain: PROPRIO_GAIN,
-        bias: PROPRIO_BIAS,
-    };
+impl NormedDense {
+    /// Layer `l`'s tensors one after another from `at`.
+    const fn after(at: usize, l: Layer) -> NormedDense {
+        let norm = if l.norm.is_some() { l.outputs } else { 0 };
+        let w = Seg {
+            at,
+            len: l.weights(),
+        };
+        let b = w.then(l.outputs);
+        let gain = b.then(norm);
+        let bias = gain.then(norm);
+        NormedDense { w, b, gain, bias }
+    }
+
+    const fn end(&self) -> usize {
+        self.bias.end()
+    }
+
+    /// `layers` one after another from `at`.
+    const fn stack<const N: usize>(at: usize, layers: [Layer; N]) -> [NormedDense; N] {
+        let empty = Seg { at: 0, len: 0 };
+        let mut out = [NormedDense {
+            w: empty,
+            b: empty,
+            gain: empty,
+            bias: empty,
+        }; N];
+        let (mut at, mut i) = (at, 0);
+        while i < N {
+            out[i] = NormedDense::after(at, layers[i]);
+            at = out[i].end();
+            i += 1;
+        }
+        out
+    }
 }
 
-/// A network of a projection then 100 -> 256 (ReLU) -> 256 (ReLU) -> `out`: where its
-/// layers lie after the projection.
+/// The input projections (image features and proprioception, each Dense -> LayerNorm ->
+/// tanh), at the start of the actor's, the value's and the critic's buffer.
+pub mod projection {
+    use super::*;
+    pub const LAYERS: [NormedDense; 2] = NormedDense::stack(0, PROJECTIONS);
+    pub const FEATURES_LAYER: NormedDense = LAYERS[0];
+    pub const PROPRIO_LAYER: NormedDense = LAYERS[1];
+    pub const LEN: usize = PROPRIO_LAYER.end();
+}
+
+/// A network of the projections, then two hidden ReLU layers and a head of `out`
+/// (`arch::ACTOR`, `arch::VALUE`): where its layers lie after the projections.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Mlp {
+    pub layers: [Layer; 3],
+    pub segs: [NormedDense; 3],
     pub w1: Seg,
     pub b1: Seg,
     pub w2: Seg,
@@ -97,24 +151,19 @@ pub struct Mlp {
 }
 
 impl Mlp {
-    const fn new(out: usize) -> Mlp {
-        let w1 = Seg {
-            at: projection::LEN,
-            len: 2 * PROJECTION * HIDDEN,
-        };
-        let b1 = w1.then(HIDDEN);
-        let w2 = b1.then(HIDDEN * HIDDEN);
-        let b2 = w2.then(HIDDEN);
-        let w3 = b2.then(HIDDEN * out);
-        let b3 = w3.then(out);
+    const fn new(layers: [Layer; 3]) -> Mlp {
+        let segs = NormedDense::stack(projection::LEN, layers);
+        let [l1, l2, l3] = segs;
         Mlp {
-            w1,
-            b1,
-            w2,
-            b2,
-            w3,
-            b3,
-            out,
+            layers,
+            segs,
+            w1: l1.w,
+            b1: l1.b,
+            w2: l2.w,
+            b2: l2.b,
+            w3: l3.w,
+            b3: l3.b,
+            out: layers[2].outputs,
         }
     }
 
@@ -127,43 +176,39 @@ impl Mlp {
 /// The actor: mean and log-std of each action.
 pub mod actor {
     use super::*;
-    pub const MLP: Mlp = Mlp::new(ACTOR_OUT);
+    pub const MLP: Mlp = Mlp::new(arch::ACTOR);
     pub const LEN: usize = MLP.values();
 }
 
 /// The state value V(s, g) of the encoder's pre-training: the actor's shape, one output.
 pub mod value {
     use super::*;
-    pub const MLP: Mlp = Mlp::new(1);
+    pub const MLP: Mlp = Mlp::new(arch::VALUE);
     pub const LEN: usize = MLP.values();
 }
 
-/// The conv encoder being pre-trained: per layer its weights [9 c, f] (rows ordered (dr,
-/// dc, channel)) and its biases [f], layer after layer.
+/// The conv encoder being pre-trained (`arch::ENCODER`): per layer its weights [9 c, f]
+/// (rows ordered (dr, dc, channel)) and its biases [f], layer after layer.
 pub mod encoder {
     use super::*;
-    use fastrlap_onnx::nets::{CONV_FILTERS, CONV_LAYERS, Conv, ENCODER_CHANNELS, EncoderWeights};
-
-    /// Input channels of layer `l`.
-    pub const fn channels(l: usize) -> usize {
-        if l == 0 {
-            ENCODER_CHANNELS
-        } else {
-            CONV_FILTERS
-        }
-    }
+    use fastrlap_onnx::arch::ENCODER;
+    use fastrlap_onnx::nets::{CONV_LAYERS, Conv, EncoderWeights};
 
     /// Layer `l`'s weights and biases.
     pub const fn layer(l: usize) -> (Seg, Seg) {
-        let mut w = Seg::first(Conv::KERNEL * Conv::KERNEL * channels(0) * CONV_FILTERS);
-        let mut b = w.then(CONV_FILTERS);
-        let mut i = 0;
-        while i < l {
-            w = b.then(Conv::KERNEL * Conv::KERNEL * channels(i + 1) * CONV_FILTERS);
-            b = w.then(CONV_FILTERS);
-            i += 1;
+        let (mut at, mut i) = (0, 0);
+        loop {
+            let layer = ENCODER[i];
+            let w = Seg {
+                at,
+                len: Conv::KERNEL * Conv::KERNEL * layer.inputs * layer.outputs,
+            };
+            let b = w.then(layer.outputs);
+            if i == l {
+                return (w, b);
+            }
+            (at, i) = (b.end(), i + 1);
         }
-        (w, b)
     }
 
     pub const LEN: usize = layer(CONV_LAYERS - 1).1.end();
@@ -182,7 +227,9 @@ pub mod encoder {
     pub fn from_weights(weights: &EncoderWeights) -> Option<Vec<f32>> {
         let fits = weights.convs.len() == CONV_LAYERS
             && weights.convs.iter().enumerate().all(|(l, c)| {
-                c.inputs == channels(l) && c.outputs == CONV_FILTERS && c.b.len() == CONV_FILTERS
+                c.inputs == ENCODER[l].inputs
+                    && c.outputs == ENCODER[l].outputs
+                    && c.b.len() == c.outputs
             });
         if !fits {
             return None;
@@ -213,7 +260,7 @@ pub mod encoder {
             .map(|l| {
                 let (w, b) = layer(l);
                 let src = &buf[w.at(0)];
-                let (c, f) = (channels(l), CONV_FILTERS);
+                let (c, f) = (ENCODER[l].inputs, ENCODER[l].outputs);
                 let mut out = vec![0.0f32; w.len];
                 for o in 0..f {
                     for i in 0..c {
@@ -237,33 +284,15 @@ pub mod encoder {
     }
 }
 
-/// One critic head, relative to the head's block: 102 -> 256 (LN, ReLU) -> 256 (LN, ReLU)
-/// -> 1.
+/// One critic head (`arch::CRITIC_HEAD`), relative to the head's block.
 pub mod head {
     use super::*;
-    pub const W1: Seg = Seg::first(CRITIC_IN * HIDDEN);
-    pub const B1: Seg = W1.then(HIDDEN);
-    pub const GAIN1: Seg = B1.then(HIDDEN);
-    pub const BIAS1: Seg = GAIN1.then(HIDDEN);
-    pub const W2: Seg = BIAS1.then(HIDDEN * HIDDEN);
-    pub const B2: Seg = W2.then(HIDDEN);
-    pub const GAIN2: Seg = B2.then(HIDDEN);
-    pub const BIAS2: Seg = GAIN2.then(HIDDEN);
-    pub const W3: Seg = BIAS2.then(HIDDEN);
-    pub const B3: Seg = W3.then(1);
-    pub const LEN: usize = B3.end();
-    pub const LAYER1: NormedDense = NormedDense {
-        w: W1,
-        b: B1,
-        gain: GAIN1,
-        bias: BIAS1,
-    };
-    pub const LAYER2: NormedDense = NormedDense {
-        w: W2,
-        b: B2,
-        gain: GAIN2,
-        bias: BIAS2,
-    };
+    pub const LAYERS: [NormedDense; 3] = NormedDense::stack(0, CRITIC_HEAD);
+    pub const LAYER1: NormedDense = LAYERS[0];
+    pub const LAYER2: NormedDense = LAYERS[1];
+    pub const W3: Seg = LAYERS[2].w;
+    pub const B3: Seg = LAYERS[2].b;
+    pub const LEN: usize = LAYERS[2].end();
 }
 
 /// The critic's buffer: its projection, then the heads one after another.
@@ -321,57 +350,56 @@ impl Named {
     }
 }
 
-fn projection_tensors(net: &str, out: &mut Vec<Named>) {
-    use projection::*;
-    let one = |name: &str, shape: Vec<usize>, seg: Seg, fill: Fill| Named {
-        name: format!("{net}.projection.{name}"),
-        shape,
+/// Where a layer's tensors are repeated: once, or once per critic head.
+#[derive(Debug, Clone, Copy)]
+enum Repeat {
+    Once,
+    PerHead,
+}
+
+/// The tensors of `layers` (laid out at `segs`) in the order they are created: per layer its
+/// weight, bias and (if it has one) its norm's gain and bias, named `PREFIX.LAYER.w` and so
+/// on.
+fn layer_tensors(
+    prefix: &str,
+    layers: &[Layer],
+    segs: &[NormedDense],
+    repeat: Repeat,
+    out: &mut Vec<Named>,
+) {
+    let (base, pieces, stride) = match repeat {
+        Repeat::Once => (0, 1, 0),
+        Repeat::PerHead => (critic::HEADS, ENSEMBLE, head::LEN),
+    };
+    // A vector is a row of its head's block in the ensemble: [E, 1, n].
+    let shape = |dims: &[usize]| match (repeat, dims) {
+        (Repeat::Once, _) => dims.to_vec(),
+        (Repeat::PerHead, &[n]) => vec![ENSEMBLE, 1, n],
+        (Repeat::PerHead, _) => [&[ENSEMBLE], dims].concat(),
+    };
+    let one = |name: String, dims: &[usize], seg: Seg, fill: Fill| Named {
+        name: format!("{prefix}.{name}"),
+        shape: shape(dims),
         seg,
-        base: 0,
-        pieces: 1,
-        stride: 0,
+        base,
+        pieces,
+        stride,
         fill,
     };
-    out.extend([
-        one(
-            "features.w",
-            vec![FEATURES, PROJECTION],
-            FEATURES_W,
-            Fill::Normal { fan_in: FEATURES },
-        ),
-        one("features.b", vec![PROJECTION], FEATURES_B, Fill::Zeros),
-        one(
-            "features_norm.gain",
-            vec![PROJECTION],
-            FEATURES_GAIN,
-            Fill::Ones,
-        ),
-        one(
-            "features_norm.bias",
-            vec![PROJECTION],
-            FEATURES_BIAS,
-            Fill::Zeros,
-        ),
-        one(
-            "proprio.w",
-            vec![PROPRIO, PROJECTION],
-            PROPRIO_W,
-            Fill::Normal { fan_in: PROPRIO },
-        ),
-        one("proprio.b", vec![PROJECTION], PROPRIO_B, Fill::Zeros),
-        one(
-            "proprio_norm.gain",
-            vec![PROJECTION],
-            PROPRIO_GAIN,
-            Fill::Ones,
-        ),
-        one(
-            "proprio_norm.bias",
-            vec![PROJECTION],
-            PROPRIO_BIAS,
-            Fill::Zeros,
-        ),
-    ]);
+    for (l, at) in layers.iter().zip(segs) {
+        let (name, n) = (l.name, l.outputs);
+        out.push(one(
+            format!("{name}.w"),
+            &[l.inputs, n],
+            at.w,
+            Fill::Normal { fan_in: l.inputs },
+        ));
+        out.push(one(format!("{name}.b"), &[n], at.b, Fill::Zeros));
+        if let Some(norm) = l.norm {
+            out.push(one(format!("{norm}.gain"), &[n], at.gain, Fill::Ones));
+            out.push(one(format!("{norm}.bias"), &[n], at.bias, Fill::Zeros));
+        }
+    }
 }
 
 /// The actor's tensors in the order they are created (and drawn at initialisation).
@@ -386,8 +414,9 @@ pub fn value_tensors() -> Vec<Named> {
 
 /// The encoder's tensors, `encoder.conv<l>.w` and `.b`.
 pub fn encoder_tensors() -> Vec<Named> {
-    use fastrlap_onnx::nets::{CONV_FILTERS, CONV_LAYERS, Conv};
-    (0..CONV_LAYERS)
+    use fastrlap_onnx::arch::ENCODER;
+    use fastrlap_onnx::nets::Conv;
+    (0..ENCODER.len())
         .flat_map(|l| {
             let (w, b) = encoder::layer(l);
             let one = |name: String, shape: Vec<usize>, seg: Seg| Named {
@@ -400,10 +429,13 @@ pub fn encoder_tensors() -> Vec<Named> {
                 // Drawn by the exported encoder's own initialisation, not here.
                 fill: Fill::Zeros,
             };
-            let rows = Conv::KERNEL * Conv::KERNEL * encoder::channels(l);
+            let (rows, f) = (
+                Conv::KERNEL * Conv::KERNEL * ENCODER[l].inputs,
+                ENCODER[l].outputs,
+            );
             [
-                one(format!("encoder.conv{l}.w"), vec![rows, CONV_FILTERS], w),
-                one(format!("encoder.conv{l}.b"), vec![CONV_FILTERS], b),
+                one(format!("encoder.conv{l}.w"), vec![rows, f], w),
+                one(format!("encoder.conv{l}.b"), vec![f], b),
             ]
         })
         .collect()
@@ -411,79 +443,35 @@ pub fn encoder_tensors() -> Vec<Named> {
 
 fn mlp_tensors(net: &str, mlp: Mlp) -> Vec<Named> {
     let mut out = Vec::new();
-    projection_tensors(net, &mut out);
-    let one = |name: &str, shape: Vec<usize>, seg: Seg, fill: Fill| Named {
-        name: format!("{net}.{name}"),
-        shape,
-        seg,
-        base: 0,
-        pieces: 1,
-        stride: 0,
-        fill,
-    };
-    let input = 2 * PROJECTION;
-    out.extend([
-        one(
-            "hidden1.w",
-            vec![input, HIDDEN],
-            mlp.w1,
-            Fill::Normal { fan_in: input },
-        ),
-        one("hidden1.b", vec![HIDDEN], mlp.b1, Fill::Zeros),
-        one(
-            "hidden2.w",
-            vec![HIDDEN, HIDDEN],
-            mlp.w2,
-            Fill::Normal { fan_in: HIDDEN },
-        ),
-        one("hidden2.b", vec![HIDDEN], mlp.b2, Fill::Zeros),
-        one(
-            "head.w",
-            vec![HIDDEN, mlp.out],
-            mlp.w3,
-            Fill::Normal { fan_in: HIDDEN },
-        ),
-        one("head.b", vec![mlp.out], mlp.b3, Fill::Zeros),
-    ]);
+    let projection = format!("{net}.projection");
+    layer_tensors(
+        &projection,
+        &PROJECTIONS,
+        &projection::LAYERS,
+        Repeat::Once,
+        &mut out,
+    );
+    layer_tensors(net, &mlp.layers, &mlp.segs, Repeat::Once, &mut out);
     out
 }
 
 /// The critic's tensors in the order they are created.
 pub fn critic_tensors() -> Vec<Named> {
     let mut out = Vec::new();
-    projection_tensors("critic", &mut out);
-    let heads = |name: &str, inner: [usize; 2], seg: Seg, fill: Fill| Named {
-        name: format!("critic.{name}"),
-        shape: vec![ENSEMBLE, inner[0], inner[1]],
-        seg,
-        base: critic::HEADS,
-        pieces: ENSEMBLE,
-        stride: head::LEN,
-        fill,
-    };
-    use head::*;
-    out.extend([
-        heads(
-            "hidden1.w",
-            [CRITIC_IN, HIDDEN],
-            W1,
-            Fill::Normal { fan_in: CRITIC_IN },
-        ),
-        heads("hidden1.b", [1, HIDDEN], B1, Fill::Zeros),
-        heads("norm1.gain", [1, HIDDEN], GAIN1, Fill::Ones),
-        heads("norm1.bias", [1, HIDDEN], BIAS1, Fill::Zeros),
-        heads(
-            "hidden2.w",
-            [HIDDEN, HIDDEN],
-            W2,
-            Fill::Normal { fan_in: HIDDEN },
-        ),
-        heads("hidden2.b", [1, HIDDEN], B2, Fill::Zeros),
-        heads("norm2.gain", [1, HIDDEN], GAIN2, Fill::Ones),
-        heads("norm2.bias", [1, HIDDEN], BIAS2, Fill::Zeros),
-        heads("head.w", [HIDDEN, 1], W3, Fill::Normal { fan_in: HIDDEN }),
-        heads("head.b", [1, 1], B3, Fill::Zeros),
-    ]);
+    layer_tensors(
+        "critic.projection",
+        &PROJECTIONS,
+        &projection::LAYERS,
+        Repeat::Once,
+        &mut out,
+    );
+    layer_tensors(
+        "critic",
+        &CRITIC_HEAD,
+        &head::LAYERS,
+        Repeat::PerHead,
+        &mut out,
+    );
     out
 }
 
@@ -558,6 +546,6 @@ mod tests {
         let mut buf = vec![0.0; critic::LEN];
         t.scatter(&mut buf, &values);
         assert_eq!(t.gather(&buf), values);
-        assert_eq!(buf[critic::HEADS + head::LEN], (CRITIC_IN * HIDDEN) as f32);
+        assert_eq!(buf[critic::HEADS + head::LEN], head::LAYER1.w.len as f32);
     }
 }

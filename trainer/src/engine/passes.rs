@@ -167,7 +167,11 @@ impl ProjectionPass {
         self.features
             .weight_grad(Mat::new(features, rows, FEATURES), grad);
         if let Some(d_features) = d_features {
-            let w = Mat::new(&net[projection::FEATURES_W.at(0)], FEATURES, PROJECTION);
+            let w = Mat::new(
+                &net[projection::FEATURES_LAYER.w.at(0)],
+                FEATURES,
+                PROJECTION,
+            );
             let dz = Mat::new(&self.features.dz, rows, PROJECTION);
             kernels::gemm(d_features, FEATURES, false, dz, w.t());
         }
@@ -343,7 +347,7 @@ impl HeadPass {
             self.layer2
                 .weight_grad(Mat::new(&self.a1, rows, HIDDEN), grad);
         }
-        let w2 = Mat::new(&h[head::W2.at(0)], HIDDEN, HIDDEN);
+        let w2 = Mat::new(&h[head::LAYER2.w.at(0)], HIDDEN, HIDDEN);
         let dz2 = Mat::new(&self.layer2.dz, rows, HIDDEN);
         kernels::gemm(&mut self.da1, HIDDEN, false, dz2, w2.t());
         self.layer1
@@ -352,7 +356,7 @@ impl HeadPass {
             self.layer1.weight_grad(Mat::new(x, rows, CRITIC_IN), grad);
         }
         // The input's gradient: dz1 times the rows `inputs` of w1, transposed.
-        let w1 = &h[head::W1.at(0)][inputs.start * HIDDEN..inputs.end * HIDDEN];
+        let w1 = &h[head::LAYER1.w.at(0)][inputs.start * HIDDEN..inputs.end * HIDDEN];
         let width = inputs.len();
         kernels::gemm(
             &mut self.dx[..rows * width],

@@ -6,13 +6,14 @@
 
 use candle_core::backprop::GradStore;
 use candle_core::{D, DType, Device, Tensor, Var};
+use fastrlap_onnx::arch::ENCODER;
 use fastrlap_onnx::nets::{CONV_FILTERS, CONV_LAYERS, Conv};
 
 use super::learner::Learner;
 use super::*;
 use crate::agent::oracle::TextbookAdam;
 use crate::engine::adam::AdamConfig;
-use crate::engine::params::{self, encoder};
+use crate::engine::params;
 use crate::nets::{Actor, Critic, Init, Params, Value};
 
 /// The encoder's layers as candle variables, in the engine's layout (w [9 c, f], rows
@@ -26,10 +27,10 @@ impl Encoder {
     fn new(device: &Device) -> candle_core::Result<Encoder> {
         let mut params = Params::default();
         let mut layers = Vec::new();
-        for l in 0..CONV_LAYERS {
-            let rows = Conv::KERNEL * Conv::KERNEL * encoder::channels(l);
-            let w = Var::zeros((rows, CONV_FILTERS), DType::F32, device)?;
-            let b = Var::zeros(CONV_FILTERS, DType::F32, device)?;
+        for (l, layer) in ENCODER.iter().enumerate() {
+            let rows = Conv::KERNEL * Conv::KERNEL * layer.inputs;
+            let w = Var::zeros((rows, layer.outputs), DType::F32, device)?;
+            let b = Var::zeros(layer.outputs, DType::F32, device)?;
             params.push(format!("encoder.conv{l}.w"), w.clone());
             params.push(format!("encoder.conv{l}.b"), b.clone());
             layers.push((w, b));
@@ -267,7 +268,7 @@ mod parity {
         let over = match name.strip_prefix("encoder.conv") {
             Some(l) => {
                 let l: usize = l[..1].parse().expect("a layer number");
-                let side = (0..=l).fold(IMAGE_SIZE, |h, _| Conv::out_size(h));
+                let side = ENCODER[l].out_side;
                 rows * side * side
             }
             None => rows,
