@@ -1,9 +1,9 @@
 //! `fastrlap bench actor-swap`: the controller's memory as new actors replace the old. The
 //! controller gives each actor the trainer sends (one every few seconds while practising)
-//! an ONNX Runtime session of its own and drops the one before; this does the same in a loop,
-//! far faster than practice would, and samples the process's anonymous pages (its heap) as
-//! it goes, so that memory a session leaves behind shows in a minute, not in hours of soak.
-
+//! an ONNX Runtime session of its own, drops the one before and gives the freed memory back
+//! to the kernel; this does the same in a loop, far faster than practice would, and samples
+//! the process's anonymous pages (its heap) as it goes, so that memory a session leaves
+//! behind shows in a minute, not in hours of soak.
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -31,6 +31,10 @@ pub struct ActorSwapArgs {
     /// one actor every 2 s).
     #[arg(long, default_value_t = 1800)]
     swaps: usize,
+    /// Keep the freed memory in the allocator after each swap, as the controller did before
+    /// it gave it back: to see what the allocator alone holds on to.
+    #[arg(long)]
+    keep_freed: bool,
     /// Print one JSON object instead of text.
     #[arg(long)]
     json: bool,
@@ -40,6 +44,8 @@ pub struct ActorSwapArgs {
 struct ActorSwapBench {
     actor: String,
     library: String,
+    /// Freed memory given back to the kernel after each swap, as the controller does.
+    released: bool,
     providers: String,
     swaps: usize,
     /// Anonymous resident memory once the first actor is loaded, after the warm-up (the first
@@ -87,6 +93,9 @@ pub fn run(args: ActorSwapArgs) -> Result<()> {
         let t = Instant::now();
         let next = runtime.actor(&path)?;
         actor = next;
+        if !args.keep_freed {
+            fastrlap_core::realtime::release_freed_memory();
+        }
         load_ms.push(t.elapsed().as_secs_f64() * 1e3);
         if swap % SAMPLE_EVERY == 0 {
             samples.push((swap as f64, anon_mib()?));
@@ -102,6 +111,7 @@ pub fn run(args: ActorSwapArgs) -> Result<()> {
             .display()
             .to_string(),
         providers: format!("{:?}", config.onnxruntime.execution_providers),
+        released: !args.keep_freed,
         swaps: args.swaps,
         anon_mib_first: first,
         anon_mib_warm: after[0].1,
@@ -114,10 +124,15 @@ pub fn run(args: ActorSwapArgs) -> Result<()> {
         println!("{}", serde_json::to_string(&report)?);
     } else {
         println!(
-            "actor swapped {} times ({}, providers {}): heap {:.1} MiB after the first, {:.1} after the warm-up, max {:.1}, last {:.1}; trend {:+.0} KiB per 1,000 swaps; {:.1} ms a load (median)",
+            "actor swapped {} times ({}, providers {}, freed memory {}): heap {:.1} MiB after the first, {:.1} after the warm-up, max {:.1}, last {:.1}; trend {:+.0} KiB per 1,000 swaps; {:.1} ms a load (median)",
             report.swaps,
             report.library,
             report.providers,
+            if report.released {
+                "given back"
+            } else {
+                "kept"
+            },
             report.anon_mib_first,
             report.anon_mib_warm,
             report.anon_mib_max,

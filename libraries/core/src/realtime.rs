@@ -2,7 +2,7 @@
 //! at a service's start. A car's kernel or unit may refuse any of them (SCHED_FIFO needs
 //! CAP_SYS_NICE, which Jetson kernels often refuse); the service then says once what was
 //! refused and goes on, since a car that drives with normal scheduling beats one that does
-//! not start.
+//! not start. And the heap's freed pages given back, for a service that swaps models.
 #![allow(unsafe_code)]
 
 use nix::sched::{CpuSet, sched_setaffinity};
@@ -56,6 +56,19 @@ pub fn apply(service: &str, settings: &RealtimeSettings) -> Outcome {
         );
     }
     out
+}
+
+/// Gives the heap's free pages back to the kernel (glibc's `malloc_trim`), for a service to
+/// call after a large free, such as an old actor's ONNX Runtime session: glibc keeps freed
+/// memory for the next allocation, so the resident memory of a service that swaps models
+/// follows the high-water mark of its swaps (megabytes above what it holds, and higher
+/// the more its heap fragments) rather than what it holds. A no-op off glibc.
+pub fn release_freed_memory() {
+    // SAFETY: malloc_trim only returns the allocator's own free pages; 0 keeps no pad.
+    #[cfg(target_env = "gnu")]
+    unsafe {
+        libc::malloc_trim(0);
+    }
 }
 
 fn explain(e: nix::errno::Errno, needs: &str) -> String {

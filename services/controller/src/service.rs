@@ -267,6 +267,9 @@ impl Controller<'_> {
                         "actor",
                     )?;
                     self.actor = new;
+                    // The old session's memory back to the kernel, or the controller's
+                    // resident memory swings by megabytes with each actor and ratchets.
+                    fastrlap_core::realtime::release_freed_memory();
                     self.health.set_model_version(self.actor.info.version);
                 }
                 Err(e) => {
