@@ -443,7 +443,9 @@ pub fn run(bus: &Bus, options: &Options) -> Result<()> {
         // and only the newest is written and handed to the controller, which would
         // otherwise load every one in turn.
         let mut newest: Option<ActorRelease> = None;
+        let mut arrived = false;
         while let Ok(Some(sample)) = actors.try_recv() {
+            arrived = true;
             match inbox.verify(&sample.payload().to_bytes()) {
                 Ok(release) => {
                     let (keep, skipped) = newer_of(newest.take(), release);
@@ -483,6 +485,11 @@ pub fn run(bus: &Bus, options: &Options) -> Result<()> {
                     health.error(format!("cannot install an actor: {e:#}"));
                 }
             }
+        }
+        if arrived {
+            // Megabytes of actors (eleven of 0.7 MB after a throttled link) freed at once:
+            // back to the kernel, or the uplink's resident memory keeps their high-water mark.
+            fastrlap_core::realtime::release_freed_memory();
         }
 
         // Its loop ran: for the uplink, idle is normal (no steps while the car is stopped).
