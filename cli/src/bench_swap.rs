@@ -4,6 +4,7 @@
 //! to the kernel; this does the same in a loop, far faster than practice would, and samples
 //! the process's anonymous pages (its heap) as it goes, so that memory a session leaves
 //! behind shows in a minute, not in hours of soak.
+
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -91,8 +92,8 @@ pub fn run(args: ActorSwapArgs) -> Result<()> {
     let mut load_ms = Vec::with_capacity(args.swaps);
     for swap in 1..=args.swaps {
         let t = Instant::now();
-        let next = runtime.actor(&path)?;
-        actor = next;
+        // The new session is made before the old one is dropped, as in the controller.
+        actor = runtime.actor(&path)?;
         if !args.keep_freed {
             fastrlap_core::realtime::release_freed_memory();
         }
