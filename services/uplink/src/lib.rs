@@ -97,6 +97,11 @@ const FLUSH_AFTER: Duration = Duration::from_millis(1500);
 const SENDS_PER_PASS: usize = 50;
 const REPORT_EVERY: Duration = Duration::from_secs(10);
 
+/// Bytes of batches held in memory (the spool's newest and those waiting for disk) that,
+/// once released, are given back to the kernel: an outage fills up to the spool's
+/// in-memory share, and glibc would otherwise keep that high-water mark resident.
+const RELEASE_AFTER_BYTES: u64 = 1 << 20;
+
 /// Counters for the log and for tests.
 #[derive(Debug, Default, Clone)]
 pub struct Counts {
@@ -292,6 +297,8 @@ pub fn run(bus: &Bus, options: &Options) -> Result<()> {
     let mut acked: Option<u64> = None;
     let mut refusals = Refusals::default();
     let mut unwritten = Unwritten::default();
+    // The most bytes of batches held since freed memory was last given back.
+    let mut held_peak = 0u64;
 
     loop {
         health.tick();
@@ -486,10 +493,14 @@ pub fn run(bus: &Bus, options: &Options) -> Result<()> {
                 }
             }
         }
-        if arrived {
-            // Megabytes of actors (eleven of 0.7 MB after a throttled link) freed at once:
-            // back to the kernel, or the uplink's resident memory keeps their high-water mark.
+        let held = spool.in_memory() + unwritten.bytes;
+        held_peak = held_peak.max(held);
+        if arrived || held_peak - held >= RELEASE_AFTER_BYTES {
+            // Megabytes freed at once, of actors (eleven of 0.7 MB after a throttled link)
+            // or of batches acknowledged after an outage: back to the kernel, or the
+            // uplink's resident memory keeps their high-water mark.
             fastrlap_core::realtime::release_freed_memory();
+            held_peak = held;
         }
 
         // Its loop ran: for the uplink, idle is normal (no steps while the car is stopped).
