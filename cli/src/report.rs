@@ -17,7 +17,9 @@ pub struct ReportArgs {
     /// after).
     #[arg(required = true)]
     pub dirs: Vec<PathBuf>,
-    /// Where to draw the running-minimum chart.
+    /// Where to draw the chart: the runs' running-minimum lap times, or a sweep's best lap
+    /// so far per track (of two sweeps, the second's with the first's medians as thin
+    /// lines).
     #[arg(long, default_value = "report.png")]
     pub chart: PathBuf,
 }
@@ -164,7 +166,7 @@ fn sweeps(args: &ReportArgs) -> Result<()> {
         [one] => {
             let s = sweep::load(one)?;
             print!("{}", sweep::summary::table(&s));
-            sweep::summary::chart(&s, &args.chart)?;
+            sweep::summary::chart(&s, None, &args.chart)?;
         }
         [first, second] => {
             let (a, b) = (sweep::load(first)?, sweep::load(second)?);
@@ -175,7 +177,7 @@ fn sweeps(args: &ReportArgs) -> Result<()> {
                 "## {na} against {nb}\n\n{}",
                 sweep::compare(&a, &b, (&na, &nb))?
             );
-            sweep::summary::chart(&b, &args.chart)?;
+            sweep::summary::chart(&b, Some((&a, &na, &nb)), &args.chart)?;
         }
         _ => bail!("give one sweep's folder, or two to compare"),
     }

@@ -368,7 +368,7 @@ pub fn run(args: SweepArgs) -> Result<()> {
     let sweep = load(&args.out)?;
     let table = summary::table(&sweep);
     std::fs::write(args.out.join("sweep.md"), &table)?;
-    summary::chart(&sweep, &args.out.join("sweep.png"))?;
+    summary::chart(&sweep, None, &args.out.join("sweep.png"))?;
     print!("\n{table}");
     println!(
         "\n-> {}, {}, {}",

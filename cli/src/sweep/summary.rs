@@ -202,11 +202,42 @@ fn best_by(m: &Metrics, t_min: f64) -> f64 {
         .fold(f64::INFINITY, f64::min)
 }
 
+/// A band (time, low, high) and a line (time, value).
+type Curves = (Vec<(f64, f64, f64)>, Vec<(f64, f64)>);
+
+/// The best lap so far over `sweep`'s runs of `track` at each time of `grid`, clamped to
+/// `lo..hi`: the band from the best to the worst seed (the worst at the top edge until it
+/// laps) and the median.
+fn best_so_far(sweep: &Sweep, track: &str, grid: &[f64], (lo, hi): (f64, f64)) -> Curves {
+    let runs = runs_of(sweep, track);
+    let mut band = Vec::new();
+    let mut line = Vec::new();
+    for &t in grid {
+        let at = sorted(runs.iter().map(|m| best_by(m, t)));
+        let (Some(&best), Some(&worst)) = (at.first(), at.last()) else {
+            continue;
+        };
+        if best.is_finite() {
+            band.push((t, best.clamp(lo, hi), worst.clamp(lo, hi)));
+        }
+        let mid = TrackFigures::median(&at);
+        if mid.is_finite() {
+            line.push((t, mid.clamp(lo, hi)));
+        }
+    }
+    (band, line)
+}
+
 /// Best lap so far against practice time, per track: the median over seeds as a line and
-/// the band from the best to the worst seed (the worst at the top edge until it laps).
-pub fn chart(sweep: &Sweep, path: &Path) -> Result<()> {
-    let minutes = sweep.file.minutes;
-    let (lo, hi) = (0.5, 4.0);
+/// the band from the best to the worst seed. With `before` (a sweep and its name, and this
+/// one's name), that sweep's medians are drawn as thin lines of the same colours, so that
+/// a comparison shows both.
+pub fn chart(sweep: &Sweep, before: Option<(&Sweep, &str, &str)>, path: &Path) -> Result<()> {
+    let minutes = match before {
+        Some((b, ..)) => sweep.file.minutes.max(b.file.minutes),
+        None => sweep.file.minutes,
+    };
+    let range = (0.5, 4.0);
     let mut c = Chart::new(
         &format!(
             "best lap so far, {} seeds per track",
@@ -215,31 +246,20 @@ pub fn chart(sweep: &Sweep, path: &Path) -> Result<()> {
         "practice time (min)",
         "best lap / expert lap",
         (0.0, minutes),
-        (lo, hi),
+        range,
     )?;
     c.level(1.0, "expert", Color::from_rgba8(120, 120, 120, 255));
     let grid: Vec<f64> = (0..=400).map(|i| minutes * f64::from(i) / 400.0).collect();
     for (i, track) in sweep.file.tracks.iter().enumerate() {
-        let runs = runs_of(sweep, track);
         let (r, g, b) = PALETTE[i % PALETTE.len()];
-        let mut band = Vec::new();
-        let mut line = Vec::new();
-        for &t in &grid {
-            let at = sorted(runs.iter().map(|m| best_by(m, t)));
-            let (Some(&best), Some(&worst)) = (at.first(), at.last()) else {
-                continue;
-            };
-            if best.is_finite() {
-                band.push((t, best.clamp(lo, hi), worst.clamp(lo, hi)));
-            }
-            let mid = TrackFigures::median(&at);
-            if mid.is_finite() {
-                line.push((t, mid.clamp(lo, hi)));
-            }
-        }
+        let (band, line) = best_so_far(sweep, track, &grid, range);
         c.band(&band, Color::from_rgba8(r, g, b, 60));
+        if let Some((earlier, ..)) = before {
+            let (_, median) = best_so_far(earlier, track, &grid, range);
+            c.line(&median, Color::from_rgba8(r, g, b, 170), 1.0);
+        }
         c.line(&line, Color::from_rgba8(r, g, b, 255), 2.5);
-        let demo = runs
+        let demo = runs_of(sweep, track)
             .first()
             .map_or(f64::NAN, |m| m.demo_lap_s / m.expert_lap_s);
         c.legend(
@@ -247,6 +267,12 @@ pub fn chart(sweep: &Sweep, path: &Path) -> Result<()> {
             &format!("{track} (demo {demo:.1})"),
             Color::from_rgba8(r, g, b, 255),
         );
+    }
+    if let Some((_, earlier, this)) = before {
+        let grey = Color::from_rgba8(120, 120, 120, 255);
+        let rows = sweep.file.tracks.len();
+        c.legend(rows, &format!("thin: {earlier}"), grey);
+        c.legend(rows + 1, &format!("thick: {this}"), grey);
     }
     c.save(path)
 }
