@@ -5,28 +5,40 @@
 # packages under systemd is scripts/test-vm.sh.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-scripts/setup.sh
+
+# Each phase's wall time, printed at the end (a failure's too), so that a run that took
+# long says where its time went.
+phases=()
+phase() { # NAME COMMAND...
+  local name="$1" start=$SECONDS
+  shift
+  "$@"
+  phases+=("$name: $((SECONDS - start)) s")
+}
+trap 'printf "test.sh: %s\n" "${phases[@]}" "all: $SECONDS s" >&2' EXIT
+
+phase setup scripts/setup.sh
 
 if cargo fmt --version >/dev/null 2>&1; then
-  cargo fmt --all -- --check
+  phase fmt cargo fmt --all -- --check
 else
   echo "note: rustfmt is not installed; skipping the formatting check" >&2
 fi
 if cargo clippy --version >/dev/null 2>&1; then
-  cargo clippy --workspace --all-targets --profile ci -- -D warnings
+  phase clippy cargo clippy --workspace --all-targets --profile ci -- -D warnings
   # The car's build of the CLI (scripts/build-car.sh): without the trainer. Its tests are
   # those of the full build, linted above.
-  cargo clippy -p fastrlap --no-default-features --profile ci -- -D warnings
+  phase "clippy (car)" cargo clippy -p fastrlap --no-default-features --profile ci -- -D warnings
 else
   echo "note: clippy is not installed; skipping the lint check" >&2
 fi
 # The car's package for the Jetson, cross-built: the deploy and aarch64 tests check it.
 # (The amd64 package, a build of its own, is scripts/test-vm.sh's.)
-scripts/build-car.sh --target aarch64 --profile ci
+phase "car package (arm64)" scripts/build-car.sh --target aarch64 --profile ci
 # The end-to-end tests start the service binaries, which `cargo test` alone does not build.
-cargo build --workspace --profile ci --bins
+phase build cargo build --workspace --profile ci --bins
 # The trainer's package, from the binaries just built: the deploy test checks it.
-scripts/build-trainer.sh --profile ci --no-build
+phase "trainer package" scripts/build-trainer.sh --profile ci --no-build
 # --tests: unit and integration tests; the project has no doc tests, and rustdoc would
 # otherwise compile every library once more to find none.
-cargo test --workspace --profile ci --tests
+phase tests cargo test --workspace --profile ci --tests
