@@ -14,7 +14,7 @@ use std::os::unix::process::CommandExt;
 use std::process::{Child, Command, ExitStatus};
 use std::time::{Duration, Instant};
 
-use nix::sys::signal::{Signal, kill, killpg};
+use nix::sys::signal::{SigSet, Signal, kill, killpg};
 use nix::unistd::Pid;
 
 /// How long a dropped child has to stop after SIGTERM before SIGKILL.
@@ -31,13 +31,17 @@ pub struct Guarded {
 
 impl Guarded {
     /// Starts `command` as `name` (for messages) in a process group of its own, with
-    /// SIGTERM as its parent-death signal.
+    /// SIGTERM as its parent-death signal and no signal blocked: a parent that reads SIGINT
+    /// and SIGTERM from a signalfd blocks them, and a child would otherwise inherit that mask
+    /// and never see the SIGTERM that stops it.
     pub fn spawn(name: impl Into<String>, command: &mut Command) -> io::Result<Guarded> {
         command.process_group(0);
-        // SAFETY: between fork and exec only prctl(2), which is async-signal-safe, runs.
+        // SAFETY: between fork and exec only prctl(2) and sigprocmask(2), which are
+        // async-signal-safe, run.
         unsafe {
             command.pre_exec(|| {
-                nix::sys::prctl::set_pdeathsig(Signal::SIGTERM).map_err(io::Error::from)
+                nix::sys::prctl::set_pdeathsig(Signal::SIGTERM).map_err(io::Error::from)?;
+                SigSet::empty().thread_set_mask().map_err(io::Error::from)
             });
         }
         let child = command.spawn()?;
