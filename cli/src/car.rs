@@ -6,7 +6,7 @@
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
-use anyhow::{Context, Result, bail};
+use anyhow::{Result, bail};
 use clap::{Args, Subcommand};
 use fastrlap_core::config::{CameraConfig, CameraSource, Config, ImuSource};
 use fastrlap_core::launch::CarArgs;
@@ -15,8 +15,6 @@ use fastrlap_imu::um7::Um7;
 use fastrlap_sensors::camera::{Camera, Watched};
 use fastrlap_sensors::car::{check_camera, gps_settings, um7_settings, vesc_settings};
 use fastrlap_vesc::{Setpoint, Vesc};
-use nix::sys::signal::{SigSet, Signal};
-use nix::sys::signalfd::{SfdFlags, SignalFd};
 use serde::Serialize;
 
 /// How long a device has to answer before it counts as missing.
@@ -434,16 +432,6 @@ fn print_probe(r: &ProbeReport) {
     }
 }
 
-/// SIGINT and SIGTERM as a readable file, so Ctrl-C brakes the car instead of killing the
-/// process mid-command. Must be made before any thread starts (they inherit the mask).
-fn termination_signals() -> Result<SignalFd> {
-    let mut set = SigSet::empty();
-    set.add(Signal::SIGINT);
-    set.add(Signal::SIGTERM);
-    set.thread_block().context("cannot block SIGINT/SIGTERM")?;
-    Ok(SignalFd::with_flags(&set, SfdFlags::SFD_NONBLOCK)?)
-}
-
 fn drive(args: DriveArgs) -> Result<()> {
     let (config, car) = load(&args.car)?;
     let name = &args.car.car;
@@ -464,7 +452,8 @@ fn drive(args: DriveArgs) -> Result<()> {
             args.steer
         );
     }
-    let signals = termination_signals()?;
+    // Ctrl-C brakes the car instead of killing the process mid-command.
+    let signals = crate::procs::termination_signals()?;
     let settings = vesc_settings(name, &car)?;
     let vesc = Vesc::start(settings.clone())?;
     if !vesc.wait_connected(ANSWER_WITHIN) {

@@ -90,7 +90,7 @@ enum Command {
     /// and the trainer killed and paused, the link cut, delayed and throttled, the spool's
     /// disk filled); proves that no step was lost or stored twice, that the failsafe braked
     /// in time, that the recordings open and agree with the metrics, and measures memory
-    /// and descriptors over time: DIR/soak.json.
+    /// and descriptors over time: DIR/soak.json. Ctrl-C ends it early, its faults undone.
     Soak(soak::SoakArgs),
     #[cfg(feature = "trainer")]
     /// One experiment per track and seed, as many at once as there are cores: a table of

@@ -8,6 +8,19 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result, bail};
 use fastrlap_core::launch::ServiceArgs;
 use fastrlap_core::process::Guarded;
+use nix::sys::signal::{SigSet, Signal};
+use nix::sys::signalfd::{SfdFlags, SignalFd};
+
+/// SIGINT and SIGTERM as a readable file, so that a command can end what it started
+/// before it exits. Must be made before any thread starts (they inherit the mask); a child
+/// inherits it too, so start children as [`Guarded`], which clears it.
+pub fn termination_signals() -> Result<SignalFd> {
+    let mut set = SigSet::empty();
+    set.add(Signal::SIGINT);
+    set.add(Signal::SIGTERM);
+    set.thread_block().context("cannot block SIGINT/SIGTERM")?;
+    Ok(SignalFd::with_flags(&set, SfdFlags::SFD_NONBLOCK)?)
+}
 
 /// A service binary installed next to this one (`cargo build --workspace` puts them there).
 pub fn sibling(name: &str) -> Result<PathBuf> {

@@ -2,31 +2,44 @@
 //! with faults every few seconds (services killed and paused, the link cut, delayed and
 //! throttled, the spool's disk filled where this machine lets it mount one). It must end
 //! with every step stored once, the failsafe's brakes in time, every recording open and
-//! the metrics agreeing with them.
+//! the metrics agreeing with them. Stopped early, it leaves nothing behind.
 
+use std::path::Path;
 use std::process::{Command, Stdio};
+use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
-use fastrlap_e2e::{TestCar, bin, track};
+use fastrlap_e2e::{Guarded, TestCar, bin, track};
+use nix::sys::signal::Signal;
 use serde_json::Value;
 
-#[test]
-fn a_short_soak_loses_no_step_and_brakes_in_time() {
-    let car = TestCar::new("soak");
-    let out = car.path("soak");
-    let mut soak = fastrlap_e2e::spawn(
+/// One soak at a time: each is a whole practice in real time, and two at once on a small
+/// machine would take each other's time from the braking deadlines.
+static ONE_SOAK: Mutex<()> = Mutex::new(());
+
+/// `fastrlap soak` of `minutes` on indoor-c, seed 0, 12 faults a minute, into `out`.
+fn spawn_soak(car: &TestCar, minutes: u32, out: &Path) -> Guarded {
+    fastrlap_e2e::spawn(
         Command::new(bin("fastrlap"))
-            // The seed's schedule pauses the controller, the encoder and the sensors, kills
-            // the sensors, the encoder and the uplink, cuts the link and fills the spool.
-            .args(["soak", "--minutes", "2", "--seed", "0"])
+            .args(["soak", "--minutes", &minutes.to_string(), "--seed", "0"])
             .args(["--faults-per-minute", "12", "--json"])
             .args(["--track", &track("indoor-c")])
             .args(["--out", out.to_str().unwrap()])
             .args(car.args())
             .env("RUST_LOG", "warn")
             .stdin(Stdio::null())
-            .stdout(Stdio::piped()),
-    );
+            .stdout(Stdio::null()),
+    )
+}
+
+#[test]
+fn a_short_soak_loses_no_step_and_brakes_in_time() {
+    let _one = ONE_SOAK.lock().unwrap_or_else(|e| e.into_inner());
+    let car = TestCar::new("soak");
+    let out = car.path("soak");
+    // The seed's schedule pauses the controller, the encoder and the sensors, kills the
+    // sensors, the encoder and the uplink, cuts the link and fills the spool.
+    let mut soak = spawn_soak(&car, 2, &out);
     let start = Instant::now();
     let status = loop {
         if let Some(s) = soak.try_wait().unwrap() {
@@ -87,4 +100,79 @@ fn a_short_soak_loses_no_step_and_brakes_in_time() {
         .filter(|v| v["service"] == "fastrlap-uplink")
         .count() as u64;
     assert_eq!(uplink, memory["fastrlap-uplink"]["samples"], "{log}");
+}
+
+/// Whether `path` is a mount point of this process's mount namespace.
+fn mounted(path: &Path) -> bool {
+    let mounts = std::fs::read_to_string("/proc/self/mountinfo").unwrap();
+    let path = path.to_str().unwrap();
+    mounts.lines().any(|l| l.split(' ').nth(4) == Some(path))
+}
+
+/// SIGTERM in the middle of its faults: the soak undoes them, stops practice, unmounts the
+/// spool's disk and still writes its summary, saying it was interrupted.
+#[test]
+fn a_soak_stopped_early_undoes_its_faults_and_says_so() {
+    let _one = ONE_SOAK.lock().unwrap_or_else(|e| e.into_inner());
+    let car = TestCar::new("soak-stopped");
+    let out = car.path("soak");
+    let mut soak = spawn_soak(&car, 10, &out);
+    // Its first fault (this seed's: the controller paused) is when the soak is in full swing.
+    let start = Instant::now();
+    let faults = out.join("faults.jsonl");
+    while std::fs::read_to_string(&faults).map_or(true, |t| t.is_empty()) {
+        assert!(soak.try_wait().unwrap().is_none(), "the soak ended early");
+        assert!(
+            start.elapsed() < Duration::from_secs(600),
+            "no fault was injected"
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let spool = out.join("run").join("spool").canonicalize().unwrap();
+    let had_disk = mounted(&spool);
+    let services: Value = serde_json::from_str(
+        &std::fs::read_to_string(out.join("run").join("services.json")).unwrap(),
+    )
+    .unwrap();
+    let pids: Vec<(String, u64)> = services["services"]
+        .as_object()
+        .unwrap()
+        .iter()
+        .filter_map(|(name, s)| Some((name.clone(), s["pid"].as_u64()?)))
+        .collect();
+    assert!(pids.len() >= 5, "{services:#}");
+    soak.signal(Signal::SIGTERM).unwrap();
+    let status = soak
+        .wait_timeout(Duration::from_secs(300))
+        .unwrap()
+        .expect("the soak did not stop within 300 s of SIGTERM");
+    assert!(
+        !status.success(),
+        "an interrupted soak must fail ({status})"
+    );
+    let text = std::fs::read_to_string(out.join("soak.json")).expect("soak.json");
+    let s: Value = serde_json::from_str(&text).expect("soak.json is JSON");
+    let problems = s["problems"].as_array().unwrap();
+    assert!(
+        problems
+            .iter()
+            .any(|p| p.as_str().unwrap().starts_with("interrupted by SIGTERM")),
+        "{s:#}"
+    );
+    assert!(s["faults_done"].as_u64().unwrap() >= 1, "{s:#}");
+    // The services it drove are gone, none left stopped, and the spool's disk is
+    // unmounted.
+    for (name, pid) in pids {
+        // Gone, or a zombie left for init to reap.
+        let state = std::fs::read_to_string(format!("/proc/{pid}/stat"))
+            .ok()
+            .and_then(|t| t.rsplit_once(") ")?.1.chars().next());
+        assert!(
+            matches!(state, None | Some('Z' | 'X')),
+            "{name} ({pid}) outlived the soak: state {state:?}"
+        );
+    }
+    if had_disk {
+        assert!(!mounted(&spool), "{} is still mounted", spool.display());
+    }
 }

@@ -74,6 +74,9 @@ const SHORT_BY_S: f64 = 5.0;
 const SAMPLE_EVERY: Duration = Duration::from_secs(5);
 /// Size of the spool's own disk: room for what a link cut leaves unacknowledged.
 const SPOOL_DISK_MIB: u64 = 64;
+/// Long enough for practice to stop its services one after the other, each within its own
+/// grace (the trainer's 60 s, 20 s each for the others), before it is killed.
+const PRACTICE_STOP_GRACE: Duration = Duration::from_secs(180);
 /// The trainer's replay buffer keeps every step: its memory grows by design.
 const GROWS_BY_DESIGN: &str = "fastrlap-trainer";
 
@@ -214,6 +217,9 @@ fn services(run: &Path) -> Option<(BTreeMap<String, u32>, u64)> {
 
 pub fn run(args: SoakArgs) -> Result<()> {
     check(&args)?;
+    // Ctrl-C or SIGTERM ends the soak early but cleanly: its faults undone (no service
+    // left paused), practice stopped, the spool's tmpfs unmounted and the summary written.
+    let signals = crate::procs::termination_signals()?;
     let started = Instant::now();
     let base = args.target.load()?;
     let rate_hz = base.sensors.rate_hz;
@@ -278,9 +284,20 @@ pub fn run(args: SoakArgs) -> Result<()> {
     let mut next_fault: Option<Instant> = None;
     let mut journal = std::fs::File::create(args.out.join("faults.jsonl"))?;
     let mut memory_log = std::fs::File::create(args.out.join("memory.jsonl"))?;
+    let mut interrupted = None;
     let status = loop {
         if let Some(status) = practice.try_wait()? {
             break status;
+        }
+        if let Some(info) = signals.read_signal()? {
+            let signal = nix::sys::signal::Signal::try_from(info.ssi_signo as i32)
+                .map_or_else(|_| info.ssi_signo.to_string(), |s| s.to_string());
+            eprintln!("soak: {signal}: undoing the faults, stopping practice");
+            interrupted = Some((signal, started.elapsed().as_secs_f64() / 60.0));
+            for (_, undo) in active.drain(..) {
+                let _ = faults::undo(&undo, &proxy, spool.as_ref());
+            }
+            break practice.stop(PRACTICE_STOP_GRACE)?;
         }
         let (pids, published) = services(&run).unwrap_or_default();
         let now = Instant::now();
@@ -377,6 +394,11 @@ pub fn run(args: SoakArgs) -> Result<()> {
         s.wall_s = started.elapsed().as_secs_f64();
         s.drove_min = drove_s / 60.0;
         s.spool_disk = spool_disk;
+        if let Some((signal, minutes)) = &interrupted {
+            s.problems.push(format!(
+                "interrupted by {signal} after {minutes:.1} minutes"
+            ));
+        }
         // Faults stretch a run (a paused car), never shorten it.
         if drove_s + SHORT_BY_S < args.minutes * 60.0 {
             s.problems.push(format!(
