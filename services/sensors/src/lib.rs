@@ -12,6 +12,7 @@ use clap::Parser;
 use fastrlap_core::bus::{
     Bus, BusPublisher, BusSubscriber, Delivery, Ipc, WaitSet, Wake, attach, wait,
 };
+use fastrlap_core::clock::monotonic_ns;
 use fastrlap_core::config::{Backend, CarConfig, Config, SensorsConfig};
 use fastrlap_core::health::{BEAT_EVERY, Health, OnboardService};
 use fastrlap_core::launch::{CarArgs, CommandLine, ServiceArgs};
@@ -205,7 +206,7 @@ struct Inputs {
     estop: BusSubscriber<EstopRequest>,
 }
 
-/// The command being applied and when it arrived (sensor clock, s).
+/// The command being applied and when it arrived (s, on [`Service::command_clock_s`]).
 #[derive(Debug, Clone, Copy)]
 struct Applied {
     command: Command,
@@ -288,6 +289,18 @@ impl Service<'_> {
         Ok(())
     }
 
+    /// Now, on the clock a command's age is judged on: in real time the monotonic clock (in
+    /// vehicle seconds), as on the car; in lockstep the vehicle's. The simulator's own clock
+    /// stands at its last step while the sensors wait for the next tick, so on it a command
+    /// in real time would look a period younger than it is and the failsafe would brake a
+    /// period late.
+    fn command_clock_s(&self) -> f64 {
+        match self.options.pacing {
+            Pacing::Realtime { time_scale } => monotonic_ns() as f64 * 1e-9 * time_scale,
+            Pacing::Lockstep => self.vehicle.time_s(),
+        }
+    }
+
     /// Takes every pending command; keeps the newest that answers a frame of this run.
     /// Returns whether one answers frame `waiting_for`.
     fn take_commands(
@@ -309,7 +322,7 @@ impl Service<'_> {
             if newer {
                 self.applied = Some(Applied {
                     command: c,
-                    received_s: self.vehicle.time_s(),
+                    received_s: self.command_clock_s(),
                 });
                 self.summary.commands += 1;
             }
@@ -390,7 +403,7 @@ impl Service<'_> {
             return Ok(Input::Brake);
         }
         let timeout = self.settings.command_timeout_ms as f64 / 1000.0;
-        let now = self.vehicle.time_s();
+        let now = self.command_clock_s();
         let fresh = self
             .applied
             .filter(|a| now - a.received_s <= timeout + 1e-9);
