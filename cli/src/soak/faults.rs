@@ -2,7 +2,7 @@
 //! their time is up.
 
 use std::path::{Path, PathBuf};
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
 use nix::sys::signal::{Signal, kill};
@@ -260,6 +260,15 @@ pub fn inject(
             None => None,
         },
     })
+}
+
+/// Undoes every fault still under way, whatever their times, as a soak ends.
+pub fn undo_all(active: &mut Vec<(Instant, Undo)>, proxy: &Proxy, spool: Option<&SpoolDisk>) {
+    for (_, u) in active.drain(..) {
+        if let Err(e) = undo(&u, proxy, spool) {
+            tracing::warn!("cannot undo a fault: {e:#}");
+        }
+    }
 }
 
 /// Undoes a fault. The link is restored whole: overlapping link faults end together.

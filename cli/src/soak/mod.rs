@@ -294,9 +294,7 @@ pub fn run(args: SoakArgs) -> Result<()> {
                 .map_or_else(|_| info.ssi_signo.to_string(), |s| s.to_string());
             eprintln!("soak: {signal}: undoing the faults, stopping practice");
             interrupted = Some((signal, started.elapsed().as_secs_f64() / 60.0));
-            for (_, undo) in active.drain(..) {
-                let _ = faults::undo(&undo, &proxy, spool.as_ref());
-            }
+            faults::undo_all(&mut active, &proxy, spool.as_ref());
             break practice.stop(PRACTICE_STOP_GRACE)?;
         }
         let (pids, published) = services(&run).unwrap_or_default();
@@ -375,9 +373,7 @@ pub fn run(args: SoakArgs) -> Result<()> {
         }
         std::thread::sleep(Duration::from_millis(100));
     };
-    for (_, undo) in active.drain(..) {
-        let _ = faults::undo(&undo, &proxy, spool.as_ref());
-    }
+    faults::undo_all(&mut active, &proxy, spool.as_ref());
     drop(spool);
 
     let summary = summarise(
