@@ -4,8 +4,10 @@ use std::process::{Command as Process, Stdio};
 use std::time::{Duration, Instant};
 
 use fastrlap_core::bus::{BusSubscriber, Topic, nodes, wait};
+use fastrlap_core::config::SensorsConfig;
 use fastrlap_core::messages::{
-    CameraFrame, Command, DriveMode, EstopRequest, EstopSource, SimTruth, Stamp, VehicleState,
+    CameraFrame, Command, DriveMode, EstopRequest, EstopSource, SimTruth, Stamp, TelemetryEvent,
+    TelemetryKind, VehicleState,
 };
 use fastrlap_e2e::{Guarded, TestCar, bin, root, spawn};
 
@@ -153,6 +155,104 @@ fn frames_at_ten_hertz_commands_drive_and_silence_brakes() {
     assert!(after.clone().count() > 20);
     for (_, g) in after {
         assert!(speed(g) < 0.05, "the car moved again without commands");
+    }
+}
+
+/// In real time the failsafe brakes on the first tick at which the last command is older
+/// than the timeout, by the wall clock: within the timeout and one period of it. Judged on
+/// the simulator's clock, which stands still between ticks, it braked a tick later, and a
+/// tick late on a busy machine then missed the soak's deadline.
+#[test]
+fn the_failsafe_brakes_on_the_first_tick_past_the_timeout() {
+    let settings = SensorsConfig::default();
+    let timeout_ns = settings.command_timeout_ms * 1_000_000;
+    let period_ns = (1e9 / settings.rate_hz) as u64;
+    // A frame's stamp is taken a step after the tick's decision, and a command reaches the
+    // sensors some time after it is sent: far less than the period a late brake loses.
+    let slack_ns = period_ns * 6 / 10;
+
+    let car = TestCar::new("failsafe");
+    let bus = car.bus("test-driver");
+    let frames = bus
+        .subscriber_with_buffer::<CameraFrame>(64)
+        .expect("frames");
+    let telemetry = bus
+        .subscriber_with_buffer::<TelemetryEvent>(64)
+        .expect("telemetry");
+    let mut commands = bus.publisher::<Command>().expect("commands");
+    let waitset = bus.waitset().expect("waitset");
+    let _g = waitset
+        .attach_notification(frames.listener())
+        .expect("attach");
+    let child = sensors(&car, &[]);
+
+    // Three rounds of commands answering each frame as it comes, then silence.
+    let (drive_s, silence_s, rounds) = (1.5, 1.0, 3);
+    let mut frame_ns = Vec::new();
+    let mut brakes_ns = Vec::new();
+    // The stamp of each round's last command, taken as it was sent.
+    let mut last_sent_ns: Vec<u64> = Vec::new();
+    let mut round_started = None;
+    let give_up = Instant::now() + Duration::from_secs(60);
+    while last_sent_ns.len() < rounds || round_started.is_some() {
+        assert!(Instant::now() < give_up, "the rounds never finished");
+        wait(&waitset, Duration::from_millis(200)).expect("wait");
+        for e in drain(&telemetry) {
+            if e.telemetry_kind() == Some(TelemetryKind::FailsafeBrake) {
+                brakes_ns.push(e.stamp.capture_ns);
+            }
+        }
+        let new = drain_frames(&frames);
+        frame_ns.extend(new.iter().map(|s| s.capture_ns));
+        let Some(last) = new.last() else { continue };
+        let started = *round_started.get_or_insert_with(|| {
+            last_sent_ns.push(0);
+            Instant::now()
+        });
+        let t = started.elapsed().as_secs_f64();
+        if t < drive_s {
+            let mut sent_ns = 0;
+            commands
+                .publish(|c, stamp| {
+                    sent_ns = stamp.capture_ns;
+                    *c = Command {
+                        stamp,
+                        answers: *last,
+                        speed: 1.0,
+                        steering: 0.0,
+                        mode: DriveMode::Practice as u32,
+                    }
+                })
+                .expect("command");
+            *last_sent_ns.last_mut().unwrap() = sent_ns;
+        } else if t >= drive_s + silence_s {
+            round_started = None;
+        }
+    }
+    stop(child);
+
+    assert_eq!(brakes_ns.len(), rounds, "one failsafe brake a round");
+    for (k, (&sent, &brake)) in last_sent_ns.iter().zip(&brakes_ns).enumerate() {
+        let after_ms = (brake - sent) as f64 * 1e-6;
+        assert!(
+            brake - sent > timeout_ns,
+            "round {k}: braked {after_ms:.0} ms after the last command, before its timeout"
+        );
+        let tick_before = frame_ns
+            .iter()
+            .rev()
+            .find(|&&f| f < brake)
+            .expect("a frame before the brake");
+        let fresh_ms = (tick_before - sent) as f64 * 1e-6;
+        eprintln!(
+            "round {k}: still driving {fresh_ms:.0} ms after the last command, braked at {after_ms:.0} ms"
+        );
+        assert!(
+            tick_before - sent <= timeout_ns + slack_ns,
+            "round {k}: the tick {fresh_ms:.0} ms after the last command did not brake \
+             (braked at {after_ms:.0} ms): the timeout is {} ms",
+            settings.command_timeout_ms
+        );
     }
 }
 
