@@ -38,6 +38,10 @@ pub struct ExperimentArgs {
     pub out: PathBuf,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Also write DIR/trace.csv: the true pose, speed, goal, mode, action and reward of
+    /// every control step, to see where the car went and what it hit.
+    #[arg(long)]
+    pub trace: bool,
     #[command(flatten)]
     pub method: Method,
 }
@@ -293,6 +297,10 @@ pub fn run(args: ExperimentArgs) -> Result<Metrics> {
     let mut laps = LapCounter::default();
     laps.observe(truth_of(&sim));
     let mut last_report = Instant::now();
+    let mut trace = args
+        .trace
+        .then(|| Trace::create(&args.out.join("trace.csv")))
+        .transpose()?;
     for n in 0..steps {
         eyes.features(&mut sim, n, &mut features)?;
         let state = state_of(&sim, n);
@@ -311,6 +319,9 @@ pub fn run(args: ExperimentArgs) -> Result<Metrics> {
             action.is_some(),
         )) {
             online.push(&t);
+        }
+        if let Some(trace) = trace.as_mut() {
+            trace.row(n, &sim, &tick, &decision)?;
         }
         sim.step(CarInput {
             drive: Drive::Speed(f64::from(decision.actuation.speed)),
@@ -348,6 +359,9 @@ pub fn run(args: ExperimentArgs) -> Result<Metrics> {
             last_report = Instant::now();
         }
     }
+    if let Some(trace) = trace {
+        trace.finish()?;
+    }
     let metrics = Metrics::new(
         Run {
             track: name,
@@ -380,6 +394,68 @@ pub fn run(args: ExperimentArgs) -> Result<Metrics> {
     );
     std::fs::write(args.out.join("actor.onnx"), onnx)?;
     Ok(metrics)
+}
+
+/// `--trace`'s file: one CSV row a control step, the car's true state before the step
+/// (progress: metres along the route since the start, unwrapped) and what it was told to do.
+struct Trace {
+    path: PathBuf,
+    out: std::io::BufWriter<std::fs::File>,
+}
+
+impl Trace {
+    fn create(path: &Path) -> Result<Trace> {
+        let file = std::fs::File::create(path)
+            .with_context(|| format!("cannot create {}", path.display()))?;
+        let mut t = Trace {
+            path: path.to_path_buf(),
+            out: std::io::BufWriter::new(file),
+        };
+        t.write(format_args!(
+            "step,t_s,x_m,y_m,yaw_rad,speed_mps,progress_m,checkpoint,mode,policy,reward,flags,action_speed,action_steering\n"
+        ))?;
+        Ok(t)
+    }
+
+    fn row(
+        &mut self,
+        n: u64,
+        sim: &Sim,
+        tick: &practice::Tick,
+        decision: &practice::Decision,
+    ) -> Result<()> {
+        let s = sim.car();
+        self.write(format_args!(
+            "{n},{:.2},{:.3},{:.3},{:.3},{:.3},{:.2},{},{:?},{},{:.4},{},{:.3},{:.3}\n",
+            sim.time(),
+            s.position.x,
+            s.position.y,
+            s.yaw,
+            s.velocity.norm(),
+            sim.progress(),
+            tick.checkpoint,
+            decision.mode,
+            u8::from(tick.policy),
+            tick.reward,
+            tick.flags,
+            decision.action[0],
+            decision.action[1],
+        ))
+    }
+
+    fn write(&mut self, row: std::fmt::Arguments) -> Result<()> {
+        use std::io::Write;
+        self.out
+            .write_fmt(row)
+            .with_context(|| format!("cannot write {}", self.path.display()))
+    }
+
+    fn finish(mut self) -> Result<()> {
+        use std::io::Write;
+        self.out
+            .flush()
+            .with_context(|| format!("cannot write {}", self.path.display()))
+    }
 }
 
 /// Draws `DIR/laps.png` again from `DIR/metrics.json` (after a change to the chart).

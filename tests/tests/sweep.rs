@@ -1,7 +1,7 @@
 //! `fastrlap sweep` as a user runs it: two seeds on one track, a simulated minute each, two
 //! experiment processes at once; the table, the chart and the file that `fastrlap report`
 //! reads; an interrupted sweep going on where it stopped; and a run made again from its
-//! recorded command line coming out the same.
+//! recorded command line coming out the same, with a trace of every step.
 
 use std::path::Path;
 use std::process::Command;
@@ -127,8 +127,10 @@ fn a_sweep_runs_every_seed_writes_its_table_and_chart_and_resumes() {
             }
         })
         .collect();
+    // With a trace, which must not change the run.
     let status = Command::new(bin("fastrlap"))
         .args(&args)
+        .arg("--trace")
         .env("RAYON_NUM_THREADS", "1")
         .env("RUST_LOG", "warn")
         .status()
@@ -141,6 +143,27 @@ fn a_sweep_runs_every_seed_writes_its_table_and_chart_and_resumes() {
     for key in ["laps", "collisions_total", "updates", "demo_lap_s"] {
         assert_eq!(a[key], b[key], "{key}");
     }
+
+    // One row a control step: a simulated minute at 10 Hz.
+    let trace = std::fs::read_to_string(again.join("trace.csv")).unwrap();
+    let mut lines = trace.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    assert_eq!(header[..2], ["step", "t_s"], "{header:?}");
+    let rows: Vec<Vec<&str>> = lines.map(|l| l.split(',').collect()).collect();
+    assert_eq!(rows.len(), 600);
+    let column = |name: &str| header.iter().position(|h| *h == name).unwrap();
+    let (mode, policy) = (column("mode"), column("policy"));
+    for (k, row) in rows.iter().enumerate() {
+        assert_eq!(row.len(), header.len(), "row {k}: {row:?}");
+        assert_eq!(row[0], k.to_string());
+        if row[policy] == "1" {
+            assert_eq!(row[mode], "Practice", "row {k}: {row:?}");
+        }
+    }
+    assert!(
+        rows.iter().any(|r| r[policy] == "1"),
+        "the policy never drove"
+    );
 }
 
 #[test]
