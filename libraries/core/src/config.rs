@@ -600,7 +600,8 @@ impl Default for RewardConfig {
 #[derive(Debug, Clone, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct ControllerConfig {
-    /// A checkpoint counts as reached within this distance, m.
+    /// A checkpoint counts as reached within this distance, m (less where consecutive
+    /// checkpoints are closer than twice it: `fastrlap_practice::checkpoints::goal_radius`).
     #[serde(deserialize_with = "positive_f32")]
     pub goal_radius_m: f32,
     /// Horizontal acceleration above which a collision is declared, m/s^2.

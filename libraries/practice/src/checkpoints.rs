@@ -62,8 +62,27 @@ impl Checkpoints {
     }
 }
 
+/// How far the pose estimate wanders between two passes of a place, m: the simulator's
+/// drift is 0.25 m at one standard deviation, and VIO and GPS are of that order.
+pub const POSE_WANDER_M: f32 = 0.5;
+
 fn dist(a: [f32; 2], b: [f32; 2]) -> f32 {
     (a[0] - b[0]).hypot(a[1] - b[1])
+}
+
+/// The goal radius to use with `points`: `configured`, or less where two consecutive
+/// checkpoints are closer than twice it and the pose estimate's wander. Within reach of two
+/// in a row, reaching the first would at once reach the second and hand the policy the goal
+/// after it, which can lie behind the car through a wall: on indoor-c, 3 m discs around the
+/// checkpoints before and after its first hairpin overlap, and a car on the inside of the
+/// straight was sent back down it.
+pub fn goal_radius(points: &[[f32; 2]], configured: f32) -> f32 {
+    let closest = points
+        .iter()
+        .zip(points.iter().cycle().skip(1))
+        .map(|(a, b)| dist(*a, *b))
+        .fold(f32::INFINITY, f32::min);
+    configured.min(closest / 2.0 - POSE_WANDER_M)
 }
 
 /// Picks checkpoints along a driven lap (`path`: positions in order, one lap).
@@ -179,6 +198,19 @@ mod tests {
         // Points on the straights are within 3 m of the other straight; the hairpin is the
         // clear place, and the checkpoint moves onto it.
         assert!(pts[2][0] > 20.5, "{pts:?}");
+    }
+
+    #[test]
+    fn the_goal_radius_keeps_consecutive_checkpoints_apart() {
+        let far = [[0.0, 0.0], [20.0, 0.0], [20.0, 20.0]];
+        assert_eq!(goal_radius(&far, 3.0), 3.0);
+        // indoor-c's: the checkpoints before and after the first hairpin 5.28 m apart.
+        let tight = [[0.0, 0.0], [10.72, 0.21], [6.59, 3.51]];
+        let r = goal_radius(&tight, 3.0);
+        assert!((r - (5.28 / 2.0 - POSE_WANDER_M)).abs() < 0.01, "{r}");
+        // The last and the first are consecutive too.
+        let closing = [[0.0, 0.0], [20.0, 0.0], [20.0, 20.0], [0.0, 3.0]];
+        assert!((goal_radius(&closing, 3.0) - 1.0).abs() < 1e-6);
     }
 
     #[test]

@@ -14,6 +14,10 @@ use rand_xoshiro::Xoshiro256PlusPlus;
 /// Previous action at the start of an episode: slowest throttle, straight ahead.
 pub const START_ACTION: [f32; ACTION_DIM] = [-1.0, 0.0];
 
+/// The smallest goal radius, m: a car passing a checkpoint anywhere across a passage of
+/// a metre and a half, with its pose estimate off by half a metre, still reaches it.
+pub const MIN_GOAL_RADIUS_M: f32 = 1.25;
+
 /// What the state machine is doing.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Mode {
@@ -107,6 +111,8 @@ pub struct Practice {
     car: CarConfig,
     options: Options,
     checkpoints: Vec<[f32; 2]>,
+    /// A checkpoint counts as reached within this distance, m ([`crate::checkpoints::goal_radius`]).
+    goal_radius: f32,
     goal: usize,
     mode: Mode,
     /// (time, position) of recent practice ticks, for the stuck test.
@@ -133,7 +139,22 @@ impl Practice {
         seed: u64,
     ) -> Practice {
         assert!(checkpoints.len() >= 2, "at least two checkpoints");
+        let goal_radius = crate::checkpoints::goal_radius(&checkpoints, cfg.goal_radius_m);
+        if goal_radius < cfg.goal_radius_m {
+            tracing::info!(
+                goal_radius_m = goal_radius,
+                configured_m = cfg.goal_radius_m,
+                "checkpoints close together: each reached within {goal_radius:.2} m, so that no place is within reach of two in a row"
+            );
+        }
+        if goal_radius < MIN_GOAL_RADIUS_M.min(cfg.goal_radius_m) {
+            tracing::warn!(
+                goal_radius_m = goal_radius,
+                "checkpoints so close together that the car may miss them: fewer, farther apart, serve better"
+            );
+        }
         Practice {
+            goal_radius: goal_radius.max(MIN_GOAL_RADIUS_M.min(cfg.goal_radius_m)),
             cfg,
             car,
             options,
@@ -164,6 +185,11 @@ impl Practice {
         self.collisions
     }
 
+    /// The distance within which a checkpoint counts as reached, m.
+    pub fn goal_radius(&self) -> f32 {
+        self.goal_radius
+    }
+
     pub fn checkpoints(&self) -> &[[f32; 2]] {
         &self.checkpoints
     }
@@ -190,7 +216,7 @@ impl Practice {
 
         // Reward is measured against the goal the car was driving to.
         let driven_goal = control::goal_in_car_frame(pose, self.checkpoints[self.goal]);
-        if driven_goal.distance < self.cfg.goal_radius_m {
+        if driven_goal.distance < self.goal_radius {
             flags |= step_flags::CHECKPOINT_REACHED;
             events.push(Event::CheckpointReached(self.goal as u32));
             if self.goal == 0 {
@@ -497,6 +523,33 @@ mod tests {
         });
         assert_eq!(lap.map(|(n, _)| n), Some(1));
         assert!((lap.unwrap().1 - 0.4).abs() < 1e-9);
+    }
+
+    #[test]
+    fn close_checkpoints_are_reached_one_at_a_time() {
+        let c = Config::default();
+        let mut p = Practice::new(
+            c.controller.clone(),
+            c.cars["sim"].clone(),
+            vec![[0.0, 0.0], [10.0, 0.0], [12.0, 2.5], [0.0, 10.0]],
+            Options::default(),
+            1,
+        );
+        // 3.2 m apart, so 3 m discs would overlap: both reached near (9.8, 0.7).
+        assert_eq!(p.goal_radius(), MIN_GOAL_RADIUS_M);
+        let route = [[5.0, 0.0], [8.8, 0.3], [9.8, 0.7], [10.5, 1.2], [11.8, 2.4]];
+        let states: Vec<_> = route.iter().map(|q| state(q[0], q[1], 1.0, 0.0)).collect();
+        let reached: Vec<(usize, u32)> = drive(&mut p, 0.0, &states)
+            .iter()
+            .enumerate()
+            .flat_map(|(k, (t, _))| {
+                t.events.iter().filter_map(move |e| match e {
+                    Event::CheckpointReached(i) => Some((k, *i)),
+                    _ => None,
+                })
+            })
+            .collect();
+        assert_eq!(reached, vec![(1, 1), (4, 2)]);
     }
 
     #[test]
