@@ -19,9 +19,20 @@ pub struct ReportArgs {
     pub dirs: Vec<PathBuf>,
     /// Where to draw the chart: the runs' running-minimum lap times, or a sweep's best lap
     /// so far per track (of two sweeps, the second's with the first's medians as thin
-    /// lines).
-    #[arg(long, default_value = "report.png")]
-    pub chart: PathBuf,
+    /// lines) [default: report.png in the last folder]
+    #[arg(long)]
+    pub chart: Option<PathBuf>,
+}
+
+impl ReportArgs {
+    /// The chart's file: beside the runs it draws, not wherever the command was run.
+    fn chart_path(&self) -> PathBuf {
+        self.chart.clone().unwrap_or_else(|| {
+            self.dirs
+                .last()
+                .map_or_else(PathBuf::new, |d| d.join("report.png"))
+        })
+    }
 }
 
 fn load(dir: &Path) -> Result<Metrics> {
@@ -162,11 +173,12 @@ pub fn chart(runs: &[(String, Metrics)], path: &Path) -> Result<()> {
 #[cfg(feature = "trainer")]
 fn sweeps(args: &ReportArgs) -> Result<()> {
     use crate::sweep;
+    let chart = args.chart_path();
     match args.dirs.as_slice() {
         [one] => {
             let s = sweep::load(one)?;
             print!("{}", sweep::summary::table(&s));
-            sweep::summary::chart(&s, None, &args.chart)?;
+            sweep::summary::chart(&s, None, &chart)?;
         }
         [first, second] => {
             let (a, b) = (sweep::load(first)?, sweep::load(second)?);
@@ -177,11 +189,11 @@ fn sweeps(args: &ReportArgs) -> Result<()> {
                 "## {na} against {nb}\n\n{}",
                 sweep::compare(&a, &b, (&na, &nb))?
             );
-            sweep::summary::chart(&b, Some((&a, &na, &nb)), &args.chart)?;
+            sweep::summary::chart(&b, Some((&a, &na, &nb)), &chart)?;
         }
         _ => bail!("give one sweep's folder, or two to compare"),
     }
-    println!("\nchart: {}", args.chart.display());
+    println!("\nchart: {}", chart.display());
     Ok(())
 }
 
@@ -204,8 +216,9 @@ pub fn run(args: ReportArgs) -> Result<()> {
         bail!("no runs given");
     }
     print!("{}", table(&runs));
-    chart(&runs, &args.chart)?;
-    println!("\nrunning-minimum chart: {}", args.chart.display());
+    let path = args.chart_path();
+    chart(&runs, &path)?;
+    println!("\nrunning-minimum chart: {}", path.display());
     Ok(())
 }
 

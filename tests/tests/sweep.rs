@@ -90,16 +90,11 @@ fn a_sweep_runs_every_seed_writes_its_table_and_chart_and_resumes() {
     let again = std::fs::read_to_string(out.join("sweep.md")).unwrap();
     assert_eq!(rows(&again), rows(&table));
 
-    // The report reads it, and a sweep against itself shows no difference.
-    let chart = car.path("report.png");
+    // The report reads it, and a sweep against itself shows no difference; its chart goes
+    // into the last folder, not wherever the command ran.
+    let chart = out.join("report.png");
     let report = fastrlap(
-        &[
-            "report",
-            out.to_str().unwrap(),
-            out.to_str().unwrap(),
-            "--chart",
-            chart.to_str().unwrap(),
-        ],
+        &["report", out.to_str().unwrap(), out.to_str().unwrap()],
         None,
     );
     let line = report
