@@ -139,22 +139,25 @@ impl Practice {
         seed: u64,
     ) -> Practice {
         assert!(checkpoints.len() >= 2, "at least two checkpoints");
-        let goal_radius = crate::checkpoints::goal_radius(&checkpoints, cfg.goal_radius_m);
-        if goal_radius < cfg.goal_radius_m {
+        let fit = crate::checkpoints::goal_radius(&checkpoints, cfg.goal_radius_m);
+        let goal_radius = fit.max(MIN_GOAL_RADIUS_M.min(cfg.goal_radius_m));
+        if fit < goal_radius {
+            tracing::warn!(
+                goal_radius_m = goal_radius,
+                "checkpoints so close together that discs of {goal_radius:.2} m around them \
+                 leave less than the pose drift between them: one place may reach two at \
+                 once; fewer, farther apart, serve better"
+            );
+        } else if goal_radius < cfg.goal_radius_m {
             tracing::info!(
                 goal_radius_m = goal_radius,
                 configured_m = cfg.goal_radius_m,
-                "checkpoints close together: each reached within {goal_radius:.2} m, so that no place is within reach of two in a row"
-            );
-        }
-        if goal_radius < MIN_GOAL_RADIUS_M.min(cfg.goal_radius_m) {
-            tracing::warn!(
-                goal_radius_m = goal_radius,
-                "checkpoints so close together that the car may miss them: fewer, farther apart, serve better"
+                "checkpoints close together: each reached within {goal_radius:.2} m, so that \
+                 no place is within reach of two in a row"
             );
         }
         Practice {
-            goal_radius: goal_radius.max(MIN_GOAL_RADIUS_M.min(cfg.goal_radius_m)),
+            goal_radius,
             cfg,
             car,
             options,
