@@ -64,6 +64,20 @@ pub fn checkpoints(args: CheckpointArgs) -> Result<()> {
     for (i, p) in c.points.iter().enumerate() {
         println!("  {i}: ({:.2}, {:.2})", p[0], p[1]);
     }
+    let configured = config.controller.goal_radius_m;
+    let reach = fastrlap_practice::checkpoints::goal_radius(&c.points, configured);
+    if reach.radius_m < configured || reach.crowded {
+        println!(
+            "each reached within {:.2} m, not {configured} m: consecutive checkpoints are close \
+             together{}",
+            reach.radius_m,
+            if reach.crowded {
+                " (too close: one place may reach two; a larger --spacing serves better)"
+            } else {
+                ""
+            }
+        );
+    }
     Ok(())
 }
 

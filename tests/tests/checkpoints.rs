@@ -51,6 +51,12 @@ fn checkpoints_from_the_demo_lap_of_every_shipped_track() {
 
         let cp = Checkpoints::load(&out).unwrap();
         assert_eq!(cp.points.len(), expected, "{name}: {:?}", cp.points);
+        // indoor-c's checkpoints before and after its first hairpin are about 5 m apart:
+        // the command says they are reached within less than the configured 3 m.
+        if name == "indoor-c" {
+            let said = String::from_utf8_lossy(&o.stdout);
+            assert!(said.contains("each reached within 2."), "{said}");
+        }
         // From the pose estimates: in the odometry frame, the start is the origin.
         assert!(
             cp.points[0][0].hypot(cp.points[0][1]) < 0.3,

@@ -70,19 +70,37 @@ fn dist(a: [f32; 2], b: [f32; 2]) -> f32 {
     (a[0] - b[0]).hypot(a[1] - b[1])
 }
 
+/// The smallest goal radius, m: a car passing a checkpoint anywhere across a passage of
+/// a metre and a half, with its pose estimate off by half a metre, still reaches it.
+pub const MIN_GOAL_RADIUS_M: f32 = 1.25;
+
+/// The distance within which a checkpoint counts as reached.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct GoalRadius {
+    pub radius_m: f32,
+    /// Consecutive checkpoints so close that even [`MIN_GOAL_RADIUS_M`] (or the configured
+    /// radius, if smaller) leaves less than the pose estimate's wander between their discs.
+    pub crowded: bool,
+}
+
 /// The goal radius to use with `points`: `configured`, or less where two consecutive
 /// checkpoints are closer than twice it and the pose estimate's wander. Within reach of two
 /// in a row, reaching the first would at once reach the second and hand the policy the goal
 /// after it, which can lie behind the car through a wall: on indoor-c, 3 m discs around the
 /// checkpoints before and after its first hairpin overlap, and a car on the inside of the
 /// straight was sent back down it.
-pub fn goal_radius(points: &[[f32; 2]], configured: f32) -> f32 {
+pub fn goal_radius(points: &[[f32; 2]], configured: f32) -> GoalRadius {
     let closest = points
         .iter()
         .zip(points.iter().cycle().skip(1))
         .map(|(a, b)| dist(*a, *b))
         .fold(f32::INFINITY, f32::min);
-    configured.min(closest / 2.0 - POSE_WANDER_M)
+    let fit = configured.min(closest / 2.0 - POSE_WANDER_M);
+    let floor = MIN_GOAL_RADIUS_M.min(configured);
+    GoalRadius {
+        radius_m: fit.max(floor),
+        crowded: fit < floor,
+    }
 }
 
 /// Picks checkpoints along a driven lap (`path`: positions in order, one lap).
@@ -203,14 +221,29 @@ mod tests {
     #[test]
     fn the_goal_radius_keeps_consecutive_checkpoints_apart() {
         let far = [[0.0, 0.0], [20.0, 0.0], [20.0, 20.0]];
-        assert_eq!(goal_radius(&far, 3.0), 3.0);
+        assert_eq!(
+            goal_radius(&far, 3.0),
+            GoalRadius {
+                radius_m: 3.0,
+                crowded: false
+            }
+        );
         // indoor-c's: the checkpoints before and after the first hairpin 5.28 m apart.
         let tight = [[0.0, 0.0], [10.72, 0.21], [6.59, 3.51]];
         let r = goal_radius(&tight, 3.0);
-        assert!((r - (5.28 / 2.0 - POSE_WANDER_M)).abs() < 0.01, "{r}");
-        // The last and the first are consecutive too.
+        assert!(
+            (r.radius_m - (5.28 / 2.0 - POSE_WANDER_M)).abs() < 0.01,
+            "{r:?}"
+        );
+        assert!(!r.crowded);
+        // The last and the first are consecutive too; 3 m apart is crowded, and the
+        // radius stops at its floor.
         let closing = [[0.0, 0.0], [20.0, 0.0], [20.0, 20.0], [0.0, 3.0]];
-        assert!((goal_radius(&closing, 3.0) - 1.0).abs() < 1e-6);
+        let r = goal_radius(&closing, 3.0);
+        assert_eq!(r.radius_m, MIN_GOAL_RADIUS_M);
+        assert!(r.crowded);
+        // Never more than configured.
+        assert_eq!(goal_radius(&closing, 1.0).radius_m, 1.0);
     }
 
     #[test]

@@ -14,10 +14,6 @@ use rand_xoshiro::Xoshiro256PlusPlus;
 /// Previous action at the start of an episode: slowest throttle, straight ahead.
 pub const START_ACTION: [f32; ACTION_DIM] = [-1.0, 0.0];
 
-/// The smallest goal radius, m: a car passing a checkpoint anywhere across a passage of
-/// a metre and a half, with its pose estimate off by half a metre, still reaches it.
-pub const MIN_GOAL_RADIUS_M: f32 = 1.25;
-
 /// What the state machine is doing.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Mode {
@@ -139,9 +135,9 @@ impl Practice {
         seed: u64,
     ) -> Practice {
         assert!(checkpoints.len() >= 2, "at least two checkpoints");
-        let fit = crate::checkpoints::goal_radius(&checkpoints, cfg.goal_radius_m);
-        let goal_radius = fit.max(MIN_GOAL_RADIUS_M.min(cfg.goal_radius_m));
-        if fit < goal_radius {
+        let reach = crate::checkpoints::goal_radius(&checkpoints, cfg.goal_radius_m);
+        let goal_radius = reach.radius_m;
+        if reach.crowded {
             tracing::warn!(
                 goal_radius_m = goal_radius,
                 "checkpoints so close together that discs of {goal_radius:.2} m around them \
@@ -539,7 +535,7 @@ mod tests {
             1,
         );
         // 3.2 m apart, so 3 m discs would overlap: both reached near (9.8, 0.7).
-        assert_eq!(p.goal_radius(), MIN_GOAL_RADIUS_M);
+        assert_eq!(p.goal_radius(), crate::checkpoints::MIN_GOAL_RADIUS_M);
         let route = [[5.0, 0.0], [8.8, 0.3], [9.8, 0.7], [10.5, 1.2], [11.8, 2.4]];
         let states: Vec<_> = route.iter().map(|q| state(q[0], q[1], 1.0, 0.0)).collect();
         let reached: Vec<(usize, u32)> = drive(&mut p, 0.0, &states)
