@@ -6,6 +6,8 @@
 #                                           most (JetPack 5 and 6), through Debian's rustc and zig;
 #                                           without the GStreamer camera source (V4L2 only)
 #   --profile P                             a cargo profile other than release (the tests: ci)
+#   --deny-warnings                         a compiler warning fails the build (the tests:
+#                                           the lint of the build without the trainer)
 # It installs what it needs first (scripts/setup-packaging.sh). Then, on the car:
 #   sudo apt install ./fastrlap-car_*.deb
 # and link NVIDIA's ONNX Runtime to /usr/local/lib/libonnxruntime.so (docs/car.md).
@@ -14,13 +16,15 @@ cd "$(dirname "$0")/.."
 
 target=native
 profile=release
+deny=()
 usage() {
-  sed -n '2,11p' "$0" | sed 's/^# \{0,1\}//'
+  sed -n '2,13p' "$0" | sed 's/^# \{0,1\}//'
 }
 while [ $# -gt 0 ]; do
   case "$1" in
     --target) target="$2"; shift 2 ;;
     --profile) profile="$2"; shift 2 ;;
+    --deny-warnings) deny=(--config 'build.rustflags = ["-D", "warnings"]'); shift ;;
     -h|--help) usage; exit 0 ;;
     *) echo "build-car: unknown argument $1" >&2; usage >&2; exit 2 ;;
   esac
@@ -38,9 +42,11 @@ target_dir="${CARGO_TARGET_DIR:-target}"
 if [ "$target" = aarch64 ]; then
   triple=aarch64-unknown-linux-gnu
   # Debian's compiler has the aarch64 standard library; zig links against glibc 2.31.
-  # The linker strips (this machine's strip cannot read aarch64 files).
-  RUSTC=/usr/bin/rustc CARGO_ZIGBUILD_PYTHON_PATH="$PWD/.venv-zig/bin/python" \
-    cargo zigbuild --locked --profile "$profile" --target "$triple.2.31" \
+  # The linker strips (this machine's strip cannot read aarch64 files). cargo-zigbuild is
+  # the one in .venv-zig.
+  PATH="$PWD/.venv-zig/bin:$PATH" RUSTC=/usr/bin/rustc \
+    CARGO_ZIGBUILD_PYTHON_PATH="$PWD/.venv-zig/bin/python" \
+    cargo zigbuild --locked --profile "$profile" --target "$triple.2.31" "${deny[@]}" \
     --config "profile.$profile.strip=\"symbols\"" \
     --no-default-features "${packages[@]}" --bins
   out="$target_dir/$triple/$profile"
@@ -56,7 +62,8 @@ else
   else
     echo "build-car: no GStreamer development files: building without the GStreamer camera source" >&2
   fi
-  cargo build --locked --profile "$profile" --no-default-features "${features[@]}" "${packages[@]}" --bins
+  cargo build --locked --profile "$profile" "${deny[@]}" --no-default-features "${features[@]}" \
+    "${packages[@]}" --bins
   out="$target_dir/$profile"
   run=()
   cargo_deb_target=()

@@ -3,8 +3,8 @@
 # from the package registries only:
 #   always           cargo-deb (the crate registry), which makes the Debian packages
 #   --target aarch64 Debian's rustc-web and cargo-web with the arm64 standard library
-#                    (libstd-rust-web-dev:arm64), zig (the ziglang wheel, in .venv-zig/)
-#                    with cargo-zigbuild, and qemu-user-static with the arm64 C and C++
+#                    (libstd-rust-web-dev:arm64), zig and cargo-zigbuild (their PyPI
+#                    wheels, in .venv-zig/: no compiling), and qemu-user-static with the arm64 C and C++
 #                    runtimes (libc6-arm64-cross, libstdc++6-arm64-cross),
 #                    which run the aarch64 binaries here, and the aarch64 ONNX Runtime
 #                    1.20.1 (its PyPI wheel) in .ort/aarch64/ for the tests
@@ -12,7 +12,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 CARGO_DEB_VERSION=3.8.0
-CARGO_ZIGBUILD_VERSION=0.25.0
+CARGO_ZIGBUILD_VERSION=0.24.1
 ZIGLANG_VERSION=0.17.1
 
 target=native
@@ -50,13 +50,14 @@ if [ "$target" = aarch64 ]; then
   fi
   command -v qemu-aarch64-static >/dev/null 2>&1 && [ -e /usr/aarch64-linux-gnu/lib/libstdc++.so.6 ] ||
     apt_install qemu-user-static libc6-arm64-cross libstdc++6-arm64-cross
-  if ! .venv-zig/bin/python -m ziglang version 2>/dev/null | grep -qxF "$ZIGLANG_VERSION"; then
-    echo "setup-packaging: installing zig $ZIGLANG_VERSION (the ziglang wheel) into .venv-zig" >&2
+  if ! .venv-zig/bin/python -m ziglang version 2>/dev/null | grep -qxF "$ZIGLANG_VERSION" ||
+    ! .venv-zig/bin/cargo-zigbuild --version 2>/dev/null | grep -qF "$CARGO_ZIGBUILD_VERSION"; then
+    echo "setup-packaging: installing zig $ZIGLANG_VERSION and cargo-zigbuild $CARGO_ZIGBUILD_VERSION (their wheels) into .venv-zig" >&2
     rm -rf .venv-zig
     python3 -m venv .venv-zig
-    .venv-zig/bin/python -m pip install --quiet --disable-pip-version-check "ziglang==$ZIGLANG_VERSION"
+    .venv-zig/bin/python -m pip install --quiet --disable-pip-version-check --only-binary=:all: \
+      "ziglang==$ZIGLANG_VERSION" "cargo-zigbuild==$CARGO_ZIGBUILD_VERSION"
   fi
-  cargo_install cargo-zigbuild "$CARGO_ZIGBUILD_VERSION" cargo-zigbuild
 fi
 
 # JetPack's age of ONNX Runtime for aarch64, from the wheel for that platform: the tests run
