@@ -26,15 +26,13 @@ else
 fi
 if cargo clippy --version >/dev/null 2>&1; then
   phase clippy cargo clippy --workspace --all-targets --profile ci -- -D warnings
-  # The car's build of the CLI (scripts/build-car.sh): without the trainer. Its tests are
-  # those of the full build, linted above.
-  phase "clippy (car)" cargo clippy -p fastrlap --no-default-features --profile ci -- -D warnings
 else
   echo "note: clippy is not installed; skipping the lint check" >&2
 fi
 # The car's package for the Jetson, cross-built: the deploy and aarch64 tests check it.
-# (The amd64 package, a build of its own, is scripts/test-vm.sh's.)
-phase "car package (arm64)" scripts/build-car.sh --target aarch64 --profile ci
+# (The amd64 package, a build of its own, is scripts/test-vm.sh's.) A compiler warning fails
+# it: that is the lint of the car's build, without the trainer (clippy's is the full build's).
+phase "car package (arm64)" scripts/build-car.sh --target aarch64 --profile ci --deny-warnings
 # The end-to-end tests start the service binaries, which `cargo test` alone does not build.
 phase build cargo build --workspace --profile ci --bins
 # The trainer's package, from the binaries just built: the deploy test checks it.
