@@ -10,10 +10,11 @@ cd "$(dirname "$0")/.."
 # long says where its time went.
 phases=()
 phase() { # NAME COMMAND...
-  local name="$1" start=$SECONDS
+  local name="$1" start=$SECONDS status=0
   shift
-  "$@"
+  "$@" || status=$?
   phases+=("$name: $((SECONDS - start)) s")
+  return "$status"
 }
 trap 'printf "test.sh: %s\n" "${phases[@]}" "all: $SECONDS s" >&2' EXIT
 
@@ -39,4 +40,17 @@ phase build cargo build --workspace --profile ci --bins
 phase "trainer package" scripts/build-trainer.sh --profile ci --no-build
 # --tests: unit and integration tests; the project has no doc tests, and rustdoc would
 # otherwise compile every library once more to find none.
-phase tests cargo test --workspace --profile ci --tests
+phase "test build" cargo test --workspace --profile ci --tests --no-run
+# The soak's tests mostly wait on the clock, so they run beside the others (which skip them:
+# #[ignore]), in a session of their own so that the others' load leaves them their share of
+# the CPU. Their output follows the others'.
+soak_log="$(mktemp)"
+setsid cargo test --profile ci -p fastrlap-e2e --test soak -- --include-ignored >"$soak_log" 2>&1 &
+soak_tests=$!
+tests_status=0
+phase tests cargo test --workspace --profile ci --tests || tests_status=$?
+soak_status=0
+phase "soak tests, after the others" wait "$soak_tests" || soak_status=$?
+cat "$soak_log"
+rm -f "$soak_log"
+[ "$tests_status" = 0 ] && [ "$soak_status" = 0 ]

@@ -3,6 +3,10 @@
 //! throttled, the spool's disk filled where this machine lets it mount one). It must end
 //! with every step stored once, the failsafe's brakes in time, every recording open and
 //! the metrics agreeing with them. Stopped early, it leaves nothing behind.
+//!
+//! Both tests mostly wait on the clock, so `scripts/test.sh` runs them beside the rest of
+//! the suite; `cargo test` alone skips them. By hand:
+//! `cargo test --profile ci -p fastrlap-e2e --test soak -- --include-ignored`.
 
 use std::path::Path;
 use std::process::{Command, Stdio};
@@ -33,6 +37,7 @@ fn spawn_soak(car: &TestCar, minutes: u32, out: &Path) -> Guarded {
 }
 
 #[test]
+#[ignore = "real time, mostly waiting: scripts/test.sh runs it beside the other tests"]
 fn a_short_soak_loses_no_step_and_brakes_in_time() {
     let _one = ONE_SOAK.lock().unwrap_or_else(|e| e.into_inner());
     let car = TestCar::new("soak");
@@ -112,6 +117,7 @@ fn mounted(path: &Path) -> bool {
 /// SIGTERM in the middle of its faults: the soak undoes them, stops practice, unmounts the
 /// spool's disk and still writes its summary, saying it was interrupted.
 #[test]
+#[ignore = "real time, mostly waiting: scripts/test.sh runs it beside the other tests"]
 fn a_soak_stopped_early_undoes_its_faults_and_says_so() {
     let _one = ONE_SOAK.lock().unwrap_or_else(|e| e.into_inner());
     let car = TestCar::new("soak-stopped");
