@@ -43,9 +43,10 @@ phase "trainer package" scripts/build-trainer.sh --profile ci --no-build
 phase "test build" cargo test --workspace --profile ci --tests --no-run
 # The soak's tests mostly wait on the clock, so they run beside the others (which skip them:
 # #[ignore]), in a session of their own so that the others' load leaves them their share of
-# the CPU. Their output follows the others'.
+# the CPU. Their output follows the others'. (--workspace: the others' features, so their
+# build, not one of its own.)
 soak_log="$(mktemp)"
-setsid cargo test --profile ci -p fastrlap-e2e --test soak -- --include-ignored >"$soak_log" 2>&1 &
+setsid cargo test --workspace --profile ci --test soak -- --include-ignored >"$soak_log" 2>&1 &
 soak_tests=$!
 tests_status=0
 phase tests cargo test --workspace --profile ci --tests || tests_status=$?

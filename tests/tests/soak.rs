@@ -6,7 +6,7 @@
 //!
 //! Both tests mostly wait on the clock, so `scripts/test.sh` runs them beside the rest of
 //! the suite; `cargo test` alone skips them. By hand:
-//! `cargo test --profile ci -p fastrlap-e2e --test soak -- --include-ignored`.
+//! `cargo test --workspace --profile ci --test soak -- --include-ignored`.
 
 use std::path::Path;
 use std::process::{Command, Stdio};
