@@ -16,7 +16,16 @@ phase() { # NAME COMMAND...
   phases+=("$name: $((SECONDS - start)) s")
   return "$status"
 }
-trap 'printf "test.sh: %s\n" "${phases[@]}" "all: $SECONDS s" >&2' EXIT
+# A run stopped early (Ctrl-C) also stops the soak's tests beside the others (below),
+# which their session of their own keeps from the terminal's signals.
+soak_tests=
+on_exit() {
+  if [ -n "$soak_tests" ] && kill -0 "$soak_tests" 2>/dev/null; then
+    kill -TERM -- "-$soak_tests" 2>/dev/null || true
+  fi
+  printf "test.sh: %s\n" "${phases[@]}" "all: $SECONDS s" >&2
+}
+trap on_exit EXIT
 
 phase setup scripts/setup.sh
 
