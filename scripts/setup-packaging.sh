@@ -4,8 +4,8 @@
 #   always           cargo-deb (the crate registry), which makes the Debian packages
 #   --target aarch64 Debian's rustc-web and cargo-web with the arm64 standard library
 #                    (libstd-rust-web-dev:arm64), zig and cargo-zigbuild (their PyPI
-#                    wheels, in .venv-zig/: no compiling), and qemu-user-static with the arm64 C and C++
-#                    runtimes (libc6-arm64-cross, libstdc++6-arm64-cross),
+#                    wheels, in .venv-zig/: no compiling), and qemu-user-static with the
+#                    arm64 C and C++ runtimes (libc6-arm64-cross, libstdc++6-arm64-cross),
 #                    which run the aarch64 binaries here, and the aarch64 ONNX Runtime
 #                    1.20.1 (its PyPI wheel) in .ort/aarch64/ for the tests
 # Safe to run again: it does nothing when all are in place.
