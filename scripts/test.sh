@@ -44,12 +44,13 @@ fi
 # it: that is the lint of the car's build, without the trainer (clippy's is the full build's).
 phase "car package (arm64)" scripts/build-car.sh --target aarch64 --profile ci --deny-warnings
 # The end-to-end tests start the service binaries, which `cargo test` alone does not build.
-phase build cargo build --workspace --profile ci --bins
+# One build of the binaries and the tests: built apart, the binaries' dependencies resolve
+# without the dev-dependencies' features (syn's among them, candle's on half and gemm), and
+# some 200 crates were compiled twice. --tests: unit and integration tests; the project has no
+# doc tests, and rustdoc would otherwise compile every library once more to find none.
+phase build cargo build --workspace --profile ci --bins --tests
 # The trainer's package, from the binaries just built: the deploy test checks it.
 phase "trainer package" scripts/build-trainer.sh --profile ci --no-build
-# --tests: unit and integration tests; the project has no doc tests, and rustdoc would
-# otherwise compile every library once more to find none.
-phase "test build" cargo test --workspace --profile ci --tests --no-run
 # The soak's tests mostly wait on the clock, so they run beside the others (which skip them:
 # #[ignore]), in a session of their own so that the others' load leaves them their share of
 # the CPU. Their output follows the others'. (--workspace: the others' features, so their
