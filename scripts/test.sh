@@ -16,13 +16,15 @@ phase() { # NAME COMMAND...
   phases+=("$name: $((SECONDS - start)) s")
   return "$status"
 }
-# A run stopped early (Ctrl-C) also stops the soak's tests beside the others (below),
-# which their session of their own keeps from the terminal's signals.
-soak_tests=
+# A run stopped early (Ctrl-C) also stops the lanes of tests beside the others (below),
+# which their sessions of their own keep from the terminal's signals.
+lanes=()
 on_exit() {
-  if [ -n "$soak_tests" ] && kill -0 "$soak_tests" 2>/dev/null; then
-    kill -TERM -- "-$soak_tests" 2>/dev/null || true
-  fi
+  for lane in "${lanes[@]}"; do
+    if kill -0 "$lane" 2>/dev/null; then
+      kill -TERM -- "-$lane" 2>/dev/null || true
+    fi
+  done
   printf "test.sh: %s\n" "${phases[@]}" "all: $SECONDS s" >&2
 }
 trap on_exit EXIT
@@ -51,17 +53,39 @@ phase "car package (arm64)" scripts/build-car.sh --target aarch64 --profile ci -
 phase build cargo build --workspace --profile ci --bins --tests
 # The trainer's package, from the binaries just built: the deploy test checks it.
 phase "trainer package" scripts/build-trainer.sh --profile ci --no-build
-# The soak's tests mostly wait on the clock, so they run beside the others (which skip them:
-# #[ignore]), in a session of their own so that the others' load leaves them their share of
-# the CPU. Their output follows the others'. (--workspace: the others' features, so their
-# build, not one of its own.)
-soak_log="$(mktemp)"
-setsid cargo test --workspace --profile ci --test soak -- --include-ignored >"$soak_log" 2>&1 &
-soak_tests=$!
-tests_status=0
-phase tests cargo test --workspace --profile ci --tests || tests_status=$?
-soak_status=0
-phase "soak tests, after the others" wait "$soak_tests" || soak_status=$?
-cat "$soak_log"
-rm -f "$soak_log"
-[ "$tests_status" = 0 ] && [ "$soak_status" = 0 ]
+# The integration tests that mostly wait on the clock (real-time loops, timeouts, the soak:
+# together some 330 s here, 40 s of it on the CPU) run in two lanes beside the others, each
+# in a session of its own so that the others' load leaves them their share of the CPU (the
+# kernel shares it between sessions, not processes). Every other test, a new one too, runs
+# in the first lane. The soak's tests, #[ignore]d for a plain `cargo test`, are included.
+# Each lane's output follows the first's. (--workspace everywhere: its features, so its
+# build.)
+beside=("soak teleop vesc_driver gps_driver guard"
+  "uplink control_loop car_backend sensors_service systemd_notify car_bringup")
+targets="$(cargo metadata --no-deps --format-version 1 | python3 -c '
+import json, sys
+for p in json.load(sys.stdin)["packages"]:
+    for t in p["targets"]:
+        if "test" in t["kind"]:
+            print(t["name"])')"
+first=()
+for name in $targets; do
+  [[ " ${beside[*]} " == *" $name "* ]] || first+=(--test "$name")
+done
+logs=()
+for tests in "${beside[@]}"; do
+  log="$(mktemp)"
+  logs+=("$log")
+  # shellcheck disable=SC2046 # one --test per name
+  setsid cargo test --workspace --profile ci $(printf -- "--test %s " $tests) -- --include-ignored \
+    >"$log" 2>&1 &
+  lanes+=($!)
+done
+status=0
+phase tests cargo test --workspace --profile ci --lib --bins "${first[@]}" || status=$?
+for i in "${!lanes[@]}"; do
+  phase "tests beside, lane $((i + 1)), after the others" wait "${lanes[$i]}" || status=$?
+  cat "${logs[$i]}"
+  rm -f "${logs[$i]}"
+done
+exit "$status"
