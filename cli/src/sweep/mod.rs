@@ -195,16 +195,40 @@ fn done(dir: &Path, run: &RunPlan) -> bool {
     same && dir.join("metrics.json").is_file()
 }
 
+/// The CPU's name, family and model, and its widest vector instructions: the trainer's
+/// kernels and ONNX Runtime choose theirs by CPU, so a run is the same again from its seed
+/// only on a CPU with the same ones.
 fn cpu_model() -> String {
-    std::fs::read_to_string("/proc/cpuinfo")
-        .ok()
-        .and_then(|t| {
-            t.lines()
-                .find(|l| l.starts_with("model name"))
-                .and_then(|l| l.split_once(':'))
-                .map(|(_, v)| v.trim().to_string())
-        })
-        .unwrap_or_else(|| std::env::consts::ARCH.to_string())
+    match std::fs::read_to_string("/proc/cpuinfo") {
+        Ok(info) => describe_cpu(&info),
+        Err(_) => std::env::consts::ARCH.to_string(),
+    }
+}
+
+fn describe_cpu(cpuinfo: &str) -> String {
+    let field = |name: &str| {
+        cpuinfo
+            .lines()
+            .filter_map(|l| l.split_once(':'))
+            .find(|(k, _)| k.trim() == name)
+            .map(|(_, v)| v.trim())
+    };
+    let name = field("model name").unwrap_or(std::env::consts::ARCH);
+    let flags: Vec<&str> = field("flags").unwrap_or("").split_whitespace().collect();
+    let vector = ["avx512f", "avx2"]
+        .into_iter()
+        .find(|f| flags.contains(f))
+        .map(|f| if f == "avx512f" { "AVX-512" } else { "AVX2" });
+    let mut about = Vec::new();
+    if let (Some(family), Some(model)) = (field("cpu family"), field("model")) {
+        about.push(format!("family {family}, model {model}"));
+    }
+    about.extend(vector.map(String::from));
+    if about.is_empty() {
+        name.to_string()
+    } else {
+        format!("{name} ({})", about.join(", "))
+    }
 }
 
 fn commit() -> String {
@@ -390,6 +414,16 @@ mod tests {
         assert!(parse_seeds("3..3").unwrap_err().contains("no seed"));
         assert!(parse_seeds("1,1").unwrap_err().contains("twice"));
         assert!(parse_seeds("a..3").unwrap_err().contains("\"a\""));
+    }
+
+    #[test]
+    fn the_cpu_is_named_with_its_family_and_vector_instructions() {
+        let zen5 = "processor\t: 0\nvendor_id\t: AuthenticAMD\ncpu family\t: 26\nmodel\t\t: 2\n\
+                    model name\t: AMD EPYC\nflags\t\t: fpu sse2 avx2 fma avx512f avx512_bf16\n";
+        assert_eq!(describe_cpu(zen5), "AMD EPYC (family 26, model 2, AVX-512)");
+        let avx2 = "cpu family\t: 6\nmodel\t\t: 85\nmodel name\t: Xeon\nflags\t\t: sse2 avx2\n";
+        assert_eq!(describe_cpu(avx2), "Xeon (family 6, model 85, AVX2)");
+        assert_eq!(describe_cpu("model name\t: Cortex-A78AE\n"), "Cortex-A78AE");
     }
 
     #[test]

@@ -144,8 +144,8 @@ pub(super) fn secs(v: f64) -> String {
 pub fn table(sweep: &Sweep) -> String {
     let f = &sweep.file;
     let mut t = format!(
-        "{} seeds ({}) x {} simulated minutes; method: {}; commit {}, {} ({} cores, {} runs at \
-         once), {}.\n\n",
+        "{} seeds ({}) x {} simulated minutes; method: {}; commit {}, {}, {} cores, {} runs at \
+         once, {}.\n\n",
         f.seeds.len(),
         f.seeds
             .iter()
