@@ -54,7 +54,7 @@ phase build cargo build --workspace --profile ci --bins --tests
 # The trainer's package, from the binaries just built: the deploy test checks it.
 phase "trainer package" scripts/build-trainer.sh --profile ci --no-build
 # The integration tests that mostly wait on the clock (real-time loops, timeouts, the soak:
-# together some 330 s here, 40 s of it on the CPU) run in two lanes beside the others, each
+# together some 330 s here, 57 s of it on the CPU) run in two lanes beside the others, each
 # in a session of its own so that the others' load leaves them their share of the CPU (the
 # kernel shares it between sessions, not processes). Every other test, a new one too, runs
 # in the first lane. The soak's tests, #[ignore]d for a plain `cargo test`, are included.
