@@ -3,7 +3,9 @@
 //! layer's im2col rows feed the next without a transpose; the backward computes the
 //! input's gradient only where something upstream needs it (never for the frames).
 
-use fastrlap_onnx::nets::Conv;
+use std::ops::Range;
+
+use fastrlap_onnx::nets::{CONV_FILTERS, Conv, ENCODER_CHANNELS};
 use rayon::prelude::*;
 
 use super::kernels::{self, Mat, gemm};
@@ -69,40 +71,85 @@ impl Geometry {
         );
     }
 
+    /// Output rows im2col'd at a time: an image's whole im2col (1.3 MB on the first
+    /// layer) outgrows the core's cache, and writing it out and reading it back took a
+    /// third of a pre-training update; a block of about 128 kB stays in it.
+    fn block(&self) -> usize {
+        (BLOCK_VALUES / self.cols()).clamp(1, self.rows())
+    }
+
+    /// The output rows in blocks of [`Geometry::block`].
+    fn blocks(&self) -> impl Iterator<Item = Range<usize>> {
+        let (rows, block) = (self.rows(), self.block());
+        (0..rows)
+            .step_by(block)
+            .map(move |start| start..(start + block).min(rows))
+    }
+
     /// Images per parallel chunk.
     fn chunk(&self) -> usize {
         self.n.div_ceil(rayon::current_num_threads().max(1)).max(1)
     }
 }
 
-/// One image [h, h, c] -> rows [o * o, 9 c], columns ordered (dr, dc, channel).
-fn im2col(g: &Geometry, x: &[f32], out: &mut [f32]) {
+/// The length of an im2col row's segments (one kernel row over every channel) on the
+/// encoder's two kinds of layer: frames in, filters in.
+/// Values of an im2col block (128 kB).
+const BLOCK_VALUES: usize = 32 * 1024;
+
+const FRAME_SEGMENT: usize = K * ENCODER_CHANNELS;
+const HIDDEN_SEGMENT: usize = K * CONV_FILTERS;
+
+/// Rows `block` of one image [h, h, c]'s im2col -> [block.len(), 9 c], columns ordered
+/// (dr, dc, channel).
+fn im2col(g: &Geometry, x: &[f32], block: Range<usize>, out: &mut [f32]) {
+    // Segments of 27 or 96 values, at a length known when compiled: a few moves each
+    // rather than a call to memmove.
+    match K * g.c {
+        FRAME_SEGMENT => im2col_by::<FRAME_SEGMENT>(g, x, block, out),
+        HIDDEN_SEGMENT => im2col_by::<HIDDEN_SEGMENT>(g, x, block, out),
+        _ => im2col_by::<0>(g, x, block, out),
+    }
+}
+
+/// [`im2col`] with segments of `W` values (0: of the geometry's length).
+fn im2col_by<const W: usize>(g: &Geometry, x: &[f32], block: Range<usize>, out: &mut [f32]) {
     let (h, c, o) = (g.h, g.c, g.o);
-    for r in 0..o {
-        for q in 0..o {
-            let row = &mut out[(r * o + q) * g.cols()..(r * o + q + 1) * g.cols()];
-            for dr in 0..K {
-                let src = ((r * S + dr) * h + q * S) * c;
-                row[dr * K * c..(dr + 1) * K * c].copy_from_slice(&x[src..src + K * c]);
-            }
+    let w = if W == 0 { K * c } else { W };
+    for (p, row) in block
+        .clone()
+        .zip(out[..block.len() * g.cols()].chunks_exact_mut(g.cols()))
+    {
+        let (r, q) = (p / o, p % o);
+        for (dr, seg) in row.chunks_exact_mut(w).enumerate() {
+            let src = ((r * S + dr) * h + q * S) * c;
+            seg.copy_from_slice(&x[src..src + w]);
         }
     }
 }
 
-/// The adjoint of [`im2col`]: adds the rows' gradients back onto the image's pixels.
-fn col2im_add(g: &Geometry, cols: &[f32], dx: &mut [f32]) {
+/// The adjoint of [`im2col`]: adds rows `block`'s gradients back onto the image's pixels.
+fn col2im_add(g: &Geometry, cols: &[f32], block: Range<usize>, dx: &mut [f32]) {
+    match K * g.c {
+        FRAME_SEGMENT => col2im_add_by::<FRAME_SEGMENT>(g, cols, block, dx),
+        HIDDEN_SEGMENT => col2im_add_by::<HIDDEN_SEGMENT>(g, cols, block, dx),
+        _ => col2im_add_by::<0>(g, cols, block, dx),
+    }
+}
+
+/// [`col2im_add`] with segments of `W` values (0: of the geometry's length).
+fn col2im_add_by<const W: usize>(g: &Geometry, cols: &[f32], block: Range<usize>, dx: &mut [f32]) {
     let (h, c, o) = (g.h, g.c, g.o);
-    for r in 0..o {
-        for q in 0..o {
-            let row = &cols[(r * o + q) * g.cols()..(r * o + q + 1) * g.cols()];
-            for dr in 0..K {
-                let dst = ((r * S + dr) * h + q * S) * c;
-                for (d, v) in dx[dst..dst + K * c]
-                    .iter_mut()
-                    .zip(&row[dr * K * c..(dr + 1) * K * c])
-                {
-                    *d += v;
-                }
+    let w = if W == 0 { K * c } else { W };
+    for (p, row) in block
+        .clone()
+        .zip(cols[..block.len() * g.cols()].chunks_exact(g.cols()))
+    {
+        let (r, q) = (p / o, p % o);
+        for (dr, seg) in row.chunks_exact(w).enumerate() {
+            let dst = ((r * S + dr) * h + q * S) * c;
+            for (d, v) in dx[dst..dst + w].iter_mut().zip(seg) {
+                *d += v;
             }
         }
     }
@@ -127,7 +174,7 @@ impl Scratch {
                 b.resize(len, 0.0);
             }
         };
-        fit(&mut self.cols, g.rows() * g.cols());
+        fit(&mut self.cols, g.block() * g.cols());
         fit(&mut self.dw, g.cols() * g.f);
         fit(&mut self.db, g.f);
     }
@@ -154,9 +201,12 @@ pub fn forward(
                 .chunks_exact_mut(out_image)
                 .zip(xs.chunks_exact(g.image()))
             {
-                im2col(g, xi, cols);
-                let cols = Mat::new(cols, g.rows(), g.cols());
-                gemm(yi, g.f, false, cols, Mat::new(w, g.cols(), g.f));
+                for block in g.blocks() {
+                    im2col(g, xi, block.clone(), cols);
+                    let cols = Mat::new(cols, block.len(), g.cols());
+                    let y = &mut yi[block.start * g.f..block.end * g.f];
+                    gemm(y, g.f, false, cols, Mat::new(w, g.cols(), g.f));
+                }
                 for row in yi.chunks_exact_mut(g.f) {
                     for (v, bias) in row.iter_mut().zip(b) {
                         *v += bias;
@@ -204,20 +254,24 @@ pub fn backward(
             .zip(dys.chunks_exact(out_image))
             .enumerate()
         {
-            im2col(g, xi, cols);
-            // dw += cols^T dy
-            let cols_t = Mat::new(cols, g.rows(), g.cols()).t();
-            gemm(dw, g.f, true, cols_t, Mat::new(dyi, g.rows(), g.f));
             for row in dyi.chunks_exact(g.f) {
                 for (d, v) in db.iter_mut().zip(row) {
                     *d += v;
                 }
             }
-            if let Some(dxs) = dxs.as_deref_mut() {
-                // dcols = dy w^T, then back onto the pixels.
-                let w_t = Mat::new(w, g.cols(), g.f).t();
-                gemm(cols, g.cols(), false, Mat::new(dyi, g.rows(), g.f), w_t);
-                col2im_add(g, cols, &mut dxs[i * g.image()..(i + 1) * g.image()]);
+            for block in g.blocks() {
+                let dyb = Mat::new(&dyi[block.start * g.f..block.end * g.f], block.len(), g.f);
+                im2col(g, xi, block.clone(), cols);
+                // dw += cols^T dy
+                let cols_t = Mat::new(cols, block.len(), g.cols()).t();
+                gemm(dw, g.f, true, cols_t, dyb);
+                if let Some(dxs) = dxs.as_deref_mut() {
+                    // dcols = dy w^T, then back onto the pixels.
+                    let w_t = Mat::new(w, g.cols(), g.f).t();
+                    gemm(cols, g.cols(), false, dyb, w_t);
+                    let dxi = &mut dxs[i * g.image()..(i + 1) * g.image()];
+                    col2im_add(g, cols, block, dxi);
+                }
             }
         }
     };
@@ -379,6 +433,62 @@ mod tests {
             if let Err(e) = bound.check(&ours, &want) {
                 panic!("training's encoder vs the reference: {e}");
             }
+        }
+    }
+
+    /// On the encoder's own layer sizes, whose im2col runs in several blocks, the passes
+    /// compute what a direct convolution does, in f64.
+    #[test]
+    fn blocked_passes_match_a_direct_convolution() {
+        for (h, c) in [(IMAGE_SIZE, ENCODER_CHANNELS), (31, CONV_FILTERS)] {
+            let (n, f) = (2, CONV_FILTERS);
+            let g = Geometry::new(n, h, c, f).unwrap();
+            assert!(g.blocks().count() > 1, "{g:?} fits one block");
+            let x = uniform(n * g.image(), -1.0, 1.0, 6);
+            let w = uniform(g.cols() * f, -1.0, 1.0, 7);
+            let b = uniform(f, -1.0, 1.0, 8);
+            let dy = uniform(n * g.out_image(), -1.0, 1.0, 9);
+            let mut y = vec![0.0f32; dy.len()];
+            let scratch = &mut Scratch::default();
+            forward(&g, &x, &w, &b, &mut y, scratch);
+            let (mut dx, mut dw, mut db) = (vec![0.0; x.len()], vec![0.0; w.len()], vec![0.0; f]);
+            backward(&g, &x, &w, &dy, Some(&mut dx), &mut dw, &mut db, scratch);
+
+            let (o, cols) = (g.o, g.cols());
+            let mut want_y: Vec<f64> = (0..dy.len()).map(|i| f64::from(b[i % f])).collect();
+            let mut want_dx = vec![0.0f64; x.len()];
+            let mut want_dw = vec![0.0f64; w.len()];
+            for i in 0..n {
+                for p in 0..o * o {
+                    let out = (i * o * o + p) * f;
+                    for k in 0..cols {
+                        let (dr, dc, ch) = (k / (K * c), k / c % K, k % c);
+                        let px = ((i * h + (p / o) * S + dr) * h + (p % o) * S + dc) * c + ch;
+                        for j in 0..f {
+                            want_y[out + j] += f64::from(x[px] * w[k * f + j]);
+                            want_dx[px] += f64::from(w[k * f + j] * dy[out + j]);
+                            want_dw[k * f + j] += f64::from(x[px] * dy[out + j]);
+                        }
+                    }
+                }
+            }
+            let want_db: Vec<f64> = (0..f)
+                .map(|j| dy.iter().skip(j).step_by(f).map(|&v| f64::from(v)).sum())
+                .collect();
+            let close = |what: &str, got: &[f32], want: &[f64], terms: usize| {
+                // f32 sums of `terms` products of values within 1.
+                let tol = 1e-5 * terms as f64;
+                for (e, (g, w)) in got.iter().zip(want).enumerate() {
+                    assert!(
+                        (f64::from(*g) - w).abs() < tol,
+                        "{h}x{h}x{c}: {what}[{e}] {g} vs {w}"
+                    );
+                }
+            };
+            close("y", &y, &want_y, cols);
+            close("dx", &dx, &want_dx, K * K * f);
+            close("dw", &dw, &want_dw, n * o * o);
+            close("db", &db, &want_db, n * o * o);
         }
     }
 
