@@ -1,7 +1,10 @@
-//! The encoder's 3x3 stride-2 VALID convolution over flat NHWC slices: per image one
-//! im2col and one gemm, the images split over the cores. Activations are NHWC so that each
-//! layer's im2col rows feed the next without a transpose; the backward computes the
-//! input's gradient only where something upstream needs it (never for the frames).
+//! The encoder's 3x3 stride-2 VALID convolution over flat NHWC images, one image at a
+//! time: im2col a block of output rows, one gemm. The encoder's pass takes each image
+//! through every layer before the next, so that a layer's output is still in the core's
+//! cache when the next layer reads it, and splits the images over the cores. Activations
+//! are NHWC so that each layer's im2col rows feed the next without a transpose; the
+//! backward computes the input's gradient only where something upstream needs it (never
+//! for the frames).
 
 use std::ops::Range;
 
@@ -15,11 +18,18 @@ use crate::isa::Kernels;
 const K: usize = Conv::KERNEL;
 const S: usize = Conv::STRIDE;
 
-/// Shapes of one conv: input [n, h, h, c], weights [9 c, f] (rows ordered (dr, dc,
-/// channel)), bias [f] -> output [n, o, o, f].
+/// Values of an im2col block (128 kB).
+const BLOCK_VALUES: usize = 32 * 1024;
+
+/// The length of an im2col row's segments (one kernel row over every channel) on the
+/// encoder's two kinds of layer: frames in, filters in.
+const FRAME_SEGMENT: usize = K * ENCODER_CHANNELS;
+const HIDDEN_SEGMENT: usize = K * CONV_FILTERS;
+
+/// Shapes of one conv on one image: input [h, h, c], weights [9 c, f] (rows ordered (dr,
+/// dc, channel)), bias [f] -> output [o, o, f].
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Geometry {
-    pub n: usize,
     pub h: usize,
     pub c: usize,
     pub f: usize,
@@ -28,9 +38,8 @@ pub struct Geometry {
 
 impl Geometry {
     /// `None` where the image is smaller than the kernel.
-    pub fn new(n: usize, h: usize, c: usize, f: usize) -> Option<Geometry> {
+    pub fn new(h: usize, c: usize, f: usize) -> Option<Geometry> {
         (h >= K).then(|| Geometry {
-            n,
             h,
             c,
             f,
@@ -57,14 +66,10 @@ impl Geometry {
         self.rows() * self.f
     }
 
-    /// Panics unless the images, weights and outputs have this geometry's sizes.
+    /// Panics unless the image, weights and output have this geometry's sizes.
     fn check(&self, x: &[f32], w: &[f32], y: &[f32]) {
         let sizes = (x.len(), w.len(), y.len());
-        let want = (
-            self.n * self.image(),
-            self.cols() * self.f,
-            self.n * self.out_image(),
-        );
+        let want = (self.image(), self.cols() * self.f, self.out_image());
         assert_eq!(
             sizes, want,
             "conv: (input, weights, output) sizes for {self:?}"
@@ -72,10 +77,14 @@ impl Geometry {
     }
 
     /// Output rows im2col'd at a time: an image's whole im2col (1.3 MB on the first
-    /// layer) outgrows the core's cache, and writing it out and reading it back took a
-    /// third of a pre-training update; a block of about 128 kB stays in it.
+    /// layer) outgrows the core's cache; a block of about 128 kB stays in it.
     fn block(&self) -> usize {
         (BLOCK_VALUES / self.cols()).clamp(1, self.rows())
+    }
+
+    /// Values of the im2col buffer [`forward`] and [`backward`] need.
+    pub fn cols_buffer(&self) -> usize {
+        self.block() * self.cols()
     }
 
     /// The output rows in blocks of [`Geometry::block`].
@@ -85,20 +94,7 @@ impl Geometry {
             .step_by(block)
             .map(move |start| start..(start + block).min(rows))
     }
-
-    /// Images per parallel chunk.
-    fn chunk(&self) -> usize {
-        self.n.div_ceil(rayon::current_num_threads().max(1)).max(1)
-    }
 }
-
-/// The length of an im2col row's segments (one kernel row over every channel) on the
-/// encoder's two kinds of layer: frames in, filters in.
-/// Values of an im2col block (128 kB).
-const BLOCK_VALUES: usize = 32 * 1024;
-
-const FRAME_SEGMENT: usize = K * ENCODER_CHANNELS;
-const HIDDEN_SEGMENT: usize = K * CONV_FILTERS;
 
 /// Rows `block` of one image [h, h, c]'s im2col -> [block.len(), 9 c], columns ordered
 /// (dr, dc, channel).
@@ -155,210 +151,179 @@ fn col2im_add_by<const W: usize>(g: &Geometry, cols: &[f32], block: Range<usize>
     }
 }
 
-/// Buffers the passes keep from call to call, one set per chunk of images: a fresh
-/// megabyte-sized im2col buffer every call costs a round of page faults each time.
-#[derive(Debug, Default)]
-pub struct Scratch {
-    cols: Vec<Vec<f32>>,
-    dw: Vec<Vec<f32>>,
-    db: Vec<Vec<f32>>,
-}
-
-impl Scratch {
-    /// One set for each chunk of `g`'s images, of `g`'s sizes.
-    fn fit(&mut self, g: &Geometry) {
-        let chunks = g.n.div_ceil(g.chunk());
-        let fit = |v: &mut Vec<Vec<f32>>, len: usize| {
-            v.resize_with(chunks, Vec::new);
-            for b in v.iter_mut() {
-                b.resize(len, 0.0);
-            }
-        };
-        fit(&mut self.cols, g.block() * g.cols());
-        fit(&mut self.dw, g.cols() * g.f);
-        fit(&mut self.db, g.f);
+/// `y = conv(x, w) + b` on one image; `cols` holds [`Geometry::cols_buffer`] values.
+pub fn forward(g: &Geometry, x: &[f32], w: &[f32], b: &[f32], y: &mut [f32], cols: &mut [f32]) {
+    g.check(x, w, y);
+    assert_eq!(b.len(), g.f, "conv: {} biases for {} filters", b.len(), g.f);
+    for block in g.blocks() {
+        im2col(g, x, block.clone(), cols);
+        let cols = Mat::new(cols, block.len(), g.cols());
+        let y = &mut y[block.start * g.f..block.end * g.f];
+        gemm(y, g.f, false, cols, Mat::new(w, g.cols(), g.f));
+    }
+    for row in y.chunks_exact_mut(g.f) {
+        for (v, bias) in row.iter_mut().zip(b) {
+            *v += bias;
+        }
     }
 }
 
-/// `y = conv(x, w) + b`.
-pub fn forward(
-    g: &Geometry,
-    x: &[f32],
-    w: &[f32],
-    b: &[f32],
-    y: &mut [f32],
-    scratch: &mut Scratch,
-) {
-    g.check(x, w, y);
-    assert_eq!(b.len(), g.f, "conv: {} biases for {} filters", b.len(), g.f);
-    let out_image = g.out_image();
-    scratch.fit(g);
-    y.par_chunks_mut(g.chunk() * out_image)
-        .zip(x.par_chunks(g.chunk() * g.image()))
-        .zip(scratch.cols.par_iter_mut())
-        .for_each(|((ys, xs), cols)| {
-            for (yi, xi) in ys
-                .chunks_exact_mut(out_image)
-                .zip(xs.chunks_exact(g.image()))
-            {
-                for block in g.blocks() {
-                    im2col(g, xi, block.clone(), cols);
-                    let cols = Mat::new(cols, block.len(), g.cols());
-                    let y = &mut yi[block.start * g.f..block.end * g.f];
-                    gemm(y, g.f, false, cols, Mat::new(w, g.cols(), g.f));
-                }
-                for row in yi.chunks_exact_mut(g.f) {
-                    for (v, bias) in row.iter_mut().zip(b) {
-                        *v += bias;
-                    }
-                }
-            }
-        });
-}
-
-/// The gradients of [`forward`] from `dy` at its output: `dw` and `db` (overwritten), and
-/// `dx` (overwritten) where given.
+/// The gradients of [`forward`] on one image from `dy` at its output: added onto `dw` and
+/// `db`, and `dx` (overwritten) where given.
 #[allow(clippy::too_many_arguments)]
 pub fn backward(
     g: &Geometry,
     x: &[f32],
     w: &[f32],
     dy: &[f32],
-    dx: Option<&mut [f32]>,
+    mut dx: Option<&mut [f32]>,
     dw: &mut [f32],
     db: &mut [f32],
-    scratch: &mut Scratch,
+    cols: &mut [f32],
 ) {
     g.check(x, w, dy);
     assert!(
         dw.len() == w.len() && db.len() == g.f && dx.as_ref().is_none_or(|d| d.len() == x.len())
     );
-    let (out_image, chunk) = (g.out_image(), g.chunk());
-    scratch.fit(g);
-    let Scratch {
-        cols,
-        dw: dw_parts,
-        db: db_parts,
-    } = scratch;
-    let bufs = cols
-        .par_iter_mut()
-        .zip(dw_parts.par_iter_mut())
-        .zip(db_parts.par_iter_mut());
-    // Per chunk of images: its share of dw and db, summed afterwards.
-    let work = |xs: &[f32], dys: &[f32], mut dxs: Option<&mut [f32]>, bufs| {
-        let ((cols, dw), db): ((&mut Vec<f32>, &mut Vec<f32>), &mut Vec<f32>) = bufs;
-        dw.fill(0.0);
-        db.fill(0.0);
-        for (i, (xi, dyi)) in xs
-            .chunks_exact(g.image())
-            .zip(dys.chunks_exact(out_image))
-            .enumerate()
-        {
-            for row in dyi.chunks_exact(g.f) {
-                for (d, v) in db.iter_mut().zip(row) {
-                    *d += v;
-                }
-            }
-            for block in g.blocks() {
-                let dyb = Mat::new(&dyi[block.start * g.f..block.end * g.f], block.len(), g.f);
-                im2col(g, xi, block.clone(), cols);
-                // dw += cols^T dy
-                let cols_t = Mat::new(cols, block.len(), g.cols()).t();
-                gemm(dw, g.f, true, cols_t, dyb);
-                if let Some(dxs) = dxs.as_deref_mut() {
-                    // dcols = dy w^T, then back onto the pixels.
-                    let w_t = Mat::new(w, g.cols(), g.f).t();
-                    gemm(cols, g.cols(), false, dyb, w_t);
-                    let dxi = &mut dxs[i * g.image()..(i + 1) * g.image()];
-                    col2im_add(g, cols, block, dxi);
-                }
-            }
+    for row in dy.chunks_exact(g.f) {
+        for (d, v) in db.iter_mut().zip(row) {
+            *d += v;
         }
-    };
-    match dx {
-        Some(dx) => {
-            dx.fill(0.0);
-            x.par_chunks(chunk * g.image())
-                .zip(dy.par_chunks(chunk * out_image))
-                .zip(dx.par_chunks_mut(chunk * g.image()))
-                .zip(bufs)
-                .for_each(|(((xs, dys), dxs), bufs)| work(xs, dys, Some(dxs), bufs));
-        }
-        None => x
-            .par_chunks(chunk * g.image())
-            .zip(dy.par_chunks(chunk * out_image))
-            .zip(bufs)
-            .for_each(|((xs, dys), bufs)| work(xs, dys, None, bufs)),
     }
-    dw.fill(0.0);
-    db.fill(0.0);
-    for (pw, pb) in dw_parts.iter().zip(db_parts.iter()) {
-        for (a, p) in dw.iter_mut().zip(pw) {
-            *a += p;
-        }
-        for (a, p) in db.iter_mut().zip(pb) {
-            *a += p;
+    if let Some(dx) = dx.as_deref_mut() {
+        dx.fill(0.0);
+    }
+    for block in g.blocks() {
+        let dyb = Mat::new(&dy[block.start * g.f..block.end * g.f], block.len(), g.f);
+        im2col(g, x, block.clone(), cols);
+        // dw += cols^T dy
+        let cols_t = Mat::new(cols, block.len(), g.cols()).t();
+        gemm(dw, g.f, true, cols_t, dyb);
+        if let Some(dx) = dx.as_deref_mut() {
+            // dcols = dy w^T, then back onto the pixels.
+            let w_t = Mat::new(w, g.cols(), g.f).t();
+            gemm(cols, g.cols(), false, dyb, w_t);
+            col2im_add(g, cols, block, dx);
         }
     }
 }
 
-/// The encoder's layers (conv, then ReLU, each) over `n` NHWC images: what the backward
-/// pass keeps of the forward one. The last layer's output is the features, flattened NHWC.
-pub(crate) struct EncoderPass {
-    k: Kernels,
-    layers: Vec<Geometry>,
-    /// Each layer's output after its ReLU.
-    acts: Vec<Vec<f32>>,
-    /// The gradient at the current layer's output, and at its input.
+/// What one core's share of the images needs from pass to pass: buffers made once, as a
+/// fresh megabyte-sized one every call costs a round of page faults each time.
+#[derive(Debug, Default)]
+struct Share {
+    cols: Vec<f32>,
+    /// The gradient at the current layer's output, and at its input, of one image.
     dy: Vec<f32>,
     dx: Vec<f32>,
-    scratch: Scratch,
+    /// The share's part of the parameters' gradient.
+    grad: Vec<f32>,
+}
+
+/// The encoder's layers (conv, then ReLU, each) over `n` NHWC images: what the backward
+/// pass keeps of the forward one.
+pub(crate) struct EncoderPass {
+    k: Kernels,
+    n: usize,
+    /// Images per core's share (fixed when made: one share to each core then).
+    chunk: usize,
+    layers: Vec<Geometry>,
+    /// Where each layer's output starts within an image's activations.
+    offsets: Vec<usize>,
+    /// Each image's layer outputs after their ReLUs, one after the other.
+    acts: Vec<f32>,
+    /// The last layer's outputs, flattened NHWC: [n, 1568].
+    features: Vec<f32>,
+    shares: Vec<Share>,
 }
 
 impl EncoderPass {
     pub(crate) fn new(k: Kernels, n: usize) -> EncoderPass {
+        assert!(n > 0, "an encoder pass over no image");
+        let chunk = n.div_ceil(rayon::current_num_threads().max(1));
         let layers: Vec<Geometry> = fastrlap_onnx::arch::ENCODER
             .iter()
             .map(|l| {
-                Geometry::new(n, l.side, l.inputs, l.outputs)
+                Geometry::new(l.side, l.inputs, l.outputs)
                     .expect("the encoder's images are larger than its kernel")
             })
             .collect();
-        let acts = layers
+        let offsets: Vec<usize> = layers
             .iter()
-            .map(|g| vec![0.0; g.n * g.out_image()])
+            .scan(0, |at, g| {
+                let start = *at;
+                *at += g.out_image();
+                Some(start)
+            })
             .collect();
-        let largest = layers
-            .iter()
-            .map(|g| g.n * g.out_image())
-            .max()
-            .unwrap_or(0);
+        let largest = layers.iter().map(Geometry::out_image).max().unwrap_or(0);
+        let cols = layers.iter().map(Geometry::cols_buffer).max().unwrap_or(0);
+        let top = layers.last().expect("the encoder has layers");
+        let shares = (0..n.div_ceil(chunk))
+            .map(|_| Share {
+                cols: vec![0.0; cols],
+                dy: vec![0.0; largest],
+                dx: vec![0.0; largest],
+                grad: Vec::new(),
+            })
+            .collect();
         EncoderPass {
             k,
+            n,
+            chunk,
+            offsets,
+            acts: vec![0.0; n * layers.iter().map(Geometry::out_image).sum::<usize>()],
+            features: vec![0.0; n * top.out_image()],
+            shares,
             layers,
-            acts,
-            dy: vec![0.0; largest],
-            dx: vec![0.0; largest],
-            scratch: Scratch::default(),
         }
+    }
+
+    /// Activations of one image.
+    fn per_image(&self) -> usize {
+        self.acts.len() / self.n
     }
 
     /// The features [n, 1568] of `frames` [n, 128, 128, 9].
     pub(crate) fn forward(&mut self, net: &[f32], frames: &[f32]) -> &[f32] {
-        for l in 0..self.layers.len() {
-            let (w, b) = encoder::layer(l);
-            let (done, rest) = self.acts.split_at_mut(l);
-            let x = done.last().map_or(frames, |a| a.as_slice());
-            let y = &mut rest[0];
-            let (g, scratch) = (&self.layers[l], &mut self.scratch);
-            forward(g, x, &net[w.at(0)], &net[b.at(0)], y, scratch);
-            kernels::relu(self.k, y);
-        }
-        self.features()
+        let (image, per) = (self.layers[0].image(), self.per_image());
+        assert_eq!(
+            frames.len(),
+            self.n * image,
+            "encoder: frames for {} images",
+            self.n
+        );
+        let chunk = self.chunk;
+        let top = self.layers.len() - 1;
+        let feature_len = self.layers[top].out_image();
+        let (k, layers, offsets) = (self.k, &self.layers, &self.offsets);
+        self.acts
+            .par_chunks_mut(chunk * per)
+            .zip(frames.par_chunks(chunk * image))
+            .zip(self.features.par_chunks_mut(chunk * feature_len))
+            .zip(self.shares.par_iter_mut())
+            .for_each(|(((acts, frames), features), share)| {
+                for ((a, x0), feature) in acts
+                    .chunks_exact_mut(per)
+                    .zip(frames.chunks_exact(image))
+                    .zip(features.chunks_exact_mut(feature_len))
+                {
+                    for (l, g) in layers.iter().enumerate() {
+                        let (w, b) = encoder::layer(l);
+                        let (done, rest) = a.split_at_mut(offsets[l]);
+                        let x = if l == 0 { x0 } else { &done[offsets[l - 1]..] };
+                        let y = &mut rest[..g.out_image()];
+                        forward(g, x, &net[w.at(0)], &net[b.at(0)], y, &mut share.cols);
+                        kernels::relu(k, y);
+                    }
+                    feature.copy_from_slice(&a[offsets[top]..]);
+                }
+            });
+        &self.features
     }
 
     pub(crate) fn features(&self) -> &[f32] {
-        self.acts.last().expect("the encoder has layers")
+        &self.features
     }
 
     /// Every parameter's gradient into `grad` from `d_features` at the output of the last
@@ -370,19 +335,64 @@ impl EncoderPass {
         d_features: &[f32],
         grad: &mut [f32],
     ) {
+        let (image, per) = (self.layers[0].image(), self.per_image());
+        assert_eq!(
+            frames.len(),
+            self.n * image,
+            "encoder: frames for {} images",
+            self.n
+        );
+        assert_eq!(
+            d_features.len(),
+            self.features.len(),
+            "encoder: feature gradients"
+        );
+        let chunk = self.chunk;
         let top = self.layers.len() - 1;
-        self.dy[..d_features.len()].copy_from_slice(d_features);
-        for l in (0..=top).rev() {
-            let g = self.layers[l];
-            let size = g.n * g.out_image();
-            let (dy, y) = (&mut self.dy[..size], &self.acts[l]);
-            kernels::relu_backward(self.k, dy, y);
-            let (w, b) = encoder::layer(l);
-            let [dw, db] = super::passes::split_mut(grad, [w.at(0), b.at(0)]);
-            let x = if l == 0 { frames } else { &self.acts[l - 1] };
-            let dx = (l > 0).then(|| &mut self.dx[..g.n * g.image()]);
-            backward(&g, x, &net[w.at(0)], dy, dx, dw, db, &mut self.scratch);
-            std::mem::swap(&mut self.dy, &mut self.dx);
+        let feature_len = self.layers[top].out_image();
+        let (k, layers, offsets, grad_len) = (self.k, &self.layers, &self.offsets, grad.len());
+        self.shares
+            .par_iter_mut()
+            .zip(self.acts.par_chunks(chunk * per))
+            .zip(frames.par_chunks(chunk * image))
+            .zip(d_features.par_chunks(chunk * feature_len))
+            .for_each(|(((share, acts), frames), d_features)| {
+                let Share {
+                    cols,
+                    dy,
+                    dx,
+                    grad: part,
+                } = share;
+                part.clear();
+                part.resize(grad_len, 0.0);
+                for ((a, x0), d_feature) in acts
+                    .chunks_exact(per)
+                    .zip(frames.chunks_exact(image))
+                    .zip(d_features.chunks_exact(feature_len))
+                {
+                    dy[..feature_len].copy_from_slice(d_feature);
+                    for (l, g) in layers.iter().enumerate().rev() {
+                        let y = &a[offsets[l]..offsets[l] + g.out_image()];
+                        let d_out = &mut dy[..g.out_image()];
+                        kernels::relu_backward(k, d_out, y);
+                        let (w, b) = encoder::layer(l);
+                        let [dw, db] = super::passes::split_mut(part, [w.at(0), b.at(0)]);
+                        let x = if l == 0 {
+                            x0
+                        } else {
+                            &a[offsets[l - 1]..offsets[l]]
+                        };
+                        let d_in = (l > 0).then(|| &mut dx[..g.image()]);
+                        backward(g, x, &net[w.at(0)], d_out, d_in, dw, db, cols);
+                        std::mem::swap(dy, dx);
+                    }
+                }
+            });
+        grad.fill(0.0);
+        for share in &self.shares {
+            for (g, p) in grad.iter_mut().zip(&share.grad) {
+                *g += p;
+            }
         }
     }
 }
@@ -436,23 +446,47 @@ mod tests {
         }
     }
 
+    /// [`forward`] over `n` images, one after another.
+    fn forward_all(g: &Geometry, x: &[f32], w: &[f32], b: &[f32]) -> Vec<f32> {
+        let n = x.len() / g.image();
+        let (mut y, mut cols) = (vec![0.0; n * g.out_image()], vec![0.0; g.cols_buffer()]);
+        for (xi, yi) in x
+            .chunks_exact(g.image())
+            .zip(y.chunks_exact_mut(g.out_image()))
+        {
+            forward(g, xi, w, b, yi, &mut cols);
+        }
+        y
+    }
+
+    /// [`backward`] over `n` images: (dx, dw, db).
+    fn backward_all(g: &Geometry, x: &[f32], w: &[f32], dy: &[f32]) -> [Vec<f32>; 3] {
+        let (mut dx, mut dw, mut db) = (vec![0.0; x.len()], vec![0.0; w.len()], vec![0.0; g.f]);
+        let mut cols = vec![0.0; g.cols_buffer()];
+        for ((xi, dyi), dxi) in x
+            .chunks_exact(g.image())
+            .zip(dy.chunks_exact(g.out_image()))
+            .zip(dx.chunks_exact_mut(g.image()))
+        {
+            backward(g, xi, w, dyi, Some(dxi), &mut dw, &mut db, &mut cols);
+        }
+        [dx, dw, db]
+    }
+
     /// On the encoder's own layer sizes, whose im2col runs in several blocks, the passes
     /// compute what a direct convolution does, in f64.
     #[test]
     fn blocked_passes_match_a_direct_convolution() {
         for (h, c) in [(IMAGE_SIZE, ENCODER_CHANNELS), (31, CONV_FILTERS)] {
             let (n, f) = (2, CONV_FILTERS);
-            let g = Geometry::new(n, h, c, f).unwrap();
+            let g = Geometry::new(h, c, f).unwrap();
             assert!(g.blocks().count() > 1, "{g:?} fits one block");
             let x = uniform(n * g.image(), -1.0, 1.0, 6);
             let w = uniform(g.cols() * f, -1.0, 1.0, 7);
             let b = uniform(f, -1.0, 1.0, 8);
             let dy = uniform(n * g.out_image(), -1.0, 1.0, 9);
-            let mut y = vec![0.0f32; dy.len()];
-            let scratch = &mut Scratch::default();
-            forward(&g, &x, &w, &b, &mut y, scratch);
-            let (mut dx, mut dw, mut db) = (vec![0.0; x.len()], vec![0.0; w.len()], vec![0.0; f]);
-            backward(&g, &x, &w, &dy, Some(&mut dx), &mut dw, &mut db, scratch);
+            let y = forward_all(&g, &x, &w, &b);
+            let [dx, dw, db] = backward_all(&g, &x, &w, &dy);
 
             let (o, cols) = (g.o, g.cols());
             let mut want_y: Vec<f64> = (0..dy.len()).map(|i| f64::from(b[i % f])).collect();
@@ -497,19 +531,16 @@ mod tests {
     #[test]
     fn gradients_match_finite_differences() {
         let (n, h, c, f) = (3, 9, 2, 3);
-        let g = Geometry::new(n, h, c, f).unwrap();
+        let g = Geometry::new(h, c, f).unwrap();
         let x = uniform(n * g.image(), -1.0, 1.0, 2);
         let w = uniform(g.cols() * f, -1.0, 1.0, 3);
         let b = uniform(f, -1.0, 1.0, 4);
         let probe = uniform(n * g.out_image(), -1.0, 1.0, 5);
         let loss = |x: &[f32], w: &[f32], b: &[f32]| -> f64 {
-            let mut y = vec![0.0f32; n * g.out_image()];
-            forward(&g, x, w, b, &mut y, &mut Scratch::default());
+            let y = forward_all(&g, x, w, b);
             y.iter().zip(&probe).map(|(y, p)| f64::from(y * p)).sum()
         };
-        let (mut dx, mut dw, mut db) = (vec![0.0; x.len()], vec![0.0; w.len()], vec![0.0; f]);
-        let scratch = &mut Scratch::default();
-        backward(&g, &x, &w, &probe, Some(&mut dx), &mut dw, &mut db, scratch);
+        let [dx, dw, db] = backward_all(&g, &x, &w, &probe);
         let inputs = [x, w, b];
         for (which, grad) in [dx, dw, db].iter().enumerate() {
             for k in (0..grad.len()).step_by(7) {
