@@ -8,7 +8,7 @@
 
 use std::ops::Range;
 
-use fastrlap_onnx::nets::{CONV_FILTERS, Conv, ENCODER_CHANNELS};
+use fastrlap_onnx::nets::Conv;
 use rayon::prelude::*;
 
 use super::kernels::{self, Mat, gemm};
@@ -20,11 +20,6 @@ const S: usize = Conv::STRIDE;
 
 /// Values of an im2col block (128 kB).
 const BLOCK_VALUES: usize = 32 * 1024;
-
-/// The length of an im2col row's segments (one kernel row over every channel) on the
-/// encoder's two kinds of layer: frames in, filters in.
-const FRAME_SEGMENT: usize = K * ENCODER_CHANNELS;
-const HIDDEN_SEGMENT: usize = K * CONV_FILTERS;
 
 /// Shapes of one conv on one image: input [h, h, c], weights [9 c, f] (rows ordered (dr,
 /// dc, channel)), bias [f] -> output [o, o, f].
@@ -99,56 +94,30 @@ impl Geometry {
 /// Rows `block` of one image [h, h, c]'s im2col -> [block.len(), 9 c], columns ordered
 /// (dr, dc, channel).
 fn im2col(g: &Geometry, x: &[f32], block: Range<usize>, out: &mut [f32]) {
-    // Segments of 27 or 96 values, at a length known when compiled: a few moves each
-    // rather than a call to memmove.
-    match K * g.c {
-        FRAME_SEGMENT => im2col_by::<FRAME_SEGMENT>(g, x, block, out),
-        HIDDEN_SEGMENT => im2col_by::<HIDDEN_SEGMENT>(g, x, block, out),
-        _ => im2col_by::<0>(g, x, block, out),
-    }
-}
-
-/// [`im2col`] with segments of `W` values (0: of the geometry's length).
-fn im2col_by<const W: usize>(g: &Geometry, x: &[f32], block: Range<usize>, out: &mut [f32]) {
-    let (h, c, o) = (g.h, g.c, g.o);
-    let w = if W == 0 { K * c } else { W };
-    for (p, row) in block
-        .clone()
-        .zip(out[..block.len() * g.cols()].chunks_exact_mut(g.cols()))
-    {
-        let (r, q) = (p / o, p % o);
-        for (dr, seg) in row.chunks_exact_mut(w).enumerate() {
-            let src = ((r * S + dr) * h + q * S) * c;
-            seg.copy_from_slice(&x[src..src + w]);
-        }
+    let w = K * g.c;
+    for (at, pixel) in segments(g, block) {
+        out[at..at + w].copy_from_slice(&x[pixel..pixel + w]);
     }
 }
 
 /// The adjoint of [`im2col`]: adds rows `block`'s gradients back onto the image's pixels.
 fn col2im_add(g: &Geometry, cols: &[f32], block: Range<usize>, dx: &mut [f32]) {
-    match K * g.c {
-        FRAME_SEGMENT => col2im_add_by::<FRAME_SEGMENT>(g, cols, block, dx),
-        HIDDEN_SEGMENT => col2im_add_by::<HIDDEN_SEGMENT>(g, cols, block, dx),
-        _ => col2im_add_by::<0>(g, cols, block, dx),
+    let w = K * g.c;
+    for (at, pixel) in segments(g, block) {
+        for (d, v) in dx[pixel..pixel + w].iter_mut().zip(&cols[at..at + w]) {
+            *d += v;
+        }
     }
 }
 
-/// [`col2im_add`] with segments of `W` values (0: of the geometry's length).
-fn col2im_add_by<const W: usize>(g: &Geometry, cols: &[f32], block: Range<usize>, dx: &mut [f32]) {
-    let (h, c, o) = (g.h, g.c, g.o);
-    let w = if W == 0 { K * c } else { W };
-    for (p, row) in block
-        .clone()
-        .zip(cols[..block.len() * g.cols()].chunks_exact(g.cols()))
-    {
+/// Where each segment of rows `block`'s im2col (one kernel row over every channel) starts,
+/// in the block's rows and in the image.
+fn segments(g: &Geometry, block: Range<usize>) -> impl Iterator<Item = (usize, usize)> {
+    let (h, c, o, cols) = (g.h, g.c, g.o, g.cols());
+    block.enumerate().flat_map(move |(i, p)| {
         let (r, q) = (p / o, p % o);
-        for (dr, seg) in row.chunks_exact(w).enumerate() {
-            let dst = ((r * S + dr) * h + q * S) * c;
-            for (d, v) in dx[dst..dst + w].iter_mut().zip(seg) {
-                *d += v;
-            }
-        }
-    }
+        (0..K).map(move |dr| (i * cols + dr * K * c, ((r * S + dr) * h + q * S) * c))
+    })
 }
 
 /// `y = conv(x, w) + b` on one image; `cols` holds [`Geometry::cols_buffer`] values.
@@ -279,23 +248,25 @@ impl EncoderPass {
         }
     }
 
-    /// Activations of one image.
-    fn per_image(&self) -> usize {
-        self.acts.len() / self.n
-    }
-
-    /// The features [n, 1568] of `frames` [n, 128, 128, 9].
-    pub(crate) fn forward(&mut self, net: &[f32], frames: &[f32]) -> &[f32] {
-        let (image, per) = (self.layers[0].image(), self.per_image());
+    /// Values per image of the frames, the activations and the features; panics unless
+    /// `frames` holds the pass's images.
+    fn sizes(&self, frames: &[f32]) -> (usize, usize, usize) {
+        let image = self.layers[0].image();
         assert_eq!(
             frames.len(),
             self.n * image,
             "encoder: frames for {} images",
             self.n
         );
+        let top = self.layers.last().expect("the encoder has layers");
+        (image, self.acts.len() / self.n, top.out_image())
+    }
+
+    /// The features [n, 1568] of `frames` [n, 128, 128, 9].
+    pub(crate) fn forward(&mut self, net: &[f32], frames: &[f32]) -> &[f32] {
+        let (image, per, feature_len) = self.sizes(frames);
         let chunk = self.chunk;
         let top = self.layers.len() - 1;
-        let feature_len = self.layers[top].out_image();
         let (k, layers, offsets) = (self.k, &self.layers, &self.offsets);
         self.acts
             .par_chunks_mut(chunk * per)
@@ -335,21 +306,13 @@ impl EncoderPass {
         d_features: &[f32],
         grad: &mut [f32],
     ) {
-        let (image, per) = (self.layers[0].image(), self.per_image());
-        assert_eq!(
-            frames.len(),
-            self.n * image,
-            "encoder: frames for {} images",
-            self.n
-        );
+        let (image, per, feature_len) = self.sizes(frames);
         assert_eq!(
             d_features.len(),
             self.features.len(),
             "encoder: feature gradients"
         );
         let chunk = self.chunk;
-        let top = self.layers.len() - 1;
-        let feature_len = self.layers[top].out_image();
         let (k, layers, offsets, grad_len) = (self.k, &self.layers, &self.offsets, grad.len());
         self.shares
             .par_iter_mut()
