@@ -4,7 +4,7 @@
 # trainer, and autonomous practice with a live view of the lap times.
 # Usage: scripts/run.sh [TRACK [MINUTES]]   (default: tracks/indoor-c.toml, 20 simulated
 # minutes); results land in out/<track>/ (an earlier run there is moved aside). One update
-# every second step from the 256th: half the wall time of fastrlap practice's defaults.
+# every second step (--utd 4): half the wall time of fastrlap practice's defaults.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 track="${1:-tracks/indoor-c.toml}"
@@ -20,6 +20,6 @@ bin=target/release/fastrlap
 if [ -e "$out" ]; then
     mv "$out" "$out.$(date +%Y%m%d-%H%M%S)"
 fi
-"$bin" practice --track "$track" --minutes "$minutes" --utd 4 --start-training 256 --out "$out"
+"$bin" practice --track "$track" --minutes "$minutes" --utd 4 --out "$out"
 echo "== results in $out/: metrics.json, laps.png (lap times), paths.png (paths driven),"
 echo "   practice.mcap and demo.mcap (open in Foxglove), logs/ (each service's log)"

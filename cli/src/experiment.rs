@@ -55,7 +55,7 @@ pub struct Method {
     #[arg(long, default_value_t = UTD)]
     pub utd: u32,
     /// Online steps before training starts [default: the config's [trainer]
-    /// start_training].
+    /// start_training, 64 as shipped; 1024 in the paper].
     #[arg(long)]
     pub start_training: Option<u64>,
     #[command(flatten)]
@@ -110,8 +110,8 @@ impl Method {
 #[derive(Args, Clone, Debug, Default, PartialEq)]
 pub struct GuidanceArgs {
     /// Actor steps of behaviour cloning on the demo lap before practice [default: the
-    /// config's [trainer] clone_demo; 0: practice starts from the untrained actor, as in
-    /// the paper].
+    /// config's [trainer] clone_demo, 500 as shipped; 0: practice starts from the untrained
+    /// actor, as in the paper].
     #[arg(long)]
     pub clone_demo: Option<u32>,
     /// Weight of a prior toward the demo lap's actions in the actor's loss at the first

@@ -1,7 +1,8 @@
-//! Guidance from the demo lap beyond RLPD's half-demo batches, both off by default (the
-//! paper's method): the actor cloned from the demo before practice, so that the car's
-//! first laps follow the demonstrated line instead of an untrained actor's noise; and a
-//! prior toward the demo's actions in the actor's loss that fades as the critics learn.
+//! Guidance from the demo lap beyond RLPD's half-demo batches (the paper has neither): the
+//! actor cloned from the demo before practice (on by default, as the first-lap sweeps
+//! measured it better), so that the car's first laps follow the demonstrated line instead
+//! of an untrained actor's noise; and a prior toward the demo's actions in the actor's loss
+//! that fades as the critics learn (off by default).
 //! `fastrlap experiment` and `fastrlap-trainer serve` share it, so both run one method.
 
 use anyhow::Result;
@@ -94,7 +95,7 @@ mod tests {
     use super::*;
 
     #[test]
-    fn the_prior_fades_linearly_to_nothing_and_the_defaults_are_the_papers() {
+    fn the_prior_fades_linearly_to_nothing_and_the_defaults_clone_without_a_prior() {
         let g = DemoGuidance {
             clone_steps: 0,
             prior: 2.0,
@@ -109,7 +110,7 @@ mod tests {
             ..g
         };
         assert_eq!(none.prior_weight(0), 0.0);
-        let paper = DemoGuidance::from_config(&TrainerConfig::default());
-        assert_eq!((paper.clone_steps, paper.prior), (0, 0.0));
+        let shipped = DemoGuidance::from_config(&TrainerConfig::default());
+        assert_eq!((shipped.clone_steps, shipped.prior), (500, 0.0));
     }
 }

@@ -40,7 +40,7 @@ pub struct ServeOptions {
     pub replay_capacity: usize,
     pub demo: Option<Replay>,
     pub agent: AgentConfig,
-    /// Cloning and the prior from the demo lap (off: the paper's method).
+    /// Cloning and the prior from the demo lap (both off: the paper's method).
     pub guidance: DemoGuidance,
     /// Where to write the actor it starts from (after cloning), before it serves.
     pub initial_actor: Option<PathBuf>,

@@ -75,7 +75,7 @@ pub struct PracticeArgs {
     #[arg(long, default_value_t = 8)]
     pub utd: u32,
     /// Steps the trainer receives before its first update [default: the config's
-    /// [trainer] start_training].
+    /// [trainer] start_training, 64 as shipped; 1024 in the paper].
     #[arg(long)]
     pub start_training: Option<u64>,
     #[command(flatten)]

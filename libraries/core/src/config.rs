@@ -873,13 +873,15 @@ pub struct TrainerConfig {
     /// A new actor goes to the cars this often, s (the paper: 2 s).
     #[serde(deserialize_with = "positive_f64")]
     pub publish_every_s: f64,
-    /// Steps received before training starts.
+    /// Steps received before training starts (the authors' release: 1,024; 64 with the
+    /// cloned start measured better, `docs/experiments/first-lap/`).
     pub start_training: usize,
     /// Online transitions kept (the oldest go first); `fastrlap experiment` keeps as many.
     pub replay_capacity: usize,
     /// Actor steps of behaviour cloning on the demo lap before practice, by a trainer that
     /// starts without a checkpoint (0: practice starts from the untrained actor, as in the
-    /// paper).
+    /// paper; the default 500 lapped first sooner on every track and seed swept,
+    /// `docs/experiments/first-lap/`).
     pub clone_demo: u32,
     /// Weight of a prior toward the demo lap's actions in the actor's loss at the first
     /// update (their negative log-likelihood), fading to 0 over `prior_updates` (0: RLPD's
@@ -903,9 +905,9 @@ impl Default for TrainerConfig {
             signing_key: PathBuf::from("../var/keys/actor.key"),
             data_dir: PathBuf::from("../var/trainer"),
             publish_every_s: 2.0,
-            start_training: 1024,
+            start_training: 64,
             replay_capacity: 100_000,
-            clone_demo: 0,
+            clone_demo: 500,
             demo_prior: 0.0,
             prior_updates: 2000,
         }
