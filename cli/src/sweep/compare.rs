@@ -5,7 +5,7 @@ use std::collections::BTreeMap;
 
 use anyhow::{Result, bail};
 
-use super::summary::{Sweep, TrackFigures, by_track, secs};
+use super::summary::{Sweep, TrackFigures, by_track, method_words, secs};
 
 /// Midranks of `pooled` values, doubled so that ties stay integers (ties share the mean of
 /// their ranks; infinite values, no lap, tie with each other).
@@ -92,16 +92,8 @@ pub fn compare(before: &Sweep, after: &Sweep, names: (&str, &str)) -> Result<Str
     let mut t = format!(
         "{n0}: {}; {n1}: {}\n\n| track | seeds | lapped | T2F median (s) | best median (s) | median of last 5 (s) | collisions in last 5, median |\n\
          | --- | --- | --- | --- | --- | --- | --- |\n",
-        if before.file.method.is_empty() {
-            "the defaults".into()
-        } else {
-            before.file.method.join(" ")
-        },
-        if after.file.method.is_empty() {
-            "the defaults".into()
-        } else {
-            after.file.method.join(" ")
-        },
+        method_words(&before.file),
+        method_words(&after.file),
     );
     let m = TrackFigures::median;
     for (x, y) in &pairs {

@@ -131,6 +131,16 @@ fn with_ratio(v: f64, of: f64) -> String {
     }
 }
 
+/// The options a sweep gave its runs; with none, the defaults of the commit it ran at,
+/// since the defaults change between commits.
+pub(super) fn method_words(f: &SweepFile) -> String {
+    if f.method.is_empty() {
+        format!("the defaults of {}", f.commit)
+    } else {
+        f.method.join(" ")
+    }
+}
+
 /// Seconds to a tenth, "none" for no lap (infinite).
 pub(super) fn secs(v: f64) -> String {
     if v.is_finite() {
@@ -153,11 +163,7 @@ pub fn table(sweep: &Sweep) -> String {
             .collect::<Vec<_>>()
             .join(","),
         f.minutes,
-        if f.method.is_empty() {
-            "the defaults".to_string()
-        } else {
-            f.method.join(" ")
-        },
+        method_words(f),
         f.commit,
         f.cpu,
         f.cores,
