@@ -131,8 +131,8 @@ fn with_ratio(v: f64, of: f64) -> String {
     }
 }
 
-/// The options a sweep gave its runs; with none, the defaults of the commit it ran at,
-/// since the defaults change between commits.
+/// The options a sweep gave its runs; with none, the defaults of the commit its file names
+/// (the checkout's when the file was written), since the defaults change between commits.
 pub(super) fn method_words(f: &SweepFile) -> String {
     if f.method.is_empty() {
         format!("the defaults of {}", f.commit)
