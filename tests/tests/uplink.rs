@@ -17,6 +17,7 @@ use fastrlap_link::wire::{self, Kind};
 use fastrlap_sensors::SensorsArgs;
 use fastrlap_trainer::serve::ServeArgs;
 use zenoh::Wait;
+use zenoh::qos::CongestionControl;
 
 /// What the test sees on the car's bus.
 struct Watch {
@@ -63,16 +64,29 @@ impl Watch {
     }
 }
 
-/// Waits while watching, draining the bus.
-fn watch_for(w: &mut Watch, timeout: Duration, what: &str, mut ok: impl FnMut(&Watch) -> bool) {
+/// Waits while watching, draining the bus; false if `timeout` passed first, so that the
+/// caller can say what it saw.
+fn watched(w: &mut Watch, timeout: Duration, mut ok: impl FnMut(&Watch) -> bool) -> bool {
     let start = Instant::now();
     loop {
         w.drain();
         if ok(w) {
-            return;
+            return true;
         }
-        assert!(start.elapsed() < timeout, "timed out waiting for {what}");
+        if start.elapsed() >= timeout {
+            return false;
+        }
         std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+/// Each service still running; the first that is not fails the test with its log (a wait
+/// for what a dead service would have done would otherwise only time out).
+fn still_running(l: &LinkedCar, services: &mut [(&mut Guarded, &str)]) {
+    for (child, binary) in services.iter_mut() {
+        if let Some(status) = child.try_wait().unwrap() {
+            panic!("{binary} exited ({status}); its log:\n{}", l.log(binary));
+        }
     }
 }
 
@@ -143,14 +157,38 @@ fn the_trainer_gets_every_step_and_the_car_drives_its_signed_actors() {
     let session = l.session();
     let mut status = StatusWatch::new(&session);
 
+    let mut services = [
+        (&mut trainer, "fastrlap-trainer"),
+        (&mut encoder, "fastrlap-encoder"),
+        (&mut controller, "fastrlap-controller"),
+        (&mut uplink, "fastrlap-uplink"),
+        (&mut sensors, "fastrlap-sensors"),
+    ];
+
     // The trainer learns and its actors reach the controller.
-    watch_for(&mut w, Duration::from_secs(240), "a trained actor", |w| {
+    let trained = watched(&mut w, Duration::from_secs(240), |w| {
+        still_running(&l, &mut services);
         w.loaded_versions().iter().any(|&v| v >= 1)
     });
+    assert!(
+        trained,
+        "timed out waiting for a trained actor; {} steps, uplink log:\n{}",
+        w.step_count,
+        l.log("fastrlap-uplink")
+    );
     assert!(l.log("fastrlap-trainer").contains("demo buffer"));
 
-    // Garbage and forged actors on every key: refused, logged, nobody falls over.
-    let put = |key: String, payload: Vec<u8>| session.put(key, payload).wait().unwrap();
+    // Garbage and forged actors on every key: refused, logged, nobody falls over. The puts
+    // block rather than drop under congestion (zenoh's default for a put, and what the
+    // fragments of an actor get on a busy machine): a forged actor dropped on its way would
+    // never be refused.
+    let put = |key: String, payload: Vec<u8>| {
+        session
+            .put(key, payload)
+            .congestion_control(CongestionControl::Block)
+            .wait()
+            .unwrap()
+    };
     let good = wire::encode(Kind::Steps, &zero_steps(&name, 1_000_000..1_000_001), false);
     let mut wrong_version = good.clone();
     wrong_version[4] = 99;
@@ -182,21 +220,19 @@ fn the_trainer_gets_every_step_and_the_car_drives_its_signed_actors() {
     // Both: an actor the trainer sent before the forged ones were read can be loaded first.
     let loaded_before = w.loaded_versions().len();
     let refusals = || l.log("fastrlap-uplink").matches("refused an actor").count();
-    watch_for(
-        &mut w,
-        Duration::from_secs(60),
-        "the forged actors refused and another genuine one loaded",
-        |w| w.loaded_versions().len() > loaded_before && refusals() >= 6,
+    let both = watched(&mut w, Duration::from_secs(60), |w| {
+        still_running(&l, &mut services);
+        w.loaded_versions().len() > loaded_before && refusals() >= 6
+    });
+    assert!(
+        both,
+        "timed out waiting for the forged actors refused ({} of 6) and another genuine one \
+         loaded (versions loaded {:?}, {loaded_before} before the forged ones); uplink log:\n{}",
+        refusals(),
+        w.loaded_versions(),
+        l.log("fastrlap-uplink")
     );
-    for (child, n) in [
-        (&mut trainer, "trainer"),
-        (&mut encoder, "encoder"),
-        (&mut controller, "controller"),
-        (&mut uplink, "uplink"),
-        (&mut sensors, "sensors"),
-    ] {
-        alive(child, n);
-    }
+    still_running(&l, &mut services);
     assert!(
         !w.loaded_versions().contains(&(forged as i64)),
         "a forged actor was loaded"
