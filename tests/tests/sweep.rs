@@ -79,6 +79,7 @@ fn a_sweep_runs_every_seed_writes_its_table_and_chart_and_resumes() {
     }
     let table = std::fs::read_to_string(out.join("sweep.md")).unwrap();
     assert!(table.contains("| indoor-c | 29."), "{table}");
+    assert!(table.contains(", 2 runs at once, "), "{table}");
     let png = std::fs::read(out.join("sweep.png")).unwrap();
     assert_eq!(&png[1..4], b"PNG");
 

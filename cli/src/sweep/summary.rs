@@ -154,7 +154,7 @@ pub(super) fn secs(v: f64) -> String {
 pub fn table(sweep: &Sweep) -> String {
     let f = &sweep.file;
     let mut t = format!(
-        "{} seeds ({}) x {} simulated minutes; method: {}; commit {}, {}, {} cores, {} runs at \
+        "{} seeds ({}) x {} simulated minutes; method: {}; commit {}, {}, {} cores, {} {} at \
          once, {}.\n\n",
         f.seeds.len(),
         f.seeds
@@ -168,6 +168,7 @@ pub fn table(sweep: &Sweep) -> String {
         f.cpu,
         f.cores,
         f.jobs,
+        if f.jobs == 1 { "run" } else { "runs" },
         f.started,
     );
     t += "| track | demo (s) | expert (s) | lapped | T2F median (s, x demo) | T2F worst (s, x demo) | \
