@@ -94,9 +94,26 @@ impl Geometry {
 /// Rows `block` of one image [h, h, c]'s im2col -> [block.len(), 9 c], columns ordered
 /// (dr, dc, channel).
 fn im2col(g: &Geometry, x: &[f32], block: Range<usize>, out: &mut [f32]) {
-    let w = K * g.c;
+    // The encoder's segments, of sizes known when compiled, are copied inline rather
+    // than by a call to memmove for each 27 or 96 values.
+    const FRAMES: usize = K * fastrlap_onnx::nets::ENCODER_CHANNELS;
+    const FILTERS: usize = K * fastrlap_onnx::nets::CONV_FILTERS;
+    match K * g.c {
+        FRAMES => im2col_sized::<FRAMES>(g, x, block, out),
+        FILTERS => im2col_sized::<FILTERS>(g, x, block, out),
+        w => {
+            for (at, pixel) in segments(g, block) {
+                out[at..at + w].copy_from_slice(&x[pixel..pixel + w]);
+            }
+        }
+    }
+}
+
+fn im2col_sized<const W: usize>(g: &Geometry, x: &[f32], block: Range<usize>, out: &mut [f32]) {
     for (at, pixel) in segments(g, block) {
-        out[at..at + w].copy_from_slice(&x[pixel..pixel + w]);
+        let from: &[f32; W] = x[pixel..pixel + W].try_into().expect("W values");
+        let to: &mut [f32; W] = (&mut out[at..at + W]).try_into().expect("W values");
+        *to = *from;
     }
 }
 
