@@ -90,14 +90,6 @@ fn still_running(l: &LinkedCar, services: &mut [(&mut Guarded, &str)]) {
     }
 }
 
-fn alive(child: &mut Guarded, name: &str) {
-    assert!(
-        child.try_wait().unwrap().is_none(),
-        "{name} exited: {:?}",
-        child.try_wait()
-    );
-}
-
 /// The car and its services, started in the order a car boots.
 fn start_car(l: &LinkedCar) -> (Guarded, Guarded, Guarded) {
     let actor = l.car.goal_seeking_actor(-0.35, 3.0, 0);
@@ -312,7 +304,7 @@ fn a_dropped_link_and_a_crashed_uplink_lose_nothing() {
         std::thread::sleep(Duration::from_millis(100));
     }
     let during = w.step_count;
-    alive(&mut uplink, "uplink");
+    still_running(&l, &mut [(&mut uplink, "fastrlap-uplink")]);
     let trainer = l.trainer(&ServeArgs {
         updates_per_step: Some(0.2),
         ..l.trainer_args()
