@@ -6,7 +6,9 @@
 //! The copies differ only in the instructions the compiler may use: Rust fuses no
 //! multiply-add and reorders no float sum unless told to, and the kernels fix the order of
 //! their sums (sixteen lanes, then the lanes in order), so every copy computes the same
-//! bits. The matrix products are the gemm crate's, which picks its own kernels.
+//! bits. The matrix products are the gemm crate's, which picks its own kernels. The AVX-512
+//! copy alone also computes the encoder's convolutions in place (`engine::direct`): the
+//! same sums as the others' im2col and gemm, in another order.
 
 use std::sync::OnceLock;
 

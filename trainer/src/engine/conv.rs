@@ -1,5 +1,6 @@
 //! The encoder's 3x3 stride-2 VALID convolution over flat NHWC images, one image at a
-//! time: im2col a block of output rows, one gemm. The encoder's pass takes each image
+//! time: computed in place where [`Direct`] applies (the encoder's layers on a CPU with
+//! FMA), otherwise im2col a block of output rows, one gemm. The encoder's pass takes each image
 //! through every layer before the next, so that a layer's output is still in the core's
 //! cache when the next layer reads it, and splits the images over the cores. Activations
 //! are NHWC so that each layer's im2col rows feed the next without a transpose; the
@@ -11,6 +12,7 @@ use std::ops::Range;
 use fastrlap_onnx::nets::Conv;
 use rayon::prelude::*;
 
+use super::direct::Direct;
 use super::kernels::{self, Mat, gemm};
 use super::params::encoder;
 use crate::isa::Kernels;
@@ -77,9 +79,10 @@ impl Geometry {
         (BLOCK_VALUES / self.cols()).clamp(1, self.rows())
     }
 
-    /// Values of the im2col buffer [`forward`] and [`backward`] need.
+    /// Values of the scratch [`forward`] and [`backward`] need: an im2col block, or the
+    /// direct input gradient's transposed weights.
     pub fn cols_buffer(&self) -> usize {
-        self.block() * self.cols()
+        (self.block() * self.cols()).max(Direct::transposed(self))
     }
 
     /// The output rows in blocks of [`Geometry::block`].
@@ -138,9 +141,20 @@ fn segments(g: &Geometry, block: Range<usize>) -> impl Iterator<Item = (usize, u
 }
 
 /// `y = conv(x, w) + b` on one image; `cols` holds [`Geometry::cols_buffer`] values.
-pub fn forward(g: &Geometry, x: &[f32], w: &[f32], b: &[f32], y: &mut [f32], cols: &mut [f32]) {
+pub fn forward(
+    k: Kernels,
+    g: &Geometry,
+    x: &[f32],
+    w: &[f32],
+    b: &[f32],
+    y: &mut [f32],
+    cols: &mut [f32],
+) {
     g.check(x, w, y);
     assert_eq!(b.len(), g.f, "conv: {} biases for {} filters", b.len(), g.f);
+    if let Some(direct) = Direct::new(k, g) {
+        return direct.forward(x, w, b, y);
+    }
     for block in g.blocks() {
         im2col(g, x, block.clone(), cols);
         let cols = Mat::new(cols, block.len(), g.cols());
@@ -158,11 +172,12 @@ pub fn forward(g: &Geometry, x: &[f32], w: &[f32], b: &[f32], y: &mut [f32], col
 /// `db`, and `dx` (overwritten) where given.
 #[allow(clippy::too_many_arguments)]
 pub fn backward(
+    k: Kernels,
     g: &Geometry,
     x: &[f32],
     w: &[f32],
     dy: &[f32],
-    mut dx: Option<&mut [f32]>,
+    dx: Option<&mut [f32]>,
     dw: &mut [f32],
     db: &mut [f32],
     cols: &mut [f32],
@@ -176,20 +191,31 @@ pub fn backward(
             *d += v;
         }
     }
-    if let Some(dx) = dx.as_deref_mut() {
-        dx.fill(0.0);
+    let direct = Direct::new(k, g);
+    match direct {
+        Some(direct) => direct.weight_grad(x, dy, dw),
+        None => {
+            for block in g.blocks() {
+                im2col(g, x, block.clone(), cols);
+                // dw += cols^T dy
+                let cols_t = Mat::new(cols, block.len(), g.cols()).t();
+                let dyb = Mat::new(&dy[block.start * g.f..block.end * g.f], block.len(), g.f);
+                gemm(dw, g.f, true, cols_t, dyb);
+            }
+        }
     }
-    for block in g.blocks() {
-        let dyb = Mat::new(&dy[block.start * g.f..block.end * g.f], block.len(), g.f);
-        im2col(g, x, block.clone(), cols);
-        // dw += cols^T dy
-        let cols_t = Mat::new(cols, block.len(), g.cols()).t();
-        gemm(dw, g.f, true, cols_t, dyb);
-        if let Some(dx) = dx.as_deref_mut() {
-            // dcols = dy w^T, then back onto the pixels.
-            let w_t = Mat::new(w, g.cols(), g.f).t();
-            gemm(cols, g.cols(), false, dyb, w_t);
-            col2im_add(g, cols, block, dx);
+    let Some(dx) = dx else { return };
+    match direct.filter(Direct::has_input_grad) {
+        Some(direct) => direct.input_grad(w, dy, dx, cols),
+        None => {
+            dx.fill(0.0);
+            for block in g.blocks() {
+                // dcols = dy w^T, then back onto the pixels.
+                let dyb = Mat::new(&dy[block.start * g.f..block.end * g.f], block.len(), g.f);
+                let w_t = Mat::new(w, g.cols(), g.f).t();
+                gemm(cols, g.cols(), false, dyb, w_t);
+                col2im_add(g, cols, block, dx);
+            }
         }
     }
 }
@@ -301,7 +327,7 @@ impl EncoderPass {
                         let (done, rest) = a.split_at_mut(offsets[l]);
                         let x = if l == 0 { x0 } else { &done[offsets[l - 1]..] };
                         let y = &mut rest[..g.out_image()];
-                        forward(g, x, &net[w.at(0)], &net[b.at(0)], y, &mut share.cols);
+                        forward(k, g, x, &net[w.at(0)], &net[b.at(0)], y, &mut share.cols);
                         kernels::relu(k, y);
                     }
                     feature.copy_from_slice(&a[offsets[top]..]);
@@ -363,7 +389,7 @@ impl EncoderPass {
                             &a[offsets[l - 1]..offsets[l]]
                         };
                         let d_in = (l > 0).then(|| &mut dx[..g.image()]);
-                        backward(g, x, &net[w.at(0)], d_out, d_in, dw, db, cols);
+                        backward(k, g, x, &net[w.at(0)], d_out, d_in, dw, db, cols);
                         std::mem::swap(dy, dx);
                     }
                 }
@@ -427,20 +453,20 @@ mod tests {
     }
 
     /// [`forward`] over `n` images, one after another.
-    fn forward_all(g: &Geometry, x: &[f32], w: &[f32], b: &[f32]) -> Vec<f32> {
+    fn forward_all(k: Kernels, g: &Geometry, x: &[f32], w: &[f32], b: &[f32]) -> Vec<f32> {
         let n = x.len() / g.image();
         let (mut y, mut cols) = (vec![0.0; n * g.out_image()], vec![0.0; g.cols_buffer()]);
         for (xi, yi) in x
             .chunks_exact(g.image())
             .zip(y.chunks_exact_mut(g.out_image()))
         {
-            forward(g, xi, w, b, yi, &mut cols);
+            forward(k, g, xi, w, b, yi, &mut cols);
         }
         y
     }
 
     /// [`backward`] over `n` images: (dx, dw, db).
-    fn backward_all(g: &Geometry, x: &[f32], w: &[f32], dy: &[f32]) -> [Vec<f32>; 3] {
+    fn backward_all(k: Kernels, g: &Geometry, x: &[f32], w: &[f32], dy: &[f32]) -> [Vec<f32>; 3] {
         let (mut dx, mut dw, mut db) = (vec![0.0; x.len()], vec![0.0; w.len()], vec![0.0; g.f]);
         let mut cols = vec![0.0; g.cols_buffer()];
         for ((xi, dyi), dxi) in x
@@ -448,25 +474,29 @@ mod tests {
             .zip(dy.chunks_exact(g.out_image()))
             .zip(dx.chunks_exact_mut(g.image()))
         {
-            backward(g, xi, w, dyi, Some(dxi), &mut dw, &mut db, &mut cols);
+            backward(k, g, xi, w, dyi, Some(dxi), &mut dw, &mut db, &mut cols);
         }
         [dx, dw, db]
     }
 
-    /// On the encoder's own layer sizes, whose im2col runs in several blocks, the passes
-    /// compute what a direct convolution does, in f64.
+    /// On the encoder's own layer sizes, the passes compute what a convolution written out
+    /// in f64 does, on every copy of the kernels this CPU runs: im2col in several blocks
+    /// (the baseline), and the direct passes' tiles (AVX2's of 3 pixels, AVX-512's of 11,
+    /// 8 and 7, the last tile of a row moved back over the one before where they do not
+    /// divide it).
     #[test]
-    fn blocked_passes_match_a_direct_convolution() {
-        for (h, c) in [(IMAGE_SIZE, ENCODER_CHANNELS), (31, CONV_FILTERS)] {
+    fn the_passes_match_a_convolution_in_f64() {
+        for (h, c) in [
+            (IMAGE_SIZE, ENCODER_CHANNELS),
+            (31, CONV_FILTERS),
+            (15, CONV_FILTERS),
+        ] {
             let (n, f) = (2, CONV_FILTERS);
             let g = Geometry::new(h, c, f).unwrap();
-            assert!(g.blocks().count() > 1, "{g:?} fits one block");
             let x = uniform(n * g.image(), -1.0, 1.0, 6);
             let w = uniform(g.cols() * f, -1.0, 1.0, 7);
             let b = uniform(f, -1.0, 1.0, 8);
             let dy = uniform(n * g.out_image(), -1.0, 1.0, 9);
-            let y = forward_all(&g, &x, &w, &b);
-            let [dx, dw, db] = backward_all(&g, &x, &w, &dy);
 
             let (o, cols) = (g.o, g.cols());
             let mut want_y: Vec<f64> = (0..dy.len()).map(|i| f64::from(b[i % f])).collect();
@@ -489,51 +519,65 @@ mod tests {
             let want_db: Vec<f64> = (0..f)
                 .map(|j| dy.iter().skip(j).step_by(f).map(|&v| f64::from(v)).sum())
                 .collect();
-            let close = |what: &str, got: &[f32], want: &[f64], terms: usize| {
-                // f32 sums of `terms` products of values within 1.
-                let tol = 1e-5 * terms as f64;
-                for (e, (g, w)) in got.iter().zip(want).enumerate() {
-                    assert!(
-                        (f64::from(*g) - w).abs() < tol,
-                        "{h}x{h}x{c}: {what}[{e}] {g} vs {w}"
-                    );
-                }
-            };
-            close("y", &y, &want_y, cols);
-            close("dx", &dx, &want_dx, K * K * f);
-            close("dw", &dw, &want_dw, n * o * o);
-            close("db", &db, &want_db, n * o * o);
+            for kernels in Kernels::here() {
+                let y = forward_all(kernels, &g, &x, &w, &b);
+                let [dx, dw, db] = backward_all(kernels, &g, &x, &w, &dy);
+                let close = |what: &str, got: &[f32], want: &[f64], terms: usize| {
+                    // f32 sums of `terms` products of values within 1.
+                    let tol = 1e-5 * terms as f64;
+                    for (e, (g, w)) in got.iter().zip(want).enumerate() {
+                        assert!(
+                            (f64::from(*g) - w).abs() < tol,
+                            "{h}x{h}x{c}, {}: {what}[{e}] {g} vs {w}",
+                            kernels.isa().name()
+                        );
+                    }
+                };
+                close("y", &y, &want_y, cols);
+                close("dx", &dx, &want_dx, K * K * f);
+                close("dw", &dw, &want_dw, n * o * o);
+                close("db", &db, &want_db, n * o * o);
+            }
         }
     }
 
     /// The backward pass against central differences of `sum(probe * conv(x, w, b))`, in
-    /// f64 from f32 steps.
+    /// f64 from f32 steps, on every copy of the kernels: a small geometry that only im2col
+    /// takes, and one of 32 channels and 32 filters that the direct passes take whole.
     #[test]
     fn gradients_match_finite_differences() {
-        let (n, h, c, f) = (3, 9, 2, 3);
-        let g = Geometry::new(h, c, f).unwrap();
+        for kernels in Kernels::here() {
+            for (n, h, c, f) in [(3, 9, 2, 3), (2, 7, CONV_FILTERS, CONV_FILTERS)] {
+                finite_differences(kernels, n, Geometry::new(h, c, f).unwrap());
+            }
+        }
+    }
+
+    fn finite_differences(k: Kernels, n: usize, g: Geometry) {
+        let f = g.f;
         let x = uniform(n * g.image(), -1.0, 1.0, 2);
         let w = uniform(g.cols() * f, -1.0, 1.0, 3);
         let b = uniform(f, -1.0, 1.0, 4);
         let probe = uniform(n * g.out_image(), -1.0, 1.0, 5);
         let loss = |x: &[f32], w: &[f32], b: &[f32]| -> f64 {
-            let y = forward_all(&g, x, w, b);
+            let y = forward_all(k, &g, x, w, b);
             y.iter().zip(&probe).map(|(y, p)| f64::from(y * p)).sum()
         };
-        let [dx, dw, db] = backward_all(&g, &x, &w, &probe);
+        let [dx, dw, db] = backward_all(k, &g, &x, &w, &probe);
         let inputs = [x, w, b];
         for (which, grad) in [dx, dw, db].iter().enumerate() {
-            for k in (0..grad.len()).step_by(7) {
+            for e in (0..grad.len()).step_by(7) {
                 let bumped = |d: f32| {
                     let mut v = inputs.clone();
-                    v[which][k] += d;
+                    v[which][e] += d;
                     loss(&v[0], &v[1], &v[2])
                 };
                 let numeric = (bumped(1e-2) - bumped(-1e-2)) / 2e-2;
-                let analytic = f64::from(grad[k]);
+                let analytic = f64::from(grad[e]);
                 assert!(
                     (numeric - analytic).abs() < 1e-3 * (1.0 + numeric.abs()),
-                    "input {which}, element {k}: {numeric} vs {analytic}"
+                    "{g:?}, {}: input {which}, element {e}: {numeric} vs {analytic}",
+                    k.isa().name()
                 );
             }
         }

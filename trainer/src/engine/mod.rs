@@ -5,6 +5,7 @@
 
 pub mod adam;
 pub mod conv;
+mod direct;
 pub(crate) mod kernels;
 pub mod params;
 pub(crate) mod passes;
