@@ -140,7 +140,9 @@ fn segments(g: &Geometry, block: Range<usize>) -> impl Iterator<Item = (usize, u
     })
 }
 
-/// `y = conv(x, w) + b` on one image; `cols` holds [`Geometry::cols_buffer`] values.
+/// `y = conv(x, w) + b` on one image, through a ReLU where `relu` (the encoder's layers);
+/// `cols` holds [`Geometry::cols_buffer`] values.
+#[allow(clippy::too_many_arguments)]
 pub fn forward(
     k: Kernels,
     g: &Geometry,
@@ -149,11 +151,12 @@ pub fn forward(
     b: &[f32],
     y: &mut [f32],
     cols: &mut [f32],
+    relu: bool,
 ) {
     g.check(x, w, y);
     assert_eq!(b.len(), g.f, "conv: {} biases for {} filters", b.len(), g.f);
     if let Some(direct) = Direct::new(k, g) {
-        return direct.forward(x, w, b, y);
+        return direct.forward(x, w, b, y, relu);
     }
     for block in g.blocks() {
         im2col(g, x, block.clone(), cols);
@@ -165,6 +168,9 @@ pub fn forward(
         for (v, bias) in row.iter_mut().zip(b) {
             *v += bias;
         }
+    }
+    if relu {
+        kernels::relu(k, y);
     }
 }
 
@@ -186,15 +192,15 @@ pub fn backward(
     assert!(
         dw.len() == w.len() && db.len() == g.f && dx.as_ref().is_none_or(|d| d.len() == x.len())
     );
-    for row in dy.chunks_exact(g.f) {
-        for (d, v) in db.iter_mut().zip(row) {
-            *d += v;
-        }
-    }
     let direct = Direct::new(k, g);
     match direct {
-        Some(direct) => direct.weight_grad(x, dy, dw),
+        Some(direct) => direct.weight_grad(x, dy, dw, db),
         None => {
+            for row in dy.chunks_exact(g.f) {
+                for (d, v) in db.iter_mut().zip(row) {
+                    *d += v;
+                }
+            }
             for block in g.blocks() {
                 im2col(g, x, block.clone(), cols);
                 // dw += cols^T dy
@@ -327,8 +333,8 @@ impl EncoderPass {
                         let (done, rest) = a.split_at_mut(offsets[l]);
                         let x = if l == 0 { x0 } else { &done[offsets[l - 1]..] };
                         let y = &mut rest[..g.out_image()];
-                        forward(k, g, x, &net[w.at(0)], &net[b.at(0)], y, &mut share.cols);
-                        kernels::relu(k, y);
+                        let (w, b) = (&net[w.at(0)], &net[b.at(0)]);
+                        forward(k, g, x, w, b, y, &mut share.cols, true);
                     }
                     feature.copy_from_slice(&a[offsets[top]..]);
                 }
@@ -453,14 +459,21 @@ mod tests {
     }
 
     /// [`forward`] over `n` images, one after another.
-    fn forward_all(k: Kernels, g: &Geometry, x: &[f32], w: &[f32], b: &[f32]) -> Vec<f32> {
+    fn forward_all(
+        k: Kernels,
+        g: &Geometry,
+        x: &[f32],
+        w: &[f32],
+        b: &[f32],
+        relu: bool,
+    ) -> Vec<f32> {
         let n = x.len() / g.image();
         let (mut y, mut cols) = (vec![0.0; n * g.out_image()], vec![0.0; g.cols_buffer()]);
         for (xi, yi) in x
             .chunks_exact(g.image())
             .zip(y.chunks_exact_mut(g.out_image()))
         {
-            forward(k, g, xi, w, b, yi, &mut cols);
+            forward(k, g, xi, w, b, yi, &mut cols, relu);
         }
         y
     }
@@ -520,7 +533,8 @@ mod tests {
                 .map(|j| dy.iter().skip(j).step_by(f).map(|&v| f64::from(v)).sum())
                 .collect();
             for kernels in Kernels::here() {
-                let y = forward_all(kernels, &g, &x, &w, &b);
+                let y = forward_all(kernels, &g, &x, &w, &b, false);
+                let y_relu = forward_all(kernels, &g, &x, &w, &b, true);
                 let [dx, dw, db] = backward_all(kernels, &g, &x, &w, &dy);
                 let close = |what: &str, got: &[f32], want: &[f64], terms: usize| {
                     // f32 sums of `terms` products of values within 1.
@@ -534,6 +548,8 @@ mod tests {
                     }
                 };
                 close("y", &y, &want_y, cols);
+                let want_relu: Vec<f64> = want_y.iter().map(|v| v.max(0.0)).collect();
+                close("relu(y)", &y_relu, &want_relu, cols);
                 close("dx", &dx, &want_dx, K * K * f);
                 close("dw", &dw, &want_dw, n * o * o);
                 close("db", &db, &want_db, n * o * o);
@@ -560,7 +576,7 @@ mod tests {
         let b = uniform(f, -1.0, 1.0, 4);
         let probe = uniform(n * g.out_image(), -1.0, 1.0, 5);
         let loss = |x: &[f32], w: &[f32], b: &[f32]| -> f64 {
-            let y = forward_all(k, &g, x, w, b);
+            let y = forward_all(k, &g, x, w, b, false);
             y.iter().zip(&probe).map(|(y, p)| f64::from(y * p)).sum()
         };
         let [dx, dw, db] = backward_all(k, &g, &x, &w, &probe);

@@ -55,22 +55,22 @@ impl Direct {
         self.g.c == F
     }
 
-    /// `y = conv(x, w) + b` on one image.
-    pub(super) fn forward(&self, x: &[f32], w: &[f32], b: &[f32], y: &mut [f32]) {
+    /// `y = conv(x, w) + b` on one image, through a ReLU where `relu`.
+    pub(super) fn forward(&self, x: &[f32], w: &[f32], b: &[f32], y: &mut [f32], relu: bool) {
         #[cfg(target_arch = "x86_64")]
         // SAFETY: `new` makes a `Direct` only from AVX-512's `Kernels`, which exist only
         // where this CPU runs AVX-512.
         unsafe {
-            avx512::forward(self.g, self.pixels, x, w, b, y)
+            avx512::forward(self.g, self.pixels, x, w, b, y, relu)
         };
     }
 
-    /// `dw += conv(x, w)`'s weight gradient from `dy` on one image.
-    pub(super) fn weight_grad(&self, x: &[f32], dy: &[f32], dw: &mut [f32]) {
+    /// `dw` and `db` += conv(x, w) + b's weight and bias gradients from `dy` on one image.
+    pub(super) fn weight_grad(&self, x: &[f32], dy: &[f32], dw: &mut [f32], db: &mut [f32]) {
         #[cfg(target_arch = "x86_64")]
         // SAFETY: as in `forward`.
         unsafe {
-            avx512::weight_grad(self.g, self.taps, x, dy, dw)
+            avx512::weight_grad(self.g, self.taps, x, dy, dw, db)
         };
     }
 
@@ -99,7 +99,7 @@ impl Direct {
 mod avx512 {
     use std::arch::x86_64::{
         __m512, _MM_HINT_T0, _mm_prefetch, _mm512_add_ps, _mm512_fmadd_ps, _mm512_loadu_ps,
-        _mm512_set1_ps, _mm512_setzero_ps, _mm512_storeu_ps,
+        _mm512_max_ps, _mm512_set1_ps, _mm512_setzero_ps, _mm512_storeu_ps,
     };
     use std::ops::Range;
 
@@ -157,18 +157,26 @@ mod avx512 {
         w: &[f32],
         b: &[f32],
         y: &mut [f32],
+        relu: bool,
     ) {
         match g.c {
-            9 => tiled!(pixels, forward_image::<9>(g, x, w, b, y)),
-            _ => tiled!(pixels, forward_image::<32>(g, x, w, b, y)),
+            9 => tiled!(pixels, forward_image::<9>(g, x, w, b, y, relu)),
+            _ => tiled!(pixels, forward_image::<32>(g, x, w, b, y, relu)),
         }
     }
 
     #[target_feature(enable = "avx512f")]
-    pub(super) fn weight_grad(g: Geometry, taps: usize, x: &[f32], dy: &[f32], dw: &mut [f32]) {
+    pub(super) fn weight_grad(
+        g: Geometry,
+        taps: usize,
+        x: &[f32],
+        dy: &[f32],
+        dw: &mut [f32],
+        db: &mut [f32],
+    ) {
         match g.c {
-            9 => tiled!(taps, weight_grad_image::<9>(g, x, dy, dw)),
-            _ => tiled!(taps, weight_grad_image::<32>(g, x, dy, dw)),
+            9 => tiled!(taps, weight_grad_image::<9>(g, x, dy, dw, db)),
+            _ => tiled!(taps, weight_grad_image::<32>(g, x, dy, dw, db)),
         }
     }
 
@@ -247,8 +255,9 @@ mod avx512 {
         }
     }
 
-    /// `y = conv(x, w) + b`: each tile of `P` pixels of an output row sums its `K x K x C`
-    /// products in registers, a weight row loaded once for the tile.
+    /// `y = conv(x, w) + b`, through a ReLU where `relu`: each tile of `P` pixels of an
+    /// output row sums its `K x K x C` products in registers, a weight row loaded once for
+    /// the tile.
     #[target_feature(enable = "avx512f")]
     fn forward_image<const C: usize, const P: usize>(
         g: Geometry,
@@ -256,6 +265,7 @@ mod avx512 {
         w: &[f32],
         b: &[f32],
         y: &mut [f32],
+        relu: bool,
     ) {
         check::<C>(&g, x.len(), w.len(), y.len());
         let (h, o) = (g.h, g.o);
@@ -280,6 +290,13 @@ mod avx512 {
                         }
                     }
                 }
+                if relu {
+                    for a in &mut acc {
+                        for v in a {
+                            *v = _mm512_max_ps(*v, _mm512_setzero_ps());
+                        }
+                    }
+                }
                 for (a, y) in acc.iter().zip(&mut out[r * o + q0..r * o + q0 + P]) {
                     store(a, y);
                 }
@@ -289,13 +306,15 @@ mod avx512 {
 
     /// `dw += x^T dy` over the image's output pixels, a row at a time (its gradients and
     /// the three input rows it reads stay in the core's first cache): `T` weight rows'
-    /// sums in registers, each pixel's 32 gradients loaded once for them.
+    /// sums in registers, each pixel's 32 gradients loaded once for them; and `db += `
+    /// the sum of `dy`'s rows.
     #[target_feature(enable = "avx512f")]
     fn weight_grad_image<const C: usize, const T: usize>(
         g: Geometry,
         x: &[f32],
         dy: &[f32],
         dw: &mut [f32],
+        db: &mut [f32],
     ) {
         check::<C>(&g, x.len(), dw.len(), dy.len());
         let (h, o) = (g.h, g.o);
@@ -308,7 +327,13 @@ mod avx512 {
         let d = dy.as_chunks::<F>().0;
         let dw = dw.as_chunks_mut::<F>().0;
         let tiles = K * taps / T;
+        let mut bias = [_mm512_setzero_ps(); N];
         for (r, d_row) in d.chunks_exact(o).enumerate() {
+            for dq in d_row {
+                for (s, v) in bias.iter_mut().zip(load(dq)) {
+                    *s = _mm512_add_ps(*s, v);
+                }
+            }
             for dr in 0..K {
                 let row = (r * S + dr) * h * C;
                 for t0 in (0..taps).step_by(T) {
@@ -329,6 +354,7 @@ mod avx512 {
                 }
             }
         }
+        add_into(db.try_into().expect("a bias a filter"), &bias);
     }
 
     /// `dx = dy w^T` put back onto the input's pixels: for each of the `K x K` taps, a tile
