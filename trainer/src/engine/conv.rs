@@ -1,9 +1,9 @@
 //! The encoder's 3x3 stride-2 VALID convolution over flat NHWC images, one image at a
 //! time: computed in place where [`Direct`] applies (the encoder's layers on a CPU with
-//! FMA), otherwise im2col a block of output rows, one gemm. The encoder's pass takes each image
-//! through every layer before the next, so that a layer's output is still in the core's
-//! cache when the next layer reads it, and splits the images over the cores. Activations
-//! are NHWC so that each layer's im2col rows feed the next without a transpose; the
+//! AVX-512), otherwise im2col a block of output rows, one gemm. The encoder's pass takes
+//! each image through every layer before the next, so that a layer's output is still in
+//! the core's cache when the next layer reads it, and splits the images over the cores.
+//! Activations are NHWC so that each layer's rows feed the next without a transpose; the
 //! backward computes the input's gradient only where something upstream needs it (never
 //! for the frames).
 
@@ -174,8 +174,8 @@ pub fn forward(
     }
 }
 
-/// The gradients of [`forward`] on one image from `dy` at its output: added onto `dw` and
-/// `db`, and `dx` (overwritten) where given.
+/// The gradients of [`forward`] (before its ReLU) on one image from `dy` at its output:
+/// added onto `dw` and `db`, and `dx` (overwritten) where given.
 #[allow(clippy::too_many_arguments)]
 pub fn backward(
     k: Kernels,
