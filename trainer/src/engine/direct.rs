@@ -1,8 +1,8 @@
 //! The encoder's convolutions computed in place, without im2col, for its 32 filters on a
-//! CPU with AVX-512. im2col writes each frame value out nine times and reads it back, and
-//! a general gemm tiles a 32-wide output poorly; here a tile of output pixels keeps its 32
-//! sums in registers (two a pixel) while each weight row is loaded once for the whole
-//! tile, and the frames are read where they lie. Other CPUs take im2col and gemm: these
+//! CPU with AVX-512. im2col copies the frames out again (2.2 values for each, 1.3 MB an
+//! image) and reads the copy back, and a general gemm tiles a 32-wide output poorly; here
+//! a tile of output pixels keeps its 32 sums in registers (two a pixel) while each weight
+//! row is loaded once for the whole tile, and the frames are read where they lie. Other CPUs take im2col and gemm: these
 //! passes were measured only where AVX-512 runs.
 // Unsafe: the AVX-512 copies, and their loads and stores, which check their slices first.
 #![allow(unsafe_code)]
