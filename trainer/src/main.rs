@@ -94,8 +94,8 @@ struct PretrainArgs {
     #[arg(long)]
     data: PathBuf,
     /// Gradient steps in all (a resumed run continues up to this many; the shipped encoder
-    /// took 6,000: about 11 minutes of updates on two cores at the 9.5 updates/s that
-    /// `fastrlap-trainer bench pretrain` measured on an AMD EPYC).
+    /// took 6,000: about 6 minutes on two cores of an AMD EPYC Zen 5 with AVX-512, about 11
+    /// on a Zen 3 without it, where the convolutions go through im2col).
     #[arg(long, default_value_t = 6_000)]
     steps: u64,
     /// Folder for encoder.onnx and encoder.md.

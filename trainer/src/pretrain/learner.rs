@@ -152,7 +152,8 @@ impl Learner {
         }
     }
 
-    /// Runs the update on `kernels` from now on (every copy computes the same bits).
+    /// Runs the update on `kernels` from now on (the same bits on every copy but AVX-512's,
+    /// whose convolutions sum in another order).
     #[cfg(test)]
     pub(super) fn set_kernels(&mut self, kernels: Kernels) {
         self.kernels = kernels;
