@@ -21,6 +21,8 @@ const MOST_TILED: usize = 12;
 
 /// The direct passes of one conv geometry.
 #[derive(Debug, Clone, Copy)]
+// Off x86-64 no `Direct` is made: its tiles, its passes and their arguments go unused there.
+#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
 pub(super) struct Direct {
     g: Geometry,
     /// Output pixels a tile of the forward pass and of the input's gradient.
@@ -29,7 +31,6 @@ pub(super) struct Direct {
     taps: usize,
 }
 
-// Off x86-64 no `Direct` is made: its passes and their arguments go unused there.
 #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code, unused_variables))]
 impl Direct {
     /// `None` where the direct passes do not apply: not 32 filters, channels other than
