@@ -64,7 +64,7 @@ impl Geometry {
     }
 
     /// Panics unless the image, weights and output have this geometry's sizes.
-    fn check(&self, x: &[f32], w: &[f32], y: &[f32]) {
+    pub(super) fn check(&self, x: &[f32], w: &[f32], y: &[f32]) {
         let sizes = (x.len(), w.len(), y.len());
         let want = (self.image(), self.cols() * self.f, self.out_image());
         assert_eq!(
@@ -494,8 +494,8 @@ mod tests {
 
     /// On the encoder's own layer sizes, the passes compute what a convolution written out
     /// in f64 does, on every copy of the kernels this CPU runs: im2col in several blocks
-    /// (the baseline), and the direct passes' tiles (AVX2's of 3 pixels, AVX-512's of 11,
-    /// 8 and 7, the last tile of a row moved back over the one before where they do not
+    /// (the baseline's and AVX2's), and AVX-512's direct passes in tiles of 11, 8 and 7
+    /// pixels (the last tile of a row moved back over the one before where they do not
     /// divide it).
     #[test]
     fn the_passes_match_a_convolution_in_f64() {

@@ -2,8 +2,8 @@
 //! CPU with AVX-512. im2col copies the frames out again (2.2 values for each, 1.3 MB an
 //! image) and reads the copy back, and a general gemm tiles a 32-wide output poorly; here
 //! a tile of output pixels keeps its 32 sums in registers (two a pixel) while each weight
-//! row is loaded once for the whole tile, and the frames are read where they lie. Other CPUs take im2col and gemm: these
-//! passes were measured only where AVX-512 runs.
+//! row is loaded once for the whole tile, and the frames are read where they lie. Other
+//! CPUs take im2col and gemm (on AVX2 the same passes gained too little: `docs/results.md`).
 // Unsafe: the AVX-512 copies, and their loads and stores, which check their slices first.
 #![allow(unsafe_code)]
 
@@ -119,11 +119,11 @@ mod avx512 {
         (0..o.div_ceil(n)).map(move |t| (t * n).min(o - n))
     }
 
-    /// Panics unless the slices have the geometry's sizes, `C` channels and `F` filters.
-    fn check<const C: usize>(g: &Geometry, image: usize, weights: usize, out: usize) {
+    /// Panics unless the geometry has `C` channels and `F` filters and the slices (an
+    /// image, the weights, the output or its gradient) its sizes.
+    fn check<const C: usize>(g: &Geometry, image: &[f32], weights: &[f32], out: &[f32]) {
         assert_eq!((g.c, g.f), (C, F), "direct conv: {g:?}");
-        let want = (g.image(), g.cols() * g.f, g.out_image());
-        assert_eq!((image, weights, out), want, "direct conv: sizes for {g:?}");
+        g.check(image, weights, out);
     }
 
     /// Calls `$f::<C, T>` for the tile size `$t` (1 to 12) as a constant, so that the
@@ -268,7 +268,7 @@ mod avx512 {
         y: &mut [f32],
         relu: bool,
     ) {
-        check::<C>(&g, x.len(), w.len(), y.len());
+        check::<C>(&g, x, w, y);
         let (h, o) = (g.h, g.o);
         let bias = load(b.try_into().expect("a bias a filter"));
         // A kernel row over every channel: contiguous in NHWC, and `K C` rows of weights.
@@ -317,7 +317,7 @@ mod avx512 {
         dw: &mut [f32],
         db: &mut [f32],
     ) {
-        check::<C>(&g, x.len(), dw.len(), dy.len());
+        check::<C>(&g, x, dw, dy);
         let (h, o) = (g.h, g.o);
         let taps = K * C;
         assert_eq!(
@@ -370,7 +370,7 @@ mod avx512 {
         wt: &mut [f32],
     ) {
         const { assert!(C == F, "the channels are a pixel's registers") };
-        check::<C>(&g, dx.len(), w.len(), dy.len());
+        check::<C>(&g, dx, w, dy);
         let (h, o) = (g.h, g.o);
         let wt = &mut wt[..K * K * F * C];
         // w's rows are (tap, channel), its columns filters.
